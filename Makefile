@@ -1,0 +1,104 @@
+# tower-inspect: the pipeline as a graph of file targets.
+#
+#   make report PROJECT=cet-iasi                        a sample project under sample_projects/
+#   make report PROJECT_DIR=/any/folder BUILD_DIR=/out  a project folder anywhere
+#
+# Every stage output is a real file target: a second run with nothing changed does nothing,
+# and touching an input (or a stage's code) re-runs exactly what depends on it.
+# The first call creates .venv from requirements.txt (behind a stamp file).
+
+ROOT := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
+
+ifdef PROJECT_DIR
+PROJECT ?= $(notdir $(abspath $(PROJECT_DIR)))
+else
+PROJECT ?= cet-iasi
+PROJECT_DIR := $(ROOT)/sample_projects/$(PROJECT)
+endif
+BUILD_DIR ?= $(ROOT)/build/$(PROJECT)
+
+PYTHON ?= python3
+VENV := $(ROOT)/.venv
+PY := $(VENV)/bin/python
+VENV_STAMP := $(VENV)/.requirements-stamp
+SYSDEPS_STAMP := $(VENV)/.sysdeps-stamp
+RUN := PYTHONPATH=$(ROOT) $(PY) -m pipeline
+
+SAMPLE_PROJECTS := $(notdir $(patsubst %/,%,$(dir $(wildcard $(ROOT)/sample_projects/*/project.toml))))
+
+INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
+          $(wildcard $(PROJECT_DIR)/distances.csv $(PROJECT_DIR)/control.csv)
+SHARED_CODE := $(addprefix $(ROOT)/pipeline/,__init__.py __main__.py errors.py tables.py geometry.py)
+
+IMPORT_OUT := $(BUILD_DIR)/import/observations.parquet
+TRIANGULATE_OUT := $(BUILD_DIR)/triangulate/points.parquet
+CALIBRATE_OUT := $(BUILD_DIR)/calibrate/points.parquet
+FIT_OUT := $(BUILD_DIR)/fit/deviations.parquet
+RENDER_OUT := $(BUILD_DIR)/render/figures.json
+REPORT_OUT := $(BUILD_DIR)/report.pdf
+
+.PHONY: help import triangulate calibrate fit render report reports test bench clean venv sysdeps
+.DEFAULT_GOAL := help
+
+help: ## list the targets and variables
+	@echo "tower-inspect: make <target> [PROJECT=name | PROJECT_DIR=folder BUILD_DIR=folder]"
+	@echo
+	@grep -E '^[a-z]+:.*## ' $(ROOT)/Makefile | sed -E 's/^([a-z]+):.*## (.*)/  \1\t\2/' | expand -t 14
+	@echo
+	@echo "Variables:"
+	@echo "  PROJECT      a folder under sample_projects/ (default cet-iasi; now: $(PROJECT))"
+	@echo "  PROJECT_DIR  any project folder (default sample_projects/PROJECT)"
+	@echo "  BUILD_DIR    where the outputs go (default build/PROJECT)"
+	@echo "  PYTHON       the interpreter that creates .venv (default python3, 3.11 or newer)"
+
+import: $(IMPORT_OUT) ## validate the project's measurements (build/<project>/import/)
+triangulate: $(TRIANGULATE_OUT) ## DLT block triangulation, eq. 2.2-2.12 (PROIECT5)
+calibrate: $(CALIBRATE_OUT) ## self-calibrating block adjustment, eq. 3.1-3.12 (ETALON)
+fit: $(FIT_OUT) ## best-fitting hyperboloid and deviations, eq. 4.6-4.14 (CONFORM)
+render: $(RENDER_OUT) ## off-screen figures for the report
+report: $(REPORT_OUT) ## the PDF inspection report, build/<project>/report.pdf
+
+reports: ## the report of every sample project
+	@set -e; for p in $(SAMPLE_PROJECTS); do $(MAKE) --no-print-directory report PROJECT=$$p; done
+
+$(IMPORT_OUT): $(INPUTS) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,import_survey.py config.py csvtables.py) | $(VENV_STAMP)
+	$(RUN) import $(PROJECT_DIR) --build $(BUILD_DIR)
+
+$(TRIANGULATE_OUT): $(IMPORT_OUT) $(SHARED_CODE) | $(VENV_STAMP)
+	$(RUN) triangulate $(PROJECT_DIR) --build $(BUILD_DIR)
+
+$(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) | $(VENV_STAMP)
+	$(RUN) calibrate $(PROJECT_DIR) --build $(BUILD_DIR)
+
+$(FIT_OUT): $(CALIBRATE_OUT) $(SHARED_CODE) | $(VENV_STAMP)
+	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
+
+$(RENDER_OUT): $(FIT_OUT) $(SHARED_CODE) | $(VENV_STAMP) $(SYSDEPS_STAMP)
+	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
+
+$(REPORT_OUT): $(RENDER_OUT) $(SHARED_CODE) | $(VENV_STAMP) $(SYSDEPS_STAMP)
+	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
+
+venv: $(VENV_STAMP) ## create .venv with the pinned packages
+
+$(VENV_STAMP): $(ROOT)/requirements.txt
+	$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python 3.11 or newer is needed"'
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --disable-pip-version-check -q -r $(ROOT)/requirements.txt
+	touch $@
+
+sysdeps: ## check (and with apt-get install) the system libraries of WeasyPrint and off-screen VTK
+	$(ROOT)/tools/sysdeps.sh
+
+$(SYSDEPS_STAMP): $(ROOT)/tools/sysdeps.sh | $(VENV_STAMP)
+	$(ROOT)/tools/sysdeps.sh
+	touch $@
+
+test: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## run the whole test suite
+	cd $(ROOT) && PYTHONPATH=$(ROOT) $(PY) -m pytest -q tests
+
+bench: | $(VENV_STAMP) ## timing benchmarks, as ratios against baselines measured in the same run
+	cd $(ROOT) && PYTHONPATH=$(ROOT) $(PY) -m bench
+
+clean: ## remove build/ (keeps .venv)
+	rm -rf $(ROOT)/build

@@ -1,0 +1,31 @@
+"""``make bench``: every benchmark, each against a baseline timed in the same run.
+
+Absolute seconds depend on the machine; the ratios to the baselines are what to compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import bench_import
+
+BENCHMARKS = {"import": bench_import.run}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
+    parser.add_argument("names", nargs="*", help=f"benchmarks to run (default all: {', '.join(BENCHMARKS)})")
+    args = parser.parse_args(argv)
+    failed = []
+    for name in args.names or BENCHMARKS:
+        print(f"== {name}", flush=True)
+        if not BENCHMARKS[name]():
+            failed.append(name)
+    if failed:
+        print(f"targets missed: {', '.join(failed)}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Command line: ``python -m pipeline <stage> <project-dir> --build <dir>``.
+
+Only parses arguments, sets up logging and maps a :class:`PipelineError` to one
+line on stderr and exit status 2.  Each stage's work is its module's ``main``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from pathlib import Path
+
+from .errors import PipelineError, StageNotBuilt
+
+# stage name -> module implementing main(project_dir, build_dir); None: not built yet
+STAGES = {
+    "import": "pipeline.import_survey",
+    "triangulate": None,
+    "calibrate": None,
+    "fit": None,
+    "render": None,
+    "report": None,
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m pipeline",
+                                     description="tower-inspect: cooling-tower photogrammetry pipeline")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for stage in STAGES:
+        p = sub.add_parser(stage, help=f"run the {stage} stage")
+        p.add_argument("project_dir", type=Path, help="project folder (project.toml, observations.csv, ...)")
+        p.add_argument("--build", type=Path, required=True, help="build folder for this project's outputs")
+        p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub.add_parser("keys", help="print the project.toml key reference (Markdown)")
+    sim = sub.add_parser("simulate", help="write a simulated sample project")
+    sim.add_argument("scenario", help="scenario name (cet-iasi)")
+    sim.add_argument("out", type=Path, help="project folder to write")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    try:
+        if args.command == "keys":
+            from .config import schema_as_markdown
+            print(schema_as_markdown())
+            return 0
+        if args.command == "simulate":
+            from . import simulate
+            simulate.write_scenario(args.scenario, args.out)
+            return 0
+        module = STAGES[args.command]
+        if module is None:
+            raise StageNotBuilt(f"stage '{args.command}' is not built yet")
+        importlib.import_module(module).main(args.project_dir, args.build)
+        return 0
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,168 @@
+"""Strict reading of the project's CSV files.
+
+Fast path: identifiers are read as text (so that ``NA`` or ``007`` stay
+identifiers) and numeric columns straight into float64 by the C parser.  When
+that fails, or a number is NaN or infinite, or the file has blank lines, the
+file is read again as text, so that the first bad cell can be named exactly:
+a :class:`PipelineError` with the file, the line (the header is line 1), the
+column and the value as written.  A UTF-8 byte-order mark and Windows line
+endings are accepted.
+"""
+
+from __future__ import annotations
+
+import difflib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from .errors import PipelineError
+
+_READ = dict(keep_default_na=False, na_filter=False, encoding="utf-8-sig", skipinitialspace=True)
+
+
+def _check_header(columns, required, optional, name):
+    known = set(required) | set(optional)
+    seen = set()
+    for col in columns:
+        if col in seen:
+            raise PipelineError("column appears twice", file=name, line=1, column=col)
+        seen.add(col)
+        if col not in known:
+            match = difflib.get_close_matches(col, sorted(known), n=1, cutoff=0.0)
+            hint = f" (did you mean '{match[0]}'?)" if match else ""
+            raise PipelineError(f"unknown column{hint}; known: {', '.join(required + optional)}",
+                                file=name, line=1, column=col)
+    for col in required:
+        if col not in seen:
+            raise PipelineError("required column is missing", file=name, line=1, column=col)
+
+
+def _read_text(path: Path) -> pd.DataFrame:
+    """Every cell as stripped text, blank lines dropped, with the ``line`` of each row."""
+    frame = pd.read_csv(path, dtype=str, skip_blank_lines=False, **_READ)
+    frame.columns = [c.strip() for c in frame.columns]
+    frame = frame.apply(lambda s: s.str.strip())
+    blank = (frame == "").all(axis=1).to_numpy()
+    frame["line"] = np.arange(len(frame), dtype=np.int64) + 2
+    return frame.loc[~blank].reset_index(drop=True)
+
+
+def _numbers_from_text(frame: pd.DataFrame, column: str, file: str) -> np.ndarray:
+    text = frame[column]
+    first_bad(frame, text.to_numpy() == "", file, column, "missing value")
+    values = pd.to_numeric(text, errors="coerce").to_numpy(dtype=np.float64)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raw = text.iat[i]
+        try:
+            float(raw)
+            why = "must be a finite number (NaN and infinity are not measurements)"
+        except ValueError:
+            why = "not a number"
+        raise PipelineError(why, file=file, line=int(frame["line"].iat[i]), column=column, value=raw)
+    return values
+
+
+def read_csv_strict(path: Path, required: tuple[str, ...], optional: tuple[str, ...] = (),
+                    numeric: tuple[str, ...] = ()) -> pd.DataFrame:
+    """Read a CSV with exactly the known columns.
+
+    Identifier columns come back as stripped text; ``numeric`` columns as
+    finite float64.  The result has a ``line`` column (1-based line in the file)
+    and keeps the path in ``frame.attrs["path"]`` for :func:`first_bad`.
+    """
+    path = Path(path)
+    name = path.name
+    if not path.is_file():
+        raise PipelineError("required file is missing", file=path)
+    try:
+        header = pd.read_csv(path, nrows=0, **_READ)
+        columns = [c.strip() for c in header.columns]
+        _check_header(columns, required, optional, name)
+        frame = _read_fast(path, header.columns, columns, numeric)
+        if frame is None:
+            frame = _read_text(path)
+            for col in numeric:
+                if col in frame:
+                    frame[col] = _numbers_from_text(frame, col, name)
+    except pd.errors.EmptyDataError:
+        raise PipelineError("file is empty (a header line is needed)", file=name) from None
+    except pd.errors.ParserError as exc:
+        raise PipelineError(f"malformed CSV: {exc}", file=name) from None
+    except UnicodeDecodeError as exc:
+        raise PipelineError(f"not UTF-8 text: {exc}", file=name) from None
+    frame.attrs["path"] = str(path)
+    return frame
+
+
+def _read_fast(path: Path, raw_columns, columns, numeric):
+    """The fast parse, or None where only the text parse can say what is wrong."""
+    data = path.read_bytes()
+    if b"\n\n" in data.replace(b"\r\n", b"\n") or b'"' in data:
+        return None  # blank lines or quoting: count lines the careful way
+    dtypes = {raw: (np.float64 if col in numeric else str) for raw, col in zip(raw_columns, columns)}
+    try:
+        frame = pd.read_csv(path, dtype=dtypes, **_READ)
+    except (ValueError, TypeError):
+        return None
+    frame.columns = columns
+    n_lines = data.count(b"\n") + (0 if data.endswith(b"\n") else 1)
+    if n_lines != len(frame) + 1:
+        return None
+    for col in columns:
+        if col in numeric:
+            if not np.isfinite(frame[col].to_numpy()).all():
+                return None
+        else:
+            values = frame[col]
+            stripped = values.str.strip()
+            if (stripped == "").any():
+                return None
+            if not (stripped == values).all():
+                frame[col] = stripped
+    frame["line"] = np.arange(len(frame), dtype=np.int64) + 2
+    return frame
+
+
+def _raw_cell(path: str, line: int, column: str) -> str:
+    frame = _read_text(Path(path))
+    return frame.loc[frame["line"] == line, column].iat[0]
+
+
+def first_bad(frame: pd.DataFrame, mask, file: str, column: str, message: str):
+    """Raise for the first row where ``mask`` is true, quoting the cell as written."""
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        return
+    i = int(np.flatnonzero(mask)[0])
+    line = int(frame["line"].iat[i])
+    value = None
+    if column in frame:
+        value = frame[column].iat[i]
+        if not isinstance(value, str) and "path" in frame.attrs:
+            value = _raw_cell(frame.attrs["path"], line, column)
+    raise PipelineError(message, file=file, line=line, column=column, value=value)
+
+
+def require_text(frame: pd.DataFrame, columns, file: str):
+    """Every cell of the identifier columns must be non-empty."""
+    for col in columns:
+        first_bad(frame, frame[col].to_numpy() == "", file, col, "missing value")
+
+
+def require_positive(frame: pd.DataFrame, column: str, file: str) -> np.ndarray:
+    values = frame[column].to_numpy(dtype=np.float64)
+    first_bad(frame, values <= 0, file, column, "must be positive")
+    return values
+
+
+def is_in(values, pool) -> np.ndarray:
+    """Boolean mask: which of ``values`` (text) occur in ``pool`` (vectorised in Arrow)."""
+    values = pa.array(np.asarray(values, dtype=object), type=pa.string())
+    pool = pa.array(np.asarray(pool, dtype=object), type=pa.string())
+    return pc.is_in(values, value_set=pool).to_numpy(zero_copy_only=False)

@@ -1,0 +1,272 @@
+"""Stage 1, import: validated image measurements in plate millimetres.
+
+Reads ``project.toml``, ``observations.csv`` and, where present,
+``distances.csv`` and ``control.csv`` from the project folder; checks every
+cell; converts pixel measurements to plate millimetres (x right, y up, origin
+at the image centre: :func:`pipeline.geometry.px_to_mm`); and writes to
+``<build>/import/``:
+
+* ``observations.parquet``: station, point, camera, x, y, sigma_x, sigma_y (mm),
+  rho_xy, line (of observations.csv); station-major.
+* ``stations.parquet``, ``cameras.parquet``, ``points.parquet``,
+  ``distances.parquet``, ``control.parquet``.
+* ``project.json`` (the resolved configuration, defaults filled in) and
+  ``summary.json`` (counts, dropped points and distances, warnings).
+
+A point seen by one station only cannot be intersected: it is dropped with a
+warning, unless it is a control point (its coordinates still help to orient
+the station).  Every other problem is a :class:`PipelineError`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import geometry
+from .config import load_project
+from .csvtables import first_bad, is_in, read_csv_strict, require_positive, require_text
+from .errors import PipelineError
+from .tables import StageOutputs, provenance, sha256_of
+
+log = logging.getLogger("pipeline.import")
+
+MIN_POINTS_PER_STATION = 6  # eleven DLT parameters need at least 6 points (eq. 2.2)
+
+OBSERVATIONS = "observations.csv"
+DISTANCES = "distances.csv"
+CONTROL = "control.csv"
+
+
+def input_files(project_dir: Path) -> dict[str, Path]:
+    """The project's input files that exist (project.toml and observations.csv always listed)."""
+    project_dir = Path(project_dir)
+    files = {"project.toml": project_dir / "project.toml", OBSERVATIONS: project_dir / OBSERVATIONS}
+    for name in (DISTANCES, CONTROL):
+        if (project_dir / name).is_file():
+            files[name] = project_dir / name
+    return files
+
+
+def _station_cameras(stations: pd.Series, config: dict) -> pd.Series:
+    """Camera name of each station from [stations]; an unassigned station is an error."""
+    settings = config["stations"]
+    camera_of = settings["camera_of"]
+    unknown = sorted(set(camera_of) - set(stations))
+    if unknown:
+        raise PipelineError(f"names a station that has no observations in {OBSERVATIONS}",
+                            file="project.toml", column=f"stations.camera_of.{unknown[0]}")
+    cams = stations.map(lambda station: camera_of.get(station, settings["camera"]))
+    if cams.isna().any():
+        station = stations[cams.isna()].iat[0]
+        raise PipelineError(f"station '{station}' has no camera: set stations.camera or list it in "
+                            "[stations.camera_of]", file="project.toml", column="stations.camera")
+    return cams
+
+
+def read_observations(path: Path, config: dict) -> pd.DataFrame:
+    """observations.csv validated and converted to plate millimetres."""
+    file = path.name
+    raw = read_csv_strict(path, ("station", "point", "x", "y"), ("sigma_x", "sigma_y", "rho_xy"),
+                          numeric=("x", "y", "sigma_x", "sigma_y", "rho_xy"))
+    if raw.empty:
+        raise PipelineError("has no observations", file=file)
+    require_text(raw, ("station", "point"), file)
+
+    stations = pd.Series(pd.unique(raw["station"]))
+    cam_of_station = dict(zip(stations, _station_cameras(stations, config)))
+    camera = raw["station"].map(cam_of_station)
+
+    x = raw["x"].to_numpy()
+    y = raw["y"].to_numpy()
+    out = pd.DataFrame({"station": raw["station"], "point": raw["point"], "camera": camera})
+    sx = np.empty(len(raw))
+    sy = np.empty(len(raw))
+    rho = np.zeros(len(raw))
+    xs = np.empty(len(raw))
+    ys = np.empty(len(raw))
+    for name, cam in config["camera"].items():
+        rows = (camera == name).to_numpy()
+        if not rows.any():
+            continue
+        half_w, half_h = cam["format"][0] / 2.0, cam["format"][1] / 2.0
+        if cam["units"] == "px":
+            width, height = cam["image_size"]
+            first_bad(raw, rows & ((x < 0) | (x > width)), file, "x",
+                      f"pixel column outside the image (0 to {width:g}) of camera '{name}'")
+            first_bad(raw, rows & ((y < 0) | (y > height)), file, "y",
+                      f"pixel row outside the image (0 to {height:g}) of camera '{name}'")
+            xs[rows], ys[rows] = geometry.px_to_mm(x[rows], y[rows], cam["pixel_size"], cam["image_size"])
+            scale = cam["pixel_size"]
+        else:
+            first_bad(raw, rows & (np.abs(x) > half_w), file, "x",
+                      f"outside the plate format (|x| <= {half_w:g} mm) of camera '{name}'")
+            first_bad(raw, rows & (np.abs(y) > half_h), file, "y",
+                      f"outside the plate format (|y| <= {half_h:g} mm) of camera '{name}'")
+            xs[rows], ys[rows] = x[rows], y[rows]
+            scale = 1.0
+        sx[rows] = sy[rows] = cam["sigma_mm"]
+        if "sigma_x" in raw:
+            sx[rows] = raw["sigma_x"].to_numpy()[rows] * scale
+        if "sigma_y" in raw:
+            sy[rows] = raw["sigma_y"].to_numpy()[rows] * scale
+    for col in ("sigma_x", "sigma_y"):
+        if col in raw:
+            require_positive(raw, col, file)
+    if "rho_xy" in raw:
+        rho = raw["rho_xy"].to_numpy()
+        first_bad(raw, np.abs(rho) >= 1.0, file, "rho_xy", "correlation must lie strictly between -1 and 1")
+    if ("sigma_x" in raw) != ("sigma_y" in raw):
+        raise PipelineError("sigma_x and sigma_y come together", file=file, line=1,
+                            column="sigma_y" if "sigma_x" in raw else "sigma_x")
+    out["x"], out["y"], out["sigma_x"], out["sigma_y"], out["rho_xy"] = xs, ys, sx, sy, rho
+    out["line"] = raw["line"].to_numpy()
+
+    dup = out.duplicated(["station", "point"], keep=False).to_numpy()
+    if dup.any():
+        rows = out.loc[dup]
+        first = rows.iloc[0]
+        twin = rows[(rows["station"] == first["station"]) & (rows["point"] == first["point"])].iloc[1]
+        raise PipelineError(f"station '{first['station']}' measures point '{first['point']}' twice "
+                            f"(also line {first['line']})", file=file, line=int(twin["line"]),
+                            column="point", value=first["point"])
+    return out
+
+
+def read_distances(path: Path) -> pd.DataFrame:
+    file = path.name
+    raw = read_csv_strict(path, ("from", "to", "distance", "sigma"), numeric=("distance", "sigma"))
+    require_text(raw, ("from", "to"), file)
+    first_bad(raw, (raw["from"] == raw["to"]).to_numpy(), file, "to", "a distance needs two different points")
+    return pd.DataFrame({"from": raw["from"], "to": raw["to"], "distance": require_positive(raw, "distance", file),
+                         "sigma": require_positive(raw, "sigma", file), "line": raw["line"]})
+
+
+def read_control(path: Path) -> pd.DataFrame:
+    file = path.name
+    names = ("point", "X", "Y", "Z", "sigma_X", "sigma_Y", "sigma_Z")
+    raw = read_csv_strict(path, names, numeric=names[1:])
+    require_text(raw, ("point",), file)
+    out = pd.DataFrame({"point": raw["point"]})
+    for col in ("X", "Y", "Z"):
+        out[col] = raw[col].to_numpy()
+    for col in ("sigma_X", "sigma_Y", "sigma_Z"):
+        out[col] = require_positive(raw, col, file)
+    out["line"] = raw["line"]
+    first_bad(raw, out.duplicated("point").to_numpy(), file, "point", "control point listed twice")
+    return out
+
+
+def _check_known_points(frame: pd.DataFrame, columns, known: np.ndarray, file: str):
+    for col in columns:
+        first_bad(frame, ~is_in(frame[col], known), file, col,
+                  f"point is not measured in {OBSERVATIONS}")
+
+
+def run(project_dir: Path) -> dict:
+    """Validate a project folder; return the tables of the import stage.
+
+    Returns
+    -------
+    dict with DataFrames ``observations``, ``stations``, ``cameras``, ``points``,
+    ``distances``, ``control`` and dicts ``config``, ``summary``, ``inputs``
+    (SHA-256 of each input file).
+    """
+    project_dir = Path(project_dir)
+    if not project_dir.is_dir():
+        raise PipelineError("project folder does not exist", file=project_dir)
+    files = input_files(project_dir)
+    config = load_project(files["project.toml"])
+    observations = read_observations(files[OBSERVATIONS], config)
+    distances = read_distances(files[DISTANCES]) if DISTANCES in files else pd.DataFrame(
+        {"from": pd.Series(dtype=str), "to": pd.Series(dtype=str), "distance": pd.Series(dtype=float),
+         "sigma": pd.Series(dtype=float), "line": pd.Series(dtype=np.int64)})
+    control = read_control(files[CONTROL]) if CONTROL in files else pd.DataFrame(
+        {c: pd.Series(dtype=str if c == "point" else float)
+         for c in ("point", "X", "Y", "Z", "sigma_X", "sigma_Y", "sigma_Z")} | {"line": pd.Series(dtype=np.int64)})
+
+    measured = observations["point"].unique()
+    _check_known_points(distances, ("from", "to"), measured, DISTANCES)
+    _check_known_points(control, ("point",), measured, CONTROL)
+
+    warnings = []
+    rays = observations.groupby("point", sort=False)["station"].size()
+    single = rays.index[(rays < 2).to_numpy()]
+    single = single[~is_in(single, control["point"])]
+    if len(single):
+        msg = (f"{len(single)} point(s) seen by one station only were dropped "
+               f"(first: '{single[0]}')")
+        log.warning(msg)
+        warnings.append(msg)
+        observations = observations[~is_in(observations["point"], single)]
+        bad_dist = is_in(distances["from"], single) | is_in(distances["to"], single)
+        if bad_dist.any():
+            msg = f"{int(bad_dist.sum())} distance(s) to dropped points were dropped"
+            log.warning(msg)
+            warnings.append(msg)
+        dropped_distances = distances.loc[bad_dist, "line"].tolist()
+        distances = distances[~bad_dist]
+    else:
+        dropped_distances = []
+
+    per_station = observations.groupby("station", sort=False).agg(
+        camera=("camera", "first"), n_points=("point", "size"), first_line=("line", "min")).reset_index()
+    weak = per_station[per_station["n_points"] < MIN_POINTS_PER_STATION]
+    if len(weak):
+        s = weak.iloc[0]
+        raise PipelineError(f"station '{s['station']}' has {s['n_points']} usable point(s); at least "
+                            f"{MIN_POINTS_PER_STATION} are needed to orient it", file=OBSERVATIONS,
+                            line=int(s["first_line"]), column="station", value=s["station"])
+
+    order = pd.Categorical(observations["station"], categories=per_station["station"], ordered=True)
+    observations = observations.assign(_s=order.codes).sort_values(["_s", "line"], kind="stable").drop(
+        columns="_s").reset_index(drop=True)
+    points = observations.groupby("point", sort=False).size().rename("n_rays").reset_index()
+    points["control"] = is_in(points["point"], control["point"])
+    cameras = pd.DataFrame([
+        {"camera": name, "units": cam["units"], "principal_distance": cam["principal_distance"],
+         "xp": cam["principal_point"][0], "yp": cam["principal_point"][1],
+         "format_width": cam["format"][0], "format_height": cam["format"][1],
+         "pixel_size": np.nan if cam["pixel_size"] is None else cam["pixel_size"],
+         "image_width": np.nan if cam["image_size"] is None else cam["image_size"][0],
+         "image_height": np.nan if cam["image_size"] is None else cam["image_size"][1],
+         "sigma_mm": cam["sigma_mm"]} for name, cam in config["camera"].items()])
+
+    summary = {
+        "stations": int(len(per_station)),
+        "points": int(len(points)),
+        "observations": int(len(observations)),
+        "observations_read": int(len(observations) + rays[is_in(rays.index, single)].sum()),
+        "points_dropped_single_station": [str(p) for p in single],
+        "distances": int(len(distances)),
+        "distance_lines_dropped": [int(v) for v in dropped_distances],
+        "control_points": int(len(control)),
+        "rays_per_point_mean": float(points["n_rays"].mean()),
+        "points_per_station_min": int(per_station["n_points"].min()),
+        "warnings": warnings,
+    }
+    inputs = {name: sha256_of(path) for name, path in files.items()}
+    return {"observations": observations, "stations": per_station, "cameras": cameras, "points": points,
+            "distances": distances.reset_index(drop=True), "control": control.reset_index(drop=True),
+            "config": config, "summary": summary, "inputs": inputs}
+
+
+def main(project_dir: Path, build_dir: Path) -> dict:
+    """Run the import stage and publish its outputs in ``<build_dir>/import/``."""
+    start = time.perf_counter()
+    result = run(project_dir)
+    record = provenance("import", result["inputs"])
+    with StageOutputs(Path(build_dir) / "import", record, last="observations.parquet") as out:
+        for name in ("stations", "cameras", "points", "distances", "control", "observations"):
+            out.parquet(f"{name}.parquet", result[name])
+        out.json("project.json", result["config"])
+        out.json("summary.json", result["summary"] | {"provenance": record})
+    s = result["summary"]
+    log.info("import: %d observations, %d stations, %d points, %d distances, %d control points in %.2f s",
+             s["observations"], s["stations"], s["points"], s["distances"], s["control_points"],
+             time.perf_counter() - start)
+    return result

@@ -1,0 +1,103 @@
+"""Reading and writing stage outputs: Parquet with provenance, JSON, atomically.
+
+Every Parquet file carries, in its schema metadata under ``tower_inspect``, a
+JSON record of the stage that wrote it, the package version and the SHA-256 of
+each input file.  A stage writes all its files through :class:`StageOutputs`:
+they go to a temporary folder beside the output folder and are renamed into
+place only when the stage has succeeded, the Make target last, so that a
+failing stage leaves no partial output behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import __version__
+
+METADATA_KEY = b"tower_inspect"
+
+
+def sha256_of(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def provenance(stage: str, inputs: dict[str, str]) -> dict:
+    """The provenance record stored with every output of ``stage``."""
+    return {"stage": stage, "package": "tower-inspect", "version": __version__, "inputs": inputs}
+
+
+def read_parquet(path: Path) -> pd.DataFrame:
+    return pd.read_parquet(path)
+
+
+def read_provenance(path: Path) -> dict:
+    meta = pq.read_schema(path).metadata or {}
+    return json.loads(meta[METADATA_KEY])
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+class StageOutputs:
+    """Collects a stage's output files and publishes them all or none.
+
+    Use as a context manager; ``parquet`` and ``json`` write into a temporary
+    folder, and leaving the block without an exception renames the files into
+    ``folder`` (``last`` after the others).  An exception removes them.
+    """
+
+    def __init__(self, folder: Path, provenance_record: dict, last: str):
+        self.folder = Path(folder)
+        self.provenance = provenance_record
+        self.last = last
+        self._tmp = None
+        self._names: list[str] = []
+
+    def __enter__(self):
+        self.folder.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.folder.name}.tmp-", dir=self.folder.parent))
+        return self
+
+    def parquet(self, name: str, frame: pd.DataFrame):
+        table = pa.Table.from_pandas(frame, preserve_index=False)
+        meta = dict(table.schema.metadata or {})
+        meta[METADATA_KEY] = json.dumps(self.provenance).encode()
+        pq.write_table(table.replace_schema_metadata(meta), self._tmp / name)
+        self._names.append(name)
+
+    def json(self, name: str, record: dict):
+        (self._tmp / name).write_text(json.dumps(record, indent=2, sort_keys=False, default=_json_default) + "\n")
+        self._names.append(name)
+
+    def __exit__(self, exc_type, exc, tb):
+        try:
+            if exc_type is None:
+                self.folder.mkdir(parents=True, exist_ok=True)
+                for name in sorted(self._names, key=lambda n: n == self.last):
+                    os.replace(self._tmp / name, self.folder / name)
+        finally:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+        return False
+
+
+def _json_default(value):
+    if hasattr(value, "item"):
+        return value.item()
+    if isinstance(value, (tuple, set)):
+        return list(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

@@ -1,0 +1,57 @@
+"""Shared helpers: small project folders written into a temporary directory."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED = REPO.parent / "shared"
+
+MM_PROJECT = """
+[project]
+name = "test tower"
+epoch = "2026-01-02"
+
+[camera.main]
+units = "mm"
+principal_distance = 100.0
+format = [60.0, 40.0]
+sigma = 0.003
+
+[stations]
+camera = "main"
+"""
+
+
+def observation_rows(n_stations=2, n_points=8, skip=()):
+    """Rows 'station,point,x,y' of a tiny well-formed survey (every point on every station)."""
+    rows = []
+    for s in range(n_stations):
+        for p in range(n_points):
+            if (s, p) in skip:
+                continue
+            rows.append(f"S{s},P{p},{-20 + 5 * p + s:.3f},{-10 + 2 * p:.3f}")
+    return rows
+
+
+@pytest.fixture
+def make_project(tmp_path):
+    """Write a project folder; every file is given as text (None: omit the file)."""
+
+    def write(toml=MM_PROJECT, observations=None, distances=None, control=None, name="proj"):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "project.toml").write_text(textwrap.dedent(toml))
+        if observations is None:
+            observations = "station,point,x,y\n" + "\n".join(observation_rows()) + "\n"
+        (folder / "observations.csv").write_text(observations)
+        if distances is not None:
+            (folder / "distances.csv").write_text(distances)
+        if control is not None:
+            (folder / "control.csv").write_text(control)
+        return folder
+
+    return write

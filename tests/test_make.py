@@ -1,0 +1,63 @@
+"""The Makefile is a graph of real file targets (runs make on a copy of the sample project)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import time
+
+from conftest import REPO
+
+
+def make(*args, check=True):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
+    proc = subprocess.run(["make", "--no-print-directory", "-C", str(REPO), *args], capture_output=True,
+                          text=True, env=env)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_import_is_a_file_target_outside_the_repo(tmp_path):
+    project = tmp_path / "survey"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    build = tmp_path / "out"
+    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={build}")
+    make("import", *args)
+    target = build / "import" / "observations.parquet"
+    assert target.is_file()
+    first = target.stat().st_mtime_ns
+    assert "Nothing to be done" in make("import", *args).stdout
+    assert make("-q", "import", *args, check=False).returncode == 0
+    time.sleep(0.05)
+    (project / "distances.csv").touch()
+    assert make("-q", "import", *args, check=False).returncode == 1  # stale now
+    make("import", *args)
+    assert target.stat().st_mtime_ns > first
+
+
+def test_unbuilt_stage_fails_and_says_so(tmp_path):
+    project = tmp_path / "survey"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    proc = make("fit", f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}", check=False)
+    assert proc.returncode != 0
+    assert "not built yet" in proc.stderr
+
+
+def test_bad_input_fails_with_one_line_and_no_output(tmp_path):
+    project = tmp_path / "survey"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    with open(project / "observations.csv", "a") as fh:
+        fh.write("S1-1,M03R01,1.0,2.0\n")
+    proc = make("import", f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}", check=False)
+    assert proc.returncode != 0
+    assert "error: observations.csv, line 3347, column point: value 'M03R01'" in proc.stderr
+    assert not (tmp_path / "out" / "import").exists()
+
+
+def test_help_lists_targets_and_variables():
+    out = make("help").stdout
+    for word in ("import", "triangulate", "calibrate", "fit", "render", "report", "reports", "test", "bench",
+                 "clean", "PROJECT_DIR", "BUILD_DIR"):
+        assert word in out
