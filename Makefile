@@ -64,7 +64,9 @@ reports: ## the report of every sample project
 $(IMPORT_OUT): $(INPUTS) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,import_survey.py config.py csvtables.py) | $(VENV_STAMP)
 	$(RUN) import $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(TRIANGULATE_OUT): $(IMPORT_OUT) $(SHARED_CODE) | $(VENV_STAMP)
+ADJUSTMENT_CODE := $(addprefix $(ROOT)/pipeline/,adjust.py normals.py dlt.py orientation.py progress.py)
+
+$(TRIANGULATE_OUT): $(IMPORT_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(ROOT)/pipeline/triangulate.py | $(VENV_STAMP)
 	$(RUN) triangulate $(PROJECT_DIR) --build $(BUILD_DIR)
 
 $(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) | $(VENV_STAMP)

@@ -17,7 +17,7 @@ from .errors import PipelineError, StageNotBuilt
 # stage name -> module implementing main(project_dir, build_dir); None: not built yet
 STAGES = {
     "import": "pipeline.import_survey",
-    "triangulate": None,
+    "triangulate": "pipeline.triangulate",
     "calibrate": None,
     "fit": None,
     "render": None,

@@ -64,6 +64,13 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("distortion", "list[str]", list(DISTORTION_TERMS), "", "terms of eq. 3.1 to estimate",
             choices=DISTORTION_TERMS),
     ),
+    "adjustment": (
+        Key("constraint_weight", "float", 1e8, "",
+            "k of eq. 2.10: weight of each DLT constraint relative to one image coordinate"),
+        Key("max_iterations", "int", 30, "", "Gauss-Newton iterations at most, per adjustment"),
+        Key("reject_blunders", "bool", True, "", "data snooping: reject gross errors in rounds"),
+        Key("alpha", "float", 0.001, "", "significance level of the blunder test, per image point"),
+    ),
     "design": (
         Key("shape", "str", None, "", "design meridian", choices=("hyperboloid", "two-hyperbolas",
                                                                   "meridian-table")),

@@ -178,7 +178,7 @@ class SurveySpec:
     apriori_sigma: float = 0.02  # stated in project.toml, camera units
     blunder_fraction: float = 0.0
     blunder_range: tuple = (20.0, 200.0)  # multiples of the noise sigma
-    distances: tuple = (("M01R01", "M04R01"), ("M19R01", "M22R01"))
+    distances: tuple | None = None  # target pairs; None: two 30-degree chords on the lowest ring
     distance_sigma: float = 0.002  # m
     control: tuple = ()  # target names given as control points
     control_sigma: float = 0.005  # m
@@ -199,14 +199,29 @@ class Survey:
     noise_sigma: float  # camera units
 
 
+def target_name(spec: SurveySpec, meridian: int, ring: int) -> str:
+    """Name of the target on 1-based ``meridian`` and ``ring``."""
+    width = max(2, len(str(max(spec.n_meridians, spec.n_rings))))
+    return f"M{meridian:0{width}d}R{ring:0{width}d}"
+
+
+def distance_pairs(spec: SurveySpec) -> tuple:
+    """The measured target pairs: as given, or two chords of 30 degrees on opposite sides of the base ring."""
+    if spec.distances is not None:
+        return tuple(spec.distances)
+    step = max(1, round(spec.n_meridians / 12))
+    half = spec.n_meridians // 2
+    return ((target_name(spec, 1, 1), target_name(spec, 1 + step, 1)),
+            (target_name(spec, 1 + half, 1), target_name(spec, 1 + half + step, 1)))
+
+
 def _targets(spec: SurveySpec, rng) -> pd.DataFrame:
     tower, deform = spec.tower, spec.deformation
     meridian, ring = np.meshgrid(np.arange(spec.n_meridians), np.arange(spec.n_rings), indexing="ij")
     meridian, ring = meridian.ravel(), ring.ravel()
     azimuth = meridian * 360.0 / spec.n_meridians
     height = spec.ring_bottom + ring * (spec.ring_top - spec.ring_bottom) / max(spec.n_rings - 1, 1)
-    width = max(2, len(str(max(spec.n_meridians, spec.n_rings))))
-    names = np.array([f"M{m + 1:0{width}d}R{r + 1:0{width}d}" for m, r in zip(meridian, ring)])
+    names = np.array([target_name(spec, m + 1, r + 1) for m, r in zip(meridian, ring)])
     az = np.radians(azimuth)
     radius = tower.radius(height)
     design = np.column_stack([radius * np.sin(az), radius * np.cos(az), height])
@@ -221,7 +236,7 @@ def _targets(spec: SurveySpec, rng) -> pd.DataFrame:
                           "normal_displacement_mm": w_mm,
                           "axis_offset_X_mm": offset[:, 0] * 1e3, "axis_offset_Y_mm": offset[:, 1] * 1e3})
     if spec.n_missing:
-        keep_names = {p for pair in spec.distances for p in pair} | set(spec.control) | set(spec.keep)
+        keep_names = {p for pair in distance_pairs(spec) for p in pair} | set(spec.control) | set(spec.keep)
         candidates = np.flatnonzero(~frame["point"].isin(keep_names).to_numpy())
         drop = rng.choice(candidates, size=spec.n_missing, replace=False)
         frame = frame.drop(index=drop).reset_index(drop=True)
@@ -354,7 +369,7 @@ def simulate(spec: SurveySpec) -> Survey:
 
     pts = targets.set_index("point")
     rows = []
-    for a, b in spec.distances:
+    for a, b in distance_pairs(spec):
         true_d = float(np.linalg.norm(pts.loc[a, ["X", "Y", "Z"]].to_numpy(float)
                                       - pts.loc[b, ["X", "Y", "Z"]].to_numpy(float)))
         rows.append({"from": a, "to": b, "distance": true_d + rng.normal(0.0, spec.distance_sigma),

@@ -1,0 +1,409 @@
+"""Normal equations of a photogrammetric block, reduced over 3x3 point blocks (eq. 2.11, 2.12; 3.6-3.8).
+
+The unknowns are split in two:
+
+* *reduced* parameters, kept in the dense reduced system: ``p`` per station
+  (11 DLT parameters), ``g`` global ones (the distortion terms of eq. 3.1 in
+  the calibrate stage), and the coordinates of the few points that distance
+  observations couple to each other;
+* *eliminated* parameters: X, Y, Z of every other point, whose 3x3 normal
+  blocks are inverted in closed form and eliminated (the Schur complement),
+  then recovered point by point (back-substitution, eq. 2.12 / 3.8).
+
+All inputs are *whitened* (each observation pre-multiplied by the inverse
+Cholesky factor of its covariance), so every normal matrix is ``J^T J``.
+Observations are stored station-major, so that each station's rows form one
+contiguous block and its products are single matrix multiplications; the
+products between two stations are formed once per pair of stations over
+their common points (no Python loop over observations).
+
+Notation per observation o (station s, point j, both 2-row blocks):
+``Jr_o`` (2, q) derivatives by the station's and the global parameters
+(q = p + g), ``Jp_o`` (2, 3) by the point.  For a point, ``N_j = sum Jp^T Jp``
+(+ priors) = ``L_j L_j^T``; ``K_o = Jp_o^T Jr_o`` (3, q); ``Z_o = L_j^-1 K_o``.
+The reduced matrix is ``sum Jr^T Jr - sum_j sum_{o,o' in j} Z_o^T Z_o'``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+
+# ---------------------------------------------------------------------------------------------
+# closed-form 3x3 algebra, vectorised over (n, 3, 3)
+
+
+def cholesky3(N):
+    """Lower Cholesky factors of (n, 3, 3) symmetric positive definite matrices."""
+    a11, a21, a22 = N[:, 0, 0], N[:, 1, 0], N[:, 1, 1]
+    a31, a32, a33 = N[:, 2, 0], N[:, 2, 1], N[:, 2, 2]
+    l11 = np.sqrt(a11)
+    l21 = a21 / l11
+    l31 = a31 / l11
+    l22 = np.sqrt(a22 - l21 * l21)
+    l32 = (a32 - l31 * l21) / l22
+    l33 = np.sqrt(a33 - l31 * l31 - l32 * l32)
+    L = np.zeros_like(N)
+    L[:, 0, 0], L[:, 1, 0], L[:, 2, 0] = l11, l21, l31
+    L[:, 1, 1], L[:, 2, 1], L[:, 2, 2] = l22, l32, l33
+    return L
+
+
+def inv_lower3(L):
+    """Inverses of (n, 3, 3) lower-triangular matrices."""
+    l11, l21, l31 = L[:, 0, 0], L[:, 1, 0], L[:, 2, 0]
+    l22, l32, l33 = L[:, 1, 1], L[:, 2, 1], L[:, 2, 2]
+    M = np.zeros_like(L)
+    M[:, 0, 0] = 1 / l11
+    M[:, 1, 1] = 1 / l22
+    M[:, 2, 2] = 1 / l33
+    M[:, 1, 0] = -l21 / (l11 * l22)
+    M[:, 2, 1] = -l32 / (l22 * l33)
+    M[:, 2, 0] = (l21 * l32 - l22 * l31) / (l11 * l22 * l33)
+    return M
+
+
+# ---------------------------------------------------------------------------------------------
+# topology: who sees what, computed once per set of observations
+
+
+@dataclass
+class Topology:
+    """Index structure of a block; observations must be sorted by station.
+
+    Parameters
+    ----------
+    station, point : (n_obs,) int indices of each observation
+    n_stations, n_points : counts
+    p : parameters per station; g : global parameters
+    reduced_points : point indices kept in the reduced system (distance ends)
+    """
+
+    station: np.ndarray
+    point: np.ndarray
+    n_stations: int
+    n_points: int
+    p: int
+    g: int = 0
+    reduced_points: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+
+    def __post_init__(self):
+        self.station = np.asarray(self.station, np.int64)
+        self.point = np.asarray(self.point, np.int64)
+        if np.any(np.diff(self.station) < 0):
+            raise ValueError("observations must be sorted by station")
+        n_obs = len(self.station)
+        self.n_obs = n_obs
+        self.reduced_points = np.asarray(self.reduced_points, np.int64)
+        k = len(self.reduced_points)
+        self.dim = self.p * self.n_stations + self.g + 3 * k
+        # reduced-system position of each reduced point (or -1)
+        self.reduced_slot = np.full(self.n_points, -1, np.int64)
+        self.reduced_slot[self.reduced_points] = np.arange(k)
+        on_reduced = self.reduced_slot[self.point] >= 0
+        self.elim = np.flatnonzero(~on_reduced)  # observations of eliminated points (station-major)
+        self.red = np.flatnonzero(on_reduced)
+        self.station_start = np.searchsorted(self.station, np.arange(self.n_stations + 1))
+        es = self.station[self.elim]
+        self.elim_station_start = np.searchsorted(es, np.arange(self.n_stations + 1))
+        n_elim = len(self.elim)
+        # per-point / per-station sums through sparse indicator matrices
+        self.point_sum = sp.csr_matrix((np.ones(n_elim), (self.point[self.elim], np.arange(n_elim))),
+                                       shape=(self.n_points, n_elim))
+        self.station_sum = sp.csr_matrix((np.ones(n_elim), (self.station[self.elim], np.arange(n_elim))),
+                                         shape=(self.n_stations, n_elim))
+        self._pairs()
+        self._patterns()
+
+    def station_cols(self, s):
+        """Reduced-system columns of station s followed by the global ones."""
+        base = np.arange(self.p) + self.p * s
+        return np.concatenate([base, self.p * self.n_stations + np.arange(self.g)])
+
+    def point_cols(self, j):
+        slot = self.reduced_slot[j]
+        start = self.p * self.n_stations + self.g + 3 * slot
+        return np.arange(start, start + 3)
+
+    def _pairs(self):
+        """Pairs (o, o') of eliminated observations of one point, grouped by station pair s < t."""
+        e = self.elim
+        order = np.lexsort((self.station[e], self.point[e]))
+        pts = self.point[e][order]
+        obs = np.arange(len(e))[order]  # positions within the eliminated list
+        first, second = [], []
+        for d in range(1, 64):
+            if d >= len(obs):
+                break
+            same = pts[:-d] == pts[d:]
+            if not same.any():
+                break
+            first.append(obs[:-d][same])
+            second.append(obs[d:][same])
+        a = np.concatenate(first) if first else np.zeros(0, np.int64)
+        b = np.concatenate(second) if second else np.zeros(0, np.int64)
+        sa, sb = self.station[e][a], self.station[e][b]
+        key = sa * self.n_stations + sb
+        srt = np.argsort(key, kind="stable")
+        a, b, key = a[srt], b[srt], key[srt]
+        cuts = np.flatnonzero(np.diff(key)) + 1
+        bounds = np.concatenate([[0], cuts, [len(key)]])
+        self.pair_groups = [(int(key[i] // self.n_stations), int(key[i] % self.n_stations), a[i:j], b[i:j])
+                            for i, j in zip(bounds[:-1], bounds[1:]) if j > i]
+
+    def _patterns(self):
+        """Eliminated points grouped by the set of stations that see them."""
+        e = self.elim
+        order = np.lexsort((self.station[e], self.point[e]))
+        pts = self.point[e][order]
+        starts = np.flatnonzero(np.r_[True, pts[1:] != pts[:-1]])
+        counts = np.diff(np.r_[starts, len(pts)])
+        self.patterns = []
+        for k in np.unique(counts):
+            sel = starts[counts == k]
+            obs = order[sel[:, None] + np.arange(k)]  # (n_k, k) positions in elim, by station
+            stations = self.station[e][obs]
+            uniq, inverse = np.unique(stations, axis=0, return_inverse=True)
+            inverse = inverse.ravel()
+            grouping = np.argsort(inverse, kind="stable")
+            bounds = np.searchsorted(inverse[grouping], np.arange(len(uniq) + 1))
+            for u in range(len(uniq)):
+                rows = grouping[bounds[u]:bounds[u + 1]]
+                self.patterns.append((uniq[u], obs[rows]))
+
+
+# ---------------------------------------------------------------------------------------------
+# one linear system
+
+
+@dataclass
+class Terms:
+    """Whitened Jacobians and residuals of one linearisation.
+
+    Jr : (n_obs, 2, q) by station (+ global) parameters; Jp : (n_obs, 2, 3) by the point;
+    r : (n_obs, 2) whitened residuals (observed - computed).
+    station_N, station_b : (m, p, p), (m, p) extra normal terms per station (constraints).
+    point_N, point_b : (n_points, 3, 3), (n_points, 3) extra terms per point (priors, datum).
+    reduced_N, reduced_b : (dim, dim), (dim,) extra terms on the reduced system, or None
+    (distances, global priors).
+    """
+
+    Jr: np.ndarray
+    Jp: np.ndarray
+    r: np.ndarray
+    station_N: np.ndarray
+    station_b: np.ndarray
+    point_N: np.ndarray
+    point_b: np.ndarray
+    reduced_N: np.ndarray | None = None
+    reduced_b: np.ndarray | None = None
+    extra_sum_squares: float = 0.0  # weighted squares of the non-image observations
+
+
+@dataclass
+class Reduced:
+    """A factorised reduced system and what back-substitution needs."""
+
+    cho: tuple
+    scale: np.ndarray  # Jacobi scaling of the reduced system
+    Linv: np.ndarray  # (n_points, 3, 3) inverse Cholesky factors of the point blocks
+    K: np.ndarray  # (n_elim, 3, q)
+    Z: np.ndarray  # (n_elim, 3, q)
+    bp: np.ndarray  # (n_points, 3) point right-hand sides
+    x_reduced: np.ndarray
+    x_points: np.ndarray
+
+
+def _add_block(R, rows, cols, M):
+    R[np.ix_(rows, cols)] += M
+
+
+def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
+    """Form the reduced normal equations (eq. 2.12 / 3.7), solve, back-substitute (eq. 3.8)."""
+    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
+    e = topo.elim
+    R = np.zeros((topo.dim, topo.dim))
+    b = np.zeros(topo.dim)
+    gcols = p * m + np.arange(g)
+
+    # direct terms of every observation on its station (+ global) parameters
+    for s in range(m):
+        lo, hi = topo.station_start[s], topo.station_start[s + 1]
+        if hi == lo:
+            continue
+        J = t.Jr[lo:hi].reshape(-1, q)
+        cols = topo.station_cols(s)
+        _add_block(R, cols, cols, J.T @ J)
+        b[cols] += J.T @ t.r[lo:hi].reshape(-1)
+        R[p * s:p * s + p, p * s:p * s + p] += t.station_N[s]
+        b[p * s:p * s + p] += t.station_b[s]
+
+    # point blocks N_j and right-hand sides of eliminated points
+    Jp, Jr, r = t.Jp[e], t.Jr[e], t.r[e]
+    JtJ = np.matmul(Jp.transpose(0, 2, 1), Jp).reshape(len(e), 9)
+    N = (topo.point_sum @ JtJ).reshape(-1, 3, 3) + t.point_N
+    bp = (topo.point_sum @ np.einsum("nai,na->ni", Jp, r)) + t.point_b
+    active = np.zeros(topo.n_points, bool)
+    active[topo.point[e]] = True
+    N[~active] = np.eye(3)  # reduced or unobserved points: placeholders, never used
+    Linv = inv_lower3(cholesky3(N))
+    K = np.matmul(Jp.transpose(0, 2, 1), Jr)  # (n_elim, 3, q)
+    Z = np.matmul(Linv[topo.point[e]], K)
+
+    # Schur complement: diagonal station blocks, then every station pair
+    for s in range(m):
+        lo, hi = topo.elim_station_start[s], topo.elim_station_start[s + 1]
+        if hi > lo:
+            Zs = Z[lo:hi].reshape(-1, q)
+            cols = topo.station_cols(s)
+            _add_block(R, cols, cols, -(Zs.T @ Zs))
+    for s, u, ia, ib in topo.pair_groups:
+        M = Z[ia].reshape(-1, q).T @ Z[ib].reshape(-1, q)
+        cs, cu = topo.station_cols(s), topo.station_cols(u)
+        _add_block(R, cs, cu, -M)
+        _add_block(R, cu, cs, -M.T)
+    y = np.einsum("nij,nj->ni", Linv, bp)  # L^-1 b_p per point
+    u = np.einsum("naq,na->nq", Z, y[topo.point[e]])  # Z_o^T y_j per observation
+    sums = topo.station_sum @ u
+    b[:p * m] -= sums[:, :p].ravel()
+    if g:
+        b[gcols] -= sums[:, p:].sum(axis=0)
+
+    # reduced points: their observations enter the reduced system directly (the station-station
+    # part is already in the direct terms above)
+    for o in topo.red:
+        cs = topo.station_cols(topo.station[o])
+        cp = topo.point_cols(topo.point[o])
+        cross = t.Jr[o].T @ t.Jp[o]
+        _add_block(R, cs, cp, cross)
+        _add_block(R, cp, cs, cross.T)
+        _add_block(R, cp, cp, t.Jp[o].T @ t.Jp[o])
+        b[cp] += t.Jp[o].T @ t.r[o]
+    for j in topo.reduced_points:
+        cp = topo.point_cols(j)
+        _add_block(R, cp, cp, t.point_N[j])
+        b[cp] += t.point_b[j]
+    if t.reduced_N is not None:
+        R += t.reduced_N
+        b += t.reduced_b
+
+    # Jacobi-scaled Cholesky of the reduced system
+    d = np.sqrt(np.diag(R))
+    d[d == 0] = 1.0
+    scale = 1.0 / d
+    cho = scipy.linalg.cho_factor(R * scale[:, None] * scale[None, :], lower=False, check_finite=False)
+    x_red = scipy.linalg.cho_solve(cho, b * scale, check_finite=False) * scale
+
+    x_pts = np.zeros((topo.n_points, 3))
+    x_pts[topo.reduced_points] = x_red[p * m + g:].reshape(-1, 3)
+    # back-substitution: dX_j = N_j^-1 (b_j - sum_o K_o dx_r(o))
+    xr = np.empty((len(e), q))
+    xr[:, :p] = x_red[:p * m].reshape(m, p)[topo.station[e]]
+    if g:
+        xr[:, p:] = x_red[gcols]
+    Kx = np.einsum("niq,nq->ni", K, xr)
+    rhs = bp - topo.point_sum @ Kx
+    Ninv = np.matmul(Linv.transpose(0, 2, 1), Linv)
+    solved = np.einsum("nij,nj->ni", Ninv, rhs)
+    x_pts[active] = solved[active]
+    return Reduced(cho=cho, scale=scale, Linv=Linv, K=K, Z=Z, bp=bp, x_reduced=x_red, x_points=x_pts)
+
+
+def reduced_inverse(red: Reduced) -> np.ndarray:
+    """The inverse of the reduced normal matrix (the covariance of the reduced parameters, unscaled)."""
+    n = len(red.scale)
+    inv = scipy.linalg.cho_solve(red.cho, np.eye(n), check_finite=False)
+    return inv * red.scale[:, None] * red.scale[None, :]
+
+
+def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np.ndarray):
+    """3x3 covariance blocks of all points and the 2x2 leverage ``h_o = A_o C A_o^T`` of every observation.
+
+    ``C`` is :func:`reduced_inverse`.  Both are in whitened units (multiply the
+    covariances by sigma0^2).  Points are taken in groups that share the same
+    stations, so each group gathers its block of ``C`` once.
+
+    Returns
+    -------
+    cov : (n_points, 3, 3); h : (n_obs, 2, 2)
+    """
+    p, g, m = topo.p, topo.g, topo.n_stations
+    e = topo.elim
+    cov = np.zeros((topo.n_points, 3, 3))
+    h = np.zeros((topo.n_obs, 2, 2))
+    gcols = p * m + np.arange(g)
+    Linv = red.Linv
+    for stations, obs in topo.patterns:
+        k = len(stations)
+        cols = np.concatenate([np.arange(p * s, p * s + p) for s in stations] + [gcols])
+        Csub = C[np.ix_(cols, cols)]
+        n_pts = len(obs)
+        dim = len(cols)
+        j = topo.point[e][obs[:, 0]]
+        Zexp = np.zeros((n_pts, 3, dim))
+        E = np.zeros((n_pts, k, 2, dim))
+        for i in range(k):
+            oi = obs[:, i]
+            Zexp[:, :, i * p:(i + 1) * p] = red.Z[oi, :, :p]
+            E[:, i, :, i * p:(i + 1) * p] = t.Jr[e[oi], :, :p]
+            if g:
+                Zexp[:, :, k * p:] += red.Z[oi, :, p:]
+                E[:, i, :, k * p:] = t.Jr[e[oi], :, p:]
+        Lj = Linv[j]
+        ZC = np.matmul(Zexp, Csub)
+        inner = np.eye(3) + np.matmul(ZC, Zexp.transpose(0, 2, 1))
+        cov[j] = np.matmul(np.matmul(Lj.transpose(0, 2, 1), inner), Lj)
+        # leverage: Jt = E - G Zexp with G = Jp L^-T; h = Jt C Jt^T + G G^T
+        Jp = t.Jp[e[obs]]  # (n_pts, k, 2, 3)
+        G = np.matmul(Jp, Lj.transpose(0, 2, 1)[:, None])
+        Jt = E - np.matmul(G, Zexp[:, None])
+        JtC = np.matmul(Jt, Csub)
+        h[e[obs]] = np.matmul(JtC, Jt.transpose(0, 1, 3, 2)) + np.matmul(G, G.transpose(0, 1, 3, 2))
+    for j in topo.reduced_points:
+        cp = topo.point_cols(j)
+        cov[j] = C[np.ix_(cp, cp)]
+    for o in topo.red:
+        cols = np.concatenate([topo.station_cols(topo.station[o]), topo.point_cols(topo.point[o])])
+        A = np.concatenate([t.Jr[o], t.Jp[o]], axis=1)
+        h[o] = A @ C[np.ix_(cols, cols)] @ A.T
+    return cov, h
+
+
+def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarray):
+    """Solve the factorised system again for other right-hand sides (columns).
+
+    Parameters
+    ----------
+    b_reduced : (dim, r) right-hand sides of the reduced parameters (before reduction)
+    bp : (n_points, 3, r) right-hand sides of the points
+    Returns
+    -------
+    x_reduced (dim, r), x_points (n_points, 3, r)
+    """
+    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
+    e = topo.elim
+    b = b_reduced.copy()
+    for j in topo.reduced_points:
+        b[topo.point_cols(j)] += bp[j]
+    y = np.matmul(red.Linv, bp)  # (n_points, 3, r)
+    u = np.matmul(red.Z.transpose(0, 2, 1), y[topo.point[e]])  # (n_elim, q, r)
+    r = b.shape[1]
+    sums = (topo.station_sum @ u.reshape(len(e), -1)).reshape(m, q, r)
+    b[:p * m] -= sums[:, :p].reshape(p * m, r)
+    if g:
+        b[p * m:p * m + g] -= sums[:, p:].sum(axis=0)
+    x_red = scipy.linalg.cho_solve(red.cho, b * red.scale[:, None], check_finite=False) * red.scale[:, None]
+    xr = np.empty((len(e), q, r))
+    xr[:, :p] = x_red[:p * m].reshape(m, p, r)[topo.station[e]]
+    if g:
+        xr[:, p:] = x_red[p * m:p * m + g][None]
+    Kx = np.matmul(red.K, xr)  # (n_elim, 3, r)
+    rhs = bp - (topo.point_sum @ Kx.reshape(len(e), -1)).reshape(-1, 3, r)
+    Ninv = np.matmul(red.Linv.transpose(0, 2, 1), red.Linv)
+    x_pts = np.matmul(Ninv, rhs)
+    x_pts[topo.reduced_points] = x_red[p * m + g:].reshape(-1, 3, r)
+    return x_red, x_pts
