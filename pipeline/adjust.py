@@ -173,17 +173,33 @@ def precision(sol: Solution):
 
 
 def test_statistics(sol: Solution):
-    """Chi-square(2) statistic of every image point and the robust sigma0 used for it."""
+    """Test statistic of every image point and the robust sigma0 used to scale it.
+
+    ``T = v^T R^+ v`` with ``R = I - h`` the 2x2 redundancy matrix (whitened).
+    Where R has rank 1 (a point seen twice: the residual along the epipolar line
+    is not checked by anything), T has one degree of freedom; it is mapped to
+    the chi-square(2) value of the same probability so that all observations
+    share one critical value.  Returns T (equivalent chi-square 2), the robust
+    sigma0 and the mask of observations that can be tested at all.
+    """
     v = sol.terms.r
     R = np.eye(2) - sol.leverage
-    det = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] * R[:, 1, 0]
-    ok = det > 1e-10
-    Rinv = np.zeros_like(R)
-    Rinv[:, 0, 0], Rinv[:, 1, 1] = R[:, 1, 1], R[:, 0, 0]
-    Rinv[:, 0, 1], Rinv[:, 1, 0] = -R[:, 0, 1], -R[:, 1, 0]
-    Rinv[ok] /= det[ok, None, None]
-    T = np.einsum("na,nab,nb->n", v, Rinv, v)
-    T[~ok] = 0.0  # no redundancy: nothing can be tested
+    R = 0.5 * (R + R.transpose(0, 2, 1))
+    lam, U = np.linalg.eigh(R)
+    keep = lam > 1e-6
+    proj = np.einsum("nia,ni->na", U, v)
+    T = np.sum(np.where(keep, proj ** 2 / np.where(keep, lam, 1.0), 0.0), axis=1)
+    dof = keep.sum(axis=1)
+    one = dof == 1
+    if one.any():
+        t1 = T[one]
+        sf = scipy.stats.chi2.sf(t1, 1)
+        with np.errstate(divide="ignore"):
+            # same tail probability; far in the tail (sf underflows) chi2_2 = chi2_1 + ln(chi2_1) + O(1)
+            T[one] = np.where(sf > 1e-300, scipy.stats.chi2.isf(np.maximum(sf, 1e-300), 2),
+                              t1 + np.log(np.maximum(t1, 1.0)))
+    ok = dof > 0
+    T[~ok] = 0.0
     robust_sigma0 = float(np.sqrt(np.median(T[ok]) / CHI2_2_MEDIAN)) if ok.any() else 1.0
     return T, robust_sigma0, ok
 

@@ -106,17 +106,8 @@ def _triangulate_two(R1, t1, R2, t2, a, b):
     return Xh[:, :3] / Xh[:, 3:4]
 
 
-def relative_orientation(a, b, threshold, rng, iterations=400):
-    """RANSAC essential matrix between two stations' rays; returns R, t (camera 2) and inliers."""
-    n = len(a)
-    best, best_E = None, None
-    for _ in range(iterations):
-        sample = rng.choice(n, size=min(n, 10), replace=False)
-        for E in _essential_candidates(a[sample], b[sample]):
-            inl = _sampson(E, a, b) < threshold ** 2
-            if best is None or inl.sum() > best.sum():
-                best, best_E = inl, E
-    E = best_E
+def _decompose(E, a, b):
+    """The decomposition of E (of its four) that puts most points in front of both cameras."""
     U, _, Vt = np.linalg.svd(E)
     if np.linalg.det(U) < 0:
         U = -U
@@ -127,17 +118,55 @@ def relative_orientation(a, b, threshold, rng, iterations=400):
     choice = None
     for R in (U @ W @ Vt, U @ W.T @ Vt):
         for t in (U[:, 2], -U[:, 2]):
-            X = _triangulate_two(I, z, R, t, a[best], b[best])
+            X = _triangulate_two(I, z, R, t, a, b)
             front = (X[:, 2] > 0) & ((X @ R.T + t)[:, 2] > 0)
             if choice is None or front.sum() > choice[0]:
                 choice = (front.sum(), R, t)
-    # the linear estimate is weak when the scene is close to a critical (ruled) surface, as a
-    # hyperboloidal shell is: refine on the RANSAC inliers, then take the inliers again
-    R, t = refine_relative(choice[1], choice[2], a[best], b[best])
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    best = _sampson(tx @ R, a, b) < threshold ** 2
-    R, t = refine_relative(R, t, a[best], b[best])
-    return R, t, best
+    return choice[1], choice[2]
+
+
+def relative_orientations(a, b, threshold, rng, iterations=400, keep=2):
+    """RANSAC relative orientations between two stations' rays, best first.
+
+    Returns up to ``keep`` distinct solutions (R, t of camera 2, inliers).  Near a
+    critical surface (a hyperboloidal shell seen from two sites is close to one)
+    a second, wrong orientation can explain the images almost as well; only a
+    third station tells them apart, so the caller gets both.
+    """
+    n = len(a)
+    hypotheses = []
+    for _ in range(iterations):
+        sample = rng.choice(n, size=min(n, 10), replace=False)
+        for E in _essential_candidates(a[sample], b[sample]):
+            inl = _sampson(E, a, b) < threshold ** 2
+            hypotheses.append((int(inl.sum()), E, inl))
+    hypotheses.sort(key=lambda h: -h[0])
+    solutions = []
+    for count, E, inl in hypotheses:
+        if count < 8:
+            break
+        R, t = _decompose(E, a[inl], b[inl])
+        R, t = refine_relative(R, t, a[inl], b[inl])
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        inl = _sampson(tx @ R, a, b) < threshold ** 2
+        if inl.sum() >= 8:
+            R, t = refine_relative(R, t, a[inl], b[inl])
+        distinct = all(np.abs(R - R2).max() > 1e-3 or np.abs(t - t2).max() > 1e-3 for R2, t2, _ in solutions)
+        if distinct:
+            solutions.append((R, t, inl))
+        if len(solutions) >= keep or len(solutions) and count < 0.5 * hypotheses[0][0]:
+            break
+        if len(solutions) == 0 and count < hypotheses[0][0]:
+            break
+    if not solutions:
+        R, t = _decompose(hypotheses[0][1], a, b)
+        solutions.append((R, t, hypotheses[0][2]))
+    return solutions
+
+
+def relative_orientation(a, b, threshold, rng, iterations=400):
+    """The best RANSAC relative orientation: R, t (camera 2) and the inliers."""
+    return relative_orientations(a, b, threshold, rng, iterations, keep=1)[0]
 
 
 def _rotvec_matrix(w):
@@ -204,8 +233,15 @@ def triangulate_rays(C_obs, d_obs, point, n_points):
     return X, ok
 
 
-def resection(rays, X, threshold, rng, iterations=200):
-    """Pose (R, C) of a station from rays to known points: DLT-6 in RANSAC, then Gauss-Newton."""
+def resection(rays, X, threshold, rng, iterations=200, guesses=()):
+    """Pose (R, C) of a station from rays to known points.
+
+    Candidates: the linear DLT on six or more points inside RANSAC, and the
+    poses in ``guesses`` (neighbouring oriented stations: plates exposed from
+    the same site share the centre); each refined by Gauss-Newton on the pose,
+    the one with the smallest median reprojection error kept.  Returns
+    R, C, the inliers and the DLT's conditioning (smallest / largest singular value).
+    """
     n = len(X)
     u = rays[:, :2] / rays[:, 2:3]
     centre = X.mean(0)
@@ -236,6 +272,8 @@ def resection(rays, X, threshold, rng, iterations=200):
         inl = np.sum(errors(P) ** 2, 1) < threshold ** 2
         if best is None or inl.sum() > best.sum():
             best = inl
+            if best.mean() > 0.9:
+                break
     if best.sum() < MIN_RESECTION_POINTS:
         best = np.ones(n, bool)
     P, s = dlt(np.flatnonzero(best))
@@ -247,13 +285,94 @@ def resection(rays, X, threshold, rng, iterations=200):
         R, lam = -R, -lam
     t = P[:, 3] / lam  # the sign of lam follows det(M), so the points lie in front
     C = -R.T @ t * scale + centre
-    R, C = refine_pose(R, C, X[best], rays[best])
-    return R, C, best, s[-1] / s[0]
+    cond = s[-1] / s[0]
+    best_fit = None
+    starts = [(R, C)]
+    for R0, C0 in guesses:  # a neighbour's pose, and its centre turned towards these points
+        starts.append((R0, C0))
+        view = X.mean(0) - C0
+        down = R0[1]
+        right = np.cross(down, view)
+        if np.linalg.norm(right) > 1e-9:
+            forward = view / np.linalg.norm(view)
+            right /= np.linalg.norm(right)
+            starts.append((np.stack([right, np.cross(forward, right), forward]), C0))
+    for R0, C0 in starts:
+        if not np.all(np.isfinite(R0)):
+            continue
+        Rr, Cr = refine_pose(R0, C0, X, rays)
+        err = _reprojection(Rr, Cr, X, rays)
+        keep = err < max(5 * threshold, 3 * np.median(err))
+        if keep.sum() >= MIN_RESECTION_POINTS:
+            Rr, Cr = refine_pose(Rr, Cr, X[keep], rays[keep])
+            err = _reprojection(Rr, Cr, X, rays)
+        score = np.median(err)
+        if best_fit is None or score < best_fit[0]:
+            best_fit = (score, Rr, Cr, err < 5 * threshold)
+    if best_fit[0] > threshold / 3:  # neither the DLT nor a neighbour's pose: three-point poses in RANSAC
+        f = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        best_p3p = None
+        for _ in range(60):
+            idx = rng.choice(n, size=3, replace=False)
+            for Rp, tp in p3p(f[idx], X[idx]):
+                Cp = -Rp.T @ tp
+                count = int((_reprojection(Rp, Cp, X, rays) < threshold).sum())
+                if best_p3p is None or count > best_p3p[0]:
+                    best_p3p = (count, Rp, Cp)
+        if best_p3p is not None:
+            Rr, Cr = refine_pose(best_p3p[1], best_p3p[2], X, rays)
+            err = _reprojection(Rr, Cr, X, rays)
+            if np.median(err) < best_fit[0]:
+                best_fit = (np.median(err), Rr, Cr, err < 5 * threshold)
+    _, R, C, inliers = best_fit
+    return R, C, inliers, cond
 
 
-def refine_pose(R, C, X, rays, iterations=8):
-    """Gauss-Newton on the normalised reprojection error of one station (rotation vector, centre)."""
+def p3p(f, P):
+    """Grunert's three-point pose (in the form of Haralick et al., 1994).
+
+    Parameters: f (3, 3) bearing vectors in the camera frame, P (3, 3) object points.
+    Returns the poses (R, t) with ``s_i f_i = R P_i + t`` (up to four).
+    """
+    f = f / np.linalg.norm(f, axis=1, keepdims=True)
+    a = np.linalg.norm(P[1] - P[2]); b = np.linalg.norm(P[0] - P[2]); c = np.linalg.norm(P[0] - P[1])
+    ca, cb, cg = f[1] @ f[2], f[0] @ f[2], f[0] @ f[1]
+    a2, b2, c2 = a*a, b*b, c*c
+    k1 = (a2 - c2) / b2; k2 = (a2 + c2) / b2
+    A4 = (k1 - 1)**2 - 4*c2/b2*ca**2
+    A3 = 4*(k1*(1 - k1)*cb - (1 - k2)*ca*cg + 2*c2/b2*ca**2*cb)
+    A2 = 2*(k1**2 - 1 + 2*k1**2*cb**2 + 2*(b2 - c2)/b2*ca**2 - 4*k2*ca*cb*cg + 2*(b2 - a2)/b2*cg**2)
+    A1 = 4*(-k1*(1 + k1)*cb + 2*a2/b2*cg**2*cb - (1 - k2)*ca*cg)
+    A0 = (1 + k1)**2 - 4*a2/b2*cg**2
+    out = []
+    for v in np.roots([A4, A3, A2, A1, A0]):
+        if abs(v.imag) > 1e-8 or v.real <= 0: continue
+        v = v.real
+        den = 2*(cg - v*ca)
+        if abs(den) < 1e-12: continue
+        u = ((-1 + k1)*v*v - 2*k1*cb*v + 1 + k1) / den
+        if u <= 0: continue
+        s1 = np.sqrt(c2 / (1 + u*u - 2*u*cg)); s = np.array([s1, u*s1, v*s1])
+        Q = s[:, None] * f
+        cp, cq = P.mean(0), Q.mean(0)
+        U, S, Vt = np.linalg.svd((Q - cq).T @ (P - cp))
+        D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]); R = U @ D @ Vt
+        out.append((R, cq - R @ cp))
+    return out
+
+
+def _reprojection(R, C, X, rays):
+    p = (X - C) @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.linalg.norm(p[:, :2] / p[:, 2:3] - rays[:, :2] / rays[:, 2:3], axis=1)
+    e[~np.isfinite(e) | (p[:, 2] <= 0)] = np.inf
+    return e
+
+
+def refine_pose(R, C, X, rays, iterations=30):
+    """Levenberg-Marquardt on the normalised reprojection error of one station (rotation vector, centre)."""
     u = rays[:, :2] / rays[:, 2:3]
+    lam = 1e-6
     for _ in range(iterations):
         p = (X - C) @ R.T
         z = p[:, 2]
@@ -270,14 +389,25 @@ def refine_pose(R, C, X, rays, iterations=8):
         skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
         skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
         J = np.concatenate([np.matmul(dp, -skew), np.matmul(dp, -R[None])], axis=2).reshape(-1, 6)
-        delta = np.linalg.lstsq(J, r, rcond=None)[0]
-        w = delta[:3]
-        angle = np.linalg.norm(w)
-        if angle > 0:
-            k = w / angle
-            K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-            R = (np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K) @ R
-        C = C + delta[3:]
+        if not np.all(np.isfinite(J)) or not np.all(np.isfinite(r)) or np.any(z <= 0):
+            break
+        cost = r @ r
+        N = J.T @ J
+        g = J.T @ r
+        while lam < 1e12:  # Levenberg-Marquardt: a step must lower the cost
+            delta = np.linalg.solve(N + lam * np.diag(np.diag(N)), g)
+            R_new = _rotvec_matrix(delta[:3]) @ R
+            C_new = C + delta[3:]
+            p_new = (X - C_new) @ R_new.T
+            if np.all(p_new[:, 2] > 0):
+                r_new = (u - p_new[:, :2] / p_new[:, 2:3]).ravel()
+                if r_new @ r_new < cost:
+                    break
+            lam *= 10.0
+        else:
+            break
+        R, C = R_new, C_new
+        lam = max(lam / 10.0, 1e-9)
         if np.abs(delta).max() < 1e-12:
             break
     return R, C
@@ -305,56 +435,187 @@ def initial_values(obs: pd.DataFrame, station_ids, point_ids, interior: pd.DataF
     by_station = [np.flatnonzero(s_idx == s) for s in range(m)]
     ray_of = [dict(zip(p_idx[o], o)) for o in by_station]
 
-    pair = _best_pair(by_station, p_idx, rays, threshold_px, rng, m)
-    s1, s2 = pair
-    common = np.intersect1d(p_idx[by_station[s1]], p_idx[by_station[s2]])
-    a = rays[[ray_of[s1][j] for j in common]]
-    b = rays[[ray_of[s2][j] for j in common]]
-    R2, t2, inl = relative_orientation(a, b, threshold_px, rng)
-    R = np.full((m, 3, 3), np.nan)
-    C = np.full((m, 3), np.nan)
-    R[s1], C[s1] = np.eye(3), np.zeros(3)
-    R[s2], C[s2] = R2, -R2.T @ t2
-    oriented = [s1, s2]
-    X = np.full((n, 3), np.nan)
-    X, known = _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n)
-    log.info("initial pair %s / %s: %d common points, %d inliers", station_ids[s1], station_ids[s2], len(common),
-             int(inl.sum()))
-    while len(oriented) < m:
-        todo = [s for s in range(m) if s not in oriented]
-        counts = [int(known[p_idx[by_station[s]]].sum()) for s in todo]
-        best = int(np.argmax(counts))
-        s = todo[best]
-        if counts[best] < MIN_RESECTION_POINTS:
-            raise PipelineError(f"station '{station_ids[s]}' cannot be oriented: it shares only "
-                                f"{counts[best]} intersected point(s) with the oriented stations (6 needed)",
-                                file="observations.csv", column="station", value=station_ids[s])
-        o = by_station[s]
-        sel = known[p_idx[o]]
-        Rs, Cs, inliers, cond = resection(rays[o][sel], X[p_idx[o][sel]], 3 * threshold_px, rng)
-        if cond < 1e-9:
-            raise PipelineError(f"station '{station_ids[s]}' cannot be oriented: its known points are "
-                                "nearly coplanar or collinear", file="observations.csv", column="station",
-                                value=station_ids[s])
-        R[s], C[s] = Rs, Cs
-        oriented.append(s)
-        X, known = _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n)
+    sigma_n = threshold_px / 5
+    attempts = []
+    for pair in _ranked_pairs(by_station, p_idx, rays, threshold_px, rng, m)[:3]:
+        s1, s2 = pair
+        common = np.intersect1d(p_idx[by_station[s1]], p_idx[by_station[s2]])
+        a = rays[[ray_of[s1][j] for j in common]]
+        b = rays[[ray_of[s2][j] for j in common]]
+        for R2, t2, inl in relative_orientations(a, b, threshold_px, rng):
+            log.info("initial pair %s / %s: %d common points, %d inliers", station_ids[s1], station_ids[s2],
+                     len(common), int(inl.sum()))
+            grown = _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n, sigma_n,
+                          threshold_px, rng, station_ids)
+            attempts.append(grown)
+            if grown["error"] is None and grown["median_error"] < 3.0:  # whitened: ~1.2 when consistent
+                break
+            log.info("orientation from this pair failed (%s); trying another",
+                     grown["error"] or f"median error {grown['median_error']:.1f} sigma")
+        if attempts[-1]["error"] is None and attempts[-1]["median_error"] < 3.0:
+            break
+    complete = [g for g in attempts if g["error"] is None]
+    if not complete:
+        raise max(attempts, key=lambda g: len(g["order"]))["error"]
+    best = min(complete, key=lambda g: g["median_error"])
+    known, X = best["known"], best["X"]
+    if not known.all():  # points whose only other ray looked bad: intersect with all rays; the adjustment tests them
+        X_all, known_all = _triangulate_all(best["order"], best["R"], best["C"], dirs, s_idx, p_idx, n)
+        X[~known] = X_all[~known]
+        known = known | known_all
     missing = np.flatnonzero(~known)
     if len(missing):
         raise PipelineError(f"point '{point_ids[missing[0]]}' cannot be intersected: its rays meet at less "
                             f"than {np.degrees(MIN_RAY_ANGLE):.0f} degrees ({len(missing)} such point(s))",
                             file="observations.csv", column="point", value=point_ids[missing[0]])
-    return InitialValues(R=R, C=C, X=X, order=oriented, pair=pair)
+    return InitialValues(R=best["R"], C=best["C"], X=X, order=best["order"], pair=best["pair"])
 
 
-def _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n):
+def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n, sigma_n, threshold_px, rng,
+          station_ids):
+    """Orient the block outwards from a relatively oriented pair; checked after eight stations."""
+    s1, s2 = pair
+    R = np.full((m, 3, 3), np.nan)
+    C = np.full((m, 3), np.nan)
+    R[s1], C[s1] = np.eye(3), np.zeros(3)
+    R[s2], C[s2] = R2, -R2.T @ t2
+    oriented = [s1, s2]
+    bad = np.zeros(len(s_idx), bool)  # rays found far off by a block refinement: kept out of intersections
+    X, known = _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n)
+    R, C, X, median_error = refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad)
+    next_refinement = 4
+    result = {"pair": pair, "error": None}
+    postponed = {}  # station -> number of known points at its failed resection
+    while len(oriented) < m:
+        todo = [s for s in range(m) if s not in oriented]
+        counts = [int(known[p_idx[by_station[s]]].sum()) for s in todo]
+        counts = [-1 if postponed.get(s, -1) >= k else k for s, k in zip(todo, counts)]
+        best = int(np.argmax(counts))
+        s = todo[best]
+        if counts[best] < MIN_RESECTION_POINTS:
+            if counts[best] == -1:
+                s = next(iter(postponed))
+                result["error"] = PipelineError(
+                    f"station '{station_ids[s]}' cannot be oriented: no pose fits its {postponed[s]} "
+                    "intersected points", file="observations.csv", column="station", value=station_ids[s])
+                break
+            result["error"] = PipelineError(
+                f"station '{station_ids[s]}' cannot be oriented: it shares only {counts[best]} intersected "
+                "point(s) with the oriented stations (6 needed)", file="observations.csv", column="station",
+                value=station_ids[s])
+            break
+        o = by_station[s]
+        sel = known[p_idx[o]]
+        shared = [(len(np.intersect1d(p_idx[o], p_idx[by_station[t]])), t) for t in oriented]
+        guesses = [(R[t], C[t]) for _, t in sorted(shared, reverse=True)[:3]]
+        Rs, Cs, inliers, cond = resection(rays[o][sel], X[p_idx[o][sel]], 3 * threshold_px, rng,
+                                          guesses=guesses)
+        # approximate points carry the orientation's own errors: a right pose fits them to some 5 to 10
+        # sigma, a wrong one to hundreds
+        if np.median(_reprojection(Rs, Cs, X[p_idx[o][sel]], rays[o][sel])) > 4 * threshold_px:
+            postponed[s] = int(sel.sum())  # try again when more of its points are known
+            continue
+        postponed.pop(s, None)
+        R[s], C[s] = Rs, Cs
+        oriented.append(s)
+        X, known = _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n, bad)
+        if len(oriented) >= next_refinement or len(oriented) == m:
+            R, C, X, median_error = refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad)
+            X, known = _keep_refined(X, known, oriented, R, C, dirs, s_idx, p_idx, n, bad)
+            next_refinement = 2 * len(oriented)
+            if len(oriented) >= min(8, m) and median_error > 3.0:
+                break  # this start does not lead to a consistent block
+    result |= {"R": R, "C": C, "X": X, "known": known, "order": oriented, "median_error": median_error}
+    return result
+
+
+def _keep_refined(X, known, oriented, R, C, dirs, s_idx, p_idx, n, bad):
+    """Points of the refined block, and fresh intersections for the rest (without the bad rays)."""
+    X_new, known_new = _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n, bad)
+    X_new[known] = X[known]
+    return X_new, known | known_new
+
+
+def refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad, iterations=4):
+    """A few iterations of the block adjustment over the oriented stations and the known points.
+
+    Keeps the incremental orientation from drifting (a relative orientation close
+    to a critical surface bends the model; resections inherit the bend).  Uses the
+    DLT adjustment of :mod:`pipeline.adjust` with a minimal datum; gross errors
+    are not tested here, only damped: rays more than 20 sigma off after the
+    first pass are left out of the second.
+    """
+    from . import adjust, dlt, geometry, normals
+
+    oriented = np.asarray(sorted(oriented))
+    s_idx = obs["station_index"].to_numpy()
+    p_idx = obs["point_index"].to_numpy()
+    use = np.isin(s_idx, oriented) & known[p_idx]
+    pts = np.unique(p_idx[use])
+    if len(pts) < 7:
+        return R, C, X, np.inf
+    c0 = float(np.median(interior["c"]))
+    shift = X[pts].mean(0)  # the DLT needs the origin away from every projection centre (eq. 2.3)
+    X, C = X - shift, C - shift
+    norm = dlt.Normalisation.from_points(X[pts], c0)
+    T = rotation_T(R[oriented])
+    inner = interior[["c", "xp", "yp"]].to_numpy()
+    a = np.stack([geometry.dlt_from_physical(T[k], C[i], *inner[i]) for k, i in enumerate(oriented)])
+    station_map = np.full(len(R), -1)
+    station_map[oriented] = np.arange(len(oriented))
+    point_map = np.full(len(X), -1)
+    point_map[pts] = np.arange(len(pts))
+    xy = obs[["x", "y"]].to_numpy() / c0
+    for rnd in range(2):
+        sel = np.flatnonzero(use)
+        rays = np.bincount(point_map[p_idx[sel]], minlength=len(pts))
+        sel = sel[rays[point_map[p_idx[sel]]] >= 2]
+        sub_pts = np.unique(point_map[p_idx[sel]])
+        remap = np.full(len(pts), -1)
+        remap[sub_pts] = np.arange(len(sub_pts))
+        sig = np.full(len(sel), sigma_n)
+        model = dlt.DLTModel(xy[sel], dlt.whitening(sig, sig, np.zeros(len(sel))), inner[oriented] / c0,
+                             sigma_n / 1e4)
+        topo = normals.Topology(station_map[s_idx[sel]], remap[point_map[p_idx[sel]]], len(oriented),
+                                len(sub_pts), p=11)
+        Xn = norm.points_to_normal(X[pts[sub_pts]])
+        datum = adjust.choose_minimal_datum(Xn, np.arange(len(sub_pts)), fix_scale=True)
+        try:
+            sol = adjust.adjust(model, norm.dlt_to_normal(a), Xn, np.zeros(0), topo, datum,
+                                adjust.Options(max_iterations=iterations))
+        except np.linalg.LinAlgError as exc:
+            log.debug("block of %d stations not refined: %s", len(oriented), exc)
+            return R, C + shift, X + shift, np.inf  # too weak to refine yet
+        a = norm.dlt_from_normal(sol.params)
+        X = X.copy()
+        X[pts[sub_pts]] = norm.points_from_normal(sol.X)
+        err = np.linalg.norm(sol.terms.r, axis=1)
+        far = sel[err > 20]
+        if rnd == 0 and len(far):
+            use = use.copy()
+            use[far] = False
+            bad[far] = True  # updates the caller's mask
+        else:
+            break
+    R, C = R.copy(), C.copy()
+    for k, i in enumerate(oriented):
+        phys = geometry.physical_from_dlt(a[k])
+        T = phys["T"]
+        R[i] = np.stack([-T[0], T[1], -T[2]])
+        C[i] = phys["centre"]
+    return R, C + shift, X + shift, float(np.median(err))
+
+
+def _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n, bad=None):
     use = np.isin(s_idx, oriented)
+    if bad is not None:
+        use &= ~bad
     world = np.einsum("nji,nj->ni", R[s_idx[use]], dirs[use])  # R^T d
     return triangulate_rays(C[s_idx[use]], world, p_idx[use], n)
 
 
-def _best_pair(by_station, p_idx, rays, threshold, rng, m, candidates=8):
-    """The station pair with many common points and strong intersection angles."""
+def _ranked_pairs(by_station, p_idx, rays, threshold, rng, m, candidates=8):
+    """Station pairs with many common points and strong intersection angles, best first."""
     sets = [set(p_idx[o]) for o in by_station]
     scored = []
     for i in range(m):
@@ -366,7 +627,7 @@ def _best_pair(by_station, p_idx, rays, threshold, rng, m, candidates=8):
         raise PipelineError("no two stations share 12 points: the block cannot be oriented",
                             file="observations.csv")
     scored.sort(reverse=True)
-    best, best_score = None, -1.0
+    ranked = []
     ray_of = {}
     for k, i, j in scored[:candidates]:
         for s in (i, j):
@@ -378,7 +639,6 @@ def _best_pair(by_station, p_idx, rays, threshold, rng, m, candidates=8):
         R, t, inl = relative_orientation(a, b, threshold, rng, iterations=40)
         X = _triangulate_two(np.eye(3), np.zeros(3), R, t, a[inl], b[inl])
         angle = np.median(_ray_angles(np.zeros(3), -R.T @ t, X)) if inl.sum() else 0.0
-        score = inl.sum() * min(angle, np.radians(15.0))
-        if score > best_score:
-            best, best_score = (i, j), score
-    return best
+        ranked.append((inl.sum() * min(angle, np.radians(15.0)), (i, j)))
+    ranked.sort(key=lambda r: -r[0])
+    return [pair for _, pair in ranked]

@@ -352,9 +352,11 @@ def simulate(spec: SurveySpec) -> Survey:
     n_blunders = int(round(spec.blunder_fraction * len(obs)))
     is_blunder = np.zeros(len(obs), bool)
     if n_blunders:
-        pick = rng.choice(len(obs), size=n_blunders, replace=False)
-        size = rng.uniform(*spec.blunder_range, size=n_blunders) * noise_sigma * scale
-        angle = rng.uniform(0, 2 * np.pi, size=n_blunders)
+        # a stream of its own, so that a survey with blunders shares everything else with its clean twin
+        brng = np.random.default_rng([spec.seed, 1])
+        pick = brng.choice(len(obs), size=n_blunders, replace=False)
+        size = brng.uniform(*spec.blunder_range, size=n_blunders) * noise_sigma * scale
+        angle = brng.uniform(0, 2 * np.pi, size=n_blunders)
         blunder[pick] = np.column_stack([size * np.cos(angle), size * np.sin(angle)])
         is_blunder[pick] = True
     plate = measured + noise + blunder

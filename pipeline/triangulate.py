@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import threadpoolctl
 
 from . import adjust, dlt, geometry, normals, orientation
 from .errors import PipelineError
@@ -165,6 +166,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
     is_control = np.isin(block.point_ids, list(control_points))
     critical = adjust.critical_value(options.alpha)
     rounds = []
+    readmitted = 0
     for rnd in progress(range(1, options.max_rounds + 2), "blunder rounds"):
         used_points = np.unique(p_idx[active])
         point_map = np.full(len(block.point_ids), -1, np.int64)
@@ -189,9 +191,19 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
             break
         stat = T / robust_sigma0 ** 2
         worst = _worst_per_point(stat, topo.point, topo.n_points)
-        flag = worst & (stat > critical)
+        # the largest errors first: a gross error swamps the residuals of its neighbours, so
+        # each round rejects (per point, the worst) down to 1/25 of the round's largest statistic
+        level = max(critical, stat.max() / 25.0)
+        flag = worst & (stat > level)
         if not flag.any():
-            break
+            # converged: give back every rejected observation the final block accepts
+            back = _readmit(block, sol, norm, active, rejected_round, point_map, robust_sigma0, critical)
+            if not back.any() or readmitted >= 2:
+                break
+            active |= back
+            rejected_round[back] = 0
+            readmitted += 1
+            continue
         idx = np.flatnonzero(active)[flag]
         active[idx] = False
         rejected_round[idx] = rnd
@@ -206,6 +218,31 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
     return {"solution": sol, "norm": norm, "active": active, "rejected_round": rejected_round,
             "used_points": used_points, "rounds": rounds, "datum": datum, "model": model,
             "critical": critical}
+
+
+def _readmit(block, sol, norm, active, rejected_round, point_map, sigma0, critical):
+    """Rejected observations whose residual at the final solution passes the test again.
+
+    The statistic of an observation outside the adjustment is its whitened
+    residual against its prediction (``v^T (I + h)^-1 v`` with ``h`` ignored: the
+    image sigma dominates), scaled by the robust sigma0.
+    """
+    out = np.flatnonzero(~active & (rejected_round > 0))
+    back = np.zeros(len(active), bool)
+    if not len(out):
+        return back
+    obs = block.obs.iloc[out]
+    pj = point_map[obs["point_index"].to_numpy()]
+    have = pj >= 0
+    if not have.any():
+        return back
+    xy, _ = dlt.project(sol.params[obs["station_index"].to_numpy()[have]], sol.X[pj[have]])
+    v = obs[["x", "y"]].to_numpy()[have] / norm.c0 - xy
+    L = dlt.whitening(obs["sigma_x"].to_numpy()[have] / norm.c0, obs["sigma_y"].to_numpy()[have] / norm.c0,
+                      obs["rho_xy"].to_numpy()[have])
+    T = np.sum(np.einsum("nij,nj->ni", L, v) ** 2, axis=1) / sigma0 ** 2
+    back[out[have][T < critical]] = True
+    return back
 
 
 def _worst_per_point(stat, point, n_points):
@@ -386,7 +423,16 @@ def read_import(build_dir: Path) -> dict:
 
 
 def run(tables: dict) -> dict:
-    """Triangulate a block from the import tables; returns the output tables."""
+    """Triangulate a block from the import tables; returns the output tables.
+
+    BLAS runs on one thread: the work is many small products, where two busy-waiting
+    thread pools on two cores cost far more than they give (PERFORMANCE.md).
+    """
+    with threadpoolctl.threadpool_limits(1):
+        return _run(tables)
+
+
+def _run(tables: dict) -> dict:
     start = time.perf_counter()
     block = load_block(tables)
     a, X, info = approximate(block)

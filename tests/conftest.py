@@ -5,6 +5,7 @@ from __future__ import annotations
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
@@ -55,3 +56,24 @@ def make_project(tmp_path):
         return folder
 
     return write
+
+
+def survey_tables(survey, folder, project=None, extra_tables=None):
+    """Write a simulated survey as a project folder and return its import tables."""
+    from pipeline import import_survey, simulate
+
+    simulate.write_project(survey, folder, project or {"name": "simulated", "epoch": "2026-01-01"},
+                           extra_tables)
+    return import_survey.run(folder)
+
+
+def similarity_fit(source, target, with_scale):
+    """Least-squares similarity of source onto target (Umeyama), returns the moved source."""
+    cs, ct = source.mean(0), target.mean(0)
+    A, B = source - cs, target - ct
+    U, S, Vt = np.linalg.svd(B.T @ A)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    s = np.sum(S * np.diag(D)) / np.sum(A * A) if with_scale else 1.0
+    return s * A @ R.T + ct
