@@ -47,7 +47,7 @@ CHI2_2_MEDIAN = 2.0 * np.log(2.0)
 @dataclass
 class Options:
     max_iterations: int = 30
-    tol: float = 1e-9  # largest point correction, normalised units
+    tol: float = 1e-8  # largest point correction, normalised units (0.4 um on a 40 m object)
     alpha: float = 0.001  # significance level of the blunder test, per image point
     max_rounds: int = 12
 
@@ -129,11 +129,11 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
     """Iterate the linearised normal equations to convergence (eq. 2.11, 2.12)."""
     iterations = []
     datum_N = np.zeros((topo.n_points, 3, 3))
-    if datum.kind == "free":
-        probe = model.linearise(params, X, extra, topo)
-        diag = np.einsum("nai,nai->n", probe.Jp, probe.Jp)
+    t = model.linearise(params, X, extra, topo)
+    if datum.kind == "free":  # any positive weight makes a minimal constraint; this one is of the data's size
+        diag = np.einsum("nai,nai->n", t.Jp, t.Jp)
         datum_N = datum_terms(datum, topo.n_points, float(np.median(diag)))
-    t = _linearise(model, params, X, extra, topo, datum_N)
+        t.point_N = t.point_N + datum_N
     ss = model.sum_squares(t)
     red = None
     for it in range(1, options.max_iterations + 1):
@@ -155,17 +155,19 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
                   step)
         if max_dx < options.tol and change < 1e-10:
             break
-    red = normals.reduce_and_solve(topo, t)  # factorisation at the solution, for the precision
+    if not (max_dx < 1e-6 and step == 1.0):
+        red = normals.reduce_and_solve(topo, t)  # factorisation at the solution, for the precision
+    # (else the last factorisation was formed a negligible step away: its precision is the solution's)
     redundancy = model.redundancy(topo, datum)
     sigma0 = float(np.sqrt(ss / redundancy)) if redundancy > 0 else float("nan")
     return Solution(params=params, X=X, extra=extra, sigma0=sigma0, redundancy=redundancy, sum_squares=ss,
                     iterations=iterations, topo=topo, terms=t, reduced=red)
 
 
-def precision(sol: Solution):
-    """Point covariances (scaled by sigma0^2) and observation leverages of a solution."""
+def precision(sol: Solution, points: bool = True):
+    """Observation leverages and (with ``points``) point covariances scaled by sigma0^2."""
     C = normals.reduced_inverse(sol.reduced)
-    cov, h = normals.point_covariances_and_leverage(sol.topo, sol.terms, sol.reduced, C)
+    cov, h = normals.point_covariances_and_leverage(sol.topo, sol.terms, sol.reduced, C, points)
     sol.C_reduced = C
     sol.point_cov = cov * sol.sigma0 ** 2
     sol.leverage = h

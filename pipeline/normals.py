@@ -211,7 +211,8 @@ class Reduced:
     cho: tuple
     scale: np.ndarray  # Jacobi scaling of the reduced system
     Linv: np.ndarray  # (n_points, 3, 3) inverse Cholesky factors of the point blocks
-    K: np.ndarray  # (n_elim, 3, q)
+    Jp: np.ndarray  # (n_elim, 2, 3) point Jacobians of the eliminated observations
+    Jr: np.ndarray  # (n_elim, 2, q) their reduced-parameter Jacobians
     Z: np.ndarray  # (n_elim, 3, q)
     bp: np.ndarray  # (n_points, 3) point right-hand sides
     x_reduced: np.ndarray
@@ -243,16 +244,20 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
         b[p * s:p * s + p] += t.station_b[s]
 
     # point blocks N_j and right-hand sides of eliminated points
-    Jp, Jr, r = t.Jp[e], t.Jr[e], t.r[e]
-    JtJ = np.matmul(Jp.transpose(0, 2, 1), Jp).reshape(len(e), 9)
+    if len(e) == topo.n_obs:  # no reduced points: views, not copies
+        Jp, Jr, r = t.Jp, t.Jr, t.r
+    else:
+        Jp, Jr, r = t.Jp[e], t.Jr[e], t.r[e]
+    JtJ = _gram2(Jp)
     N = (topo.point_sum @ JtJ).reshape(-1, 3, 3) + t.point_N
-    bp = (topo.point_sum @ np.einsum("nai,na->ni", Jp, r)) + t.point_b
+    bp = (topo.point_sum @ (Jp[:, 0] * r[:, 0:1] + Jp[:, 1] * r[:, 1:2])) + t.point_b
     active = np.zeros(topo.n_points, bool)
     active[topo.point[e]] = True
     N[~active] = np.eye(3)  # reduced or unobserved points: placeholders, never used
     Linv = inv_lower3(cholesky3(N))
-    K = np.matmul(Jp.transpose(0, 2, 1), Jr)  # (n_elim, 3, q)
-    Z = np.matmul(Linv[topo.point[e]], K)
+    # G_o = L_j^-1 Jp_o^T (3, 2); Z_o = G_o Jr_o = L_j^-1 K_o, with K_o = Jp_o^T Jr_o never formed
+    G = np.matmul(Linv[topo.point[e]], Jp.transpose(0, 2, 1))
+    Z = G[:, :, 0:1] * Jr[:, 0:1, :] + G[:, :, 1:2] * Jr[:, 1:2, :]
 
     # Schur complement: diagonal station blocks, then every station pair
     for s in range(m):
@@ -267,7 +272,8 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
         _add_block(R, cs, cu, -M)
         _add_block(R, cu, cs, -M.T)
     y = np.einsum("nij,nj->ni", Linv, bp)  # L^-1 b_p per point
-    u = np.einsum("naq,na->nq", Z, y[topo.point[e]])  # Z_o^T y_j per observation
+    w = np.einsum("nia,ni->na", G, y[topo.point[e]])  # G_o^T y_j (2,) per observation
+    u = Jr[:, 0] * w[:, 0:1] + Jr[:, 1] * w[:, 1:2]  # Z_o^T y_j = Jr_o^T G_o^T y_j
     sums = topo.station_sum @ u
     b[:p * m] -= sums[:, :p].ravel()
     if g:
@@ -305,12 +311,23 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     xr[:, :p] = x_red[:p * m].reshape(m, p)[topo.station[e]]
     if g:
         xr[:, p:] = x_red[gcols]
-    Kx = np.einsum("niq,nq->ni", K, xr)
+    Jx = np.einsum("naq,nq->na", Jr, xr)
+    Kx = Jp[:, 0] * Jx[:, 0:1] + Jp[:, 1] * Jx[:, 1:2]  # K_o dx_r = Jp_o^T (Jr_o dx_r)
     rhs = bp - topo.point_sum @ Kx
     Ninv = np.matmul(Linv.transpose(0, 2, 1), Linv)
     solved = np.einsum("nij,nj->ni", Ninv, rhs)
     x_pts[active] = solved[active]
-    return Reduced(cho=cho, scale=scale, Linv=Linv, K=K, Z=Z, bp=bp, x_reduced=x_red, x_points=x_pts)
+    return Reduced(cho=cho, scale=scale, Linv=Linv, Jp=Jp, Jr=Jr, Z=Z, bp=bp, x_reduced=x_red, x_points=x_pts)
+
+
+def _gram2(J):
+    """Per observation J^T J of (n, 2, 3) blocks, flattened to (n, 9)."""
+    a, b = J[:, 0], J[:, 1]
+    out = np.empty((len(J), 3, 3))
+    for i in range(3):
+        for k in range(i, 3):
+            out[:, i, k] = out[:, k, i] = a[:, i] * a[:, k] + b[:, i] * b[:, k]
+    return out.reshape(len(J), 9)
 
 
 def reduced_inverse(red: Reduced) -> np.ndarray:
@@ -320,7 +337,7 @@ def reduced_inverse(red: Reduced) -> np.ndarray:
     return inv * red.scale[:, None] * red.scale[None, :]
 
 
-def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np.ndarray):
+def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np.ndarray, points: bool = True):
     """3x3 covariance blocks of all points and the 2x2 leverage ``h_o = A_o C A_o^T`` of every observation.
 
     ``C`` is :func:`reduced_inverse`.  Both are in whitened units (multiply the
@@ -337,13 +354,14 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     h = np.zeros((topo.n_obs, 2, 2))
     gcols = p * m + np.arange(g)
     Linv = red.Linv
+    point_of = topo.point[e]
     for stations, obs in topo.patterns:
         k = len(stations)
         cols = np.concatenate([np.arange(p * s, p * s + p) for s in stations] + [gcols])
         Csub = C[np.ix_(cols, cols)]
         n_pts = len(obs)
         dim = len(cols)
-        j = topo.point[e][obs[:, 0]]
+        j = point_of[obs[:, 0]]
         Zexp = np.zeros((n_pts, 3, dim))
         E = np.zeros((n_pts, k, 2, dim))
         for i in range(k):
@@ -354,15 +372,20 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
                 Zexp[:, :, k * p:] += red.Z[oi, :, p:]
                 E[:, i, :, k * p:] = t.Jr[e[oi], :, p:]
         Lj = Linv[j]
-        ZC = np.matmul(Zexp, Csub)
-        inner = np.eye(3) + np.matmul(ZC, Zexp.transpose(0, 2, 1))
-        cov[j] = np.matmul(np.matmul(Lj.transpose(0, 2, 1), inner), Lj)
+        if points:
+            ZC = (Zexp.reshape(-1, dim) @ Csub).reshape(n_pts, 3, dim)  # one GEMM for the group
+            inner = np.eye(3) + np.einsum("nid,njd->nij", ZC, Zexp)
+            cov[j] = np.matmul(np.matmul(Lj.transpose(0, 2, 1), inner), Lj)
         # leverage: Jt = E - G Zexp with G = Jp L^-T; h = Jt C Jt^T + G G^T
         Jp = t.Jp[e[obs]]  # (n_pts, k, 2, 3)
         G = np.matmul(Jp, Lj.transpose(0, 2, 1)[:, None])
         Jt = E - np.matmul(G, Zexp[:, None])
-        JtC = np.matmul(Jt, Csub)
-        h[e[obs]] = np.matmul(JtC, Jt.transpose(0, 1, 3, 2)) + np.matmul(G, G.transpose(0, 1, 3, 2))
+        JtC = (Jt.reshape(-1, dim) @ Csub).reshape(Jt.shape)  # one GEMM for the group
+        hb = np.empty(Jt.shape[:2] + (2, 2))
+        hb[..., 0, 0] = np.sum(JtC[..., 0, :] * Jt[..., 0, :], axis=-1)
+        hb[..., 1, 1] = np.sum(JtC[..., 1, :] * Jt[..., 1, :], axis=-1)
+        hb[..., 0, 1] = hb[..., 1, 0] = np.sum(JtC[..., 0, :] * Jt[..., 1, :], axis=-1)
+        h[e[obs]] = hb + np.matmul(G, G.transpose(0, 1, 3, 2))
     for j in topo.reduced_points:
         cp = topo.point_cols(j)
         cov[j] = C[np.ix_(cp, cp)]
@@ -401,7 +424,7 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     xr[:, :p] = x_red[:p * m].reshape(m, p, r)[topo.station[e]]
     if g:
         xr[:, p:] = x_red[p * m:p * m + g][None]
-    Kx = np.matmul(red.K, xr)  # (n_elim, 3, r)
+    Kx = np.matmul(red.Jp.transpose(0, 2, 1), np.matmul(red.Jr, xr))  # (n_elim, 3, r)
     rhs = bp - (topo.point_sum @ Kx.reshape(len(e), -1)).reshape(-1, 3, r)
     Ninv = np.matmul(red.Linv.transpose(0, 2, 1), red.Linv)
     x_pts = np.matmul(Ninv, rhs)

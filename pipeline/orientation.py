@@ -41,6 +41,7 @@ class InitialValues:
     X: np.ndarray  # (n, 3) points
     order: list  # station indices in the order they were oriented
     pair: tuple  # the initial pair
+    known: np.ndarray  # (n,) points that could be intersected
 
 
 def rotation_T(R):
@@ -125,7 +126,7 @@ def _decompose(E, a, b):
     return choice[1], choice[2]
 
 
-def relative_orientations(a, b, threshold, rng, iterations=400, keep=2):
+def relative_orientations(a, b, threshold, rng, iterations=400, keep=2, refine=True):
     """RANSAC relative orientations between two stations' rays, best first.
 
     Returns up to ``keep`` distinct solutions (R, t of camera 2, inliers).  Near a
@@ -146,11 +147,12 @@ def relative_orientations(a, b, threshold, rng, iterations=400, keep=2):
         if count < 8:
             break
         R, t = _decompose(E, a[inl], b[inl])
-        R, t = refine_relative(R, t, a[inl], b[inl])
-        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-        inl = _sampson(tx @ R, a, b) < threshold ** 2
-        if inl.sum() >= 8:
+        if refine:
             R, t = refine_relative(R, t, a[inl], b[inl])
+            tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+            inl = _sampson(tx @ R, a, b) < threshold ** 2
+            if inl.sum() >= 8:
+                R, t = refine_relative(R, t, a[inl], b[inl])
         distinct = all(np.abs(R - R2).max() > 1e-3 or np.abs(t - t2).max() > 1e-3 for R2, t2, _ in solutions)
         if distinct:
             solutions.append((R, t, inl))
@@ -164,9 +166,9 @@ def relative_orientations(a, b, threshold, rng, iterations=400, keep=2):
     return solutions
 
 
-def relative_orientation(a, b, threshold, rng, iterations=400):
+def relative_orientation(a, b, threshold, rng, iterations=400, refine=True):
     """The best RANSAC relative orientation: R, t (camera 2) and the inliers."""
-    return relative_orientations(a, b, threshold, rng, iterations, keep=1)[0]
+    return relative_orientations(a, b, threshold, rng, iterations, keep=1, refine=refine)[0]
 
 
 def _rotvec_matrix(w):
@@ -209,6 +211,12 @@ def _ray_angles(C1, C2, X):
     return np.arccos(np.clip(cos, -1, 1))
 
 
+def _segment_sum(index, values, n):
+    """Row sums of ``values`` (k, c) grouped by ``index`` into (n, c)."""
+    return np.stack([np.bincount(index, weights=values[:, j], minlength=n) for j in range(values.shape[1])],
+                    axis=1)
+
+
 def triangulate_rays(C_obs, d_obs, point, n_points):
     """Least-squares intersection of rays (centre, unit direction) per point.
 
@@ -216,17 +224,16 @@ def triangulate_rays(C_obs, d_obs, point, n_points):
     the largest angle between any ray and the mean ray direction, and a usable flag.
     """
     proj = np.eye(3)[None] - np.einsum("ni,nj->nij", d_obs, d_obs)
-    A = np.zeros((n_points, 3, 3))
-    b = np.zeros((n_points, 3))
-    np.add.at(A, point, proj)
-    np.add.at(b, point, np.einsum("nij,nj->ni", proj, C_obs))
+    A = _segment_sum(point, proj.reshape(-1, 9), n_points).reshape(-1, 3, 3)
+    b = _segment_sum(point, np.einsum("nij,nj->ni", proj, C_obs), n_points)
     counts = np.bincount(point, minlength=n_points)
-    mean_dir = np.zeros((n_points, 3))
-    np.add.at(mean_dir, point, d_obs)
+    mean_dir = _segment_sum(point, d_obs, n_points)
     mean_dir /= np.maximum(np.linalg.norm(mean_dir, axis=1, keepdims=True), 1e-300)
-    spread = np.zeros(n_points)
     ang = np.arccos(np.clip(np.einsum("ni,ni->n", d_obs, mean_dir[point]), -1, 1))
-    np.maximum.at(spread, point, ang)
+    order = np.lexsort((ang, point))
+    last = np.r_[point[order][1:] != point[order][:-1], True]
+    spread = np.zeros(n_points)
+    spread[point[order][last]] = ang[order][last]
     ok = (counts >= 2) & (spread > MIN_RAY_ANGLE / 2)
     X = np.full((n_points, 3), np.nan)
     X[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
@@ -297,9 +304,10 @@ def resection(rays, X, threshold, rng, iterations=200, guesses=()):
             forward = view / np.linalg.norm(view)
             right /= np.linalg.norm(right)
             starts.append((np.stack([right, np.cross(forward, right), forward]), C0))
+    starts = [st for st in starts if np.all(np.isfinite(st[0]))]
+    first = [np.median(_reprojection(R0, C0, X, rays)) for R0, C0 in starts]
+    starts = [starts[i] for i in np.argsort(first)[:2]]  # refine the two most promising
     for R0, C0 in starts:
-        if not np.all(np.isfinite(R0)):
-            continue
         Rr, Cr = refine_pose(R0, C0, X, rays)
         err = _reprojection(Rr, Cr, X, rays)
         keep = err < max(5 * threshold, 3 * np.median(err))
@@ -369,7 +377,7 @@ def _reprojection(R, C, X, rays):
     return e
 
 
-def refine_pose(R, C, X, rays, iterations=30):
+def refine_pose(R, C, X, rays, iterations=15):
     """Levenberg-Marquardt on the normalised reprojection error of one station (rotation vector, centre)."""
     u = rays[:, :2] / rays[:, 2:3]
     lam = 1e-6
@@ -413,8 +421,47 @@ def refine_pose(R, C, X, rays, iterations=30):
     return R, C
 
 
+MAX_ORIENTATION_POINTS = 5000  # points used to orient the stations; all are intersected afterwards
+
+
 def initial_values(obs: pd.DataFrame, station_ids, point_ids, interior: pd.DataFrame, threshold_px: float,
                    seed: int = 0) -> InitialValues:
+    """Orient every station and intersect every point from image coordinates alone.
+
+    Large blocks are oriented on a random subset of points (a few hundred per
+    station are plenty for initial values); every point is then intersected
+    with all of its rays from the oriented stations.
+    """
+    n = len(point_ids)
+    if n <= MAX_ORIENTATION_POINTS:
+        return _initial_values(obs, station_ids, point_ids, interior, threshold_px, seed)
+    rng = np.random.default_rng(seed)
+    subset = np.zeros(n, bool)
+    subset[rng.choice(n, size=MAX_ORIENTATION_POINTS, replace=False)] = True
+    sub_obs = obs[subset[obs["point_index"].to_numpy()]]
+    kept = np.flatnonzero(subset)
+    remap = np.full(n, -1)
+    remap[kept] = np.arange(len(kept))
+    sub_obs = sub_obs.assign(point_index=remap[sub_obs["point_index"].to_numpy()])
+    init = _initial_values(sub_obs, station_ids, point_ids[kept], interior, threshold_px, seed)
+    s_idx = obs["station_index"].to_numpy()
+    p_idx = obs["point_index"].to_numpy()
+    dirs = _unit_rays(obs, interior)
+    X, known = _triangulate_all(init.order, init.R, init.C, dirs, s_idx, p_idx, n)
+    return InitialValues(R=init.R, C=init.C, X=X, order=init.order, pair=init.pair, known=known)
+
+
+def _unit_rays(obs, interior):
+    s_idx = obs["station_index"].to_numpy()
+    c = interior["c"].to_numpy()[s_idx]
+    u = (obs["x"].to_numpy() - interior["xp"].to_numpy()[s_idx]) / c
+    v = -(obs["y"].to_numpy() - interior["yp"].to_numpy()[s_idx]) / c
+    rays = np.column_stack([u, v, np.ones_like(u)])
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def _initial_values(obs: pd.DataFrame, station_ids, point_ids, interior: pd.DataFrame, threshold_px: float,
+                    seed: int = 0) -> InitialValues:
     """Orient every station and triangulate every point from image coordinates alone.
 
     Parameters
@@ -465,10 +512,10 @@ def initial_values(obs: pd.DataFrame, station_ids, point_ids, interior: pd.DataF
         known = known | known_all
     missing = np.flatnonzero(~known)
     if len(missing):
-        raise PipelineError(f"point '{point_ids[missing[0]]}' cannot be intersected: its rays meet at less "
-                            f"than {np.degrees(MIN_RAY_ANGLE):.0f} degrees ({len(missing)} such point(s))",
-                            file="observations.csv", column="point", value=point_ids[missing[0]])
-    return InitialValues(R=best["R"], C=best["C"], X=X, order=best["order"], pair=best["pair"])
+        log.warning("%d point(s) cannot be intersected (rays meeting at less than %.0f degrees, e.g. seen from "
+                    "one camera site only) and are left out; first: '%s'", len(missing),
+                    np.degrees(MIN_RAY_ANGLE), point_ids[missing[0]])
+    return InitialValues(R=best["R"], C=best["C"], X=X, order=best["order"], pair=best["pair"], known=known)
 
 
 def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n, sigma_n, threshold_px, rng,
@@ -636,7 +683,7 @@ def _ranked_pairs(by_station, p_idx, rays, threshold, rng, m, candidates=8):
         common = sorted(sets[i] & sets[j])
         a = rays[[ray_of[i][q] for q in common]]
         b = rays[[ray_of[j][q] for q in common]]
-        R, t, inl = relative_orientation(a, b, threshold, rng, iterations=40)
+        R, t, inl = relative_orientation(a, b, threshold, rng, iterations=40, refine=False)
         X = _triangulate_two(np.eye(3), np.zeros(3), R, t, a[inl], b[inl])
         angle = np.median(_ray_angles(np.zeros(3), -R.T @ t, X)) if inl.sum() else 0.0
         ranked.append((inl.sum() * min(angle, np.radians(15.0)), (i, j)))

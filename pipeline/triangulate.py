@@ -78,11 +78,15 @@ def approximate(block: Block) -> tuple[np.ndarray, np.ndarray, dict]:
     init = orientation.initial_values(block.obs, block.station_ids, block.point_ids, block.interior,
                                       threshold_px=max(5 * sigma_n, 1e-6))
     R, C, X = init.R, init.C, init.X
-    info = {"initial_pair": [str(block.station_ids[i]) for i in init.pair], "scale": "arbitrary"}
+    info = {"initial_pair": [str(block.station_ids[i]) for i in init.pair], "scale": "arbitrary",
+            "points_not_intersectable": int((~init.known).sum()),
+            "points_not_intersectable_first": [str(p) for p in block.point_ids[~init.known][:20]]}
+    X = np.where(init.known[:, None], X, np.nan)
     index = {p: i for i, p in enumerate(block.point_ids)}
     if len(block.control) >= 3:
         ci = np.array([index[p] for p in block.control["point"]])
-        s, Rt, t = adjust.similarity(X[ci], block.control[["X", "Y", "Z"]].to_numpy(), with_scale=True)
+        ok = init.known[ci]
+        s, Rt, t = adjust.similarity(X[ci[ok]], block.control[["X", "Y", "Z"]].to_numpy()[ok], with_scale=True)
         X = s * X @ Rt.T + t
         C = s * C @ Rt.T + t
         R = R @ Rt.T
@@ -90,13 +94,14 @@ def approximate(block: Block) -> tuple[np.ndarray, np.ndarray, dict]:
     elif len(block.distances):
         ia = np.array([index[p] for p in block.distances["from"]])
         ib = np.array([index[p] for p in block.distances["to"]])
-        s = float(np.median(block.distances["distance"].to_numpy() / np.linalg.norm(X[ia] - X[ib], axis=1)))
+        ratio = block.distances["distance"].to_numpy() / np.linalg.norm(X[ia] - X[ib], axis=1)
+        s = float(np.median(ratio[np.isfinite(ratio)])) if np.isfinite(ratio).any() else 1.0
         X, C = X * s, C * s
         info["scale"] = "distances"
     if info["scale"] != "control":
         # origin at the points' centroid: the DLT divides by D Xc + E Yc + F Zc (eq. 2.3),
         # which vanishes when the origin is at a projection centre
-        shift = X.mean(0)
+        shift = np.nanmean(X, axis=0)
         X, C = X - shift, C - shift
     T = orientation.rotation_T(R)
     a = np.stack([geometry.dlt_from_physical(T[i], C[i], *block.interior.loc[i, ["c", "xp", "yp"]])
@@ -152,7 +157,8 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
     settings = block.config["adjustment"]
     options = adjust.Options(max_iterations=int(settings["max_iterations"]), alpha=float(settings["alpha"]))
     c0 = float(np.median(block.interior["c"]))
-    norm = dlt.Normalisation.from_points(X_m, c0)
+    intersected = np.all(np.isfinite(X_m), axis=1)
+    norm = dlt.Normalisation.from_points(X_m[intersected], c0)
     a = norm.dlt_to_normal(a_mm)
     X = norm.points_to_normal(X_m)
     X_ref = X.copy()
@@ -160,7 +166,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
     n_obs = len(block.obs)
     s_idx = block.obs["station_index"].to_numpy()
     p_idx = block.obs["point_index"].to_numpy()
-    active = np.ones(n_obs, bool)
+    active = intersected[p_idx].copy()  # points that could not be intersected stay out
     rejected_round = np.zeros(n_obs, np.int64)
     control_points = set(block.control["point"])
     is_control = np.isin(block.point_ids, list(control_points))
@@ -181,7 +187,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
         sol = adjust.adjust(model, a, X[used_points], np.zeros(0), topo, datum, options)
         a = sol.params
         X[used_points] = sol.X
-        adjust.precision(sol)
+        adjust.precision(sol, points=False)
         T, robust_sigma0, testable = adjust.test_statistics(sol)
         rounds.append({"round": rnd, "observations": int(active.sum()), "sigma0": sol.sigma0,
                        "robust_sigma0": robust_sigma0, "iterations": len(sol.iterations)})
@@ -211,6 +217,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
         active = _drop_unintersectable(active, s_idx, p_idx, is_control, rejected_round, rnd, centres, X)
         _check_stations(block, active, s_idx)
     # the final solution of the active observations
+    adjust.precision(sol)
     sol.stat = T
     sol.robust_sigma0 = robust_sigma0
     if datum.kind == "free":
@@ -392,7 +399,7 @@ def outputs(block: Block, result: dict, extra_summary: dict) -> dict:
         "constraint_weight_k": float(block.config["adjustment"]["constraint_weight"]),
         "constraints": [f"F{i + 1}" for i in result["model"].which],
         "max_constraint_violation": float(np.abs(f).max()),
-        "convergence": "largest point correction below 1e-9 of the object's RMS spread and the weighted sum "
+        "convergence": "largest point correction below 1e-8 of the object's RMS spread and the weighted sum "
                        "of squares steady to 1e-10",
         "iteration_history": [{"iteration": i.number, "sum_squares": i.sum_squares,
                                "max_point_correction_m": i.max_point_correction * norm.scale, "step": i.step}
