@@ -32,6 +32,9 @@ log = logging.getLogger("pipeline.orientation")
 
 MIN_RESECTION_POINTS = 6
 MIN_RAY_ANGLE = np.radians(2.0)  # a point needs rays meeting at least this much to be triangulated
+# median whitened image error of a consistently oriented block: about 1.2 with the a-priori sigma right;
+# a wrong relative orientation gives tens to hundreds; unmodelled lens distortion a few
+MAX_BLOCK_ERROR = 5.0
 
 
 @dataclass
@@ -435,9 +438,7 @@ def initial_values(obs: pd.DataFrame, station_ids, point_ids, interior: pd.DataF
     n = len(point_ids)
     if n <= MAX_ORIENTATION_POINTS:
         return _initial_values(obs, station_ids, point_ids, interior, threshold_px, seed)
-    rng = np.random.default_rng(seed)
-    subset = np.zeros(n, bool)
-    subset[rng.choice(n, size=MAX_ORIENTATION_POINTS, replace=False)] = True
+    subset = _orientation_subset(obs, n, MAX_ORIENTATION_POINTS, np.random.default_rng(seed))
     sub_obs = obs[subset[obs["point_index"].to_numpy()]]
     kept = np.flatnonzero(subset)
     remap = np.full(n, -1)
@@ -449,6 +450,20 @@ def initial_values(obs: pd.DataFrame, station_ids, point_ids, interior: pd.DataF
     dirs = _unit_rays(obs, interior)
     X, known = _triangulate_all(init.order, init.R, init.C, dirs, s_idx, p_idx, n)
     return InitialValues(R=init.R, C=init.C, X=X, order=init.order, pair=init.pair, known=known)
+
+
+def _orientation_subset(obs, n, budget, rng, per_station=300):
+    """Points to orient on: those with the most rays first, and at least ``per_station`` of every station's."""
+    p_idx = obs["point_index"].to_numpy()
+    s_idx = obs["station_index"].to_numpy()
+    score = np.bincount(p_idx, minlength=n) + rng.random(n)  # ray count, ties broken at random
+    subset = np.zeros(n, bool)
+    subset[np.argsort(-score)[:budget]] = True
+    for s in np.unique(s_idx):
+        pts = p_idx[s_idx == s]
+        if subset[pts].sum() < per_station:
+            subset[pts[np.argsort(-score[pts])[:per_station]]] = True
+    return subset
 
 
 def _unit_rays(obs, interior):
@@ -495,16 +510,20 @@ def _initial_values(obs: pd.DataFrame, station_ids, point_ids, interior: pd.Data
             grown = _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n, sigma_n,
                           threshold_px, rng, station_ids)
             attempts.append(grown)
-            if grown["error"] is None and grown["median_error"] < 3.0:  # whitened: ~1.2 when consistent
+            if grown["error"] is None and grown["median_error"] < MAX_BLOCK_ERROR:
                 break
             log.info("orientation from this pair failed (%s); trying another",
                      grown["error"] or f"median error {grown['median_error']:.1f} sigma")
-        if attempts[-1]["error"] is None and attempts[-1]["median_error"] < 3.0:
+        if attempts[-1]["error"] is None and attempts[-1]["median_error"] < MAX_BLOCK_ERROR:
             break
     complete = [g for g in attempts if g["error"] is None]
     if not complete:
         raise max(attempts, key=lambda g: len(g["order"]))["error"]
     best = min(complete, key=lambda g: g["median_error"])
+    if not best["median_error"] < MAX_BLOCK_ERROR:
+        raise PipelineError(f"the block cannot be oriented consistently from the images (best median error "
+                            f"{best['median_error']:.1f} sigma); check the interior orientation and the sigmas",
+                            file="observations.csv")
     known, X = best["known"], best["X"]
     if not known.all():  # points whose only other ray looked bad: intersect with all rays; the adjustment tests them
         X_all, known_all = _triangulate_all(best["order"], best["R"], best["C"], dirs, s_idx, p_idx, n)
@@ -559,7 +578,8 @@ def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, 
                                           guesses=guesses)
         # approximate points carry the orientation's own errors: a right pose fits them to some 5 to 10
         # sigma, a wrong one to hundreds
-        if np.median(_reprojection(Rs, Cs, X[p_idx[o][sel]], rays[o][sel])) > 4 * threshold_px:
+        fit = np.median(_reprojection(Rs, Cs, X[p_idx[o][sel]], rays[o][sel])) / sigma_n
+        if fit > max(20.0, 5.0 * median_error):  # (median_error: of the block so far, whitened)
             postponed[s] = int(sel.sum())  # try again when more of its points are known
             continue
         postponed.pop(s, None)
@@ -570,7 +590,7 @@ def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, 
             R, C, X, median_error = refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad)
             X, known = _keep_refined(X, known, oriented, R, C, dirs, s_idx, p_idx, n, bad)
             next_refinement = 2 * len(oriented)
-            if len(oriented) >= min(8, m) and median_error > 3.0:
+            if len(oriented) >= min(8, m) and median_error > MAX_BLOCK_ERROR:
                 break  # this start does not lead to a consistent block
     result |= {"R": R, "C": C, "X": X, "known": known, "order": oriented, "median_error": median_error}
     return result
