@@ -99,7 +99,13 @@ $(SYSDEPS_STAMP): $(ROOT)/tools/sysdeps.sh | $(VENV_STAMP)
 test: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## run the whole test suite
 	cd $(ROOT) && PYTHONPATH=$(ROOT) $(PY) -m pytest -q tests
 
-bench: | $(VENV_STAMP) ## timing benchmarks, as ratios against baselines measured in the same run
+BENCH_STAMP := $(VENV)/.bench-requirements-stamp
+
+$(BENCH_STAMP): $(ROOT)/requirements-bench.txt | $(VENV_STAMP)
+	$(VENV)/bin/pip install --disable-pip-version-check -q -r $(ROOT)/requirements-bench.txt
+	touch $@
+
+bench: | $(VENV_STAMP) $(BENCH_STAMP) ## timing benchmarks, as ratios against baselines measured in the same run
 	cd $(ROOT) && PYTHONPATH=$(ROOT) $(PY) -m bench
 
 clean: ## remove build/ (keeps .venv)

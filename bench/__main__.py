@@ -8,9 +8,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import bench_import
+from . import bench_import, bench_triangulate
 
-BENCHMARKS = {"import": bench_import.run}
+BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run}
 
 
 def main(argv=None) -> int:

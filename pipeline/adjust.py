@@ -35,7 +35,7 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.stats
+import scipy.special
 
 from . import normals
 
@@ -186,20 +186,23 @@ def test_statistics(sol: Solution):
     """
     v = sol.terms.r
     R = np.eye(2) - sol.leverage
-    R = 0.5 * (R + R.transpose(0, 2, 1))
-    lam, U = np.linalg.eigh(R)
+    # eigen-decomposition of the symmetric 2x2 blocks in closed form
+    a, b, c = R[:, 0, 0], 0.5 * (R[:, 0, 1] + R[:, 1, 0]), R[:, 1, 1]
+    mean, half = 0.5 * (a + c), np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    lam = np.stack([mean - half, mean + half], axis=1)
+    theta = 0.5 * np.arctan2(2 * b, a - c)  # direction of the larger eigenvalue
+    big = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+    small = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
+    proj = np.stack([np.sum(small * v, 1), np.sum(big * v, 1)], axis=1)
     keep = lam > 1e-6
-    proj = np.einsum("nia,ni->na", U, v)
     T = np.sum(np.where(keep, proj ** 2 / np.where(keep, lam, 1.0), 0.0), axis=1)
     dof = keep.sum(axis=1)
     one = dof == 1
     if one.any():
-        t1 = T[one]
-        sf = scipy.stats.chi2.sf(t1, 1)
-        with np.errstate(divide="ignore"):
-            # same tail probability; far in the tail (sf underflows) chi2_2 = chi2_1 + ln(chi2_1) + O(1)
-            T[one] = np.where(sf > 1e-300, scipy.stats.chi2.isf(np.maximum(sf, 1e-300), 2),
-                              t1 + np.log(np.maximum(t1, 1.0)))
+        # same tail probability: P(chi2_1 > t) = erfc(sqrt(t/2)) = P(chi2_2 > T2) = exp(-T2/2), so
+        # T2 = -2 ln erfc(sqrt(t/2)) = t - 2 ln erfcx(sqrt(t/2)), stable far into the tail
+        t1 = np.maximum(T[one], 0.0)
+        T[one] = t1 - 2.0 * np.log(scipy.special.erfcx(np.sqrt(0.5 * t1)))
     ok = dof > 0
     T[~ok] = 0.0
     robust_sigma0 = float(np.sqrt(np.median(T[ok]) / CHI2_2_MEDIAN)) if ok.any() else 1.0
@@ -207,7 +210,8 @@ def test_statistics(sol: Solution):
 
 
 def critical_value(alpha: float) -> float:
-    return float(scipy.stats.chi2.isf(alpha, 2))
+    """Critical value of chi-square with 2 degrees of freedom: P(T > c) = exp(-c/2) = alpha."""
+    return float(-2.0 * np.log(alpha))
 
 
 # ---------------------------------------------------------------------------------------------

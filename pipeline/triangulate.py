@@ -187,7 +187,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
         sol = adjust.adjust(model, a, X[used_points], np.zeros(0), topo, datum, options)
         a = sol.params
         X[used_points] = sol.X
-        adjust.precision(sol, points=False)
+        adjust.precision(sol)  # the point covariances too: the round that rejects nothing is the final one
         T, robust_sigma0, testable = adjust.test_statistics(sol)
         rounds.append({"round": rnd, "observations": int(active.sum()), "sigma0": sol.sigma0,
                        "robust_sigma0": robust_sigma0, "iterations": len(sol.iterations)})
@@ -216,8 +216,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
         centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a])
         active = _drop_unintersectable(active, s_idx, p_idx, is_control, rejected_round, rnd, centres, X)
         _check_stations(block, active, s_idx)
-    # the final solution of the active observations
-    adjust.precision(sol)
+    # the loop always ends on an adjustment of the active observations, with its precision and test
     sol.stat = T
     sol.robust_sigma0 = robust_sigma0
     if datum.kind == "free":

@@ -1,0 +1,138 @@
+"""The triangulate stage on 64 stations x 100,000 points (about 390,000 observations).
+
+* the whole stage (initial values, adjustment, blunder rounds, covariances) as the pipeline runs
+  it, in a fresh process: wall time and peak memory (targets: under 20 s, under 2 GB);
+* the adjustment itself against Ceres (through pycolmap, bench-only) on the same observations and
+  starting values (target: no slower);
+* the adjustment against scipy.optimize.least_squares with a sparse analytic Jacobian on the same
+  DLT model and data (target: at least 15 times faster).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import threadpoolctl
+
+from pipeline import adjust, dlt, geometry, import_survey, normals, simulate, triangulate
+
+from .scenes import ring_network
+
+REPO = Path(__file__).resolve().parent.parent
+N_POINTS = 100_000
+
+
+def scene(n_points=N_POINTS, sigma=0.0026):
+    spec = ring_network(n_points)
+    cam = dataclasses.replace(spec.camera, distortion={}, principal_point=(0.0, 0.0))
+    return simulate.simulate(dataclasses.replace(spec, camera=cam, noise_sigma=sigma, apriori_sigma=sigma))
+
+
+def whole_stage(folder: Path, build: Path):
+    """Run import, then time ``python -m pipeline triangulate`` in a child process."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    subprocess.run([sys.executable, "-m", "pipeline", "import", str(folder), "--build", str(build)], check=True,
+                   env=env, capture_output=True)
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "triangulate", str(folder), "--build", str(build)],
+                          env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if proc.returncode:
+        raise RuntimeError(proc.stderr)
+    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return wall, peak_mb
+
+
+def single_adjustment(block, a_mm, X_m):
+    """One adjustment of the DLT block to convergence (no blunder rounds, no covariances)."""
+    c0 = float(np.median(block.interior["c"]))
+    ok = np.all(np.isfinite(X_m), axis=1)
+    norm = dlt.Normalisation.from_points(X_m[ok], c0)
+    p_idx = block.obs["point_index"].to_numpy()
+    s_idx = block.obs["station_index"].to_numpy()
+    active = ok[p_idx]
+    used = np.unique(p_idx[active])
+    point_map = np.full(len(block.point_ids), -1)
+    point_map[used] = np.arange(len(used))
+    start = time.perf_counter()
+    model = triangulate.build_model(block, norm, (0, 1, 2, 3, 4), active, point_map)
+    topo = normals.Topology(s_idx[active], point_map[p_idx[active]], len(block.station_ids), len(used), p=11)
+    Xn = norm.points_to_normal(X_m[used])
+    datum = adjust.choose_minimal_datum(Xn, np.arange(len(used)), fix_scale=True)
+    sol = adjust.adjust(model, norm.dlt_to_normal(a_mm), Xn, np.zeros(0), topo, datum, adjust.Options())
+    wall = time.perf_counter() - start
+    return wall, sol, active, used
+
+
+def run() -> bool:
+    survey = scene()
+    ok_all = True
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "bench"
+        simulate.write_project(survey, folder, {"name": "benchmark", "epoch": "2026-01-01"})
+        wall, peak = whole_stage(folder, Path(tmp) / "build")
+        tables = import_survey.run(folder)
+    n_obs = len(tables["observations"])
+    print(f"network: {tables['summary']['stations']} stations, {tables['summary']['points']:,} points, "
+          f"{n_obs:,} observations")
+    ok = wall < 20.0 and peak < 2048
+    ok_all &= ok
+    print(f"whole stage (fresh process): {wall:6.2f} s, peak memory {peak:,.0f} MB  "
+          f"[targets 20 s, 2 GB: {'met' if ok else 'MISSED'}]")
+
+    with threadpoolctl.threadpool_limits(1):
+        block = triangulate.load_block(tables)
+        a_mm, X_m, _ = triangulate.approximate(block)
+        ours, sol, active, used = single_adjustment(block, a_mm, X_m)
+    print(f"adjustment (this pipeline, DLT, Schur over 3x3 point blocks): {ours:6.2f} s, "
+          f"{len(sol.iterations)} iterations, sigma0 {sol.sigma0:.3f}")
+
+    obs = block.obs[active]
+    xy = obs[["x", "y"]].to_numpy()
+    sigma = obs["sigma_x"].to_numpy()
+    si = obs["station_index"].to_numpy()
+    remap = np.full(len(block.point_ids), -1)
+    remap[used] = np.arange(len(used))
+    pi = remap[obs["point_index"].to_numpy()]
+    inner = block.interior
+    phys = [geometry.physical_from_dlt(a) for a in a_mm]
+    T0 = np.stack([p["T"] for p in phys])
+    C0 = np.stack([p["centre"] for p in phys])
+    X0 = X_m[used]
+    try:
+        from . import baselines
+        cer = baselines.ceres_bundle(xy, sigma, si, pi, inner["c"].to_numpy(), inner["xp"].to_numpy(),
+                                     inner["yp"].to_numpy(), C0, T0, X0)
+        ratio = cer["time_s"] / ours
+        ok = ratio >= 1.0
+        ok_all &= ok
+        print(f"Ceres {cer['ceres_version']} via pycolmap {cer['pycolmap_version']} ({cer['linear_solver']}, "
+              f"{cer['num_threads']} thread): {cer['time_s']:6.2f} s, {cer['iterations']} iterations  "
+              f"-> ours is {ratio:.2f}x Ceres' speed [target >= 1: {'met' if ok else 'MISSED'}]")
+    except ImportError:
+        print("Ceres: pycolmap not installed (pip install -r requirements-bench.txt); comparison skipped")
+    if os.environ.get("BENCH_SKIP_SCIPY"):
+        print("scipy least_squares: skipped (BENCH_SKIP_SCIPY)")
+        return ok_all
+    from . import baselines
+    xbar, s = baselines.normalisation(X0)
+    c0 = float(np.median(inner["c"]))
+    A0 = baselines.normalise_dlt(a_mm, c0, xbar, s)
+    sci = baselines.scipy_dlt(xy, sigma, si, pi, inner["c"].to_numpy(), inner["xp"].to_numpy(),
+                              inner["yp"].to_numpy(), A0, X0, c0, k=1e8, jac="analytic",
+                              k_schedule=(1e2, 1e4, 1e6, 1e8))
+    ratio = sci["time_s"] / ours
+    ok = ratio >= 15.0
+    ok_all &= ok
+    print(f"scipy least_squares (trf, sparse analytic Jacobian, penalty continuation to k = 1e8): "
+          f"{sci['time_s']:7.1f} s, {sci['nfev']} evaluations -> ours is {ratio:.1f}x faster "
+          f"[target >= 15: {'met' if ok else 'MISSED'}]")
+    return ok_all
