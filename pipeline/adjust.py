@@ -17,7 +17,8 @@ equations.  This module adds what every block needs:
 * **Convergence.** Gauss-Newton with step halving if the weighted sum of
   squares grows; stopped when the largest point correction is below
   ``tol`` (normalised units: object coordinates over their RMS spread) and the
-  sum of squares changes by less than 1e-10 relative.
+  sum of squares changes by less than 1e-10 relative, or when a full step was
+  below ``sqrt(tol)`` (the next, quadratically smaller one would be of the order of ``tol``).
 * **Precision.** sigma0 from the weighted residuals and the redundancy
   (eq. 3.9), 3x3 covariances of all points, the covariance of the reduced
   parameters, the 2x2 leverage of every observation.
@@ -154,6 +155,11 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
         log.debug("iteration %d: sum of squares %.6g, max point correction %.3g, step %.3g", it, ss, max_dx,
                   step)
         if max_dx < options.tol and change < 1e-10:
+            break
+        if step == 1.0 and max_dx < np.sqrt(options.tol):
+            # Gauss-Newton converges quadratically on these small-residual problems (measured: a full
+            # step of 6e-5 is followed by one of 2e-8): after a step below sqrt(tol) the next would be
+            # of the order of tol; no need to take it
             break
     if not (max_dx < 1e-6 and step == 1.0):
         red = normals.reduce_and_solve(topo, t)  # factorisation at the solution, for the precision

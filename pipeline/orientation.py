@@ -139,11 +139,13 @@ def relative_orientations(a, b, threshold, rng, iterations=400, keep=2, refine=T
     """
     n = len(a)
     hypotheses = []
-    for _ in range(iterations):
+    for it in range(iterations):
         sample = rng.choice(n, size=min(n, 10), replace=False)
         for E in _essential_candidates(a[sample], b[sample]):
             inl = _sampson(E, a, b) < threshold ** 2
             hypotheses.append((int(inl.sum()), E, inl))
+        if it >= 60 and max(h[0] for h in hypotheses) > 0.95 * n:
+            break  # almost every ray agrees: more samples would only find the same solutions
     hypotheses.sort(key=lambda h: -h[0])
     solutions = []
     for count, E, inl in hypotheses:
@@ -205,6 +207,17 @@ def refine_relative(R, t, a, b):
 
     x = scipy.optimize.least_squares(residual, np.zeros(5), method="lm", xtol=1e-14, ftol=1e-14).x
     return unpack(x)
+
+
+def _pure_rotation(a, b, threshold):
+    """True when the rays of two stations differ by a rotation only (one projection centre)."""
+    ua = a / np.linalg.norm(a, axis=1, keepdims=True)
+    ub = b / np.linalg.norm(b, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(ub.T @ ua)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    err = np.linalg.norm(ua @ R.T - ub, axis=1)
+    return bool(np.median(err) < 3 * threshold)
 
 
 def _ray_angles(C1, C2, X):
@@ -681,7 +694,7 @@ def _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n, bad=None):
     return triangulate_rays(C[s_idx[use]], world, p_idx[use], n)
 
 
-def _ranked_pairs(by_station, p_idx, rays, threshold, rng, m, candidates=8):
+def _ranked_pairs(by_station, p_idx, rays, threshold, rng, m, candidates=6):
     """Station pairs with many common points and strong intersection angles, best first."""
     sets = [set(p_idx[o]) for o in by_station]
     scored = []
@@ -696,16 +709,23 @@ def _ranked_pairs(by_station, p_idx, rays, threshold, rng, m, candidates=8):
     scored.sort(reverse=True)
     ranked = []
     ray_of = {}
-    for k, i, j in scored[:candidates]:
+    for k, i, j in scored:
+        if len(ranked) >= candidates:
+            break
         for s in (i, j):
             if s not in ray_of:
                 ray_of[s] = dict(zip(p_idx[by_station[s]], by_station[s]))
         common = sorted(sets[i] & sets[j])
         a = rays[[ray_of[i][q] for q in common]]
         b = rays[[ray_of[j][q] for q in common]]
+        if _pure_rotation(a, b, threshold):
+            continue  # plates exposed from one site: no base, no relative orientation
         R, t, inl = relative_orientation(a, b, threshold, rng, iterations=40, refine=False)
         X = _triangulate_two(np.eye(3), np.zeros(3), R, t, a[inl], b[inl])
         angle = np.median(_ray_angles(np.zeros(3), -R.T @ t, X)) if inl.sum() else 0.0
         ranked.append((inl.sum() * min(angle, np.radians(15.0)), (i, j)))
+    if not ranked:
+        raise PipelineError("no two stations with common points are exposed from different places: the "
+                            "block cannot be oriented", file="observations.csv")
     ranked.sort(key=lambda r: -r[0])
     return [pair for _, pair in ranked]

@@ -398,8 +398,9 @@ def outputs(block: Block, result: dict, extra_summary: dict) -> dict:
         "constraint_weight_k": float(block.config["adjustment"]["constraint_weight"]),
         "constraints": [f"F{i + 1}" for i in result["model"].which],
         "max_constraint_violation": float(np.abs(f).max()),
-        "convergence": "largest point correction below 1e-8 of the object's RMS spread and the weighted sum "
-                       "of squares steady to 1e-10",
+        "convergence": "largest point correction below 1e-8 of the object's RMS spread (or a full step below "
+                       "1e-4, after which the next is of the order of 1e-8) and the weighted sum of squares "
+                       "steady to 1e-10",
         "iteration_history": [{"iteration": i.number, "sum_squares": i.sum_squares,
                                "max_point_correction_m": i.max_point_correction * norm.scale, "step": i.step}
                               for i in sol.iterations],
