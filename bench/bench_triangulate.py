@@ -92,8 +92,9 @@ def run() -> bool:
         block = triangulate.load_block(tables)
         a_mm, X_m, _ = triangulate.approximate(block)
         ours, sol, active, used = single_adjustment(block, a_mm, X_m)
+    our_cost = 0.5 * float(np.sum(sol.terms.r ** 2))
     print(f"adjustment (this pipeline, DLT, Schur over 3x3 point blocks): {ours:6.2f} s, "
-          f"{len(sol.iterations)} iterations, sigma0 {sol.sigma0:.3f}")
+          f"{len(sol.iterations)} iterations, sigma0 {sol.sigma0:.3f}, final image cost {our_cost:.6f}")
 
     obs = block.obs[active]
     xy = obs[["x", "y"]].to_numpy()
@@ -115,7 +116,8 @@ def run() -> bool:
         ok = ratio >= 1.0
         ok_all &= ok
         print(f"Ceres {cer['ceres_version']} via pycolmap {cer['pycolmap_version']} ({cer['linear_solver']}, "
-              f"{cer['num_threads']} thread): {cer['time_s']:6.2f} s, {cer['iterations']} iterations  "
+              f"{cer['num_threads']} thread): {cer['time_s']:6.2f} s, {cer['iterations']} iterations, final image "
+              f"cost {cer['final_cost']:.6f} (relative to ours {cer['final_cost'] / our_cost - 1:+.1e})  "
               f"-> ours is {ratio:.2f}x Ceres' speed [target >= 1: {'met' if ok else 'MISSED'}]")
     except ImportError:
         print("Ceres: pycolmap not installed (pip install -r requirements-bench.txt); comparison skipped")
@@ -133,6 +135,7 @@ def run() -> bool:
     ok = ratio >= 15.0
     ok_all &= ok
     print(f"scipy least_squares (trf, sparse analytic Jacobian, penalty continuation to k = 1e8): "
-          f"{sci['time_s']:7.1f} s, {sci['nfev']} evaluations -> ours is {ratio:.1f}x faster "
+          f"{sci['time_s']:7.1f} s, {sci['nfev']} evaluations, final image cost {sci['image_cost']:.6f} "
+          f"(relative to ours {sci['image_cost'] / our_cost - 1:+.1e}) -> ours is {ratio:.1f}x faster "
           f"[target >= 15: {'met' if ok else 'MISSED'}]")
     return ok_all
