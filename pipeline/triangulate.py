@@ -109,7 +109,7 @@ def approximate(block: Block) -> tuple[np.ndarray, np.ndarray, dict]:
     return a, X, info
 
 
-def datum_of(block: Block, X: np.ndarray) -> adjust.Datum:
+def datum_of(block: Block) -> adjust.Datum:
     """Control datum with three or more non-collinear control points, else a free network."""
     n = len(block.control)
     if n == 0:
@@ -162,7 +162,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
     a = norm.dlt_to_normal(a_mm)
     X = norm.points_to_normal(X_m)
     X_ref = X.copy()
-    datum = datum_of(block, X_m)
+    datum = datum_of(block)
     n_obs = len(block.obs)
     s_idx = block.obs["station_index"].to_numpy()
     p_idx = block.obs["point_index"].to_numpy()

@@ -100,10 +100,14 @@ def test_orientation_recovered_from_the_dlt(clean):
     """Projection centres and rotations of eq. 3.12 against the truth (after the same similarity)."""
     survey, _, out = clean
     truth = survey.true_stations.set_index("station").loc[out["stations"]["station"]]
-    err = np.linalg.norm(out["stations"][["Xc", "Yc", "Zc"]].to_numpy()
-                         - similarity_fit(out["stations"][["Xc", "Yc", "Zc"]].to_numpy(),
-                                          truth[["Xc", "Yc", "Zc"]].to_numpy(), with_scale=False), axis=1)
-    del err
+    # frame-free: distances between projection centres. A centre ~110 m from ~70 targets of 10 um
+    # (1:275) is fixed to a few cm; the scale (two 20 m taped distances of 2 mm: 7e-5 relative) adds
+    # up to 5 cm (3 sigma) over 240 m; 0.2 m bounds 3 sigma of both (measured: 0.09 m)
+    est = out["stations"][["Xc", "Yc", "Zc"]].to_numpy()
+    tru = truth[["Xc", "Yc", "Zc"]].to_numpy()
+    d_est = np.linalg.norm(est[:, None] - est[None], axis=2)
+    d_tru = np.linalg.norm(tru[:, None] - tru[None], axis=2)
+    assert np.abs(d_est - d_tru).max() < 0.2
     R = out["stations"][[f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)]].to_numpy().reshape(-1, 3, 3)
     assert np.allclose(np.matmul(R, R.transpose(0, 2, 1)), np.eye(3), atol=1e-9)
     assert np.allclose(np.linalg.det(R), 1.0)
