@@ -68,7 +68,11 @@ def survey_tables(survey, folder, project=None, extra_tables=None):
 
 
 def similarity_fit(source, target, with_scale):
-    """Least-squares similarity of source onto target (Umeyama), returns the moved source."""
+    """Least-squares similarity of source onto target (Umeyama), returns the moved source.
+
+    Kept here rather than imported from ``pipeline.adjust``: the tests judge the pipeline's
+    coordinates with a transform of their own.
+    """
     cs, ct = source.mean(0), target.mean(0)
     A, B = source - cs, target - ct
     U, S, Vt = np.linalg.svd(B.T @ A)

@@ -184,3 +184,23 @@ def test_station_that_cannot_be_oriented(tmp_path):
     survey.observations = pd.concat([obs[obs["station"] != "S1-1"], lonely, other], ignore_index=True)
     with pytest.raises(PipelineError, match="cannot be oriented"):
         triangulate.run(survey_tables(survey, tmp_path / "p"))
+
+
+def test_control_points_define_the_datum(tmp_path):
+    """With control.csv the coordinates come out in the control frame (eq. 3.3), no transform needed."""
+    control = ("M01R05", "M10R20", "M19R05", "M28R20", "M05R26", "M23R01")
+    survey = simulate.simulate(clean_spec(control=control, control_sigma=0.003, distances=()))
+    out = triangulate.run(survey_tables(survey, tmp_path / "c"))
+    s = out["summary"]
+    assert s["datum_kind"] == "control" and 0.9 <= s["sigma0"] <= 1.1
+    truth = survey.true_points.set_index("point").loc[out["points"]["point"], ["X", "Y", "Z"]].to_numpy()
+    err = out["points"][["X", "Y", "Z"]].to_numpy() - truth  # no alignment: the control is the datum
+    var = out["points"][["cov_XX", "cov_YY", "cov_ZZ"]].to_numpy()
+    # one survey: block-wide modes dominate, so a wider band than the pooled test above
+    assert 0.6 <= np.sqrt(np.mean(err ** 2)) / np.sqrt(np.mean(var)) <= 1.6
+
+
+def test_one_or_two_control_points_are_an_error(tmp_path):
+    survey = simulate.simulate(clean_spec(control=("M01R05", "M19R05")))
+    with pytest.raises(PipelineError, match="cannot define the datum"):
+        triangulate.run(survey_tables(survey, tmp_path / "c"))
