@@ -69,7 +69,7 @@ ADJUSTMENT_CODE := $(addprefix $(ROOT)/pipeline/,adjust.py normals.py dlt.py ori
 $(TRIANGULATE_OUT): $(IMPORT_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(ROOT)/pipeline/triangulate.py | $(VENV_STAMP)
 	$(RUN) triangulate $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) | $(VENV_STAMP)
+$(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(addprefix $(ROOT)/pipeline/,triangulate.py selfcal.py calibrate.py) | $(VENV_STAMP)
 	$(RUN) calibrate $(PROJECT_DIR) --build $(BUILD_DIR)
 
 $(FIT_OUT): $(CALIBRATE_OUT) $(SHARED_CODE) | $(VENV_STAMP)

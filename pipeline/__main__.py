@@ -18,7 +18,7 @@ from .errors import PipelineError, StageNotBuilt
 STAGES = {
     "import": "pipeline.import_survey",
     "triangulate": "pipeline.triangulate",
-    "calibrate": None,
+    "calibrate": "pipeline.calibrate",
     "fit": None,
     "render": None,
     "report": None,

@@ -51,6 +51,9 @@ class Options:
     tol: float = 1e-8  # largest point correction, normalised units (0.4 um on a 40 m object)
     alpha: float = 0.001  # significance level of the blunder test, per image point
     max_rounds: int = 12
+    # stop after a full step below sqrt(tol), trusting quadratic convergence for the next (the DLT block);
+    # False: always take steps until one is below tol (the self-calibration converges more slowly)
+    quadratic_stop: bool = True
 
 
 @dataclass
@@ -156,7 +159,7 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
                   step)
         if max_dx < options.tol and change < 1e-10:
             break
-        if step == 1.0 and max_dx < np.sqrt(options.tol):
+        if options.quadratic_stop and step == 1.0 and max_dx < np.sqrt(options.tol):
             # Gauss-Newton converges quadratically on these small-residual problems (measured: a full
             # step of 6e-5 is followed by one of 2e-8): after a step below sqrt(tol) the next would be
             # of the order of tol; no need to take it

@@ -43,6 +43,16 @@ CAMERA_KEYS = (
     Key("image_size", "pair", None, "px", "image width, height (units = \"px\")"),
     Key("sigma", "float", None, "units", "a-priori standard deviation of one image coordinate",
         required=True),
+    Key("sigma_principal_distance", "float", None, "mm",
+        "a-priori sigma of c for the calibrate stage (default: c free)"),
+    Key("sigma_principal_point", "float", None, "mm",
+        "a-priori sigma of xp and yp for the calibrate stage (default: free)"),
+) + tuple(
+    Key(term, "float", 0.0, unit, f"a-priori value of {term} (eq. 3.1); held at it when not estimated")
+    for term, unit in zip(DISTORTION_TERMS, ("mm^-2", "mm^-4", "mm^-6", "mm^-1", "mm^-1"))
+) + tuple(
+    Key(f"sigma_{term}", "float", None, unit, f"a-priori sigma of {term} (default: free when estimated)")
+    for term, unit in zip(DISTORTION_TERMS, ("mm^-2", "mm^-4", "mm^-6", "mm^-1", "mm^-1"))
 )
 
 SCHEMA: dict[str, tuple[Key, ...]] = {
@@ -63,6 +73,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
             choices=("per-station", "per-camera")),
         Key("distortion", "list[str]", list(DISTORTION_TERMS), "", "terms of eq. 3.1 to estimate",
             choices=DISTORTION_TERMS),
+        Key("correlation_limit", "float", 0.98, "",
+            "warn when two calibration parameters correlate beyond this (not separable by the network)"),
     ),
     "adjustment": (
         Key("constraint_weight", "float", 1e8, "",
@@ -198,6 +210,10 @@ def _check_camera(name: str, cam: dict, file: str) -> dict:
                             value=cam["principal_distance"])
     if cam["sigma"] <= 0:
         raise PipelineError("must be positive", file=file, column=f"{where}.sigma", value=cam["sigma"])
+    for k in ("sigma_principal_distance", "sigma_principal_point") + tuple(f"sigma_{t}" for t in DISTORTION_TERMS):
+        if cam[k] is not None and not cam[k] > 0:
+            raise PipelineError("must be positive (omit the key to leave the parameter free)", file=file,
+                                column=f"{where}.{k}", value=cam[k])
     scale = 1.0 if cam["units"] == "mm" else cam["pixel_size"]
     cam["sigma_mm"] = cam["sigma"] * scale
     return cam

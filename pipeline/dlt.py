@@ -213,6 +213,7 @@ class DLTModel:
 
     p = 11
     g = 0
+    n_prior_observations = 0  # a-priori observations of global parameters (the calibrate stage)
 
     def __init__(self, xy, whiten, interior, constraint_sigma, which=(0, 1, 2, 3, 4), control=None,
                  distances=None):
@@ -221,6 +222,7 @@ class DLTModel:
         self.interior = interior
         self.constraint_sigma = constraint_sigma
         self.which = tuple(which)
+        self.hard = self.which  # the constraints enforced exactly after each step (retract)
         self.control = control
         self.distances = distances
 
@@ -230,47 +232,73 @@ class DLTModel:
                         self.control, self.distances)
 
     def linearise(self, a, X, extra, topo) -> "normals.Terms":
+        """Whitened observation equations 2.6, constraints 2.7 and the a-priori observations (3.3)."""
         from . import normals
 
-        a_obs = a[topo.station]
-        X_obs = X[topo.point]
-        xy, J_a, J_X = jacobians(a_obs, X_obs)
+        r, Jr, Jp = self.image_terms(a, X, extra, topo)
+        station_N, station_b, reduced_N, reduced_b, ss = self.constraint_terms(a, extra, topo)
+        point_N, point_b, ss_control = self.control_terms(X, topo)
+        reduced_N, reduced_b, ss_dist = self.distance_terms(X, topo, reduced_N, reduced_b)
+        return normals.Terms(Jr=Jr, Jp=Jp, r=r, station_N=station_N, station_b=station_b, point_N=point_N,
+                             point_b=point_b, reduced_N=reduced_N, reduced_b=reduced_b,
+                             extra_sum_squares=ss + ss_control + ss_dist)
+
+    def image_terms(self, a, X, extra, topo):
+        """Whitened residuals (observed - computed) and Jacobians of every image observation."""
+        xy, J_a, J_X = jacobians(a[topo.station], X[topo.point])
         L = self.whiten
         r = np.einsum("nij,nj->ni", L, self.xy - xy)
-        Jr = np.matmul(L, J_a)
-        Jp = np.matmul(L, J_X)
-        f, Jf = constraints(a, self.interior, self.which)
+        return r, np.matmul(L, J_a), np.matmul(L, J_X)
+
+    def image_residuals(self, a, extra, station, X_obs, xy_obs):
+        """Residuals (observed - computed, normalised, not whitened) of any observations."""
+        xy, _ = project(a[station], X_obs)
+        return xy_obs - xy
+
+    def station_interior(self, extra):
+        """(m, 3) c, xp, yp per station held by F3..F5 (normalised)."""
+        return self.interior
+
+    def constraint_terms(self, a, extra, topo):
+        """Normal terms of the constraints as observations of weight k (eq. 2.7, 2.10)."""
+        f, Jf = constraints(a, self.station_interior(extra), self.which)
         w = 1.0 / self.constraint_sigma
         station_N = w * w * np.matmul(Jf.transpose(0, 2, 1), Jf)
         station_b = -w * w * np.einsum("mci,mc->mi", Jf, f)
-        extra_ss = float(np.sum((w * f) ** 2))
+        return station_N, station_b, None, None, float(np.sum((w * f) ** 2))
+
+    def control_terms(self, X, topo):
+        """Control coordinates as weighted observations of the points (eq. 3.3)."""
         point_N = np.zeros((topo.n_points, 3, 3))
         point_b = np.zeros((topo.n_points, 3))
+        ss = 0.0
         if self.control is not None:
             idx, Xc, Lc = self.control
             Wc = np.matmul(Lc.transpose(0, 2, 1), Lc)
             point_N[idx] += Wc
             dc = Xc - X[idx]
             point_b[idx] += np.einsum("kij,kj->ki", Wc, dc)
-            extra_ss += float(np.sum(np.einsum("kij,kj->ki", Lc, dc) ** 2))
-        reduced_N = reduced_b = None
-        if self.distances is not None and len(self.distances[0]):
-            ia, ib, d_obs, sigma = self.distances
+            ss = float(np.sum(np.einsum("kij,kj->ki", Lc, dc) ** 2))
+        return point_N, point_b, ss
+
+    def distance_terms(self, X, topo, reduced_N, reduced_b):
+        """Measured distances between points (reduced points of the system)."""
+        if self.distances is None or not len(self.distances[0]):
+            return reduced_N, reduced_b, 0.0
+        if reduced_N is None:
             reduced_N = np.zeros((topo.dim, topo.dim))
             reduced_b = np.zeros(topo.dim)
-            diff = X[ia] - X[ib]
-            d = np.linalg.norm(diff, axis=1)
-            u = diff / d[:, None]
-            res = (d_obs - d) / sigma
-            extra_ss += float(np.sum(res ** 2))
-            for k in range(len(ia)):
-                cols = np.concatenate([topo.point_cols(ia[k]), topo.point_cols(ib[k])])
-                J = np.concatenate([u[k], -u[k]]) / sigma[k]
-                reduced_N[np.ix_(cols, cols)] += np.outer(J, J)
-                reduced_b[cols] += J * res[k]
-        return normals.Terms(Jr=Jr, Jp=Jp, r=r, station_N=station_N, station_b=station_b, point_N=point_N,
-                             point_b=point_b, reduced_N=reduced_N, reduced_b=reduced_b,
-                             extra_sum_squares=extra_ss)
+        ia, ib, d_obs, sigma = self.distances
+        diff = X[ia] - X[ib]
+        d = np.linalg.norm(diff, axis=1)
+        u = diff / d[:, None]
+        res = (d_obs - d) / sigma
+        for k in range(len(ia)):
+            cols = np.concatenate([topo.point_cols(ia[k]), topo.point_cols(ib[k])])
+            J = np.concatenate([u[k], -u[k]]) / sigma[k]
+            reduced_N[np.ix_(cols, cols)] += np.outer(J, J)
+            reduced_b[cols] += J * res[k]
+        return reduced_N, reduced_b, float(np.sum(res ** 2))
 
     @staticmethod
     def sum_squares(t) -> float:
@@ -278,12 +306,13 @@ class DLTModel:
 
     def split(self, x_reduced, x_points, topo):
         m = topo.n_stations
-        return x_reduced[:self.p * m].reshape(m, self.p), x_points, np.zeros(0)
+        return x_reduced[:self.p * m].reshape(m, self.p), x_points, x_reduced[self.p * m:self.p * m + self.g]
 
     def update(self, a, X, extra, da, dX, dextra):
-        return self.retract(a + da), X + dX, extra
+        extra = extra + dextra
+        return self.retract(a + da, self.station_interior(extra)), X + dX, extra
 
-    def retract(self, a):
+    def retract(self, a, interior=None):
         """The nearest parameters that satisfy the enforced constraints exactly.
 
         The constraints are quadratic in the parameters, and with weight k a full
@@ -300,19 +329,21 @@ class DLTModel:
         for i in range(len(a)):
             phys = geometry.physical_from_dlt(a[i])
             c, xp, yp = 0.5 * (phys["c"] + phys["cy"]), phys["xp"], phys["yp"]
-            if 4 in self.which:
-                c = self.interior[i, 0]
-            if 2 in self.which:
-                xp = self.interior[i, 1]
-            if 3 in self.which:
-                yp = self.interior[i, 2]
+            held = self.interior if interior is None else interior
+            if 4 in self.hard:
+                c = held[i, 0]
+            if 2 in self.hard:
+                xp = held[i, 1]
+            if 3 in self.hard:
+                yp = held[i, 2]
             out[i] = geometry.dlt_from_physical(phys["T"], phys["centre"], c, xp, yp)
         return out
 
     def redundancy(self, topo, datum) -> int:
         n_control = 0 if self.control is None else 3 * len(self.control[0])
         n_dist = 0 if self.distances is None else len(self.distances[0])
-        observations = 2 * topo.n_obs + len(self.which) * topo.n_stations + n_control + n_dist
+        observations = (2 * topo.n_obs + len(self.which) * topo.n_stations + n_control + n_dist
+                        + self.n_prior_observations)
         unknowns = self.p * topo.n_stations + 3 * topo.n_points + self.g
         defect = 0 if datum.kind == "control" else (7 if datum.fix_scale else 6)
         return observations - (unknowns - defect)

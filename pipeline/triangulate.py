@@ -38,6 +38,10 @@ log = logging.getLogger("pipeline.triangulate")
 
 STAGE = "triangulate"
 
+# RANSAC tolerances of the orientation, in units of 5 image sigmas: the first for a calibrated camera, the
+# next when that fails (unmodelled distortion of tens of sigmas at the image edge)
+ORIENTATION_TOLERANCES = (1.0, 30.0)
+
 
 @dataclass
 class Block:
@@ -75,8 +79,20 @@ def approximate(block: Block) -> tuple[np.ndarray, np.ndarray, dict]:
     """Initial DLT parameters (mm / m) and points from the images, scaled or placed in the control frame."""
     sigma_n = float(np.median(block.obs["sigma_x"].to_numpy() / block.interior["c"].to_numpy()[
         block.obs["station_index"].to_numpy()]))
-    init = orientation.initial_values(block.obs, block.station_ids, block.point_ids, block.interior,
-                                      threshold_px=max(5 * sigma_n, 1e-6))
+    init = None
+    for widen in ORIENTATION_TOLERANCES:
+        # a camera whose nominal interior orientation and (zero) distortion are far from the truth puts
+        # the edge of the image tens of sigmas off: orientation then needs a wider tolerance (the
+        # adjustment, not the approximations, decides what fits)
+        try:
+            init = orientation.initial_values(block.obs, block.station_ids, block.point_ids, block.interior,
+                                              threshold_px=max(5 * sigma_n * widen, 1e-6))
+            break
+        except PipelineError as exc:
+            if widen == ORIENTATION_TOLERANCES[-1]:
+                raise
+            log.warning("orientation with a tolerance of %g sigma failed (%s); trying %g sigma (lens not "
+                        "calibrated?)", 5 * widen, exc, 5 * ORIENTATION_TOLERANCES[1])
     R, C, X = init.R, init.C, init.X
     info = {"initial_pair": [str(block.station_ids[i]) for i in init.pair], "scale": "arbitrary",
             "points_not_intersectable": int((~init.known).sum()),
@@ -152,10 +168,21 @@ def build_model(block: Block, norm: dlt.Normalisation, which, keep: np.ndarray, 
     return dlt.DLTModel(xy, L, interior, sigma_ref / np.sqrt(k), which, control, distances)
 
 
-def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2, 3, 4)):
-    """Adjust the block with rounds of blunder rejection; returns the solution and bookkeeping."""
+def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, make_model=None, extra=None,
+                 quadratic_stop=True):
+    """Adjust the block with rounds of blunder rejection; returns the solution and bookkeeping.
+
+    ``make_model(block, norm, keep, point_map)`` builds the model of the kept
+    observations (default: the DLT of section 2, :func:`build_model` with F1..F5);
+    ``extra`` starts its global parameters (the calibrate stage's distortion).
+    """
+    if make_model is None:
+        def make_model(block, norm, keep, point_map):
+            return build_model(block, norm, (0, 1, 2, 3, 4), keep, point_map)
+    extra = np.zeros(0) if extra is None else np.asarray(extra, float)
     settings = block.config["adjustment"]
-    options = adjust.Options(max_iterations=int(settings["max_iterations"]), alpha=float(settings["alpha"]))
+    options = adjust.Options(max_iterations=int(settings["max_iterations"]), alpha=float(settings["alpha"]),
+                             quadratic_stop=quadratic_stop)
     c0 = float(np.median(block.interior["c"]))
     intersected = np.all(np.isfinite(X_m), axis=1)
     norm = dlt.Normalisation.from_points(X_m[intersected], c0)
@@ -177,15 +204,19 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
         used_points = np.unique(p_idx[active])
         point_map = np.full(len(block.point_ids), -1, np.int64)
         point_map[used_points] = np.arange(len(used_points))
-        model = build_model(block, norm, which, active, point_map)
+        model = make_model(block, norm, active, point_map)
         reduced = np.unique(np.concatenate(model.distances[:2])) if model.distances is not None else \
             np.zeros(0, int)
         topo = normals.Topology(s_idx[active], point_map[p_idx[active]], len(block.station_ids),
                                 len(used_points), p=model.p, g=model.g, reduced_points=reduced)
         if datum.kind == "free":
-            datum = adjust.choose_minimal_datum(X[used_points], np.arange(len(used_points)), datum.fix_scale)
-        sol = adjust.adjust(model, a, X[used_points], np.zeros(0), topo, datum, options)
-        a = sol.params
+            # a distance whose end point was rejected no longer gives the scale
+            scaled = model.distances is not None and len(model.distances[0]) > 0
+            if len(block.distances) and not scaled:
+                log.warning("no distance has both end points left in the block: the scale is arbitrary")
+            datum = adjust.choose_minimal_datum(X[used_points], np.arange(len(used_points)), not scaled)
+        sol = adjust.adjust(model, a, X[used_points], extra, topo, datum, options)
+        a, extra = sol.params, sol.extra
         X[used_points] = sol.X
         adjust.precision(sol)  # the point covariances too: the round that rejects nothing is the final one
         T, robust_sigma0, testable = adjust.test_statistics(sol)
@@ -203,7 +234,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
         flag = worst & (stat > level)
         if not flag.any():
             # converged: give back every rejected observation the final block accepts
-            back = _readmit(block, sol, norm, active, rejected_round, point_map, robust_sigma0, critical)
+            back = _readmit(block, sol, model, norm, active, rejected_round, point_map, robust_sigma0, critical)
             if not back.any() or readmitted >= 2:
                 break
             active |= back
@@ -226,7 +257,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, which=(0, 1, 2
             "critical": critical}
 
 
-def _readmit(block, sol, norm, active, rejected_round, point_map, sigma0, critical):
+def _readmit(block, sol, model, norm, active, rejected_round, point_map, sigma0, critical):
     """Rejected observations whose residual at the final solution passes the test again.
 
     The statistic of an observation outside the adjustment is its whitened
@@ -242,8 +273,8 @@ def _readmit(block, sol, norm, active, rejected_round, point_map, sigma0, critic
     have = pj >= 0
     if not have.any():
         return back
-    xy, _ = dlt.project(sol.params[obs["station_index"].to_numpy()[have]], sol.X[pj[have]])
-    v = obs[["x", "y"]].to_numpy()[have] / norm.c0 - xy
+    v = model.image_residuals(sol.params, sol.extra, obs["station_index"].to_numpy()[have], sol.X[pj[have]],
+                              obs[["x", "y"]].to_numpy()[have] / norm.c0)
     L = dlt.whitening(obs["sigma_x"].to_numpy()[have] / norm.c0, obs["sigma_y"].to_numpy()[have] / norm.c0,
                       obs["rho_xy"].to_numpy()[have])
     T = np.sum(np.einsum("nij,nj->ni", L, v) ** 2, axis=1) / sigma0 ** 2
@@ -357,9 +388,9 @@ def outputs(block: Block, result: dict, extra_summary: dict) -> dict:
     point_map[used] = np.arange(len(used))
     pj = point_map[obs["point_index"].to_numpy()]
     have = pj >= 0
-    xy_model = np.full((len(obs), 2), np.nan)
-    xy_model[have], _ = dlt.project(sol.params[obs["station_index"].to_numpy()[have]], sol.X[pj[have]])
-    v = obs[["x", "y"]].to_numpy() - xy_model * norm.c0
+    v = np.full((len(obs), 2), np.nan)
+    v[have] = result["model"].image_residuals(sol.params, sol.extra, obs["station_index"].to_numpy()[have],
+                                              sol.X[pj[have]], obs[["x", "y"]].to_numpy()[have] / norm.c0) * norm.c0
     w = np.full(len(obs), np.nan)
     w[active] = np.sqrt(np.maximum(sol.stat, 0.0)) / sol.robust_sigma0
     L = dlt.whitening(obs["sigma_x"].to_numpy(), obs["sigma_y"].to_numpy(), obs["rho_xy"].to_numpy())
@@ -374,13 +405,14 @@ def outputs(block: Block, result: dict, extra_summary: dict) -> dict:
                               "sigma_y": obs["sigma_y"], "line": obs["line"]})
     rms = float(np.sqrt(np.mean(v[active] ** 2)) * 1e3)
     datum = result["datum"]
+    model = result["model"]
+    n_dist = 0 if model.distances is None else len(model.distances[0])
     if datum.kind == "control":
         datum_text = f"control: {len(block.control)} points as weighted observations (eq. 3.3)"
     else:
         datum_text = (f"free network: inner constraints over {len(used)} object points"
-                      + ("; scale from " + f"{len(block.distances)} distance(s)" if len(block.distances)
-                         else "; scale arbitrary (no distances)"))
-    f, _ = dlt.constraints(sol.params, result["model"].interior, result["model"].which)
+                      + (f"; scale from {n_dist} distance(s)" if n_dist else "; scale arbitrary (no distances)"))
+    f, _ = dlt.constraints(sol.params, model.station_interior(sol.extra), model.hard)
     lost = [str(p) for p in block.point_ids[np.setdiff1d(np.arange(len(block.point_ids)), used)]]
     summary = {
         "sigma0": s0,
@@ -396,7 +428,7 @@ def outputs(block: Block, result: dict, extra_summary: dict) -> dict:
         "points_rejected": lost,
         "stations": int(len(block.station_ids)),
         "constraint_weight_k": float(block.config["adjustment"]["constraint_weight"]),
-        "constraints": [f"F{i + 1}" for i in result["model"].which],
+        "constraints": [f"F{i + 1}" for i in model.hard],
         "max_constraint_violation": float(np.abs(f).max()),
         "convergence": "largest point correction below 1e-8 of the object's RMS spread (or a full step below "
                        "1e-4, after which the next is of the order of 1e-8) and the weighted sum of squares "

@@ -1,0 +1,194 @@
+"""The calibrate stage on a simulated digital-camera survey with known truth, against the
+independent self-calibration oracle, and on cet-iasi (tolerances from the noise)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline import calibrate, simulate, triangulate
+
+import oracle_selfcal as osc
+from conftest import REPO, similarity_fit, survey_tables
+
+NOISE_PX = 0.3  # = the a-priori sigma
+SEEDS = (31, 32, 33)
+TERMS = ["K1", "K2", "K3", "P1", "P2"]
+
+
+def digital_spec(seed):
+    """24 mm lens on 6000 x 4000 px of 3.9 um, radial distortion of tens of um at the short edge
+    (K1 8e-5, K2 -1.5e-7) and decentering (P1 4e-6, P2 -3e-6); 8 sites x 4 exposures with 4 deg
+    pointing scatter (rolled frames), 36 meridians x 16 rings of targets."""
+    return dataclasses.replace(
+        simulate.SurveySpec(), camera=simulate.digital_24mm(), apriori_sigma=NOISE_PX, noise_sigma=NOISE_PX,
+        n_meridians=36, n_rings=16, seed=seed,
+        distances=tuple((f"M{m:02d}R06", f"M{m + 3:02d}R06") for m in (1, 10, 19, 28)),  # 30-degree chords
+        network=dataclasses.replace(simulate.Network(), exposure_azimuths_deg=(-15.0, 15.0),
+                                    exposure_elevations_deg=(12.0, 30.0), jitter_deg=4.0))
+
+
+def _run(tmp_path_factory, seed, interior="per-camera", reject=True):
+    survey = simulate.simulate(digital_spec(seed))
+    extra = {"calibration": {"interior": interior, "distortion": TERMS},
+             "adjustment": {"reject_blunders": reject}}
+    tables = survey_tables(survey, tmp_path_factory.mktemp(f"cal{seed}{interior}") / "p", extra_tables=extra)
+    tri = triangulate.run(tables)
+    return survey, tables, tri, calibrate.run(tables, tri)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    return [_run(tmp_path_factory, seed) for seed in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def per_station(tmp_path_factory):
+    return _run(tmp_path_factory, SEEDS[0], interior="per-station", reject=False)
+
+
+@pytest.fixture(scope="module")
+def no_rejection(tmp_path_factory):
+    return _run(tmp_path_factory, SEEDS[0], reject=False)
+
+
+def errors_and_variances(survey, out):
+    pts = out["points"]
+    truth = survey.true_points.set_index("point").loc[pts["point"], ["X", "Y", "Z"]].to_numpy()
+    aligned = similarity_fit(pts[["X", "Y", "Z"]].to_numpy(), truth, with_scale=False)  # scale: distances
+    return np.sum((aligned - truth) ** 2, 1), pts[["cov_XX", "cov_YY", "cov_ZZ"]].sum(axis=1).to_numpy()
+
+
+def test_distortion_within_three_sigma_of_truth(runs):
+    for survey, _, _, out in runs:
+        s = out["summary"]
+        truth = survey.spec.camera.distortion
+        for t in TERMS:
+            assert abs(s[t] - truth.get(t, 0.0)) <= 3 * s[f"sigma_{t}"], (t, s[t], truth.get(t), s[f"sigma_{t}"])
+        assert s["sigma_K1"] < 0.1 * abs(truth["K1"])  # determined, not merely consistent
+
+
+def test_interior_within_three_sigma_of_truth(runs):
+    for survey, _, _, out in runs:
+        cam = survey.spec.camera
+        entry = out["summary"]["cameras"]["digital"]
+        truth = {"c": cam.principal_distance, "xp": cam.principal_point[0], "yp": cam.principal_point[1]}
+        for q, v in truth.items():
+            assert abs(entry[q] - v) <= 3 * entry[f"sigma_{q}"], (q, entry[q], v, entry[f"sigma_{q}"])
+        st = out["stations"]  # every station carries the camera's interior (F3..F5, weight k)
+        assert np.allclose(st["c"], entry["c"], rtol=1e-7)
+
+
+def test_sigma0_and_point_errors_match_their_covariances(runs):
+    errors, variances = [], []
+    for _, _, _, out in runs:
+        s = out["summary"]
+        assert 0.9 <= s["sigma0"] <= 1.1
+        # blunder test at alpha = 0.001 per image point on clean data: a few false alarms, no more
+        # (points seen from one camera site only are out too, not by the test: they cannot be intersected)
+        assert (out["residuals"]["rejected_in_round"] > 0).sum() <= 0.005 * s["observations"]
+    for survey, _, _, out in runs:
+        e, v = errors_and_variances(survey, out)
+        errors.append(e)
+        variances.append(v)
+    ratio = np.sqrt(np.mean(np.concatenate(errors)) / np.mean(np.concatenate(variances)))
+    assert 0.8 <= ratio <= 1.25, ratio
+
+
+def test_much_more_accurate_than_triangulation_with_nominal_interior(runs):
+    """The triangulate stage holds the nominal c, xp, yp and ignores the distortion."""
+    for survey, _, tri, out in runs:
+        e_cal, _ = errors_and_variances(survey, out)
+        e_tri, _ = errors_and_variances(survey, tri)
+        assert np.sqrt(np.mean(e_tri)) > 3 * np.sqrt(np.mean(e_cal))
+
+
+def test_correlation_matrix_and_outputs(runs):
+    _, _, _, out = runs[0]
+    s = out["summary"]
+    names = s["calibration_parameters"]
+    assert names == TERMS + ["c", "xp", "yp"]
+    C = np.array(s["correlation"])
+    assert C.shape == (8, 8) and np.allclose(np.diag(C), 1.0) and np.allclose(C, C.T)
+    assert np.all(np.linalg.eigvalsh(C) > 0)
+    json.dumps(s)  # serialisable as the contract's summary.json
+    for col in ("station", "a1", "a11", "Xc", "r33", "c", "xp", "yp", "sigma_c"):
+        assert col in out["stations"]
+    for col in ("point", "X", "cov_ZZ", "n_rays"):
+        assert col in out["points"]
+    for col in ("station", "point", "vx", "vy", "w", "outlier"):
+        assert col in out["residuals"]
+
+
+def _oracle(survey, tables, out, interior):
+    """The oracle on the observations the stage used (points seen from one camera site only are left out
+    by both: they cannot be intersected)."""
+    used = ~out["residuals"]["outlier"].to_numpy()
+    obs = tables["observations"].loc[used, ["station", "point", "x", "y", "sigma_x", "sigma_y", "rho_xy"]]
+    st = survey.true_stations[["station", "Xc", "Yc", "Zc"] + osc.R_COLS]
+    st = st[st["station"].isin(obs["station"])].reset_index(drop=True)
+    pts = survey.true_points[["point", "X", "Y", "Z"]]
+    pts = pts[pts["point"].isin(obs["point"])].reset_index(drop=True)
+    cam = survey.spec.camera
+    start = {"c": cam.nominal_principal_distance, "xp": 0.0, "yp": 0.0}
+    if interior == "per-station":
+        start = pd.DataFrame({"station": st["station"], **start})
+    return osc.adjust_selfcal(obs, st, pts, start, distances=tables["distances"], terms=TERMS, interior=interior)
+
+
+@pytest.mark.parametrize("interior", ["per-camera", "per-station"])
+def test_equals_the_independent_collinearity_self_calibration(interior, no_rejection, per_station):
+    survey, tables, _, out = no_rejection if interior == "per-camera" else per_station
+    s = out["summary"]
+    assert not out["residuals"]["rejected_in_round"].any()  # no blunder rejection in this run
+    ref = _oracle(survey, tables, out, interior)
+    assert abs(s["sigma0"] / ref["sigma0"] - 1) < 1e-5
+    assert s["redundancy"] == ref["redundancy"]
+    for t in TERMS:
+        sig = ref["sigma_distortion"][t]
+        assert abs(s[t] - ref["distortion"][t]) < 0.01 * sig, t
+        assert abs(s[f"sigma_{t}"] / sig - 1) < 0.01, t
+    st = out["stations"].set_index("station")
+    if interior == "per-camera":
+        entry = s["cameras"]["digital"]
+        for q in ("c", "xp", "yp"):
+            assert abs(entry[q] - ref["interior"][q]) < 0.01 * ref["sigma_interior"][q], q
+            assert abs(entry[f"sigma_{q}"] / ref["sigma_interior"][q] - 1) < 0.01, q
+    else:
+        I, S = ref["interior"].set_index("station"), ref["sigma_interior"].set_index("station")
+        for q in ("c", "xp", "yp"):
+            diff = st.loc[I.index, q] - I[q]
+            assert np.all(np.abs(diff) < 0.01 * S[q]), q
+            assert np.allclose(st.loc[I.index, f"sigma_{q}"] / S[q], 1.0, atol=0.01), q
+    # object points: the same shape (the datums differ by a rigid motion; scale from the distance)
+    pts = out["points"].set_index("point")
+    rp = ref["points"].set_index("point").loc[pts.index]
+    moved = similarity_fit(pts[["X", "Y", "Z"]].to_numpy(), rp[["X", "Y", "Z"]].to_numpy(), with_scale=False)
+    sig = np.sqrt(pts[["cov_XX", "cov_YY", "cov_ZZ"]].to_numpy())
+    assert np.all(np.abs(moved - rp[["X", "Y", "Z"]].to_numpy()) < 0.01 * sig)
+    # residuals, observation by observation
+    res = out["residuals"][~out["residuals"]["outlier"]].set_index(["station", "point"])
+    rr = ref["residuals"].set_index(["station", "point"]).loc[res.index]
+    sx = tables["observations"]["sigma_x"].iloc[0]
+    assert np.all(np.abs(res[["vx", "vy"]].to_numpy() - rr[["vx", "vy"]].to_numpy()) < 0.01 * sx)
+
+
+def test_cet_iasi_calibrates_near_the_papers_residual():
+    """The committed sample: the stage runs from its project.toml and reports its calibration."""
+    from pipeline import import_survey
+
+    tables = import_survey.run(REPO / "sample_projects" / "cet-iasi")
+    out = calibrate.run(tables, triangulate.run(tables))
+    s = out["summary"]
+    assert 0.9 <= s["sigma0"] <= 1.1
+    assert abs(s["rms_residual_um"] - 18.6) < 2.0
+    truth = json.loads((REPO / "sample_projects/cet-iasi/truth/truth.json").read_text())
+    dist = truth["spec"]["camera"]["distortion"]
+    for t in TERMS:
+        assert abs(s[t] - dist.get(t, 0.0)) <= 3.5 * s[f"sigma_{t}"], t
+    assert s["interior"] == "per-station"
+    assert len(s["interior_over_stations"]["telemar"]) == 7
