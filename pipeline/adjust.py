@@ -104,10 +104,14 @@ def choose_minimal_datum(X: np.ndarray, candidates: np.ndarray, fix_scale: bool)
     a = candidates[np.argmax(np.linalg.norm(P - P.mean(0), axis=1))]
     b = candidates[np.argmax(np.linalg.norm(P - X[a], axis=1))]
     ab = X[b] - X[a]
+    if not np.linalg.norm(ab) > 0:
+        raise np.linalg.LinAlgError("the points coincide: no datum")
     ab /= np.linalg.norm(ab)
     off = (P - X[a]) - np.outer((P - X[a]) @ ab, ab)
     c = candidates[np.argmax(np.linalg.norm(off, axis=1))]
     normal = np.cross(ab, X[c] - X[a])
+    if not np.linalg.norm(normal) > 0:
+        raise np.linalg.LinAlgError("the points are on one line: no datum")
     normal /= np.linalg.norm(normal)
     across = np.cross(normal, ab)
     b_dirs = [normal, across] + ([ab] if fix_scale else [])

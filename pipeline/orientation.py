@@ -659,8 +659,10 @@ def refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad, iteratio
         topo = normals.Topology(station_map[s_idx[sel]], remap[point_map[p_idx[sel]]], len(oriented),
                                 len(sub_pts), p=11)
         Xn = norm.points_to_normal(X[pts[sub_pts]])
-        datum = adjust.choose_minimal_datum(Xn, np.arange(len(sub_pts)), fix_scale=True)
+        if not np.all(np.isfinite(Xn)) or not np.all(np.isfinite(a)):
+            return R, C + shift, X + shift, np.inf  # a degenerate refinement (e.g. a planar field) diverged
         try:
+            datum = adjust.choose_minimal_datum(Xn, np.arange(len(sub_pts)), fix_scale=True)
             sol = adjust.adjust(model, norm.dlt_to_normal(a), Xn, np.zeros(0), topo, datum,
                                 adjust.Options(max_iterations=iterations))
         except np.linalg.LinAlgError as exc:

@@ -192,3 +192,73 @@ def test_cet_iasi_calibrates_near_the_papers_residual():
         assert abs(s[t] - dist.get(t, 0.0)) <= 3.5 * s[f"sigma_{t}"], t
     assert s["interior"] == "per-station"
     assert len(s["interior_over_stations"]["telemar"]) == 7
+
+
+def test_dropping_k3_holds_it_and_sharpens_k2(tmp_path_factory, runs):
+    survey = simulate.simulate(digital_spec(SEEDS[0]))
+    extra = {"calibration": {"interior": "per-camera", "distortion": ["K1", "K2", "P1", "P2"]}}
+    tables = survey_tables(survey, tmp_path_factory.mktemp("nok3") / "p", extra_tables=extra)
+    s = calibrate.run(tables, triangulate.run(tables))["summary"]
+    full = runs[0][3]["summary"]
+    assert s["K3"] == 0.0 and s["sigma_K3"] is None and not s["cameras"]["digital"]["K3_estimated"]
+    assert s["calibration_parameters"] == ["K1", "K2", "P1", "P2", "c", "xp", "yp"]
+    assert s["sigma_K2"] < 0.5 * full["sigma_K2"]  # K2 and K3 correlate strongly (r^4 and r^6 terms)
+    for t in ("K1", "K2", "P1", "P2"):
+        assert abs(s[t] - survey.spec.camera.distortion[t]) <= 3 * s[f"sigma_{t}"], t
+
+
+def test_determinability_warnings():
+    """An undetermined term (sigma above its value) and a correlation above the limit are named."""
+    class Model:
+        p, g = 11, 3
+        terms = (0, 1, 2)
+        per_camera = False
+
+        def term_column(self, k, t):
+            return t
+
+        def coefficients(self, extra):
+            return np.array([[1e-2, 1e-5, 5e-10, 0.0, 0.0]])
+
+    class Solution:
+        topo = type("T", (), {"n_stations": 0})()
+        sigma0 = 1.0
+        extra = np.zeros(3)
+        C_reduced = np.array([[1e-8, 0, 0], [0, 1e-12, 0.99e-15 * 0.999], [0, 0.99e-15 * 0.999, 1e-18]])
+
+    res = {"solution": Solution(), "model": Model()}
+    settings = {"cameras": ["cam"], "terms": [0, 1, 2], "per_camera": False, "correlation_limit": 0.98}
+    out = calibrate.calibration_results(res, settings, c0=1.0)
+    text = " | ".join(out["warnings"])
+    assert "K2 and K3 correlate at +0.989" in text
+    assert "K3 = 5.000e-10 is smaller than its sigma 1.0e-09" in text
+    assert "K1" not in text
+
+
+def test_calibrate_needs_the_triangulate_stage(tmp_path):
+    from pipeline.errors import PipelineError
+
+    with pytest.raises(PipelineError, match="triangulate stage has not run"):
+        calibrate.read_triangulated(tmp_path)
+
+
+@pytest.mark.parametrize("name", ["dbat-camcal", "dbat-roma"])
+def test_real_networks_run_with_their_settings(name, tmp_path):
+    """The real projects of ../shared/realdata: import, triangulate, calibrate as their project.toml asks."""
+    from conftest import SHARED
+    from pipeline import import_survey
+
+    folder = SHARED / "realdata" / name
+    if not folder.is_dir():
+        pytest.skip("../shared/realdata is not beside the repository")
+    tables = import_survey.run(folder)
+    out = calibrate.run(tables, triangulate.run(tables))
+    s = out["summary"]
+    cam = next(iter(s["cameras"].values()))
+    nominal = next(iter(tables["config"]["camera"].values()))
+    assert s["interior"] == "per-camera"
+    assert s["distortion_terms"] == tables["config"]["calibration"]["distortion"]
+    assert abs(cam["c"] - nominal["principal_distance"]) < 0.02 * nominal["principal_distance"]
+    assert s["observations_rejected"] < 0.08 * s["observations"]
+    # image residuals of the order of the a-priori sigma: 0.1 px (camcal), 1 px (roma)
+    assert 0.3 < s["sigma0"] < 2.0
