@@ -47,8 +47,9 @@ def run() -> bool:
         _stage("import", folder, build)
         t_tri, _, _ = _stage("triangulate", folder, build)
         t_cal, peak, last = _stage("calibrate", folder, build)
-    print(f"network: 64 stations, {len(survey.true_points):,} targets, {len(survey.observations):,} observations, "
-          f"distortion {survey.spec.camera.distortion}")
+    print(f"network (as simulated, before the import drops single-ray points): 64 stations, "
+          f"{len(survey.true_points):,} targets, {len(survey.observations):,} observations; distortion "
+          f"{survey.spec.camera.distortion}")
     print(f"triangulate stage (baseline, fresh process): {t_tri:6.2f} s")
     ok = t_cal < 30.0 and peak < 2048
     print(f"calibrate stage (fresh process, from the triangulate output): {t_cal:6.2f} s = {t_cal / t_tri:.2f}x "

@@ -262,3 +262,22 @@ def test_real_networks_run_with_their_settings(name, tmp_path):
     assert s["observations_rejected"] < 0.08 * s["observations"]
     # image residuals of the order of the a-priori sigma: 0.1 px (camcal), 1 px (roma)
     assert 0.3 < s["sigma0"] < 2.0
+
+
+def test_a_priori_values_are_observations(tmp_path_factory):
+    """A tight a-priori K1 (eq. 3.3) holds it near its value; a loose one leaves the estimate as it was."""
+    survey = simulate.simulate(digital_spec(SEEDS[1]))
+    extra = {"calibration": {"interior": "per-camera", "distortion": TERMS}, "adjustment": {"reject_blunders": False}}
+    tables = survey_tables(survey, tmp_path_factory.mktemp("prior") / "p", extra_tables=extra)
+    tri = triangulate.run(tables)
+    free = calibrate.run(tables, tri)["summary"]
+    cam = tables["config"]["camera"]["digital"]
+    cam.update(K1=7.0e-5, sigma_K1=1e-9, sigma_principal_distance=1e-5)
+    held = calibrate.run(tables, tri)["summary"]
+    assert abs(held["K1"] - 7.0e-5) < 3e-9 and held["sigma_K1"] <= 1.01e-9 * held["sigma0"]  # a-posteriori: x sigma0
+    assert held["sigma0"] > free["sigma0"]  # K1 held 12 % off its truth: the images disagree
+    assert abs(held["cameras"]["digital"]["c"] - cam["principal_distance"]) < 3e-5
+    assert held["redundancy"] == free["redundancy"] + 2
+    cam.update(K1=0.0, sigma_K1=1.0, sigma_principal_distance=None)
+    loose = calibrate.run(tables, tri)["summary"]
+    assert abs(loose["K1"] - free["K1"]) < 0.01 * free["sigma_K1"]

@@ -289,3 +289,9 @@ def test_failed_run_leaves_previous_outputs_untouched(make_project, tmp_path):
 def test_stage_not_built_says_so(make_project, tmp_path, capsys):
     assert cli(["fit", str(make_project()), "--build", str(tmp_path / "b")]) == 2
     assert "not built yet" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("key", ["sigma_K1", "sigma_principal_point"])
+def test_a_priori_sigma_must_be_positive(make_project, key):
+    toml = MM_PROJECT.replace('sigma = 0.003', f'sigma = 0.003\n{key} = 0.0')
+    expect_error(make_project(toml=toml), "project.toml", f"camera.main.{key}", "must be positive")
