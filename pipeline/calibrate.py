@@ -247,6 +247,10 @@ def run(tables: dict, triangulated: dict) -> dict:
         result = triangulate.adjust_block(block, a_mm, X_m, model_factory(block, settings), extra,
                                           quadratic_stop=False)
         cal = calibration_results(result, settings, c0)
+        if result["rounds_exhausted"]:
+            cal["warnings"].append("the blunder rounds stopped at their limit with observations still failing the "
+                                   "test: look for a systematic error (control that does not fit, a lens model "
+                                   "too simple, sigmas too small) before trusting the rejections")
         out = triangulate.outputs(block, result, {})
         first = cal["cameras"][settings["cameras"][0]]
         summary = out["summary"]

@@ -200,6 +200,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, make_model=Non
     critical = adjust.critical_value(options.alpha)
     rounds = []
     readmitted = 0
+    exhausted = False
     for rnd in progress(range(1, options.max_rounds + 2), "blunder rounds"):
         used_points = np.unique(p_idx[active])
         point_map = np.full(len(block.point_ids), -1, np.int64)
@@ -224,7 +225,13 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, make_model=Non
                        "robust_sigma0": robust_sigma0, "iterations": len(sol.iterations)})
         log.info("round %d: %d observations, sigma0 %.3f (robust %.3f), %d iterations", rnd, int(active.sum()),
                  sol.sigma0, robust_sigma0, len(sol.iterations))
-        if not settings["reject_blunders"] or rnd > options.max_rounds:
+        if not settings["reject_blunders"]:
+            break
+        if rnd > options.max_rounds:
+            exhausted = True
+            log.warning("blunder rejection stopped after %d rounds with observations still failing the test: "
+                        "a systematic error (the model, the control or the sigmas) rather than blunders?",
+                        options.max_rounds)
             break
         stat = T / robust_sigma0 ** 2
         worst = _worst_per_point(stat, topo.point, topo.n_points)
@@ -254,7 +261,7 @@ def adjust_block(block: Block, a_mm: np.ndarray, X_m: np.ndarray, make_model=Non
         sol = adjust.inner_constraint_datum(sol, model, X_ref[used_points], with_scale=datum.fix_scale)
     return {"solution": sol, "norm": norm, "active": active, "rejected_round": rejected_round,
             "used_points": used_points, "rounds": rounds, "datum": datum, "model": model,
-            "critical": critical}
+            "critical": critical, "rounds_exhausted": exhausted}
 
 
 def _readmit(block, sol, model, norm, active, rejected_round, point_map, sigma0, critical):
@@ -438,7 +445,8 @@ def outputs(block: Block, result: dict, extra_summary: dict) -> dict:
                               for i in sol.iterations],
         "blunder_test": {"statistic": "T = v' R^-1 v / sigma0_robust^2, chi-square 2 dof per image point",
                          "alpha": float(block.config["adjustment"]["alpha"]), "critical_value": result["critical"],
-                         "rounds": result["rounds"]},
+                         "rounds": result["rounds"],
+                         "converged": not result["rounds_exhausted"]},
         "point_sigma_mean_mm": float(np.sqrt((cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]) / 3).mean() * 1e3),
         "point_sigma_max_mm": float(np.sqrt((cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]) / 3).max() * 1e3),
     }
