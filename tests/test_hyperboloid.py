@@ -1,0 +1,138 @@
+"""The hyperboloid of section 4 (pipeline/hyperboloid.py): derivatives, starting values, the
+Gauss-Helmert fit against truth, invariance under rigid motions, distances."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline import hyperboloid as hb
+from pipeline import simulate
+
+SIGMA = 0.005  # m, per coordinate
+
+
+def surface_points(params, n=2000, seed=0, z_range=(-70.0, 22.0)):
+    """Points exactly on the hyperboloid ``params`` (object frame)."""
+    rng = np.random.default_rng(seed)
+    r, c = params[3], params[4]
+    z = rng.uniform(*z_range, n)
+    theta = rng.uniform(0, 2 * np.pi, n)
+    rho = r * np.sqrt(1 + (z / c) ** 2)
+    local = np.column_stack([rho * np.cos(theta), rho * np.sin(theta), z])
+    T = hb.rotation_T(params[5], params[6])
+    return local @ T + params[0:3]  # s = T (X - X0)  =>  X = T' s + X0
+
+
+def iso(n, sigma=SIGMA):
+    return np.broadcast_to(np.eye(3) * sigma ** 2, (n, 3, 3)).copy()
+
+
+TRUE = np.array([12.0, -7.0, 78.0, 25.0, 56.04, 0.01, -0.02])
+
+
+def test_condition_derivatives_match_central_differences():
+    X = surface_points(TRUE, 50) + np.random.default_rng(1).normal(0, 0.3, (50, 3))
+    e, B, A = hb.condition(X, TRUE)
+    h = 1e-6
+    for k in range(7):
+        dp = np.zeros(7)
+        dp[k] = h
+        num = (hb.condition(X, TRUE + dp)[0] - hb.condition(X, TRUE - dp)[0]) / (2 * h)
+        np.testing.assert_allclose(num, A[:, k], rtol=1e-6, atol=1e-6 * np.abs(A[:, k]).max())
+    for k in range(3):
+        dX = np.zeros(3)
+        dX[k] = h
+        num = (hb.condition(X + dX, TRUE)[0] - hb.condition(X - dX, TRUE)[0]) / (2 * h)
+        np.testing.assert_allclose(num, B[:, k], rtol=1e-6, atol=1e-6 * np.abs(B[:, k]).max())
+
+
+def test_rotation_rows_are_the_axis():
+    T = hb.rotation_T(0.3, -0.7)
+    np.testing.assert_allclose(T @ T.T, np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(T[2], hb.axis_direction(0.3, -0.7))
+    assert np.allclose(hb.angles_of_axis(T[2]), (0.3, -0.7))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noise_free_points_in_any_orientation_give_the_surface(seed):
+    rot = Rotation.random(random_state=seed)
+    X = surface_points(TRUE, 500, seed)
+    moved = rot.apply(X) + np.array([100.0, -50.0, 20.0]) * seed
+    result = hb.fit(moved, iso(len(X)), up=rot.apply(hb.axis_direction(*TRUE[5:7])))
+    assert abs(result.params[3] - 25.0) < 1e-8 and abs(result.params[4] - 56.04) < 1e-7
+    np.testing.assert_allclose(result.params[0:3], rot.apply(TRUE[0:3]) + np.array([100.0, -50.0, 20.0]) * seed,
+                               atol=1e-7)
+    np.testing.assert_allclose(result.axis, rot.apply(hb.axis_direction(*TRUE[5:7])), atol=1e-10)
+    assert result.sum_squares < 1e-12
+
+
+def test_parameters_scatter_as_their_covariance():
+    """Monte Carlo on a perfect surface: (estimate - truth) / sigma has unit RMS per parameter."""
+    z = []
+    for seed in range(40):
+        X = surface_points(TRUE, 400, seed=100 + seed)
+        noisy = X + np.random.default_rng(seed).normal(0, SIGMA, X.shape)
+        result = hb.fit(noisy, iso(len(X)))
+        z.append((result.params - TRUE) / np.sqrt(np.diag(result.cov)))
+        assert 0.85 < result.sigma0 < 1.15
+    rms = np.sqrt(np.mean(np.square(z), axis=0))
+    # 40 samples: the RMS of a unit normal lies within [0.75, 1.25] with probability > 0.99
+    assert np.all((rms > 0.75) & (rms < 1.25)), rms
+
+
+def test_simulated_tower_within_three_sigma_of_the_fit_to_the_true_points():
+    survey = simulate.simulate(simulate.cet_iasi_spec())
+    P = survey.true_points[["X", "Y", "Z"]].to_numpy()
+    best = hb.fit(P, iso(len(P)))  # the deformed tower's own best fit
+    for seed in range(3):
+        noisy = P + np.random.default_rng(seed).normal(0, SIGMA, P.shape)
+        result = hb.fit(noisy, iso(len(P)))
+        assert np.all(np.abs(result.params - best.params) < 3 * np.sqrt(np.diag(result.cov)))
+
+
+def test_deviations_do_not_depend_on_the_object_frame():
+    survey = simulate.simulate(simulate.cet_iasi_spec())
+    P = survey.true_points[["X", "Y", "Z"]].to_numpy() + np.random.default_rng(3).normal(0, SIGMA, (932, 3))
+    cov = iso(len(P)) * np.random.default_rng(4).uniform(0.5, 2.0, (len(P), 1, 1))
+
+    def deviations(X, C, up):
+        result = hb.fit(X, C, up=up)
+        rho, z = hb.tower_coordinates(X, result.params)
+        d, _ = hb.orthogonal_distance(rho, z, result.params[3], result.params[4])
+        return d, z, hb.normal_deviation_sigma(X, C, result)
+
+    base = deviations(P, cov, None)
+    rot = Rotation.from_euler("xyz", [50, -120, 33], degrees=True)
+    R = rot.as_matrix()
+    moved = deviations(P @ R.T + np.array([4000.0, -2500.0, 300.0]), np.matmul(np.matmul(R, cov), R.T),
+                       R @ np.array([0.0, 0.0, 1.0]))
+    for a, b in zip(base, moved):
+        assert np.max(np.abs(a - b)) < 1e-9  # m: 1e-6 mm
+    # without a stated up: the sense that puts most of the shell below the throat
+    default = deviations(P @ R.T + np.array([4000.0, -2500.0, 300.0]), np.matmul(np.matmul(R, cov), R.T), None)
+    assert np.max(np.abs(default[1] - base[1])) < 1e-9
+
+
+def test_orthogonal_distance_equals_a_dense_search():
+    rng = np.random.default_rng(5)
+    r, c = 25.0, 56.04
+    z = rng.uniform(-70, 22, 200)
+    rho = r * np.sqrt(1 + (z / c) ** 2) + rng.uniform(-3, 3, 200)
+    d, _ = hb.orthogonal_distance(rho, z, r, c)
+    t = np.linspace(-2.0, 1.0, 400_001)
+    curve = np.column_stack([r * np.cosh(t), c * np.sinh(t)])
+    for k in range(0, 200, 20):
+        brute = np.min(np.hypot(curve[:, 0] - rho[k], curve[:, 1] - z[k]))
+        assert abs(abs(d[k]) - brute) < 1e-6
+    outside = rho > r * np.sqrt(1 + (z / c) ** 2)
+    assert np.all((d > 0) == outside)
+    # the radial deviation is larger than the normal one by 1 / cos(meridian slope)
+    radial = hb.radial_deviation(rho, z, r, c)
+    assert np.all(np.abs(radial) >= np.abs(d) - 1e-9)
+
+
+def test_too_few_points_is_an_error():
+    with pytest.raises(ValueError, match="cannot determine"):
+        hb.fit(surface_points(TRUE, 7), iso(7))
