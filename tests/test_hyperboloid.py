@@ -136,3 +136,40 @@ def test_orthogonal_distance_equals_a_dense_search():
 def test_too_few_points_is_an_error():
     with pytest.raises(ValueError, match="cannot determine"):
         hb.fit(surface_points(TRUE, 7), iso(7))
+
+
+def test_equals_odrpack_implicit_orthogonal_distance_regression():
+    """ODRPACK95 (PyPI odrpack, implicit ODR with a full 3x3 weight per point) on the same points and
+    weights: the same parameters to 1e-3 of their sigma."""
+    odrpack = pytest.importorskip("odrpack")
+    survey = simulate.simulate(simulate.cet_iasi_spec())
+    P = survey.true_points[["X", "Y", "Z"]].to_numpy()
+    rng = np.random.default_rng(8)
+    # correlated, point-dependent covariances, as the calibrate stage gives
+    L = rng.normal(0, 1, (len(P), 3, 3)) * 0.002 + np.eye(3) * 0.004
+    cov = np.matmul(L, L.transpose(0, 2, 1))
+    noisy = P + np.einsum("nij,nj->ni", np.linalg.cholesky(cov), rng.normal(0, 1, P.shape))
+    ours = hb.fit(noisy, cov)
+
+    # ODRPACK solves implicit models by a quadratic penalty on the condition: scaled to 1e3 times a
+    # sigma-sized distance (e ~ 2 r d), the penalty holds the points on the surface to 1e-6 sigma
+    # (unscaled, the points stay centimetres off the surface and the parameters a sigma away)
+    k = 1e3 / (2 * 25.0 * 0.004)
+
+    def f(x, beta):
+        return k * hb.condition(x.T, beta)[0]
+
+    def jac_beta(x, beta):
+        return k * hb.condition(x.T, beta)[2].T
+
+    def jac_x(x, beta):
+        return k * hb.condition(x.T, beta)[1].T
+
+    start = ours.params + np.array([0.05, -0.05, 0.1, 0.02, 0.1, 1e-4, -1e-4])
+    res = odrpack.odr_fit(f, noisy.T, np.zeros(len(P)), start, weight_x=np.linalg.inv(cov).transpose(1, 2, 0),
+                          task="implicit-ODR", jac_beta=jac_beta, jac_x=jac_x, sstol=1e-15, partol=1e-15,
+                          maxit=200)
+    assert res.success, res.stopreason
+    sigma = np.sqrt(np.diag(ours.cov))
+    assert np.all(np.abs(res.beta - ours.params) < 1e-3 * sigma), (res.beta - ours.params) / sigma
+    assert abs(res.sum_square_delta / ours.sum_squares - 1) < 1e-5
