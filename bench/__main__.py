@@ -8,9 +8,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import bench_calibrate, bench_import, bench_triangulate
+from . import bench_calibrate, bench_fit, bench_import, bench_triangulate
 
-BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run, "calibrate": bench_calibrate.run}
+BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run, "calibrate": bench_calibrate.run,
+              "fit": bench_fit.run}
 
 
 def main(argv=None) -> int:

@@ -19,7 +19,7 @@ STAGES = {
     "import": "pipeline.import_survey",
     "triangulate": "pipeline.triangulate",
     "calibrate": "pipeline.calibrate",
-    "fit": None,
+    "fit": "pipeline.fit",
     "render": None,
     "report": None,
 }

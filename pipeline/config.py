@@ -107,6 +107,8 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("azimuth_reference_bearing", "float", None, "deg", "azimuth 0 as a bearing in the object frame"),
         Key("azimuth_sense", "str", "clockwise", "", "sense of increasing azimuth, seen from above",
             choices=("clockwise", "anticlockwise")),
+        Key("outlier_k", "float", 5.0, "",
+            "points off the shell: |d - median| > k x 1.4826 x MAD and > 3 sigma are excluded from the fit"),
     ),
 }
 

@@ -493,7 +493,8 @@ def write_scenario(name: str, folder: Path):
                                "eight camera sites on a circle about 120 m from the tower, six plates per "
                                "site, 932 targets. Known truth in truth/.")}
     extra = {
-        "calibration": {"interior": "per-station", "distortion": ["K1", "K2", "K3", "P1", "P2"]},
+        # one TELEMAR, focused once for 120 m (section 5): one interior orientation for all 48 plates
+        "calibration": {"interior": "per-camera", "distortion": ["K1", "K2", "K3", "P1", "P2"]},
         "design": {"shape": "hyperboloid", "throat_radius": tower.throat_radius, "c": tower.c,
                    "throat_height": tower.throat_height, "bottom_height": tower.bottom_height,
                    "top_height": tower.top_height, "wall_thickness": tower.wall_thickness},

@@ -190,7 +190,7 @@ def test_cet_iasi_calibrates_near_the_papers_residual():
     dist = truth["spec"]["camera"]["distortion"]
     for t in TERMS:
         assert abs(s[t] - dist.get(t, 0.0)) <= 3.5 * s[f"sigma_{t}"], t
-    assert s["interior"] == "per-station"
+    assert s["interior"] == "per-camera"  # one TELEMAR focused once (section 5)
     assert len(s["interior_over_stations"]["telemar"]) == 7
 
 

@@ -287,7 +287,7 @@ def test_failed_run_leaves_previous_outputs_untouched(make_project, tmp_path):
 
 
 def test_stage_not_built_says_so(make_project, tmp_path, capsys):
-    assert cli(["fit", str(make_project()), "--build", str(tmp_path / "b")]) == 2
+    assert cli(["render", str(make_project()), "--build", str(tmp_path / "b")]) == 2
     assert "not built yet" in capsys.readouterr().err
 
 

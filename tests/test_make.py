@@ -41,12 +41,12 @@ def test_unbuilt_stage_fails_and_says_so(tmp_path):
     project = tmp_path / "survey"
     shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
     args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
-    proc = make("fit", *args, check=False)
+    proc = make("render", *args, check=False)
     assert proc.returncode != 0
     assert "not built yet" in proc.stderr
     # the stages before it ran, and are up to date now
-    assert (tmp_path / "out" / "calibrate" / "summary.json").is_file()
-    assert make("-q", "calibrate", *args, check=False).returncode == 0
+    assert (tmp_path / "out" / "fit" / "deviations.parquet").is_file()
+    assert make("-q", "fit", *args, check=False).returncode == 0
 
 
 def test_bad_input_fails_with_one_line_and_no_output(tmp_path):
