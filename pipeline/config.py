@@ -108,7 +108,7 @@ SCHEMA: dict[str, tuple[Key, ...]] = {
         Key("azimuth_sense", "str", "clockwise", "", "sense of increasing azimuth, seen from above",
             choices=("clockwise", "anticlockwise")),
         Key("outlier_k", "float", 5.0, "",
-            "points off the shell: |d - median| > k x 1.4826 x MAD and > 3 sigma are excluded from the fit"),
+            "points off the shell, excluded from the fit: deviation from the median beyond k x 1.4826 x MAD and 3 sigma"),
     ),
 }
 

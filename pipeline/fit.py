@@ -278,7 +278,9 @@ def run(inputs: dict) -> dict:
     sigma_d = hb.normal_deviation_sigma(X, cov, result)
     radial = hb.radial_deviation(rho, z, params[3], params[4])
     e, B, _ = hb.condition(X, params)
-    linear = e / np.linalg.norm(B, axis=1)  # first-order distance e / |grad e| (eq. 4.14 with v along the normal)
+    linear = e / np.linalg.norm(B, axis=1)  # first-order distance e / |grad e|
+    v = hb.corrections(X, cov, params)  # eq. 4.10: X + v on the surface, v' W v smallest
+    d_414 = np.sign(e) * np.linalg.norm(v, axis=1)  # eq. 4.14, signed outward (e > 0 outside)
     u, reference_text = azimuth_reference(config, X, points["point"].to_numpy(), inputs["stations"], params, axis)
     clockwise = config["fit"].get("azimuth_sense", "clockwise") == "clockwise"
     az = azimuths(X, params, axis, u, clockwise)
@@ -302,6 +304,8 @@ def run(inputs: dict) -> dict:
         "design_radial_deviation_mm": pd.array(design_radial * 1e3 if R_design is not None else [None] * len(X),
                                                dtype="Float64"),
         "linearised_deviation_mm": linear * 1e3,
+        "vx_mm": v[:, 0] * 1e3, "vy_mm": v[:, 1] * 1e3, "vz_mm": v[:, 2] * 1e3,
+        "correction_length_mm": d_414 * 1e3,
         "height_above_base_m": z + float(design["throat_height"]) if design.get("throat_height") is not None
         else np.full(len(X), np.nan),
         "excluded": excluded,
@@ -331,6 +335,7 @@ def run(inputs: dict) -> dict:
         "deviation_sign": "outward positive; deviation_mm along the fitted surface's normal (exact orthogonal "
                           "distance), radial_deviation_mm horizontal (perpendicular to the axis)",
         "linearisation_max_difference_mm": float(np.max(np.abs(linear - d)) * 1e3),
+        "correction_length_max_difference_mm": float(np.max(np.abs(d_414 - d)) * 1e3),
         "deviation_rms_mm": float(np.sqrt(np.mean(d[~excluded] ** 2)) * 1e3),
         "sigma_deviation_rms_mm": float(np.sqrt(np.mean(sigma_d[~excluded] ** 2)) * 1e3),
         "tolerance_mm": tol,

@@ -227,6 +227,27 @@ def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterat
                corrections=v_i @ R, sum_squares=ss)
 
 
+def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """The correction vectors v of eq. 4.10 for fixed parameters: the smallest ``v' W v`` that puts
+    ``X + v`` on the surface (``v = Sigma B' lambda``, iterated at the corrected point)."""
+    X = np.asarray(X, float)
+    v = np.zeros_like(X)
+    for lo in range(0, len(X), CHUNK):
+        hi = min(len(X), lo + CHUNK)
+        Xbar = X[lo:hi].copy()
+        for _ in range(iterations):
+            e, B, _ = condition(Xbar, params)
+            w = e + np.einsum("ij,ij->i", B, X[lo:hi] - Xbar)
+            SB = np.einsum("nij,nj->ni", cov[lo:hi], B)
+            new = X[lo:hi] - SB * (w / np.einsum("ni,ni->n", B, SB))[:, None]
+            step = np.abs(new - Xbar).max()
+            Xbar = new
+            if step < 1e-12:
+                break
+        v[lo:hi] = Xbar - X[lo:hi]
+    return v
+
+
 def tower_coordinates(X: np.ndarray, params: np.ndarray):
     """(rho, z): distance from the axis and height along it (0 at the throat) of every point."""
     S = np.asarray(X, float) - params[0:3]

@@ -173,3 +173,20 @@ def test_equals_odrpack_implicit_orthogonal_distance_regression():
     sigma = np.sqrt(np.diag(ours.cov))
     assert np.all(np.abs(res.beta - ours.params) < 1e-3 * sigma), (res.beta - ours.params) / sigma
     assert abs(res.sum_square_delta / ours.sum_squares - 1) < 1e-5
+
+
+def test_corrections_are_the_adjustments_and_with_isotropic_weights_the_orthogonal_distance():
+    X = surface_points(TRUE, 300, seed=3) + np.random.default_rng(3).normal(0, 0.05, (300, 3))
+    cov = iso(len(X))
+    result = hb.fit(X, cov)
+    v = hb.corrections(X, cov, result.params)
+    np.testing.assert_allclose(v, result.corrections, atol=1e-9)
+    rho, z = hb.tower_coordinates(X, result.params)
+    d, _ = hb.orthogonal_distance(rho, z, result.params[3], result.params[4])
+    e, _, _ = hb.condition(X, result.params)
+    np.testing.assert_allclose(np.sign(e) * np.linalg.norm(v, axis=1), d, atol=1e-9)
+    # with anisotropic weights the correction is not orthogonal: eq. 4.14 is then not the distance
+    L = np.random.default_rng(4).normal(0, 0.5, (300, 3, 3)) * SIGMA + np.eye(3) * SIGMA
+    aniso = np.matmul(L, L.transpose(0, 2, 1))
+    w = hb.corrections(X, aniso, result.params)
+    assert np.max(np.abs(np.linalg.norm(w, axis=1) - np.abs(d))) > 1e-4
