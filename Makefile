@@ -75,10 +75,10 @@ $(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(addpref
 $(FIT_OUT): $(CALIBRATE_OUT) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,hyperboloid.py fit.py) | $(VENV_STAMP)
 	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(RENDER_OUT): $(FIT_OUT) $(SHARED_CODE) | $(VENV_STAMP) $(SYSDEPS_STAMP)
+$(RENDER_OUT): $(FIT_OUT) $(SHARED_CODE) $(ROOT)/pipeline/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(REPORT_OUT): $(RENDER_OUT) $(SHARED_CODE) | $(VENV_STAMP) $(SYSDEPS_STAMP)
+$(REPORT_OUT): $(RENDER_OUT) $(SHARED_CODE) $(ROOT)/pipeline/report.py $(wildcard $(ROOT)/templates/*) | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
 
 venv: $(VENV_STAMP) ## create .venv with the pinned packages

@@ -20,8 +20,8 @@ STAGES = {
     "triangulate": "pipeline.triangulate",
     "calibrate": "pipeline.calibrate",
     "fit": "pipeline.fit",
-    "render": None,
-    "report": None,
+    "render": "pipeline.render",
+    "report": "pipeline.report",
 }
 
 

@@ -73,6 +73,20 @@ class StageOutputs:
         self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.folder.name}.tmp-", dir=self.folder.parent))
         return self
 
+    @property
+    def scratch(self) -> Path:
+        """The temporary folder, for writers that take a folder (call :meth:`adopt` for each file)."""
+        return self._tmp
+
+    def adopt(self, name: str):
+        """Publish a file written into :attr:`scratch` by someone else."""
+        self._names.append(name)
+
+    def path(self, name: str) -> Path:
+        """A path to write ``name`` to; it is published with the others."""
+        self._names.append(name)
+        return self._tmp / name
+
     def parquet(self, name: str, frame: pd.DataFrame):
         table = pa.Table.from_pandas(frame, preserve_index=False)
         meta = dict(table.schema.metadata or {})

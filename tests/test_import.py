@@ -286,9 +286,9 @@ def test_failed_run_leaves_previous_outputs_untouched(make_project, tmp_path):
     assert sorted(p.name for p in build.iterdir()) == ["import"]
 
 
-def test_stage_not_built_says_so(make_project, tmp_path, capsys):
+def test_a_stage_before_its_inputs_says_so(make_project, tmp_path, capsys):
     assert cli(["render", str(make_project()), "--build", str(tmp_path / "b")]) == 2
-    assert "not built yet" in capsys.readouterr().err
+    assert "the fit stage has not run (make fit)" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("key", ["sigma_K1", "sigma_principal_point"])

@@ -37,16 +37,19 @@ def test_import_is_a_file_target_outside_the_repo(tmp_path):
     assert target.stat().st_mtime_ns > first
 
 
-def test_unbuilt_stage_fails_and_says_so(tmp_path):
+def test_report_is_the_end_of_a_chain_of_file_targets(tmp_path):
     project = tmp_path / "survey"
     shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
     args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
-    proc = make("render", *args, check=False)
-    assert proc.returncode != 0
-    assert "not built yet" in proc.stderr
-    # the stages before it ran, and are up to date now
-    assert (tmp_path / "out" / "fit" / "deviations.parquet").is_file()
-    assert make("-q", "fit", *args, check=False).returncode == 0
+    make("report", *args)
+    for name in ("report.pdf", "targets.csv", "deviation_grid.csv", "fit/deviations.parquet",
+                 "render/figures.json"):
+        assert (tmp_path / "out" / name).is_file(), name
+    assert make("-q", "report", *args, check=False).returncode == 0  # up to date: nothing to do
+    time.sleep(0.05)
+    (REPO / "templates" / "report.css").touch()  # the report depends on its templates, and only it
+    assert make("-q", "report", *args, check=False).returncode == 1
+    assert make("-q", "render", *args, check=False).returncode == 0
 
 
 def test_bad_input_fails_with_one_line_and_no_output(tmp_path):

@@ -1,0 +1,97 @@
+"""render and report on the cet-iasi sample: the PDF says what the stage outputs say, every figure
+shows its data, and nothing needs a display."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+from PIL import Image
+
+from conftest import REPO
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """The whole pipeline on a copy of cet-iasi, every stage in a child process without DISPLAY."""
+    project = tmp_path_factory.mktemp("rep") / "cet-iasi"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    build = project.parent / "build"
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"PYTHONPATH": str(REPO)}
+    for stage in ("import", "triangulate", "calibrate", "fit", "render", "report"):
+        proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)],
+                              env=env, capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    text = subprocess.run(["pdftotext", "-layout", str(build / "report.pdf"), "-"], capture_output=True, text=True,
+                          check=True).stdout
+    return build, " ".join(text.split())
+
+
+def test_summary_figures_equal_the_stage_outputs(built):
+    build, text = built
+    dev = pd.read_parquet(build / "fit" / "deviations.parquet")
+    shape = json.loads((build / "fit" / "shape.json").read_text())
+    cal = json.loads((build / "calibrate" / "summary.json").read_text())
+    used = dev[~dev["excluded"]]
+    top, low = used.loc[used["deviation_mm"].idxmax()], used.loc[used["deviation_mm"].idxmin()]
+    assert f"{top['deviation_mm']:.1f} mm ± {top['sigma_deviation_mm']:.1f} mm at target {top['point']}" in text
+    assert f"{low['deviation_mm']:.1f} mm ± {low['sigma_deviation_mm']:.1f} mm at target {low['point']}" in text
+    rms = np.sqrt(np.mean(used["deviation_mm"] ** 2))
+    assert f"{rms:.1f} mm over {len(used)} targets" in text
+    beyond = int(dev["exceeds_tolerance"].sum())
+    assert f"{beyond} of {len(dev)} (" in text
+    assert f"{shape['r']:.4f} m" in text and f"{shape['sigma0']:.3f}" in text
+    assert f"{cal['sigma0']:.3f}" in text and f"{cal['rms_residual_um']:.1f} µm" in text
+    assert f"{cal['K1']:.3e}" in text and f"{cal['sigma_K1']:.1e}" in text
+    assert f"{cal['redundancy']}" in text
+    verdict = "within tolerance" if beyond == 0 else "beyond the"
+    assert verdict in text
+    assert "SIMULATED SURVEY" in text  # the sample is labelled as simulated
+    for section in ("Summary for the engineer", "Adjustment quality", "Camera calibration", "The fitted shape",
+                    "Deviation maps and sections", "Method", "Appendix A: all targets", "Appendix B: provenance"):
+        assert section in text
+    assert "page 3 of" in text  # page numbers
+    assert all(f"Figure {k}" in text for k in range(1, 9))
+    # every target is in the appendix table
+    assert all(str(p) in text for p in dev["point"].sample(50, random_state=1))
+
+
+def test_every_figure_shows_its_data(built):
+    build, _ = built
+    figures = json.loads((build / "render" / "figures.json").read_text())["figures"]
+    dev = pd.read_parquet(build / "fit" / "deviations.parquet")
+    used = dev[~dev["excluded"]]
+    assert [f["number"] for f in figures] == list(range(1, len(figures) + 1)) and len(figures) >= 8
+    for f in figures:
+        img = np.asarray(Image.open(build / "render" / f["file"]).convert("RGB"))
+        ink = np.mean(np.any(img < 245, axis=2))
+        colours = len(np.unique(img.reshape(-1, 3)[::7], axis=0))
+        assert ink > 0.04 and colours > 50, (f["file"], ink, colours)
+        assert img.shape[1] >= 900
+    best = next(f for f in figures if f["file"] == "map_best_fit.png")
+    lo, hi = best["range"]["values_mm"]
+    assert lo == pytest.approx(used["deviation_mm"].min()) and hi == pytest.approx(used["deviation_mm"].max())
+    assert best["range"]["colour_limit_mm"] >= max(abs(lo), abs(hi))  # nothing clipped
+    assert best["range"]["x"] == [0.0, 360.0]
+    assert best["range"]["y_m"][0] <= used["height_m"].min() and best["range"]["y_m"][1] >= used["height_m"].max()
+    design = next(f for f in figures if f["file"] == "map_design.png")
+    assert design["range"]["values_mm"][1] == pytest.approx(used["design_deviation_mm"].astype(float).max())
+
+
+def test_tables_beside_the_pdf(built):
+    build, _ = built
+    targets = pd.read_csv(build / "targets.csv")
+    dev = pd.read_parquet(build / "fit" / "deviations.parquet")
+    assert len(targets) == len(dev) and set(targets["point"].astype(str)) == set(dev["point"])
+    np.testing.assert_allclose(targets["deviation_mm"], dev["deviation_mm"], atol=1e-4)
+    grid = pd.read_csv(build / "deviation_grid.csv", index_col=0)
+    assert grid.columns[0] == "0" and grid.columns[-1] == "360"
+    assert np.nanmax(np.abs(grid.to_numpy())) <= np.abs(dev["deviation_mm"]).max() + 1e-6  # linear: no overshoot
+    # periodic: the columns at 0 and 360 deg are the same field
+    np.testing.assert_allclose(grid["0"].to_numpy(), grid["360"].to_numpy(), atol=1e-6, equal_nan=True)
