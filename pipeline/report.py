@@ -81,6 +81,19 @@ def _versions() -> dict:
     return out
 
 
+def _config_lines(cfg: dict) -> list[tuple[str, str]]:
+    """The configuration as ``table.key = value`` pairs (keys left at no value are left out)."""
+    out = []
+    for table, values in cfg.items():
+        items = values.items() if table != "camera" else (
+            (f"{cam}.{k}", v) for cam, keys in values.items() for k, v in keys.items())
+        for key, value in items:
+            if value is None or value == {} or value == "":
+                continue
+            out.append((f"{table}.{key}", json.dumps(value, default=str)))
+    return out
+
+
 def context(inputs: dict) -> dict:
     """Everything the template prints."""
     cfg = inputs["config"]
@@ -101,7 +114,7 @@ def context(inputs: dict) -> dict:
         "stations": inputs["stations"].to_dict("records"),
         "processed": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "versions": _versions(), "inputs": provenance.get("inputs", {}),
-        "config_json": json.dumps({k: v for k, v in cfg.items()}, indent=1, default=str),
+        "config_lines": _config_lines(cfg),
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(inputs["shape"]["correlation"]),
     }
 
