@@ -17,7 +17,6 @@ import os
 
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")  # off screen, no X server
 
-import json  # noqa: E402
 import logging  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -105,11 +104,10 @@ def _save(plotter, path, margin=12):
     return img
 
 
-def _symmetric_limit(values, tolerance=None):
+def _symmetric_limit(values):
+    """The colour limit: the next multiple of the contour interval above the largest |value|."""
     m = float(np.nanmax(np.abs(values))) if np.isfinite(values).any() else 1.0
-    m = max(m, 1e-3)
-    step = CONTOUR_MM
-    return step * np.ceil(m / step)
+    return CONTOUR_MM * np.ceil(max(m, 1e-3) / CONTOUR_MM)
 
 
 def unrolled_map(path, dev: pd.DataFrame, column: str, title: str, tolerance_mm: float, reference: str,
@@ -512,10 +510,18 @@ def run(inputs: dict, folder: Path) -> dict:
         meridian_sections(folder / "meridians.png", dev, shape, design_radius, factor))
     z = dev["height_m"].to_numpy()
     zmin, zmax = float(z.min()), float(z.max())
-    heights = {"base": zmin + 1.0, "lower quarter": zmin + 0.25 * (0 - zmin), "mid lower shell": 0.5 * zmin,
-               "throat": 0.0, "top": zmax - 1.0}
+    # the base, the quarter heights of the shell, the throat, the top (a quarter height within 3 m of the
+    # throat is the throat)
+    heights = {"base": zmin + 1.0}
+    for name, q in (("1/4 height", 0.25), ("1/2 height", 0.5), ("3/4 height", 0.75)):
+        zq = zmin + q * (zmax - zmin)
+        if abs(zq) > 3.0:
+            heights[name] = zq
+    heights |= {"throat": 0.0, "top": zmax - 1.0}
+    heights = dict(sorted(heights.items(), key=lambda kv: kv[1]))
     add("rings.png", "Ring sections",
-        f"Horizontal sections at key heights (from the throat): best-fit circle (grey), design (green, dashed), "
+        f"Horizontal sections at the base, the quarter heights, the throat and the top (heights from the "
+        f"throat): best-fit circle (grey), design (green, dashed), "
         f"targets within 2 m of the height at the best-fit radius plus their radial deviation magnified "
         f"{factor:g} times (red). Plan view, azimuth 0 along +x, increasing {sense}.",
         ring_sections(folder / "rings.png", dev, shape, heights, design_radius, factor))
