@@ -270,7 +270,11 @@ def run(inputs: dict) -> dict:
     X = points[["X", "Y", "Z"]].to_numpy(float)
     cov = covariances(points)
     k = float(config["fit"].get("outlier_k") or 5.0)
-    result, excluded, rounds = robust_fit(X, cov, k)
+    try:
+        result, excluded, rounds = robust_fit(X, cov, k)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise PipelineError(f"no hyperboloid of revolution fits the {len(X)} calibrated points ({exc}): is this "
+                            "a cooling tower survey?", file="calibrate/points.parquet") from None
     params = result.params
     axis = result.axis
     rho, z = hb.tower_coordinates(X, params)

@@ -204,3 +204,12 @@ def test_bad_settings_are_one_line_errors(survey, tmp_path):
         fit.read_meridian_table(bad)
     with pytest.raises(PipelineError, match="calibrate stage has not run"):
         fit.read_inputs(tmp_path, tmp_path)
+
+
+def test_points_that_are_no_tower_are_a_one_line_error(survey):
+    rng = np.random.default_rng(11)
+    flat = np.column_stack([rng.uniform(0, 1, 100), rng.uniform(0, 1, 100), np.zeros(100)])  # a calibration sheet
+    inputs, _ = inputs_from(flat, np.array([f"P{i}" for i in range(100)]), seed=12)
+    inputs["config"]["fit"]["azimuth_reference_target"] = "P0"
+    with pytest.raises(PipelineError, match="no hyperboloid of revolution fits the 100 calibrated points"):
+        fit.run(inputs)
