@@ -12,9 +12,9 @@ import logging
 import sys
 from pathlib import Path
 
-from .errors import PipelineError, StageNotBuilt
+from .errors import PipelineError
 
-# stage name -> module implementing main(project_dir, build_dir); None: not built yet
+# stage name -> module implementing main(project_dir, build_dir)
 STAGES = {
     "import": "pipeline.import_survey",
     "triangulate": "pipeline.triangulate",
@@ -54,10 +54,7 @@ def main(argv=None) -> int:
             from . import simulate
             simulate.write_scenario(args.scenario, args.out)
             return 0
-        module = STAGES[args.command]
-        if module is None:
-            raise StageNotBuilt(f"stage '{args.command}' is not built yet")
-        importlib.import_module(module).main(args.project_dir, args.build)
+        importlib.import_module(STAGES[args.command]).main(args.project_dir, args.build)
         return 0
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)

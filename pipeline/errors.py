@@ -39,7 +39,3 @@ class PipelineError(Exception):
             text += f"{': ' if text else ''}value {self.value!r}"
         text = f"{text}: {self.message}" if text else self.message
         return " ".join(text.split())  # one line, whatever the message holds
-
-
-class StageNotBuilt(PipelineError):
-    """Raised for a stage that the pipeline does not implement yet."""

@@ -127,8 +127,8 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, title: str, tolerance_mm:
     mesh.point_data["deviation"] = G.ravel(order="F")
     mesh = mesh.threshold(value=(-1e9, 1e9), scalars="deviation")  # drop the cells beyond the targets
     p = _plotter(size=(WIDTH, 760))
-    bar = dict(title=f"{title} (mm)", n_labels=int(round(2 * limit / CONTOUR_MM / 2)) + 1, fmt="%.0f",
-               vertical=True, position_x=0.88, position_y=0.2, height=0.6, width=0.035, title_font_size=24,
+    bar = dict(title="deviation (mm)", n_labels=int(round(2 * limit / CONTOUR_MM / 2)) + 1, fmt="%.0f",
+               vertical=True, position_x=0.87, position_y=0.2, height=0.6, width=0.035, title_font_size=24,
                label_font_size=22)
     p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
     levels = np.arange(-limit, limit + 1e-9, CONTOUR_MM)
