@@ -72,7 +72,8 @@ $(TRIANGULATE_OUT): $(IMPORT_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(ROOT)/pipe
 $(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(addprefix $(ROOT)/pipeline/,triangulate.py selfcal.py calibrate.py) | $(VENV_STAMP)
 	$(RUN) calibrate $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(FIT_OUT): $(CALIBRATE_OUT) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,hyperboloid.py fit.py) | $(VENV_STAMP)
+# the fit also reads a design meridian table, a CSV in the project folder
+$(FIT_OUT): $(CALIBRATE_OUT) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,hyperboloid.py fit.py) $(wildcard $(PROJECT_DIR)/*.csv) | $(VENV_STAMP)
 	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
 
 $(RENDER_OUT): $(FIT_OUT) $(SHARED_CODE) $(ROOT)/pipeline/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
