@@ -83,8 +83,8 @@ def model_factory(block: triangulate.Block, settings: dict):
             for i, t in enumerate(selfcal.TERMS):
                 if i in settings["terms"] and cam[f"sigma_{t}"] is not None:
                     priors.append((model.term_column(k, i), cam[t] * scales[i], cam[f"sigma_{t}"] * scales[i]))
-            if settings["per_camera"]:
-                nominal = [cam["principal_distance"], *cam["principal_point"]]
+            if settings["per_camera"]:  # the nominal interior of the import's camera table, as per station
+                nominal = block.interior.loc[station_camera == k, ["c", "xp", "yp"]].to_numpy()[0]
                 sig = [cam["sigma_principal_distance"]] + [cam["sigma_principal_point"]] * 2
                 for i in range(3):
                     if sig[i] is not None:

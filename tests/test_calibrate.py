@@ -281,3 +281,22 @@ def test_a_priori_values_are_observations(tmp_path_factory):
     cam.update(K1=0.0, sigma_K1=1.0, sigma_principal_distance=None)
     loose = calibrate.run(tables, tri)["summary"]
     assert abs(loose["K1"] - free["K1"]) < 0.01 * free["sigma_K1"]
+
+
+def test_a_priori_interior_per_station(tmp_path_factory):
+    """Per station, a tight a-priori c and principal point (F5, F3, F4 with finite weights) hold every
+    photograph's interior at the camera's nominal values; without them the stations scatter."""
+    survey = simulate.simulate(digital_spec(SEEDS[2]))
+    extra = {"calibration": {"interior": "per-station", "distortion": TERMS}, "adjustment": {"reject_blunders": False}}
+    tables = survey_tables(survey, tmp_path_factory.mktemp("prior_st") / "p", extra_tables=extra)
+    tri = triangulate.run(tables)
+    free = calibrate.run(tables, tri)
+    cam = tables["config"]["camera"]["digital"]
+    cam.update(sigma_principal_distance=1e-6, sigma_principal_point=1e-6)
+    held = calibrate.run(tables, tri)
+    c0, (xp0, yp0) = cam["principal_distance"], cam["principal_point"]  # 24.0, (0, 0): the nominal values
+    assert free["stations"]["c"].std() > 1e-3
+    assert np.abs(held["stations"]["c"] - c0).max() < 1e-5
+    assert np.abs(held["stations"]["xp"] - xp0).max() < 1e-5 and np.abs(held["stations"]["yp"] - yp0).max() < 1e-5
+    n = len(held["stations"])
+    assert held["summary"]["redundancy"] == free["summary"]["redundancy"] + 3 * n
