@@ -432,6 +432,17 @@ def summary_stats(inputs: dict) -> dict:
         if m.any():
             stats["by_zone"][name] = {"targets": int(m.sum()), "rms_mm": float(np.sqrt(np.mean(d[m] ** 2))),
                                       "min_mm": float(d[m].min()), "max_mm": float(d[m].max())}
+    # eight sectors of 45 deg centred on azimuth 0, 45, ... (every target, excluded ones counted apart)
+    sector = np.round(dev["azimuth_deg"].to_numpy() / 45.0).astype(int) % 8
+    stats["by_sector"] = []
+    for k in range(8):
+        m = (sector == k) & ~dev["excluded"].to_numpy()
+        if m.any():
+            dk = dev["deviation_mm"].to_numpy()[m]
+            stats["by_sector"].append({"centre_deg": 45 * k, "targets": int(m.sum()),
+                                       "rms_mm": float(np.sqrt(np.mean(dk ** 2))), "min_mm": float(dk.min()),
+                                       "max_mm": float(dk.max()),
+                                       "beyond_tolerance": int(dev["exceeds_tolerance"].to_numpy()[m].sum())})
     return stats
 
 

@@ -53,6 +53,10 @@ def test_summary_figures_equal_the_stage_outputs(built):
     verdict = "within tolerance" if beyond == 0 else "beyond the"
     assert verdict in text
     assert "SIMULATED SURVEY" in text  # the sample is labelled as simulated
+    stats = json.loads((build / "render" / "stats.json").read_text())
+    assert sum(z["targets"] for z in stats["by_sector"]) == len(used)
+    assert sum(z["targets"] for z in stats["by_zone"].values()) == len(used)
+    assert "Deviations by sector" in text
     for section in ("Summary for the engineer", "Adjustment quality", "Camera calibration", "The fitted shape",
                     "Deviation maps and sections", "Method", "Appendix A: all targets", "Appendix B: provenance"):
         assert section in text
