@@ -37,7 +37,7 @@ import threadpoolctl
 
 from . import geometry, orientation, selfcal, triangulate
 from .errors import PipelineError
-from .tables import StageOutputs, provenance, read_parquet
+from .tables import read_parquet
 
 log = logging.getLogger("pipeline.calibrate")
 
@@ -166,14 +166,7 @@ def intersect(a: np.ndarray, obs: pd.DataFrame, wanted: np.ndarray, n_points: in
     X[ok] = np.linalg.solve(N[ok], b[ok][:, :, None])[:, :, 0]
     # rays meeting at too small an angle (one camera site) do not intersect
     centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a])
-    d = X[p_idx] - centres[s_idx]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    mean = np.zeros((n_points, 3))
-    np.add.at(mean, p_idx, np.nan_to_num(d))
-    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
-    spread = np.zeros(n_points)
-    np.maximum.at(spread, p_idx, np.nan_to_num(np.arccos(np.clip(np.einsum("ni,ni->n", d, mean[p_idx]), -1, 1))))
-    X[spread < orientation.MIN_RAY_ANGLE / 2] = np.nan
+    X[triangulate.ray_spread(X, centres, s_idx, p_idx, n_points) < orientation.MIN_RAY_ANGLE / 2] = np.nan
     return X
 
 
@@ -298,11 +291,7 @@ def _interior_sigmas(stations: pd.DataFrame, station_cov: pd.DataFrame) -> pd.Da
 def main(project_dir: Path, build_dir: Path) -> dict:
     tables = triangulate.read_import(build_dir)
     out = run(tables, read_triangulated(build_dir))
-    record = provenance(STAGE, tables["inputs"])
-    with StageOutputs(Path(build_dir) / STAGE, record, last="points.parquet") as files:
-        for name in ("stations", "station_covariance", "residuals", "points"):
-            files.parquet(f"{name}.parquet", out[name])
-        files.json("summary.json", out["summary"] | {"provenance": record})
+    triangulate.write_outputs(build_dir, STAGE, out, tables["inputs"])
     s = out["summary"]
     log.info("calibrate: sigma0 %.3f, %d iterations, RMS residual %.1f um, %d of %d observations rejected; "
              "K1 %.3e, K2 %.3e, K3 %.3e, P1 %.3e, P2 %.3e", s["sigma0"], s["iterations"], s["rms_residual_um"],

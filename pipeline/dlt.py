@@ -326,10 +326,10 @@ class DLTModel:
         from . import geometry
 
         out = np.empty_like(a)
+        held = self.interior if interior is None else interior
         for i in range(len(a)):
             phys = geometry.physical_from_dlt(a[i])
             c, xp, yp = 0.5 * (phys["c"] + phys["cy"]), phys["xp"], phys["yp"]
-            held = self.interior if interior is None else interior
             if 4 in self.hard:
                 c = held[i, 0]
             if 2 in self.hard:

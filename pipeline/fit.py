@@ -98,8 +98,9 @@ def covariances(points: pd.DataFrame) -> np.ndarray:
 def robust_fit(X: np.ndarray, cov: np.ndarray, k: float, up=None, max_rounds: int = 10):
     """Fit, exclude points failing the robust test, fit again, until none fails.
 
-    Returns the final :class:`pipeline.hyperboloid.Fit`, the boolean mask of excluded points and
-    the rounds (points excluded in each).
+    Returns the final :class:`pipeline.hyperboloid.Fit`, the boolean mask of excluded points, the
+    rounds (points excluded in each) and, of every point against the final fit, its distance from
+    the axis ``rho``, height ``z``, orthogonal deviation ``d`` and its ``sigma`` (m).
     """
     excluded = np.zeros(len(X), bool)
     rounds = []
@@ -115,14 +116,14 @@ def robust_fit(X: np.ndarray, cov: np.ndarray, k: float, up=None, max_rounds: in
         rounds.append({"round": rnd, "points": int(keep.sum()), "sigma0": result.sigma0,
                        "robust_scale_mm": float(MAD_TO_SIGMA * mad * 1e3), "excluded": int(fails.sum())})
         if not fails.any():
-            return result, excluded, rounds
+            break
         # the worst first: a gross outlier inflates nothing (median, MAD) but tilts the fit
         worst = np.abs(d - med) >= max(k * MAD_TO_SIGMA * mad, np.abs(d[fails] - med).max() / 4)
         excluded |= fails & worst
         if (~excluded).sum() < 8:
             raise PipelineError("fewer than 8 points remain on the shell after excluding outliers",
                                 file="calibrate/points.parquet")
-    return result, excluded, rounds
+    return result, excluded, rounds, {"rho": rho, "z": z, "d": d, "sigma": sigma}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -271,15 +272,13 @@ def run(inputs: dict) -> dict:
     cov = covariances(points)
     k = float(config["fit"].get("outlier_k") or 5.0)
     try:
-        result, excluded, rounds = robust_fit(X, cov, k)
+        result, excluded, rounds, last = robust_fit(X, cov, k)
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise PipelineError(f"no hyperboloid of revolution fits the {len(X)} calibrated points ({exc}): is this "
                             "a cooling tower survey?", file="calibrate/points.parquet") from None
     params = result.params
     axis = result.axis
-    rho, z = hb.tower_coordinates(X, params)
-    d, _ = hb.orthogonal_distance(rho, z, params[3], params[4])
-    sigma_d = hb.normal_deviation_sigma(X, cov, result)
+    rho, z, d, sigma_d = last["rho"], last["z"], last["d"], last["sigma"]
     radial = hb.radial_deviation(rho, z, params[3], params[4])
     e, B, _ = hb.condition(X, params)
     linear = e / np.linalg.norm(B, axis=1)  # first-order distance e / |grad e|

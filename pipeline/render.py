@@ -39,7 +39,8 @@ THROAT_ZONE_M = 10.0  # the throat zone of the statistics: within this height of
 WIDTH = 1600  # px, figure width
 
 
-def read_inputs(build_dir: Path) -> dict:
+def read_results(build_dir: Path) -> dict:
+    """What the fit and calibrate stages and the import left: the inputs of both render and report."""
     build = Path(build_dir)
     need = build / "fit" / "deviations.parquet"
     if not need.is_file():
@@ -48,15 +49,19 @@ def read_inputs(build_dir: Path) -> dict:
         "deviations": read_parquet(need),
         "shape": read_json(build / "fit" / "shape.json"),
         "calibrate": read_json(build / "calibrate" / "summary.json"),
-        "triangulate": read_json(build / "triangulate" / "summary.json"),
         "stations": read_parquet(build / "calibrate" / "stations.parquet"),
         "points": read_parquet(build / "calibrate" / "points.parquet"),
         "residuals": read_parquet(build / "calibrate" / "residuals.parquet"),
-        "observations": read_parquet(build / "import" / "observations.parquet"),
         "import_summary": read_json(build / "import" / "summary.json"),
         "config": read_json(build / "import" / "project.json"),
-        "inputs": read_provenance(need)["inputs"],
     }
+
+
+def read_inputs(build_dir: Path) -> dict:
+    build = Path(build_dir)
+    results = read_results(build)
+    return results | {"observations": read_parquet(build / "import" / "observations.parquet"),
+                      "inputs": read_provenance(build / "fit" / "deviations.parquet")["inputs"]}
 
 
 # ---------------------------------------------------------------------------------------------

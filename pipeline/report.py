@@ -23,7 +23,7 @@ import pandas as pd
 
 from . import __version__
 from .errors import PipelineError
-from .tables import read_json, read_parquet
+from .tables import read_json
 
 log = logging.getLogger("pipeline.report")
 
@@ -38,19 +38,11 @@ def read_inputs(build_dir: Path) -> dict:
     need = build / "render" / "figures.json"
     if not need.is_file():
         raise PipelineError("the render stage has not run (make render)", file=need)
-    return {
-        "figures": read_json(need)["figures"],
-        "stats": read_json(build / "render" / "stats.json"),
-        "shape": read_json(build / "fit" / "shape.json"),
-        "calibrate": read_json(build / "calibrate" / "summary.json"),
-        "import_summary": read_json(build / "import" / "summary.json"),
-        "config": read_json(build / "import" / "project.json"),
-        "deviations": read_parquet(build / "fit" / "deviations.parquet"),
-        "points": read_parquet(build / "calibrate" / "points.parquet"),
-        "residuals": read_parquet(build / "calibrate" / "residuals.parquet"),
-        "stations": read_parquet(build / "calibrate" / "stations.parquet"),
-        "render_dir": (build / "render").resolve(),
-    }
+    from .render import read_results
+
+    return read_results(build) | {"figures": read_json(need)["figures"],
+                                  "stats": read_json(build / "render" / "stats.json"),
+                                  "render_dir": (build / "render").resolve()}
 
 
 def targets_table(inputs: dict) -> pd.DataFrame:

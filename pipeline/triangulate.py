@@ -91,8 +91,9 @@ def approximate(block: Block) -> tuple[np.ndarray, np.ndarray, dict]:
         except PipelineError as exc:
             if widen == ORIENTATION_TOLERANCES[-1]:
                 raise
+            wider = ORIENTATION_TOLERANCES[ORIENTATION_TOLERANCES.index(widen) + 1]
             log.warning("orientation with a tolerance of %g sigma failed (%s); trying %g sigma (lens not "
-                        "calibrated?)", 5 * widen, exc, 5 * ORIENTATION_TOLERANCES[1])
+                        "calibrated?)", 5 * widen, exc, 5 * wider)
     R, C, X = init.R, init.C, init.X
     info = {"initial_pair": [str(block.station_ids[i]) for i in init.pair], "scale": "arbitrary",
             "points_not_intersectable": int((~init.known).sum()),
@@ -298,18 +299,25 @@ def _worst_per_point(stat, point, n_points):
     return worst
 
 
+def ray_spread(X, centres, s_idx, p_idx, n_points):
+    """Per point, the largest angle (rad) between one of its rays and their mean direction; 0 for a
+    point without coordinates. Rays meeting at less than ``orientation.MIN_RAY_ANGLE`` (twice this
+    spread) do not intersect."""
+    d = X[p_idx] - centres[s_idx]
+    d = np.nan_to_num(d / np.linalg.norm(d, axis=1, keepdims=True))
+    mean = np.zeros((n_points, 3))
+    np.add.at(mean, p_idx, d)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
+    spread = np.zeros(n_points)
+    np.maximum.at(spread, p_idx, np.arccos(np.clip(np.einsum("ni,ni->n", d, mean[p_idx]), -1, 1)))
+    return spread
+
+
 def _drop_unintersectable(active, s_idx, p_idx, is_control, rejected_round, rnd, centres, X):
     """A non-control point left with fewer than two rays, or rays that meet at less than
     ``orientation.MIN_RAY_ANGLE``, cannot be intersected: reject it whole."""
     rays = np.bincount(p_idx[active], minlength=len(is_control))
-    d = X[p_idx] - centres[s_idx]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    mean = np.zeros((len(is_control), 3))
-    np.add.at(mean, p_idx[active], d[active])
-    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
-    spread = np.zeros(len(is_control))
-    ang = np.arccos(np.clip(np.einsum("ni,ni->n", d, mean[p_idx]), -1, 1))
-    np.maximum.at(spread, p_idx[active], ang[active])
+    spread = ray_spread(X, centres, s_idx[active], p_idx[active], len(is_control))
     lonely = ((rays < 2) | (spread < orientation.MIN_RAY_ANGLE / 2)) & ~is_control
     hit = active & lonely[p_idx]
     rejected_round[hit] = rnd
@@ -489,14 +497,19 @@ def _run(tables: dict) -> dict:
     return outputs(block, result, {"initial_values": info})
 
 
-def main(project_dir: Path, build_dir: Path) -> dict:
-    tables = read_import(build_dir)
-    out = run(tables)
-    record = provenance(STAGE, tables["inputs"])
-    with StageOutputs(Path(build_dir) / STAGE, record, last="points.parquet") as files:
+def write_outputs(build_dir: Path, stage: str, out: dict, inputs: dict):
+    """The tables of an adjusted block (this stage's or the calibrate stage's), published together."""
+    record = provenance(stage, inputs)
+    with StageOutputs(Path(build_dir) / stage, record, last="points.parquet") as files:
         for name in ("stations", "station_covariance", "residuals", "points"):
             files.parquet(f"{name}.parquet", out[name])
         files.json("summary.json", out["summary"] | {"provenance": record})
+
+
+def main(project_dir: Path, build_dir: Path) -> dict:
+    tables = read_import(build_dir)
+    out = run(tables)
+    write_outputs(build_dir, STAGE, out, tables["inputs"])
     s = out["summary"]
     log.info("triangulate: sigma0 %.3f, %d iterations, RMS residual %.1f um, %d of %d observations rejected, "
              "%s", s["sigma0"], s["iterations"], s["rms_residual_um"], s["observations_rejected"],
