@@ -28,7 +28,7 @@ SAMPLE_PROJECTS := $(notdir $(patsubst %/,%,$(dir $(wildcard $(ROOT)/sample_proj
 
 INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
           $(wildcard $(PROJECT_DIR)/distances.csv $(PROJECT_DIR)/control.csv)
-SHARED_CODE := $(addprefix $(ROOT)/pipeline/,__init__.py __main__.py errors.py tables.py geometry.py)
+SHARED_CODE := $(wildcard $(ROOT)/pipeline/*.py $(ROOT)/pipeline/io/*.py) $(ROOT)/pipeline/core/geometry.py
 
 IMPORT_OUT := $(BUILD_DIR)/import/observations.parquet
 TRIANGULATE_OUT := $(BUILD_DIR)/triangulate/points.parquet
@@ -61,25 +61,25 @@ report: $(REPORT_OUT) ## the PDF inspection report, build/<project>/report.pdf
 reports: ## the report of every sample project
 	@set -e; for p in $(SAMPLE_PROJECTS); do $(MAKE) --no-print-directory report PROJECT=$$p; done
 
-$(IMPORT_OUT): $(INPUTS) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,import_survey.py config.py csvtables.py) | $(VENV_STAMP)
+$(IMPORT_OUT): $(INPUTS) $(SHARED_CODE) $(ROOT)/pipeline/stages/import_.py | $(VENV_STAMP)
 	$(RUN) import $(PROJECT_DIR) --build $(BUILD_DIR)
 
-ADJUSTMENT_CODE := $(addprefix $(ROOT)/pipeline/,adjust.py normals.py dlt.py orientation.py progress.py)
+ADJUSTMENT_CODE := $(addprefix $(ROOT)/pipeline/core/,gauss_newton.py normals.py dlt.py orientation.py)
 
-$(TRIANGULATE_OUT): $(IMPORT_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(ROOT)/pipeline/triangulate.py | $(VENV_STAMP)
+$(TRIANGULATE_OUT): $(IMPORT_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(ROOT)/pipeline/stages/triangulate.py | $(VENV_STAMP)
 	$(RUN) triangulate $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(addprefix $(ROOT)/pipeline/,triangulate.py selfcal.py calibrate.py) | $(VENV_STAMP)
+$(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(addprefix $(ROOT)/pipeline/,stages/triangulate.py core/selfcal.py stages/calibrate.py) | $(VENV_STAMP)
 	$(RUN) calibrate $(PROJECT_DIR) --build $(BUILD_DIR)
 
 # the fit also reads a design meridian table, a CSV in the project folder
-$(FIT_OUT): $(CALIBRATE_OUT) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,hyperboloid.py fit.py) $(wildcard $(PROJECT_DIR)/*.csv) | $(VENV_STAMP)
+$(FIT_OUT): $(CALIBRATE_OUT) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,core/hyperboloid.py stages/fit.py) $(wildcard $(PROJECT_DIR)/*.csv) | $(VENV_STAMP)
 	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(RENDER_OUT): $(FIT_OUT) $(SHARED_CODE) $(ROOT)/pipeline/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
+$(RENDER_OUT): $(FIT_OUT) $(SHARED_CODE) $(ROOT)/pipeline/stages/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(REPORT_OUT): $(RENDER_OUT) $(SHARED_CODE) $(ROOT)/pipeline/report.py $(wildcard $(ROOT)/templates/*) | $(VENV_STAMP) $(SYSDEPS_STAMP)
+$(REPORT_OUT): $(RENDER_OUT) $(SHARED_CODE) $(ROOT)/pipeline/stages/report.py $(wildcard $(ROOT)/templates/*) | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
 
 venv: $(VENV_STAMP) ## create .venv with the pinned packages

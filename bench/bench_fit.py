@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline import hyperboloid as hb
-from pipeline.config import SCHEMA
+from pipeline.core import hyperboloid as hb
+from pipeline.io.settings import SCHEMA
 
 REPO = Path(__file__).resolve().parent.parent
 N_POINTS = 1_000_000

@@ -11,7 +11,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline import import_survey, simulate
+from pipeline.stages import import_ as import_survey
+
+from pipeline import simulate
 
 from .scenes import ring_network
 

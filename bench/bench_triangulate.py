@@ -22,7 +22,19 @@ from pathlib import Path
 import numpy as np
 import threadpoolctl
 
-from pipeline import adjust, dlt, geometry, import_survey, normals, simulate, triangulate
+from pipeline.core import gauss_newton as adjust
+
+from pipeline.core import dlt
+
+from pipeline.core import geometry
+
+from pipeline.stages import import_ as import_survey
+
+from pipeline.core import normals
+
+from pipeline import simulate
+
+from pipeline.stages import triangulate
 
 from .scenes import ring_network
 

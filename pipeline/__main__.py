@@ -16,12 +16,12 @@ from .errors import PipelineError
 
 # stage name -> module implementing main(project_dir, build_dir)
 STAGES = {
-    "import": "pipeline.import_survey",
-    "triangulate": "pipeline.triangulate",
-    "calibrate": "pipeline.calibrate",
-    "fit": "pipeline.fit",
-    "render": "pipeline.render",
-    "report": "pipeline.report",
+    "import": "pipeline.stages.import_",
+    "triangulate": "pipeline.stages.triangulate",
+    "calibrate": "pipeline.stages.calibrate",
+    "fit": "pipeline.stages.fit",
+    "render": "pipeline.stages.render",
+    "report": "pipeline.stages.report",
 }
 
 
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     try:
         if args.command == "keys":
-            from .config import schema_as_markdown
+            from .io.settings import schema_as_markdown
             print(schema_as_markdown())
             return 0
         if args.command == "simulate":

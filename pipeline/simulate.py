@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import geometry
+from .core import geometry
 from .progress import progress
 
 

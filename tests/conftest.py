@@ -60,7 +60,8 @@ def make_project(tmp_path):
 
 def survey_tables(survey, folder, project=None, extra_tables=None):
     """Write a simulated survey as a project folder and return its import tables."""
-    from pipeline import import_survey, simulate
+    from pipeline.stages import import_ as import_survey
+    from pipeline import simulate
 
     simulate.write_project(survey, folder, project or {"name": "simulated", "epoch": "2026-01-01"},
                            extra_tables)

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from bench import baselines as B
-from pipeline import geometry, simulate
+from pipeline.core import geometry
+from pipeline import simulate
 
 try:
     import pycolmap  # noqa: F401

@@ -10,7 +10,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import calibrate, simulate, triangulate
+from pipeline.stages import calibrate
+
+from pipeline import simulate
+
+from pipeline.stages import triangulate
 
 import oracle_selfcal as osc
 from conftest import REPO, similarity_fit, survey_tables
@@ -179,7 +183,7 @@ def test_equals_the_independent_collinearity_self_calibration(interior, no_rejec
 
 def test_cet_iasi_calibrates_near_the_papers_residual():
     """The committed sample: the stage runs from its project.toml and reports its calibration."""
-    from pipeline import import_survey
+    from pipeline.stages import import_ as import_survey
 
     tables = import_survey.run(REPO / "sample_projects" / "cet-iasi")
     out = calibrate.run(tables, triangulate.run(tables))
@@ -246,7 +250,7 @@ def test_calibrate_needs_the_triangulate_stage(tmp_path):
 def test_real_networks_run_with_their_settings(name, tmp_path):
     """The real projects of ../shared/realdata: import, triangulate, calibrate as their project.toml asks."""
     from conftest import SHARED
-    from pipeline import import_survey
+    from pipeline.stages import import_ as import_survey
 
     folder = SHARED / "realdata" / name
     if not folder.is_dir():

@@ -9,8 +9,12 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import fit, hyperboloid as hb, simulate
-from pipeline.config import SCHEMA
+from pipeline.stages import fit
+
+from pipeline.core import hyperboloid as hb
+
+from pipeline import simulate
+from pipeline.io.settings import SCHEMA
 from pipeline.errors import PipelineError
 
 SIGMA = 0.005  # m per coordinate

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline import geometry
+from pipeline.core import geometry
 
 
 def random_camera(rng):

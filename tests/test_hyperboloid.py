@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import hyperboloid as hb
+from pipeline.core import hyperboloid as hb
 from pipeline import simulate
 
 SIGMA = 0.005  # m, per coordinate

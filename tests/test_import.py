@@ -8,10 +8,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import import_survey
+from pipeline.stages import import_ as import_survey
 from pipeline.__main__ import main as cli
 from pipeline.errors import PipelineError
-from pipeline.tables import read_provenance, sha256_of
+from pipeline.io.tables import read_provenance, sha256_of
 
 from conftest import MM_PROJECT, observation_rows
 

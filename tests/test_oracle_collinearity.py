@@ -21,7 +21,9 @@ import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
-from pipeline import geometry, simulate
+from pipeline.core import geometry
+
+from pipeline import simulate
 
 import oracle_collinearity as oc
 

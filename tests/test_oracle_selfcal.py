@@ -19,7 +19,9 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import geometry, simulate
+from pipeline.core import geometry
+
+from pipeline import simulate
 
 import oracle_selfcal as osc
 

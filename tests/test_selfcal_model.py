@@ -6,7 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline import geometry, normals, selfcal
+from pipeline.core import geometry
+
+from pipeline.core import normals
+
+from pipeline.core import selfcal
 
 
 def _block(per_camera, seed=3):

@@ -9,7 +9,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import geometry, import_survey, simulate
+from pipeline.core import geometry
+
+from pipeline.stages import import_ as import_survey
+
+from pipeline import simulate
 
 from conftest import REPO
 

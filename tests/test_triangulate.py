@@ -8,7 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import dlt, simulate, triangulate
+from pipeline.core import dlt
+
+from pipeline import simulate
+
+from pipeline.stages import triangulate
 from pipeline.errors import PipelineError
 
 from conftest import REPO, similarity_fit, survey_tables
@@ -142,7 +146,7 @@ def test_equals_the_independent_collinearity_adjustment(clean):
 
 
 def test_cet_iasi_converges_from_automatic_approximations():
-    from pipeline import import_survey
+    from pipeline.stages import import_ as import_survey
 
     out = triangulate.run(import_survey.run(REPO / "sample_projects" / "cet-iasi"))
     s = out["summary"]

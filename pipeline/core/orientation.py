@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from .errors import PipelineError
+from ..errors import PipelineError
 
 log = logging.getLogger("pipeline.orientation")
 
@@ -625,7 +625,10 @@ def refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad, iteratio
     are not tested here, only damped: rays more than 20 sigma off after the
     first pass are left out of the second.
     """
-    from . import adjust, dlt, geometry, normals
+    from . import gauss_newton as adjust
+    from . import dlt
+    from . import geometry
+    from . import normals
 
     oriented = np.asarray(sorted(oriented))
     s_idx = obs["station_index"].to_numpy()

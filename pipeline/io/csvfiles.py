@@ -19,7 +19,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from .errors import PipelineError
+from ..errors import PipelineError
 
 _READ = dict(keep_default_na=False, na_filter=False, encoding="utf-8-sig", skipinitialspace=True)
 

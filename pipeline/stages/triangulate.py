@@ -29,10 +29,18 @@ import numpy as np
 import pandas as pd
 import threadpoolctl
 
-from . import adjust, dlt, geometry, normals, orientation
-from .errors import PipelineError
-from .progress import progress
-from .tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
+from ..core import gauss_newton as adjust
+
+from ..core import dlt
+
+from ..core import geometry
+
+from ..core import normals
+
+from ..core import orientation
+from ..errors import PipelineError
+from ..progress import progress
+from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
 
 log = logging.getLogger("pipeline.triangulate")
 

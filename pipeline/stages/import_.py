@@ -27,11 +27,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import geometry
-from .config import load_project
-from .csvtables import first_bad, is_in, read_csv_strict, require_positive, require_text
-from .errors import PipelineError
-from .tables import StageOutputs, provenance, sha256_of
+from ..core import geometry
+from ..io.settings import load_project
+from ..io.csvfiles import first_bad, is_in, read_csv_strict, require_positive, require_text
+from ..errors import PipelineError
+from ..io.tables import StageOutputs, provenance, sha256_of
 
 log = logging.getLogger("pipeline.import")
 

@@ -21,14 +21,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import __version__
-from .errors import PipelineError
-from .tables import read_json
+from .. import __version__
+from ..errors import PipelineError
+from ..io.tables import read_json
 
 log = logging.getLogger("pipeline.report")
 
 STAGE = "report"
-TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
+TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
 PACKAGES = ("numpy", "scipy", "pandas", "pyarrow", "pyvista", "vtk", "jinja2", "weasyprint")
 REJECTED_LISTED = 40  # rejected observations listed with their test values
 

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import hyperboloid as hb
-from .errors import PipelineError
-from .tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
+from ..core import hyperboloid as hb
+from ..errors import PipelineError
+from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
 
 log = logging.getLogger("pipeline.fit")
 

@@ -16,8 +16,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from .errors import PipelineError
-from .geometry import DISTORTION_TERMS
+from ..errors import PipelineError
+from ..core.geometry import DISTORTION_TERMS
 
 
 @dataclasses.dataclass(frozen=True)

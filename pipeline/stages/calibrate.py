@@ -35,9 +35,15 @@ import numpy as np
 import pandas as pd
 import threadpoolctl
 
-from . import geometry, orientation, selfcal, triangulate
-from .errors import PipelineError
-from .tables import read_parquet
+from ..core import geometry
+
+from ..core import orientation
+
+from ..core import selfcal
+
+from . import triangulate
+from ..errors import PipelineError
+from ..io.tables import read_parquet
 
 log = logging.getLogger("pipeline.calibrate")
 

@@ -25,9 +25,9 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import scipy.interpolate  # noqa: E402
 
-from . import hyperboloid as hb  # noqa: E402
-from .errors import PipelineError  # noqa: E402
-from .tables import StageOutputs, provenance, read_json, read_parquet, read_provenance  # noqa: E402
+from ..core import hyperboloid as hb  # noqa: E402
+from ..errors import PipelineError  # noqa: E402
+from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_provenance  # noqa: E402
 
 log = logging.getLogger("pipeline.render")
 
