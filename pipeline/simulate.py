@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .core import geometry
+from .core import distortion, geometry
 from .progress import progress
 
 
@@ -346,7 +346,7 @@ def simulate(spec: SurveySpec) -> Survey:
     yp = np.take(stations.set_index("station")["yp"].to_numpy(),
                  pd.Categorical(obs["station"], categories=stations["station"]).codes)
     ideal = obs[["x_ideal", "y_ideal"]].to_numpy()
-    measured = geometry.distort(ideal, xp, yp, cam.distortion)
+    measured = distortion.distort(ideal, xp, yp, cam.distortion)
     noise = rng.normal(0.0, noise_sigma * scale, size=measured.shape)
     blunder = np.zeros_like(measured)
     n_blunders = int(round(spec.blunder_fraction * len(obs)))

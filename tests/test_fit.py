@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.stages import fit
+from pipeline.io.csvfiles import read_meridian_table
 
 from pipeline.core import hyperboloid as hb
 
@@ -173,7 +174,7 @@ def test_meridian_table_and_two_hyperbolas_agree_with_the_hyperboloid(survey, tm
     pd.DataFrame({"height_m": heights, "radius_m": tower.radius(heights)}).to_csv(table, index=False)
     tab = copy.deepcopy(inputs)
     tab["config"]["design"] |= {"shape": "meridian-table", "meridian_table": "meridian.csv"}
-    tab["design_table"] = fit.read_meridian_table(table)
+    tab["design_table"] = read_meridian_table(table)
     assert np.max(np.abs(fit.run(tab)["deviations"]["design_deviation_mm"].to_numpy(float) - hyper)) < 0.05
     two = copy.deepcopy(inputs)
     two["config"]["design"] |= {"shape": "two-hyperbolas", "c_lower": tower.c, "c_upper": tower.c}
@@ -205,7 +206,7 @@ def test_bad_settings_are_one_line_errors(survey, tmp_path):
     bad = tmp_path / "m.csv"
     bad.write_text("height_m,radius_m\n0,40\n10,abc\n")
     with pytest.raises(PipelineError, match="line 3, column radius_m: value 'abc'"):
-        fit.read_meridian_table(bad)
+        read_meridian_table(bad)
     with pytest.raises(PipelineError, match="calibrate stage has not run"):
         fit.read_inputs(tmp_path, tmp_path)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core import geometry
+from pipeline.core import distortion, geometry
 
 
 def random_camera(rng):
@@ -49,11 +49,11 @@ def test_distort_inverts_the_correction_of_eq_3_1():
     rng = np.random.default_rng(1)
     ideal = rng.uniform(-80, 80, size=(200, 2))
     coeffs = {"K1": 1.2e-8, "K2": -3e-13, "K3": 1e-18, "P1": 2e-7, "P2": -1e-7}
-    measured = geometry.distort(ideal, 0.01, -0.02, coeffs)
-    corr = geometry.distortion_correction(measured[:, 0], measured[:, 1], 0.01, -0.02, coeffs)
+    measured = distortion.distort(ideal, 0.01, -0.02, coeffs)
+    corr = distortion.correction(measured[:, 0], measured[:, 1], 0.01, -0.02, coeffs)
     assert np.abs(measured + corr - ideal).max() < 1e-12
     # hand check of the radial term at xbar = 100, ybar = 0: 1.2e-8 * 100^3 = 0.012 mm
-    dx, dy = geometry.distortion_correction(np.array([100.0]), np.array([0.0]), 0.0, 0.0, {"K1": 1.2e-8})[0]
+    dx, dy = distortion.correction(np.array([100.0]), np.array([0.0]), 0.0, 0.0, {"K1": 1.2e-8})[0]
     assert dx == pytest.approx(0.012) and dy == 0.0
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core import geometry
+from pipeline.core import distortion, geometry
 
 from pipeline.core import normals
 
@@ -96,6 +96,6 @@ def test_correction_equals_geometry_module():
     rng = np.random.default_rng(1)
     xy = rng.uniform(-0.3, 0.3, (50, 2))
     coef = np.array([0.05, -0.02, 0.01, 2e-3, -1e-3])
-    d, _, _ = selfcal.correction(xy, np.full(50, 0.01), np.full(50, -0.02), np.tile(coef, (50, 1)))
-    ref = geometry.distortion_correction(xy[:, 0], xy[:, 1], 0.01, -0.02, dict(zip(selfcal.TERMS, coef)))
+    d, _, _ = distortion.correction_and_derivatives(xy, np.full(50, 0.01), np.full(50, -0.02), np.tile(coef, (50, 1)))
+    ref = distortion.correction(xy[:, 0], xy[:, 1], 0.01, -0.02, dict(zip(distortion.TERMS, coef)))
     np.testing.assert_allclose(d, ref, rtol=1e-13, atol=1e-16)

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.core import geometry
+from pipeline.core import distortion, geometry
 
 from pipeline.stages import import_ as import_survey
 
@@ -70,7 +70,7 @@ def test_observations_follow_eq_2_1_and_3_1():
         a = s[[f"a{i}" for i in range(1, 12)]].to_numpy(float)
         ideal = geometry.project_dlt(a, pts.loc[group["point"], ["X", "Y", "Z"]].to_numpy())
         measured = group[["x", "y"]].to_numpy() - group[["noise_x", "noise_y"]].to_numpy()
-        corr = geometry.distortion_correction(measured[:, 0], measured[:, 1], s["xp"], s["yp"],
+        corr = distortion.correction(measured[:, 0], measured[:, 1], s["xp"], s["yp"],
                                               survey.spec.camera.distortion)
         assert np.abs(measured + corr - ideal).max() < 2e-5  # the CSV's 0.01 um rounding aside
 

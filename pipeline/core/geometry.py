@@ -18,9 +18,6 @@ from __future__ import annotations
 
 import numpy as np
 
-DISTORTION_TERMS = ("K1", "K2", "K3", "P1", "P2")
-
-
 def rotation_looking_along(view: np.ndarray, up_hint=(0.0, 0.0, 1.0), swing_rad=0.0) -> np.ndarray:
     """Rotation T of eq. 2.1 for a camera looking along ``view`` (object frame).
 
@@ -171,46 +168,6 @@ def physical_from_dlt(a):
     u, _, vt = np.linalg.svd(T)
     T = u @ vt
     return {"T": T, "centre": centre, "c": c, "cy": cy, "xp": xp, "yp": yp}
-
-
-def distortion_correction(x, y, xp, yp, coefficients) -> np.ndarray:
-    """The correction of eq. 3.1 added to measured plate coordinates.
-
-    ``x + xbar (K1 r^2 + K2 r^4 + K3 r^6) + P1 (r^2 + 2 xbar^2) + 2 P2 xbar ybar``
-    is the ideal (projective) coordinate, with ``xbar = x - xp``; likewise y.
-
-    Parameters
-    ----------
-    x, y : (n,) ndarray, measured plate coordinates, mm
-    xp, yp : float or (n,) ndarray, mm
-    coefficients : mapping with K1, K2, K3 (mm^-2, mm^-4, mm^-6), P1, P2 (mm^-1)
-    Returns
-    -------
-    (n, 2) ndarray: (dx, dy) in mm
-    """
-    k1, k2, k3 = (coefficients.get(k, 0.0) for k in ("K1", "K2", "K3"))
-    p1, p2 = (coefficients.get(k, 0.0) for k in ("P1", "P2"))
-    xb = np.asarray(x, float) - xp
-    yb = np.asarray(y, float) - yp
-    r2 = xb * xb + yb * yb
-    radial = r2 * (k1 + r2 * (k2 + r2 * k3))
-    dx = xb * radial + p1 * (r2 + 2 * xb * xb) + 2 * p2 * xb * yb
-    dy = yb * radial + 2 * p1 * xb * yb + p2 * (r2 + 2 * yb * yb)
-    return np.column_stack([dx, dy])
-
-
-def distort(ideal, xp, yp, coefficients, iterations=20) -> np.ndarray:
-    """Measured plate coordinates whose eq. 3.1 correction gives ``ideal``.
-
-    Solves ``x + dx(x) = ideal`` by fixed-point iteration (the correction is a
-    few tens of micrometres, so a handful of iterations reach 1e-12 mm).
-    """
-    ideal = np.asarray(ideal, float)
-    measured = ideal.copy()
-    for _ in range(iterations):
-        corr = distortion_correction(measured[:, 0], measured[:, 1], xp, yp, coefficients)
-        measured = ideal - corr
-    return measured
 
 
 def px_to_mm(col, row, pixel_size, image_size):

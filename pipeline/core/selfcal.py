@@ -34,52 +34,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .distortion import TERMS, correction_and_derivatives
 from .dlt import DLTModel, constraints, jacobians, project, q_values
 
-TERMS = ("K1", "K2", "K3", "P1", "P2")
 INTERIOR = ("c", "xp", "yp")
-
-
-def term_scales(c0: float) -> np.ndarray:
-    """Factors from the mm-based coefficients of eq. 3.1 to normalised units."""
-    return np.array([c0 ** 2, c0 ** 4, c0 ** 6, c0, c0])
-
-
-def correction(xy, xp, yp, coef):
-    """The correction of eq. 3.1 at measured coordinates and its partial derivatives.
-
-    Parameters
-    ----------
-    xy : (n, 2) measured coordinates; xp, yp : (n,) principal point per observation
-    coef : (n, 5) K1, K2, K3, P1, P2 per observation
-    Returns
-    -------
-    d : (n, 2) correction; d_pp : (n, 2, 2) by (xp, yp); d_coef : (n, 2, 5) by K1..P2
-    """
-    xb, yb = xy[:, 0] - xp, xy[:, 1] - yp
-    k1, k2, k3, p1, p2 = coef.T
-    r2 = xb * xb + yb * yb
-    radial = r2 * (k1 + r2 * (k2 + r2 * k3))
-    slope = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
-    n = len(xy)
-    d = np.empty((n, 2))
-    d[:, 0] = xb * radial + p1 * (r2 + 2 * xb * xb) + 2 * p2 * xb * yb
-    d[:, 1] = yb * radial + 2 * p1 * xb * yb + p2 * (r2 + 2 * yb * yb)
-    cross = 2 * xb * yb * slope + 2 * p1 * yb + 2 * p2 * xb
-    d_pp = np.empty((n, 2, 2))  # d/dxp = -d/dxbar
-    d_pp[:, 0, 0] = -(radial + 2 * xb * xb * slope + 6 * p1 * xb + 2 * p2 * yb)
-    d_pp[:, 0, 1] = -cross
-    d_pp[:, 1, 0] = -cross
-    d_pp[:, 1, 1] = -(radial + 2 * yb * yb * slope + 2 * p1 * xb + 6 * p2 * yb)
-    d_coef = np.empty((n, 2, 5))
-    r4 = r2 * r2
-    d_coef[:, 0, 0:3] = (xb * r2)[:, None] * np.stack([np.ones(n), r2, r4], axis=1)
-    d_coef[:, 1, 0:3] = (yb * r2)[:, None] * np.stack([np.ones(n), r2, r4], axis=1)
-    d_coef[:, 0, 3] = r2 + 2 * xb * xb
-    d_coef[:, 0, 4] = 2 * xb * yb
-    d_coef[:, 1, 3] = 2 * xb * yb
-    d_coef[:, 1, 4] = r2 + 2 * yb * yb
-    return d, d_pp, d_coef
 
 
 def principal_points(a):
@@ -171,7 +129,7 @@ class SelfCalibrationModel(DLTModel):
         xy_p, J_a, J_X = jacobians(a[st], X[topo.point])
         cam = self.station_camera[st]
         pp, J_pp = self._principal_point_obs(a, extra, st)
-        d, d_pp, d_coef = correction(self.xy, pp[:, 0], pp[:, 1], self.coefficients(extra)[cam])
+        d, d_pp, d_coef = correction_and_derivatives(self.xy, pp[:, 0], pp[:, 1], self.coefficients(extra)[cam])
         n = len(st)
         J = np.zeros((n, 2, self.p + self.g))
         J[:, :, :self.p] = J_a  # the computed side is (m/n) - correction
@@ -197,7 +155,7 @@ class SelfCalibrationModel(DLTModel):
     def image_residuals(self, a, extra, station, X_obs, xy_obs):
         xy, _ = project(a[station], X_obs)
         pp, _ = self._principal_point_obs(a, extra, station)
-        d, _, _ = correction(xy_obs, pp[:, 0], pp[:, 1], self.coefficients(extra)[self.station_camera[station]])
+        d, _, _ = correction_and_derivatives(xy_obs, pp[:, 0], pp[:, 1], self.coefficients(extra)[self.station_camera[station]])
         return xy_obs + d - xy
 
     # --- constraints and a-priori observations --------------------------------------------------

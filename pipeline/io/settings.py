@@ -1,9 +1,16 @@
-"""project.toml: the one table of known keys, their types, defaults and meaning.
+"""project.toml as typed settings: one frozen dataclass per table, every default in one place.
 
-The table ``SCHEMA`` drives validation (unknown keys are errors that name the
-nearest known key) and the README's reference of keys
-(``python -m pipeline keys`` prints it).  Camera tables (``[camera.<name>]``)
-share one sub-schema.  A project's file holds only its overrides.
+Each table of ``project.toml`` is a frozen dataclass below; its fields are the
+table's keys, and each field's metadata (:func:`key`) holds the kind, unit,
+description, choices and allowed range.  That one table of keys drives the
+validation at load (unknown keys are errors naming the nearest known one), the
+cross-key checks, the defaults and the README's reference
+(``python -m pipeline keys``).  A project's file holds only its overrides.
+
+:func:`load_settings` returns a :class:`Settings`; :meth:`Settings.table_records`
+gives each table as plain JSON values, which the command line writes to
+``<build>/settings/<table>.json`` so that Make can make every stage depend on
+the tables it reads and nothing else (docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -16,103 +23,244 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from ..core.distortion import TERMS as DISTORTION_TERMS
 from ..errors import PipelineError
-from ..core.geometry import DISTORTION_TERMS
+
+REQUIRED = dataclasses.MISSING
+TERM_UNITS = ("mm^-2", "mm^-4", "mm^-6", "mm^-1", "mm^-1")
 
 
-@dataclasses.dataclass(frozen=True)
-class Key:
-    """One key of project.toml."""
+def key(default=None, *, kind: str, doc: str, unit: str = "", choices: tuple = (), low=None, high=None,
+        low_open: bool = False, high_open: bool = False):
+    """A key of project.toml: a dataclass field with its kind, unit, meaning and allowed range.
 
-    name: str
-    kind: str  # "str", "float", "int", "bool", "date", "pair", "list[str]", "table[str]"
-    default: Any
-    unit: str
-    description: str
-    choices: tuple = ()
-    required: bool = False
+    ``kind`` is one of "str", "float", "int", "bool", "date", "pair", "list[str]", "table[str]";
+    ``low``/``high`` bound numbers (and every number of a pair), open where ``low_open``/``high_open``.
+    """
+    meta = {"kind": kind, "doc": doc, "unit": unit, "choices": tuple(choices), "low": low, "high": high,
+            "low_open": low_open, "high_open": high_open}
+    if default is REQUIRED:
+        return dataclasses.field(metadata=meta | {"required": True})
+    if isinstance(default, (list, dict)):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
 
 
-CAMERA_KEYS = (
-    Key("units", "str", None, "", "coordinate units of observations.csv for this camera",
-        choices=("mm", "px"), required=True),
-    Key("principal_distance", "float", None, "mm", "c, nominal or precalibrated", required=True),
-    Key("principal_point", "pair", (0.0, 0.0), "mm", "xp, yp from the plate centre, x right, y up"),
-    Key("format", "pair", None, "mm", "plate width, height (units = \"mm\")"),
-    Key("pixel_size", "float", None, "mm", "pixel pitch (units = \"px\")"),
-    Key("image_size", "pair", None, "px", "image width, height (units = \"px\")"),
-    Key("sigma", "float", None, "units", "a-priori standard deviation of one image coordinate",
-        required=True),
-    Key("sigma_principal_distance", "float", None, "mm",
-        "a-priori sigma of c for the calibrate stage (default: c free)"),
-    Key("sigma_principal_point", "float", None, "mm",
-        "a-priori sigma of xp and yp for the calibrate stage (default: free)"),
-) + tuple(
-    Key(term, "float", 0.0, unit, f"a-priori value of {term} (eq. 3.1); held at it when not estimated")
-    for term, unit in zip(DISTORTION_TERMS, ("mm^-2", "mm^-4", "mm^-6", "mm^-1", "mm^-1"))
-) + tuple(
-    Key(f"sigma_{term}", "float", None, unit, f"a-priori sigma of {term} (default: free when estimated)")
-    for term, unit in zip(DISTORTION_TERMS, ("mm^-2", "mm^-4", "mm^-6", "mm^-1", "mm^-1"))
-)
+POSITIVE = dict(low=0.0, low_open=True)
 
-SCHEMA: dict[str, tuple[Key, ...]] = {
-    "project": (
-        Key("name", "str", None, "", "shown on the report", required=True),
-        Key("site", "str", "", "", "plant and location"),
-        Key("epoch", "date", None, "", "date of the photography, ISO 8601", required=True),
-        Key("tower", "str", "", "", "tower identifier at the site"),
-        Key("simulated", "bool", False, "", "true for a simulated survey (stated on the report)"),
-        Key("description", "str", "", "", "free text: method, conditions, weather, operating state"),
-    ),
-    "stations": (
-        Key("camera", "str", None, "", "camera of every station not listed in camera_of"),
-        Key("camera_of", "table[str]", {}, "", "per-station camera: station = camera name"),
-    ),
-    "calibration": (
-        Key("interior", "str", "per-station", "", "interior orientation per photograph or per camera",
-            choices=("per-station", "per-camera")),
-        Key("distortion", "list[str]", list(DISTORTION_TERMS), "", "terms of eq. 3.1 to estimate",
-            choices=DISTORTION_TERMS),
-        Key("correlation_limit", "float", 0.98, "",
-            "warn when two calibration parameters correlate beyond this (not separable by the network)"),
-    ),
-    "adjustment": (
-        Key("constraint_weight", "float", 1e8, "",
-            "k of eq. 2.10: weight of each DLT constraint relative to one image coordinate"),
-        Key("max_iterations", "int", 30, "", "Gauss-Newton iterations at most, per adjustment"),
-        Key("reject_blunders", "bool", True, "", "data snooping: reject gross errors in rounds"),
-        Key("alpha", "float", 0.001, "", "significance level of the blunder test, per image point"),
-    ),
-    "design": (
-        Key("shape", "str", None, "", "design meridian", choices=("hyperboloid", "two-hyperbolas",
-                                                                  "meridian-table")),
-        Key("throat_radius", "float", None, "m", "radius at the throat"),
-        Key("c", "float", None, "m", "imaginary semi-axis of the hyperboloid (shape = hyperboloid)"),
-        Key("c_lower", "float", None, "m", "c below the throat (shape = two-hyperbolas)"),
-        Key("c_upper", "float", None, "m", "c above the throat (shape = two-hyperbolas)"),
-        Key("meridian_table", "str", None, "", "CSV of height_m, radius_m (shape = meridian-table)"),
-        Key("throat_height", "float", None, "m", "height of the throat above the base"),
-        Key("bottom_height", "float", None, "m", "height of the shell's lower edge above the base"),
-        Key("top_height", "float", None, "m", "height of the shell's upper edge above the base"),
-        Key("wall_thickness", "float", None, "m", "design wall thickness of the shell (mid-shell)"),
-    ),
-    "tolerance": (
-        Key("deviation_mm", "float", None, "mm",
-            "allowed deviation from design; default: the smaller of half the wall thickness and 100 mm"),
-        Key("source", "str", "", "", "where the tolerance comes from (printed on the report)"),
-    ),
-    "fit": (
-        Key("azimuth_reference_target", "str", None, "", "target whose direction from the axis is azimuth 0"),
-        Key("azimuth_reference_station", "str", None, "", "station whose direction from the axis is azimuth 0"),
-        Key("azimuth_reference_bearing", "float", None, "deg", "azimuth 0 as a bearing in the object frame"),
-        Key("azimuth_sense", "str", "clockwise", "", "sense of increasing azimuth, seen from above",
-            choices=("clockwise", "anticlockwise")),
-        Key("outlier_k", "float", 5.0, "",
-            "points off the shell, excluded from the fit: deviation from the median beyond k x 1.4826 x MAD and 3 sigma"),
-    ),
-}
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ProjectInfo:
+    """``[project]``: what the report's cover says."""
+
+    name: str = key(REQUIRED, kind="str", doc="shown on the report")
+    site: str = key("", kind="str", doc="plant and location")
+    epoch: str = key(REQUIRED, kind="date", doc="date of the photography, ISO 8601")
+    tower: str = key("", kind="str", doc="tower identifier at the site")
+    simulated: bool = key(False, kind="bool", doc="true for a simulated survey (stated on the report)")
+    description: str = key("", kind="str", doc="free text: method, conditions, weather, operating state")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Camera:
+    """``[camera.<name>]``: one camera, its units, nominal interior, format and a-priori precision."""
+
+    units: str = key(REQUIRED, kind="str", doc="coordinate units of observations.csv for this camera",
+                     choices=("mm", "px"))
+    principal_distance: float = key(REQUIRED, kind="float", unit="mm", doc="c, nominal or precalibrated",
+                                    **POSITIVE)
+    principal_point: tuple = key((0.0, 0.0), kind="pair", unit="mm",
+                                 doc="xp, yp from the plate centre, x right, y up")
+    format: tuple | None = key(None, kind="pair", unit="mm", doc="plate width, height (units = \"mm\")",
+                               **POSITIVE)
+    pixel_size: float | None = key(None, kind="float", unit="mm", doc="pixel pitch (units = \"px\")", **POSITIVE)
+    image_size: tuple | None = key(None, kind="pair", unit="px", doc="image width, height (units = \"px\")",
+                                   **POSITIVE)
+    sigma: float = key(REQUIRED, kind="float", unit="units",
+                       doc="a-priori standard deviation of one image coordinate", **POSITIVE)
+    sigma_principal_distance: float | None = key(
+        None, kind="float", unit="mm", doc="a-priori sigma of c for the calibrate stage (default: c free)",
+        **POSITIVE)
+    sigma_principal_point: float | None = key(
+        None, kind="float", unit="mm", doc="a-priori sigma of xp and yp for the calibrate stage (default: free)",
+        **POSITIVE)
+    K1: float = key(0.0, kind="float", unit="mm^-2", doc="a-priori value of K1 (eq. 3.1); held at it when not "
+                    "estimated")
+    K2: float = key(0.0, kind="float", unit="mm^-4", doc="a-priori value of K2 (eq. 3.1); held at it when not "
+                    "estimated")
+    K3: float = key(0.0, kind="float", unit="mm^-6", doc="a-priori value of K3 (eq. 3.1); held at it when not "
+                    "estimated")
+    P1: float = key(0.0, kind="float", unit="mm^-1", doc="a-priori value of P1 (eq. 3.1); held at it when not "
+                    "estimated")
+    P2: float = key(0.0, kind="float", unit="mm^-1", doc="a-priori value of P2 (eq. 3.1); held at it when not "
+                    "estimated")
+    sigma_K1: float | None = key(None, kind="float", unit="mm^-2", doc="a-priori sigma of K1 (default: free when "
+                                 "estimated)", **POSITIVE)
+    sigma_K2: float | None = key(None, kind="float", unit="mm^-4", doc="a-priori sigma of K2 (default: free when "
+                                 "estimated)", **POSITIVE)
+    sigma_K3: float | None = key(None, kind="float", unit="mm^-6", doc="a-priori sigma of K3 (default: free when "
+                                 "estimated)", **POSITIVE)
+    sigma_P1: float | None = key(None, kind="float", unit="mm^-1", doc="a-priori sigma of P1 (default: free when "
+                                 "estimated)", **POSITIVE)
+    sigma_P2: float | None = key(None, kind="float", unit="mm^-1", doc="a-priori sigma of P2 (default: free when "
+                                 "estimated)", **POSITIVE)
+
+    @property
+    def format_mm(self) -> tuple[float, float]:
+        """Plate width and height in mm (derived from the image size for a pixel camera)."""
+        if self.units == "px":
+            return (self.image_size[0] * self.pixel_size, self.image_size[1] * self.pixel_size)
+        return self.format
+
+    @property
+    def unit_mm(self) -> float:
+        """Millimetres per unit of observations.csv (1 for plate mm, the pixel pitch for pixels)."""
+        return 1.0 if self.units == "mm" else self.pixel_size
+
+    @property
+    def sigma_mm(self) -> float:
+        """The a-priori sigma of one image coordinate in plate mm."""
+        return self.sigma * self.unit_mm
+
+    def distortion(self) -> dict[str, float]:
+        """The a-priori K1..P2 (eq. 3.1, mm-based units)."""
+        return {t: getattr(self, t) for t in DISTORTION_TERMS}
+
+    def distortion_sigma(self, term: str) -> float | None:
+        """The a-priori sigma of one term, None where the term is free."""
+        return getattr(self, f"sigma_{term}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Stations:
+    """``[stations]``: which camera took each photograph."""
+
+    camera: str | None = key(None, kind="str", doc="camera of every station not listed in camera_of")
+    camera_of: dict = key({}, kind="table[str]", doc="per-station camera: station = camera name")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Calibration:
+    """``[calibration]``: the self-calibrating adjustment (calibrate stage)."""
+
+    interior: str = key("per-station", kind="str", choices=("per-station", "per-camera"),
+                        doc="interior orientation per photograph or per camera")
+    distortion: tuple = key(DISTORTION_TERMS, kind="list[str]", choices=DISTORTION_TERMS,
+                            doc="terms of eq. 3.1 to estimate")
+    correlation_limit: float = key(0.98, kind="float", low=0.0, high=1.0, low_open=True,
+                                   doc="warn when two calibration parameters correlate beyond this (not "
+                                       "separable by the network)")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Adjustment:
+    """``[adjustment]``: the block adjustments (triangulate and calibrate stages)."""
+
+    constraint_weight: float = key(1e8, kind="float", doc="k of eq. 2.10: weight of each DLT constraint relative "
+                                   "to one image coordinate", **POSITIVE)
+    max_iterations: int = key(30, kind="int", low=1, doc="Gauss-Newton iterations at most, per adjustment")
+    reject_blunders: bool = key(True, kind="bool", doc="data snooping: reject gross errors in rounds")
+    alpha: float = key(0.001, kind="float", low=0.0, high=1.0, low_open=True, high_open=True,
+                       doc="significance level of the blunder test, per image point")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Design:
+    """``[design]``: the design meridian of the shell (fit stage)."""
+
+    shape: str | None = key(None, kind="str", doc="design meridian",
+                            choices=("hyperboloid", "two-hyperbolas", "meridian-table"))
+    throat_radius: float | None = key(None, kind="float", unit="m", doc="radius at the throat", **POSITIVE)
+    c: float | None = key(None, kind="float", unit="m", doc="imaginary semi-axis of the hyperboloid (shape = "
+                          "hyperboloid)", **POSITIVE)
+    c_lower: float | None = key(None, kind="float", unit="m", doc="c below the throat (shape = two-hyperbolas)",
+                                **POSITIVE)
+    c_upper: float | None = key(None, kind="float", unit="m", doc="c above the throat (shape = two-hyperbolas)",
+                                **POSITIVE)
+    meridian_table: str | None = key(None, kind="str", doc="CSV of height_m, radius_m (shape = meridian-table)")
+    throat_height: float | None = key(None, kind="float", unit="m", doc="height of the throat above the base")
+    bottom_height: float | None = key(None, kind="float", unit="m",
+                                      doc="height of the shell's lower edge above the base")
+    top_height: float | None = key(None, kind="float", unit="m", doc="height of the shell's upper edge above the "
+                                   "base")
+    wall_thickness: float | None = key(None, kind="float", unit="m", doc="design wall thickness of the shell "
+                                       "(mid-shell)", **POSITIVE)
+
+    REQUIRED_BY_SHAPE = {"hyperboloid": ("throat_radius", "c", "throat_height"),
+                         "two-hyperbolas": ("throat_radius", "c_lower", "c_upper", "throat_height"),
+                         "meridian-table": ("meridian_table", "throat_height"), None: ()}
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Tolerance:
+    """``[tolerance]``: the allowed deviation from design (fit stage)."""
+
+    deviation_mm: float | None = key(None, kind="float", unit="mm", doc="allowed deviation from design; default: "
+                                     "the smaller of half the wall thickness and 100 mm", **POSITIVE)
+    source: str = key("", kind="str", doc="where the tolerance comes from (printed on the report)")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class FitSettings:
+    """``[fit]``: the hyperboloid fit and the tower frame (fit stage)."""
+
+    azimuth_reference_target: str | None = key(None, kind="str",
+                                               doc="target whose direction from the axis is azimuth 0")
+    azimuth_reference_station: str | None = key(None, kind="str",
+                                                doc="station whose direction from the axis is azimuth 0")
+    azimuth_reference_bearing: float | None = key(None, kind="float", unit="deg",
+                                                  doc="azimuth 0 as a bearing in the object frame")
+    azimuth_sense: str = key("clockwise", kind="str", choices=("clockwise", "anticlockwise"),
+                             doc="sense of increasing azimuth, seen from above")
+    outlier_k: float = key(5.0, kind="float", doc="points off the shell, excluded from the fit: deviation from "
+                           "the median beyond k x 1.4826 x MAD and 3 sigma", **POSITIVE)
+
+
+# table name in project.toml -> its dataclass (``camera`` holds one Camera per name)
+TABLES: dict[str, type] = {"project": ProjectInfo, "camera": Camera, "stations": Stations,
+                           "calibration": Calibration, "adjustment": Adjustment, "design": Design,
+                           "tolerance": Tolerance, "fit": FitSettings}
 REQUIRED_TABLES = ("project", "camera", "stations")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Settings:
+    """A validated project.toml: one typed table per attribute."""
+
+    project: ProjectInfo
+    camera: dict[str, Camera]
+    stations: Stations
+    calibration: Calibration
+    adjustment: Adjustment
+    design: Design
+    tolerance: Tolerance
+    fit: FitSettings
+
+    def camera_of_station(self, station: str) -> str | None:
+        """The camera name of a station ([stations] camera_of, else camera)."""
+        return self.stations.camera_of.get(station, self.stations.camera)
+
+    def table_records(self) -> dict[str, dict]:
+        """Every table as JSON-ready values (``camera`` as one record per camera)."""
+        out = {name: _record(getattr(self, name)) for name in TABLES if name != "camera"}
+        out["camera"] = {name: _record(cam) for name, cam in self.camera.items()}
+        return {name: out[name] for name in TABLES}
+
+
+def _record(table) -> dict:
+    return {f.name: _plain(getattr(table, f.name)) for f in dataclasses.fields(table)}
+
+
+def _plain(value):
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, dict):
+        return dict(value)
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# validation
 
 
 def _nearest(name: str, known) -> str:
@@ -120,30 +268,56 @@ def _nearest(name: str, known) -> str:
     return f" (did you mean '{match[0]}'?)" if match else ""
 
 
-def _check_value(key: Key, value, where: str, file: str):
+def _number(value) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def _check_range(meta: dict, value, fail):
+    low, high = meta["low"], meta["high"]
+    too_low = low is not None and (value <= low if meta["low_open"] else value < low)
+    too_high = high is not None and (value >= high if meta["high_open"] else value > high)
+    if too_low or too_high:
+        left = "(" if meta["low_open"] else "["
+        right = ")" if meta["high_open"] else "]"
+        lo = "-inf" if low is None else f"{low:g}"
+        hi = "inf" if high is None else f"{high:g}"
+        if low == 0.0 and meta["low_open"] and high is None:
+            fail("must be positive")
+        fail(f"must lie in {left}{lo}, {hi}{right}")
+
+
+def _check_value(meta: dict, value, where: str, file: str):
+    """The value of one key, converted to its kind, or a PipelineError naming key and value."""
     def fail(msg):
         raise PipelineError(msg, file=file, column=where, value=value)
 
-    kind = key.kind
+    kind = meta["kind"]
+    choices = meta["choices"]
     if kind == "str":
         if not isinstance(value, str):
             fail("must be a text string")
-        if key.choices and value not in key.choices:
-            fail(f"must be one of {', '.join(key.choices)}{_nearest(value, key.choices)}")
+        if choices and value not in choices:
+            fail(f"must be one of {', '.join(choices)}{_nearest(value, choices)}")
         return value
     if kind == "bool":
         if not isinstance(value, bool):
             fail("must be true or false")
         return value
-    if kind in ("float", "int"):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if kind == "int":
+        if not _number(value) or value != int(value):
+            fail("must be a whole number")
+        _check_range(meta, value, fail)
+        return int(value)
+    if kind == "float":
+        if not _number(value):
             fail("must be a finite number")
-        return float(value) if kind == "float" else int(value)
+        _check_range(meta, value, fail)
+        return float(value)
     if kind == "pair":
-        if (not isinstance(value, list) or len(value) != 2
-                or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
-                       for v in value)):
+        if not isinstance(value, list) or len(value) != 2 or not all(_number(v) for v in value):
             fail("must be a list of two finite numbers")
+        for v in value:
+            _check_range(meta, v, lambda msg: fail(msg.replace("must", "each must")))
         return (float(value[0]), float(value[1]))
     if kind == "date":
         if isinstance(value, datetime.date):
@@ -158,11 +332,11 @@ def _check_value(key: Key, value, where: str, file: str):
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             fail("must be a list of text strings")
         for v in value:
-            if key.choices and v not in key.choices:
-                fail(f"unknown term '{v}', known: {', '.join(key.choices)}{_nearest(v, key.choices)}")
+            if choices and v not in choices:
+                fail(f"unknown term '{v}', known: {', '.join(choices)}{_nearest(v, choices)}")
         if len(set(value)) != len(value):
             fail("lists a term twice")
-        return list(value)
+        return tuple(value)
     if kind == "table[str]":
         if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
             fail("must be a table of text values")
@@ -170,121 +344,155 @@ def _check_value(key: Key, value, where: str, file: str):
     raise AssertionError(kind)
 
 
-def _check_table(raw: dict, keys: tuple[Key, ...], prefix: str, file: str) -> dict:
-    known = {k.name: k for k in keys}
+def _table(cls: type, raw: dict, prefix: str, file: str):
+    """One table's dataclass from its raw TOML values: unknown and missing keys are errors."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     for name in raw:
-        if name not in known:
-            raise PipelineError(f"unknown key{_nearest(name, known)}", file=file, column=f"{prefix}.{name}")
-    out = {}
-    for key in keys:
-        if key.name in raw:
-            out[key.name] = _check_value(key, raw[key.name], f"{prefix}.{key.name}", file)
-        elif key.required:
-            raise PipelineError("required key is missing", file=file, column=f"{prefix}.{key.name}")
-        else:
-            out[key.name] = key.default
-    return out
+        if name not in fields:
+            raise PipelineError(f"unknown key{_nearest(name, fields)}", file=file, column=f"{prefix}.{name}")
+    values = {}
+    for name, f in fields.items():
+        if name in raw:
+            values[name] = _check_value(f.metadata, raw[name], f"{prefix}.{name}", file)
+        elif f.metadata.get("required"):
+            raise PipelineError("required key is missing", file=file, column=f"{prefix}.{name}")
+    return cls(**values)
 
 
-def _check_camera(name: str, cam: dict, file: str) -> dict:
+def _check_camera(name: str, cam: Camera, file: str) -> Camera:
     where = f"camera.{name}"
-    if cam["units"] == "mm":
-        if cam["format"] is None:
-            raise PipelineError("units = \"mm\" needs format = [width, height]", file=file,
-                                column=f"{where}.format")
-        for v in cam["format"]:
-            if v <= 0:
-                raise PipelineError("format must be positive", file=file, column=f"{where}.format", value=v)
-    else:
+    if cam.units == "mm" and cam.format is None:
+        raise PipelineError("units = \"mm\" needs format = [width, height]", file=file, column=f"{where}.format")
+    if cam.units == "px":
         for k in ("pixel_size", "image_size"):
-            if cam[k] is None:
+            if getattr(cam, k) is None:
                 raise PipelineError(f"units = \"px\" needs {k}", file=file, column=f"{where}.{k}")
-        if cam["pixel_size"] <= 0:
-            raise PipelineError("must be positive", file=file, column=f"{where}.pixel_size",
-                                value=cam["pixel_size"])
-        for v in cam["image_size"]:
-            if v <= 0 or v != int(v):
-                raise PipelineError("must be positive whole pixels", file=file,
-                                    column=f"{where}.image_size", value=v)
-        cam["format"] = (cam["image_size"][0] * cam["pixel_size"], cam["image_size"][1] * cam["pixel_size"])
-    if cam["principal_distance"] <= 0:
-        raise PipelineError("must be positive", file=file, column=f"{where}.principal_distance",
-                            value=cam["principal_distance"])
-    if cam["sigma"] <= 0:
-        raise PipelineError("must be positive", file=file, column=f"{where}.sigma", value=cam["sigma"])
-    for k in ("sigma_principal_distance", "sigma_principal_point") + tuple(f"sigma_{t}" for t in DISTORTION_TERMS):
-        if cam[k] is not None and not cam[k] > 0:
-            raise PipelineError("must be positive (omit the key to leave the parameter free)", file=file,
-                                column=f"{where}.{k}", value=cam[k])
-    scale = 1.0 if cam["units"] == "mm" else cam["pixel_size"]
-    cam["sigma_mm"] = cam["sigma"] * scale
+        for v in cam.image_size:
+            if v != int(v):
+                raise PipelineError("must be positive whole pixels", file=file, column=f"{where}.image_size",
+                                    value=v)
     return cam
 
 
-def load_project(path: Path) -> dict:
-    """Read and validate project.toml; return the resolved configuration.
+def _check_cross_keys(settings: Settings, file: str):
+    """Checks that involve more than one key."""
+    cameras = settings.camera
+    stations = settings.stations
+    for where, cam_name in [("stations.camera", stations.camera)] + [
+            (f"stations.camera_of.{s}", c) for s, c in stations.camera_of.items()]:
+        if cam_name is not None and cam_name not in cameras:
+            raise PipelineError(f"unknown camera{_nearest(cam_name, cameras)}", file=file, column=where,
+                                value=cam_name)
+    refs = [k for k in ("azimuth_reference_target", "azimuth_reference_station", "azimuth_reference_bearing")
+            if getattr(settings.fit, k) is not None]
+    if len(refs) > 1:
+        raise PipelineError(f"give one azimuth reference, not {len(refs)}", file=file, column=f"fit.{refs[1]}")
+    design = settings.design
+    for name in Design.REQUIRED_BY_SHAPE[design.shape]:
+        if getattr(design, name) is None:
+            raise PipelineError(f"design shape '{design.shape}' needs {name}", file=file, column=f"design.{name}")
+    if design.bottom_height is not None and design.top_height is not None \
+            and not design.top_height > design.bottom_height:
+        raise PipelineError(f"the shell's top must lie above its bottom ({design.bottom_height:g} m)", file=file,
+                            column="design.top_height", value=design.top_height)
 
-    Every known key is present in the result, with its default where the file
-    omits it.  Camera tables gain ``format`` (mm, derived for pixel cameras)
-    and ``sigma_mm``.
+
+def _read_toml(path: Path) -> dict:
+    file = Path(path).name
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8-sig"))
+    except FileNotFoundError:
+        raise PipelineError("required file is missing", file=path) from None
+    except IsADirectoryError:
+        raise PipelineError("is a folder, not a file", file=path) from None
+    except PermissionError:
+        raise PipelineError("cannot be read (permission denied)", file=path) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PipelineError(f"malformed TOML: {exc}", file=file) from None
+    except UnicodeDecodeError as exc:
+        raise PipelineError(f"not UTF-8 text: {exc}", file=file) from None
+
+
+def load_settings(path: Path) -> Settings:
+    """Read and validate project.toml.
+
+    Parameters
+    ----------
+    path : the project.toml file
+
+    Returns
+    -------
+    Settings, every key present (its default where the file omits it); with one camera and no
+    ``stations.camera``, that camera is every station's.
 
     Raises
     ------
     PipelineError naming the file, key and value of the first problem.
     """
     file = Path(path).name
-    try:
-        raw = tomllib.loads(Path(path).read_text(encoding="utf-8-sig"))
-    except FileNotFoundError:
-        raise PipelineError("required file is missing", file=path) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise PipelineError(f"malformed TOML: {exc}", file=file) from None
-    except UnicodeDecodeError as exc:
-        raise PipelineError(f"not UTF-8 text: {exc}", file=file) from None
-
-    known_tables = set(SCHEMA) | {"camera"}
+    raw = _read_toml(path)
     for table in raw:
-        if table not in known_tables:
-            raise PipelineError(f"unknown table{_nearest(table, known_tables)}", file=file, column=f"[{table}]")
+        if table not in TABLES:
+            raise PipelineError(f"unknown table{_nearest(table, TABLES)}", file=file, column=f"[{table}]")
         if not isinstance(raw[table], dict):
             raise PipelineError("must be a table", file=file, column=table)
     for table in REQUIRED_TABLES:
         if table not in raw:
             raise PipelineError("required table is missing", file=file, column=f"[{table}]")
-
-    config = {name: _check_table(raw.get(name, {}), keys, name, file) for name, keys in SCHEMA.items()}
-    cameras = {}
     if not raw["camera"]:
         raise PipelineError("at least one [camera.<name>] table is needed", file=file, column="[camera]")
+    cameras = {}
     for name, table in raw["camera"].items():
         if not isinstance(table, dict):
             raise PipelineError("must be a table [camera.<name>]", file=file, column=f"camera.{name}")
-        cameras[name] = _check_camera(name, _check_table(table, CAMERA_KEYS, f"camera.{name}", file), file)
-    config["camera"] = cameras
+        cameras[name] = _check_camera(name, _table(Camera, table, f"camera.{name}", file), file)
+    tables = {name: _table(cls, raw.get(name, {}), name, file) for name, cls in TABLES.items() if name != "camera"}
+    if tables["stations"].camera is None and len(cameras) == 1:
+        tables["stations"] = dataclasses.replace(tables["stations"], camera=next(iter(cameras)))
+    settings = Settings(camera=cameras, **tables)
+    _check_cross_keys(settings, file)
+    return settings
 
-    stations = config["stations"]
-    if stations["camera"] is None and len(cameras) == 1:
-        stations["camera"] = next(iter(cameras))
-    for where, cam_name in [("stations.camera", stations["camera"])] + [
-            (f"stations.camera_of.{s}", c) for s, c in stations["camera_of"].items()]:
-        if cam_name is not None and cam_name not in cameras:
-            raise PipelineError(f"unknown camera{_nearest(cam_name, cameras)}", file=file, column=where,
-                                value=cam_name)
-    refs = [k for k in ("azimuth_reference_target", "azimuth_reference_station", "azimuth_reference_bearing")
-            if config["fit"][k] is not None]
-    if len(refs) > 1:
-        raise PipelineError(f"give one azimuth reference, not {len(refs)}", file=file, column=f"fit.{refs[1]}")
-    return config
+
+def write_table_records(settings: Settings, folder: Path) -> list[str]:
+    """Write ``<folder>/<table>.json`` for every table, leaving a file whose content is unchanged untouched.
+
+    Make compares the files' times: a stage that depends only on ``adjustment.json`` is not re-run
+    when another table of project.toml changes.  Returns the names of the files rewritten.
+    """
+    import json
+
+    from .tables import replace_if_changed
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    changed = []
+    for name, record in settings.table_records().items():
+        text = json.dumps(record, indent=2, sort_keys=True) + "\n"
+        if replace_if_changed(folder / f"{name}.json", text.encode()):
+            changed.append(name)
+    return changed
 
 
 def schema_as_markdown() -> str:
     """The key reference as a Markdown table (for the README)."""
     rows = ["| key | type | default | unit | meaning |", "| --- | --- | --- | --- | --- |"]
-    tables = list(SCHEMA.items())
-    tables.insert(1, ("camera.<name>", CAMERA_KEYS))
-    for table, keys in tables:
-        for k in keys:
-            default = "required" if k.required else ("" if k.default is None else repr(k.default))
-            choices = f" ({' / '.join(k.choices)})" if k.choices else ""
-            rows.append(f"| `{table}.{k.name}` | {k.kind} | {default} | {k.unit} | {k.description}{choices} |")
+    for table, cls in TABLES.items():
+        prefix = "camera.<name>" if table == "camera" else table
+        for f in dataclasses.fields(cls):
+            meta = f.metadata
+            if meta.get("required"):
+                default = "required"
+            else:
+                value = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                default = "" if value is None else repr(value if meta["kind"] == "pair" else _plain(value))
+            choices = f" ({' / '.join(meta['choices'])})" if meta["choices"] else ""
+            rows.append(f"| `{prefix}.{f.name}` | {meta['kind']} | {default} | {meta['unit']} | "
+                        f"{meta['doc']}{choices} |")
     return "\n".join(rows)
+
+
+def default_of(cls: type, name: str) -> Any:
+    """The default of one key (for documentation and tests)."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    return f.default if f.default is not dataclasses.MISSING else f.default_factory()

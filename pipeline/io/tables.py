@@ -40,6 +40,31 @@ def provenance(stage: str, inputs: dict[str, str]) -> dict:
     return {"stage": stage, "package": "tower-inspect", "version": __version__, "inputs": inputs}
 
 
+def write_atomically(path: Path, data: bytes):
+    """Write ``data`` to ``path`` through a temporary file beside it and a rename: all or nothing."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def replace_if_changed(path: Path, data: bytes) -> bool:
+    """Write ``data`` atomically unless ``path`` already holds exactly it (its time then stays, for Make).
+
+    Returns whether the file was written.
+    """
+    path = Path(path)
+    if path.is_file() and path.read_bytes() == data:
+        return False
+    write_atomically(path, data)
+    return True
+
+
 def read_parquet(path: Path) -> pd.DataFrame:
     return pd.read_parquet(path)
 

@@ -29,6 +29,7 @@ import pandas as pd
 
 from ..core import hyperboloid as hb
 from ..errors import PipelineError
+from ..io.csvfiles import read_meridian_table
 from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
 
 log = logging.getLogger("pipeline.fit")
@@ -56,33 +57,6 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
             "datum_kind": read_json(folder / "summary.json").get("datum_kind", "free"),
             "config": config, "design_table": design_table,
             "inputs": read_provenance(folder / "points.parquet")["inputs"]}
-
-
-def read_meridian_table(path: Path) -> pd.DataFrame:
-    """A design meridian: ``height_m`` (above the base), ``radius_m``; strictly increasing heights."""
-    if not path.is_file():
-        raise PipelineError("design meridian table is missing", file=path)
-    table = pd.read_csv(path, encoding="utf-8-sig")
-    for col in ("height_m", "radius_m"):
-        if col not in table:
-            raise PipelineError("required column is missing", file=path.name, column=col)
-        values = pd.to_numeric(table[col], errors="coerce")
-        bad = np.flatnonzero(~np.isfinite(values.to_numpy(float)))
-        if len(bad):
-            raise PipelineError("not a number", file=path.name, line=int(bad[0]) + 2, column=col,
-                                value=table[col].iloc[bad[0]])
-        table[col] = values
-    steps = np.flatnonzero(np.diff(table["height_m"].to_numpy()) <= 0)
-    if len(steps):
-        raise PipelineError("heights must increase", file=path.name, line=int(steps[0]) + 3, column="height_m",
-                            value=table["height_m"].iloc[steps[0] + 1])
-    small = np.flatnonzero(table["radius_m"].to_numpy() <= 0)
-    if len(small):
-        raise PipelineError("must be positive", file=path.name, line=int(small[0]) + 2, column="radius_m",
-                            value=table["radius_m"].iloc[small[0]])
-    if len(table) < 2:
-        raise PipelineError("at least two rows are needed", file=path.name)
-    return table[["height_m", "radius_m"]]
 
 
 def covariances(points: pd.DataFrame) -> np.ndarray:

@@ -27,6 +27,7 @@ import scipy.interpolate  # noqa: E402
 
 from ..core import hyperboloid as hb  # noqa: E402
 from ..errors import PipelineError  # noqa: E402
+from ..io.csvfiles import read_meridian_table  # noqa: E402
 from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_provenance  # noqa: E402
 
 log = logging.getLogger("pipeline.render")
@@ -552,7 +553,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     if inputs["config"]["design"].get("shape") == "meridian-table":
         from . import fit as fit_stage
 
-        inputs["design_table"] = fit_stage.read_meridian_table(Path(project_dir) / inputs["config"]["design"]["meridian_table"])
+        inputs["design_table"] = read_meridian_table(Path(project_dir) / inputs["config"]["design"]["meridian_table"])
     record = provenance(STAGE, inputs["inputs"])
     with StageOutputs(Path(build_dir) / STAGE, record, last="figures.json") as files:
         out = run(inputs, files.scratch)
