@@ -28,7 +28,31 @@ SAMPLE_PROJECTS := $(notdir $(patsubst %/,%,$(dir $(wildcard $(ROOT)/sample_proj
 
 INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
           $(wildcard $(PROJECT_DIR)/distances.csv $(PROJECT_DIR)/control.csv)
-SHARED_CODE := $(wildcard $(ROOT)/pipeline/*.py $(ROOT)/pipeline/io/*.py) $(ROOT)/pipeline/core/geometry.py
+
+# project.toml split into one file per table (build/<project>/settings/<table>.json), each rewritten only
+# when its content changes: a stage depends on the tables it reads and on nothing else of project.toml.
+# The split runs while this Makefile is read, so that Make compares the files' times as they are now;
+# an invalid project.toml stops here with the pipeline's one-line message.
+SETTINGS_DIR := $(BUILD_DIR)/settings
+STAGE_GOALS := import triangulate calibrate fit render report
+ifneq ($(filter $(STAGE_GOALS) $(BUILD_DIR)/%,$(MAKECMDGOALS)),)
+ifneq ($(wildcard $(VENV_STAMP)),)
+SETTINGS_ERROR := $(shell PYTHONPATH=$(ROOT) $(PY) -m pipeline settings $(PROJECT_DIR) --out $(SETTINGS_DIR) 2>&1 >/dev/null | tail -1)
+ifneq ($(SETTINGS_ERROR),)
+$(error $(SETTINGS_ERROR))
+endif
+endif
+endif
+settings = $(addprefix $(SETTINGS_DIR)/,$(addsuffix .json,$(1)))
+ALL_SETTINGS := $(call settings,project camera stations calibration adjustment design tolerance fit)
+
+# the code each stage runs
+PKG := $(ROOT)/pipeline
+COMMON_CODE := $(wildcard $(PKG)/*.py $(PKG)/io/*.py) $(PKG)/core/distortion.py $(PKG)/core/geometry.py
+BLOCK_CODE := $(addprefix $(PKG)/core/,block.py blunders.py covariance.py datum.py dlt.py gauss_newton.py \
+              initial.py normals.py) $(wildcard $(PKG)/core/orientation/*.py)
+SHAPE_CODE := $(PKG)/core/design.py $(PKG)/core/covariance.py $(wildcard $(PKG)/core/hyperboloid*.py $(PKG)/core/shell*.py)
+RENDER_CODE := $(wildcard $(PKG)/render/*.py)
 
 IMPORT_OUT := $(BUILD_DIR)/import/observations.parquet
 TRIANGULATE_OUT := $(BUILD_DIR)/triangulate/points.parquet
@@ -61,25 +85,32 @@ report: $(REPORT_OUT) ## the PDF inspection report, build/<project>/report.pdf
 reports: ## the report of every sample project
 	@set -e; for p in $(SAMPLE_PROJECTS); do $(MAKE) --no-print-directory report PROJECT=$$p; done
 
-$(IMPORT_OUT): $(INPUTS) $(SHARED_CODE) $(ROOT)/pipeline/stages/import_.py | $(VENV_STAMP)
+$(ALL_SETTINGS): | $(VENV_STAMP)
+	$(RUN) settings $(PROJECT_DIR) --out $(SETTINGS_DIR)
+
+$(IMPORT_OUT): $(filter-out $(PROJECT_DIR)/project.toml,$(INPUTS)) $(call settings,camera stations) \
+               $(COMMON_CODE) $(PKG)/stages/import_.py | $(VENV_STAMP)
 	$(RUN) import $(PROJECT_DIR) --build $(BUILD_DIR)
 
-ADJUSTMENT_CODE := $(addprefix $(ROOT)/pipeline/core/,gauss_newton.py normals.py dlt.py orientation.py)
-
-$(TRIANGULATE_OUT): $(IMPORT_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(ROOT)/pipeline/stages/triangulate.py | $(VENV_STAMP)
+$(TRIANGULATE_OUT): $(IMPORT_OUT) $(call settings,adjustment) $(COMMON_CODE) $(BLOCK_CODE) \
+                    $(PKG)/stages/triangulate.py | $(VENV_STAMP)
 	$(RUN) triangulate $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(SHARED_CODE) $(ADJUSTMENT_CODE) $(addprefix $(ROOT)/pipeline/,stages/triangulate.py core/selfcal.py stages/calibrate.py) | $(VENV_STAMP)
+$(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(call settings,adjustment calibration camera) $(COMMON_CODE) $(BLOCK_CODE) \
+                  $(addprefix $(PKG)/core/,selfcal.py calibration.py) $(PKG)/stages/calibrate.py | $(VENV_STAMP)
 	$(RUN) calibrate $(PROJECT_DIR) --build $(BUILD_DIR)
 
 # the fit also reads a design meridian table, a CSV in the project folder
-$(FIT_OUT): $(CALIBRATE_OUT) $(SHARED_CODE) $(addprefix $(ROOT)/pipeline/,core/hyperboloid.py stages/fit.py) $(wildcard $(PROJECT_DIR)/*.csv) | $(VENV_STAMP)
+$(FIT_OUT): $(CALIBRATE_OUT) $(call settings,design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
+            $(PKG)/stages/fit.py $(wildcard $(PROJECT_DIR)/*.csv) | $(VENV_STAMP)
 	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(RENDER_OUT): $(FIT_OUT) $(SHARED_CODE) $(ROOT)/pipeline/stages/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
+$(RENDER_OUT): $(FIT_OUT) $(call settings,project design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
+               $(RENDER_CODE) $(PKG)/stages/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(REPORT_OUT): $(RENDER_OUT) $(SHARED_CODE) $(ROOT)/pipeline/stages/report.py $(wildcard $(ROOT)/templates/*) | $(VENV_STAMP) $(SYSDEPS_STAMP)
+$(REPORT_OUT): $(RENDER_OUT) $(ALL_SETTINGS) $(COMMON_CODE) $(RENDER_CODE) $(PKG)/stages/report.py \
+               $(wildcard $(ROOT)/templates/*) | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
 
 venv: $(VENV_STAMP) ## create .venv with the pinned packages

@@ -22,19 +22,14 @@ from pathlib import Path
 import numpy as np
 import threadpoolctl
 
-from pipeline.core import gauss_newton as adjust
-
-from pipeline.core import dlt
-
-from pipeline.core import geometry
-
-from pipeline.stages import import_ as import_survey
-
-from pipeline.core import normals
-
 from pipeline import simulate
-
-from pipeline.stages import triangulate
+from pipeline.core import block as blocks
+from pipeline.core import geometry, normals
+from pipeline.core.datum import choose_minimal_datum
+from pipeline.core.gauss_newton import Options, adjust
+from pipeline.core.initial import approximate
+from pipeline.io.blocks import load_block
+from pipeline.stages import import_ as import_survey
 
 from .scenes import ring_network
 
@@ -65,21 +60,20 @@ def whole_stage(folder: Path, build: Path):
 
 def single_adjustment(block, a_mm, X_m):
     """One adjustment of the DLT block to convergence (no blunder rounds, no covariances)."""
-    c0 = float(np.median(block.interior["c"]))
     ok = np.all(np.isfinite(X_m), axis=1)
-    norm = dlt.Normalisation.from_points(X_m[ok], c0)
-    p_idx = block.obs["point_index"].to_numpy()
-    s_idx = block.obs["station_index"].to_numpy()
+    norm = blocks.normalisation(block, X_m)
+    p_idx = block.obs.point_index
     active = ok[p_idx]
     used = np.unique(p_idx[active])
     point_map = np.full(len(block.point_ids), -1)
     point_map[used] = np.arange(len(used))
     start = time.perf_counter()
-    model = triangulate.build_model(block, norm, (0, 1, 2, 3, 4), active, point_map)
-    topo = normals.Topology(s_idx[active], point_map[p_idx[active]], len(block.station_ids), len(used), p=11)
+    model = blocks.dlt_model(block, norm).restricted(active, point_map)
+    topo = normals.Topology(block.obs.station_index[active], point_map[p_idx[active]], len(block.station_ids),
+                            len(used), p=11)
     Xn = norm.points_to_normal(X_m[used])
-    datum = adjust.choose_minimal_datum(Xn, np.arange(len(used)), fix_scale=True)
-    sol = adjust.adjust(model, norm.dlt_to_normal(a_mm), Xn, np.zeros(0), topo, datum, adjust.Options())
+    datum = choose_minimal_datum(Xn, np.arange(len(used)), fix_scale=True)
+    sol = adjust(model, norm.dlt_to_normal(a_mm), Xn, np.zeros(0), topo, datum, Options())
     wall = time.perf_counter() - start
     return wall, sol, active, used
 
@@ -101,20 +95,20 @@ def run() -> bool:
           f"[targets 20 s, 2 GB: {'met' if ok else 'MISSED'}]")
 
     with threadpoolctl.threadpool_limits(1):
-        block = triangulate.load_block(tables)
-        a_mm, X_m, _ = triangulate.approximate(block)
+        block, _ = load_block(tables, tables["settings"].adjustment)
+        a_mm, X_m, _ = approximate(block)
         ours, sol, active, used = single_adjustment(block, a_mm, X_m)
     our_cost = 0.5 * float(np.sum(sol.terms.r ** 2))
     print(f"adjustment (this pipeline, DLT, Schur over 3x3 point blocks): {ours:6.2f} s, "
           f"{len(sol.iterations)} iterations, sigma0 {sol.sigma0:.3f}, final image cost {our_cost:.6f}")
 
-    obs = block.obs[active]
-    xy = obs[["x", "y"]].to_numpy()
-    sigma = obs["sigma_x"].to_numpy()
-    si = obs["station_index"].to_numpy()
+    obs = block.obs.select(active)
+    xy = obs.xy
+    sigma = obs.sigma[:, 0]
+    si = obs.station_index
     remap = np.full(len(block.point_ids), -1)
     remap[used] = np.arange(len(used))
-    pi = remap[obs["point_index"].to_numpy()]
+    pi = remap[obs.point_index]
     inner = block.interior
     phys = [geometry.physical_from_dlt(a) for a in a_mm]
     T0 = np.stack([p["T"] for p in phys])
@@ -122,8 +116,7 @@ def run() -> bool:
     X0 = X_m[used]
     try:
         from . import baselines
-        cer = baselines.ceres_bundle(xy, sigma, si, pi, inner["c"].to_numpy(), inner["xp"].to_numpy(),
-                                     inner["yp"].to_numpy(), C0, T0, X0)
+        cer = baselines.ceres_bundle(xy, sigma, si, pi, inner[:, 0], inner[:, 1], inner[:, 2], C0, T0, X0)
         ratio = cer["time_s"] / ours
         ok = ratio >= 1.0
         ok_all &= ok
@@ -138,10 +131,10 @@ def run() -> bool:
         return ok_all
     from . import baselines
     xbar, s = baselines.normalisation(X0)
-    c0 = float(np.median(inner["c"]))
+    c0 = float(np.median(inner[:, 0]))
     A0 = baselines.normalise_dlt(a_mm, c0, xbar, s)
-    sci = baselines.scipy_dlt(xy, sigma, si, pi, inner["c"].to_numpy(), inner["xp"].to_numpy(),
-                              inner["yp"].to_numpy(), A0, X0, c0, k=1e8, jac="analytic",
+    sci = baselines.scipy_dlt(xy, sigma, si, pi, inner[:, 0], inner[:, 1],
+                              inner[:, 2], A0, X0, c0, k=1e8, jac="analytic",
                               k_schedule=(1e2, 1e4, 1e6, 1e8))
     ratio = sci["time_s"] / ours
     ok = ratio >= 15.0

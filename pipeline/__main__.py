@@ -35,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--build", type=Path, required=True, help="build folder for this project's outputs")
         p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub.add_parser("keys", help="print the project.toml key reference (Markdown)")
+    split = sub.add_parser("settings", help="validate project.toml and write one JSON file per table (for Make)")
+    split.add_argument("project_dir", type=Path, help="project folder")
+    split.add_argument("--out", type=Path, required=True, help="folder for <table>.json")
     sim = sub.add_parser("simulate", help="write a simulated sample project")
     sim.add_argument("scenario", help="scenario name (cet-iasi)")
     sim.add_argument("out", type=Path, help="project folder to write")
@@ -49,6 +52,10 @@ def main(argv=None) -> int:
         if args.command == "keys":
             from .io.settings import schema_as_markdown
             print(schema_as_markdown())
+            return 0
+        if args.command == "settings":
+            from .io.settings import load_settings, write_table_records
+            write_table_records(load_settings(args.project_dir / "project.toml"), args.out)
             return 0
         if args.command == "simulate":
             from . import simulate

@@ -4,12 +4,14 @@ independent self-calibration oracle, and on cet-iasi (tolerances from the noise)
 from __future__ import annotations
 
 import dataclasses
+import types
 import json
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from pipeline.core import calibration
 from pipeline.stages import calibrate
 
 from pipeline import simulate
@@ -36,13 +38,19 @@ def digital_spec(seed):
                                     exposure_elevations_deg=(12.0, 30.0), jitter_deg=4.0))
 
 
+def with_camera(settings, **changes):
+    """The settings with the (one) camera's keys changed."""
+    (name, cam), = settings.camera.items()
+    return dataclasses.replace(settings, camera={name: dataclasses.replace(cam, **changes)})
+
+
 def _run(tmp_path_factory, seed, interior="per-camera", reject=True):
     survey = simulate.simulate(digital_spec(seed))
     extra = {"calibration": {"interior": interior, "distortion": TERMS},
              "adjustment": {"reject_blunders": reject}}
     tables = survey_tables(survey, tmp_path_factory.mktemp(f"cal{seed}{interior}") / "p", extra_tables=extra)
-    tri = triangulate.run(tables)
-    return survey, tables, tri, calibrate.run(tables, tri)
+    tri = triangulate.run(tables, tables["settings"])
+    return survey, tables, tri, calibrate.run(tables, tri, tables["settings"])
 
 
 @pytest.fixture(scope="module")
@@ -186,7 +194,7 @@ def test_cet_iasi_calibrates_near_the_papers_residual():
     from pipeline.stages import import_ as import_survey
 
     tables = import_survey.run(REPO / "sample_projects" / "cet-iasi")
-    out = calibrate.run(tables, triangulate.run(tables))
+    out = calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])
     s = out["summary"]
     assert 0.9 <= s["sigma0"] <= 1.1
     assert abs(s["rms_residual_um"] - 18.6) < 2.0
@@ -202,7 +210,7 @@ def test_dropping_k3_holds_it_and_sharpens_k2(tmp_path_factory, runs):
     survey = simulate.simulate(digital_spec(SEEDS[0]))
     extra = {"calibration": {"interior": "per-camera", "distortion": ["K1", "K2", "P1", "P2"]}}
     tables = survey_tables(survey, tmp_path_factory.mktemp("nok3") / "p", extra_tables=extra)
-    s = calibrate.run(tables, triangulate.run(tables))["summary"]
+    s = calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])["summary"]
     full = runs[0][3]["summary"]
     assert s["K3"] == 0.0 and s["sigma_K3"] is None and not s["cameras"]["digital"]["K3_estimated"]
     assert s["calibration_parameters"] == ["K1", "K2", "P1", "P2", "c", "xp", "yp"]
@@ -230,9 +238,12 @@ def test_determinability_warnings():
         extra = np.zeros(3)
         C_reduced = np.array([[1e-8, 0, 0], [0, 1e-12, 0.99e-15 * 0.999], [0, 0.99e-15 * 0.999, 1e-18]])
 
-    res = {"solution": Solution(), "model": Model()}
-    settings = {"cameras": ["cam"], "terms": [0, 1, 2], "per_camera": False, "correlation_limit": 0.98}
-    out = calibrate.calibration_results(res, settings, c0=1.0)
+    res = types.SimpleNamespace(solution=Solution(), model=Model())
+    nan3 = np.full((1, 3), np.nan)
+    setup = calibration.CalibrationSetup(cameras=("cam",), terms=(0, 1, 2), per_camera=False,
+                                         apriori=np.zeros((1, 5)), apriori_sigma=np.full((1, 5), np.nan),
+                                         interior_sigma=nan3, correlation_limit=0.98)
+    out = calibration.calibration_results(res, setup, c0=1.0)
     text = " | ".join(out["warnings"])
     assert "K2 and K3 correlate at +0.989" in text
     assert "K3 = 5.000e-10 is smaller than its sigma 1.0e-09" in text
@@ -241,9 +252,11 @@ def test_determinability_warnings():
 
 def test_calibrate_needs_the_triangulate_stage(tmp_path):
     from pipeline.errors import PipelineError
+    from pipeline.io.blocks import read_block
+    from pipeline.io.paths import BuildPaths
 
     with pytest.raises(PipelineError, match="triangulate stage has not run"):
-        calibrate.read_triangulated(tmp_path)
+        read_block(BuildPaths(tmp_path).triangulate)
 
 
 @pytest.mark.parametrize("name", ["dbat-camcal", "dbat-roma"])
@@ -256,13 +269,13 @@ def test_real_networks_run_with_their_settings(name, tmp_path):
     if not folder.is_dir():
         pytest.skip("../shared/realdata is not beside the repository")
     tables = import_survey.run(folder)
-    out = calibrate.run(tables, triangulate.run(tables))
+    out = calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])
     s = out["summary"]
     cam = next(iter(s["cameras"].values()))
-    nominal = next(iter(tables["config"]["camera"].values()))
+    nominal = next(iter(tables["settings"].camera.values()))
     assert s["interior"] == "per-camera"
-    assert s["distortion_terms"] == tables["config"]["calibration"]["distortion"]
-    assert abs(cam["c"] - nominal["principal_distance"]) < 0.02 * nominal["principal_distance"]
+    assert tuple(s["distortion_terms"]) == tables["settings"].calibration.distortion
+    assert abs(cam["c"] - nominal.principal_distance) < 0.02 * nominal.principal_distance
     assert s["observations_rejected"] < 0.08 * s["observations"]
     # image residuals of the order of the a-priori sigma: 0.1 px (camcal), 1 px (roma)
     assert 0.3 < s["sigma0"] < 2.0
@@ -273,17 +286,16 @@ def test_a_priori_values_are_observations(tmp_path_factory):
     survey = simulate.simulate(digital_spec(SEEDS[1]))
     extra = {"calibration": {"interior": "per-camera", "distortion": TERMS}, "adjustment": {"reject_blunders": False}}
     tables = survey_tables(survey, tmp_path_factory.mktemp("prior") / "p", extra_tables=extra)
-    tri = triangulate.run(tables)
-    free = calibrate.run(tables, tri)["summary"]
-    cam = tables["config"]["camera"]["digital"]
-    cam.update(K1=7.0e-5, sigma_K1=1e-9, sigma_principal_distance=1e-5)
-    held = calibrate.run(tables, tri)["summary"]
+    tri = triangulate.run(tables, tables["settings"])
+    free = calibrate.run(tables, tri, tables["settings"])["summary"]
+    cam = tables["settings"].camera["digital"]
+    held = calibrate.run(tables, tri, with_camera(tables["settings"], K1=7.0e-5, sigma_K1=1e-9,
+                                                  sigma_principal_distance=1e-5))["summary"]
     assert abs(held["K1"] - 7.0e-5) < 3e-9 and held["sigma_K1"] <= 1.01e-9 * held["sigma0"]  # a-posteriori: x sigma0
     assert held["sigma0"] > free["sigma0"]  # K1 held 12 % off its truth: the images disagree
-    assert abs(held["cameras"]["digital"]["c"] - cam["principal_distance"]) < 3e-5
+    assert abs(held["cameras"]["digital"]["c"] - cam.principal_distance) < 3e-5
     assert held["redundancy"] == free["redundancy"] + 2
-    cam.update(K1=0.0, sigma_K1=1.0, sigma_principal_distance=None)
-    loose = calibrate.run(tables, tri)["summary"]
+    loose = calibrate.run(tables, tri, with_camera(tables["settings"], K1=0.0, sigma_K1=1.0))["summary"]
     assert abs(loose["K1"] - free["K1"]) < 0.01 * free["sigma_K1"]
 
 
@@ -293,12 +305,12 @@ def test_a_priori_interior_per_station(tmp_path_factory):
     survey = simulate.simulate(digital_spec(SEEDS[2]))
     extra = {"calibration": {"interior": "per-station", "distortion": TERMS}, "adjustment": {"reject_blunders": False}}
     tables = survey_tables(survey, tmp_path_factory.mktemp("prior_st") / "p", extra_tables=extra)
-    tri = triangulate.run(tables)
-    free = calibrate.run(tables, tri)
-    cam = tables["config"]["camera"]["digital"]
-    cam.update(sigma_principal_distance=1e-6, sigma_principal_point=1e-6)
-    held = calibrate.run(tables, tri)
-    c0, (xp0, yp0) = cam["principal_distance"], cam["principal_point"]  # 24.0, (0, 0): the nominal values
+    tri = triangulate.run(tables, tables["settings"])
+    free = calibrate.run(tables, tri, tables["settings"])
+    cam = tables["settings"].camera["digital"]
+    held = calibrate.run(tables, tri, with_camera(tables["settings"], sigma_principal_distance=1e-6,
+                                                  sigma_principal_point=1e-6))
+    c0, (xp0, yp0) = cam.principal_distance, cam.principal_point  # 24.0, (0, 0): the nominal values
     assert free["stations"]["c"].std() > 1e-3
     assert np.abs(held["stations"]["c"] - c0).max() < 1e-5
     assert np.abs(held["stations"]["xp"] - xp0).max() < 1e-5 and np.abs(held["stations"]["yp"] - yp0).max() < 1e-5

@@ -30,9 +30,9 @@ def test_cet_iasi_matches_the_paper_configuration():
     result = import_survey.run(CET)
     s = result["summary"]
     assert s["points"] == 932 and s["stations"] == 48 and s["distances"] == 2
-    assert result["config"]["project"]["simulated"] is True
-    cam = result["config"]["camera"]["telemar"]
-    assert cam["format"] == (180.0, 130.0) and cam["principal_distance"] == pytest.approx(401.35)
+    assert result["settings"].project.simulated is True
+    cam = result["settings"].camera["telemar"]
+    assert cam.format_mm == (180.0, 130.0) and cam.principal_distance == pytest.approx(401.35)
     truth = pd.read_csv(CET / "truth" / "stations.csv")
     radius = np.hypot(truth["Xc"], truth["Yc"])
     assert truth["site"].nunique() == 8 and radius.between(115, 125).all()

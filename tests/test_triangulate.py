@@ -23,6 +23,10 @@ SIGMA = 0.01  # mm, image noise = a-priori sigma
 SEEDS = (21, 22, 23, 24)  # pooled: one survey's errors are dominated by a few block-wide modes (the scale)
 
 
+def run_triangulate(tables):
+    return triangulate.run(tables, tables["settings"])
+
+
 def clean_spec(**changes):
     """cet-iasi geometry without lens distortion and with the nominal interior orientation."""
     cam = dataclasses.replace(simulate.telemar(), distortion={}, principal_point=(0.0, 0.0))
@@ -36,7 +40,7 @@ def _runs(tmp_path_factory, name, **changes):
     for seed in SEEDS:
         survey = simulate.simulate(clean_spec(seed=seed, **changes))
         tables = survey_tables(survey, tmp_path_factory.mktemp(f"{name}{seed}") / "p")
-        runs.append((survey, tables, triangulate.run(tables)))
+        runs.append((survey, tables, triangulate.run(tables, tables["settings"])))
     return runs
 
 
@@ -148,7 +152,7 @@ def test_equals_the_independent_collinearity_adjustment(clean):
 def test_cet_iasi_converges_from_automatic_approximations():
     from pipeline.stages import import_ as import_survey
 
-    out = triangulate.run(import_survey.run(REPO / "sample_projects" / "cet-iasi"))
+    out = run_triangulate(import_survey.run(REPO / "sample_projects" / "cet-iasi"))
     s = out["summary"]
     assert s["iterations"] <= 6  # the paper needed 4
     assert all(r["iterations"] <= 8 for r in s["blunder_test"]["rounds"])
@@ -187,14 +191,14 @@ def test_station_that_cannot_be_oriented(tmp_path):
     other["station"] = "S1-2"
     survey.observations = pd.concat([obs[obs["station"] != "S1-1"], lonely, other], ignore_index=True)
     with pytest.raises(PipelineError, match="cannot be oriented"):
-        triangulate.run(survey_tables(survey, tmp_path / "p"))
+        run_triangulate(survey_tables(survey, tmp_path / "p"))
 
 
 def test_control_points_define_the_datum(tmp_path):
     """With control.csv the coordinates come out in the control frame (eq. 3.3), no transform needed."""
     control = ("M01R05", "M10R20", "M19R05", "M28R20", "M05R26", "M23R01")
     survey = simulate.simulate(clean_spec(control=control, control_sigma=0.003, distances=()))
-    out = triangulate.run(survey_tables(survey, tmp_path / "c"))
+    out = run_triangulate(survey_tables(survey, tmp_path / "c"))
     s = out["summary"]
     assert s["datum_kind"] == "control" and 0.9 <= s["sigma0"] <= 1.1
     truth = survey.true_points.set_index("point").loc[out["points"]["point"], ["X", "Y", "Z"]].to_numpy()
@@ -207,4 +211,4 @@ def test_control_points_define_the_datum(tmp_path):
 def test_one_or_two_control_points_are_an_error(tmp_path):
     survey = simulate.simulate(clean_spec(control=("M01R05", "M19R05")))
     with pytest.raises(PipelineError, match="cannot define the datum"):
-        triangulate.run(survey_tables(survey, tmp_path / "c"))
+        run_triangulate(survey_tables(survey, tmp_path / "c"))

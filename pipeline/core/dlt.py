@@ -21,9 +21,12 @@ with xp, yp, c in units of c0.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
+
+from . import geometry, normals
 
 
 @dataclass(frozen=True)
@@ -226,15 +229,28 @@ class DLTModel:
         self.control = control
         self.distances = distances
 
-    def subset(self, keep):
-        """The model restricted to the observations ``keep`` (boolean or indices)."""
-        return DLTModel(self.xy[keep], self.whiten[keep], self.interior, self.constraint_sigma, self.which,
-                        self.control, self.distances)
+    def restricted(self, keep: np.ndarray, point_map: np.ndarray) -> "DLTModel":
+        """The model of the observations ``keep`` (boolean, over this model's observations).
+
+        ``point_map`` renumbers the points (-1: not in the adjustment); control points and distances
+        whose points are not in it are left out.
+        """
+        out = copy.copy(self)
+        out.xy, out.whiten = self.xy[keep], self.whiten[keep]
+        if self.control is not None:
+            idx, Xc, Lc = self.control
+            ci = point_map[idx]
+            ok = ci >= 0
+            out.control = (ci[ok], Xc[ok], Lc[ok])
+        if self.distances is not None:
+            ia, ib, d, sigma = self.distances
+            ia, ib = point_map[ia], point_map[ib]
+            ok = (ia >= 0) & (ib >= 0)
+            out.distances = (ia[ok], ib[ok], d[ok], sigma[ok])
+        return out
 
     def linearise(self, a, X, extra, topo) -> "normals.Terms":
         """Whitened observation equations 2.6, constraints 2.7 and the a-priori observations (3.3)."""
-        from . import normals
-
         r, Jr, Jp = self.image_terms(a, X, extra, topo)
         station_N, station_b, reduced_N, reduced_b, ss = self.constraint_terms(a, extra, topo)
         point_N, point_b, ss_control = self.control_terms(X, topo)
@@ -323,8 +339,6 @@ class DLTModel:
         DLT is formed again (eq. 2.3).  The normal equations keep the
         constraints as weighted observations, as in the paper.
         """
-        from . import geometry
-
         out = np.empty_like(a)
         held = self.interior if interior is None else interior
         for i in range(len(a)):

@@ -191,3 +191,78 @@ def mm_to_px(x, y, pixel_size, image_size):
     col = np.asarray(x, float) / pixel_size + width / 2.0
     row = height / 2.0 - np.asarray(y, float) / pixel_size
     return col, row
+
+
+def rotation_from_vector(w):
+    angle = np.linalg.norm(w)
+    if angle < 1e-15:
+        return np.eye(3)
+    k = w / angle
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def rotation_fit(source: np.ndarray, target: np.ndarray):
+    """The proper rotation that best maps ``source`` directions onto ``target`` (Kabsch, no centring).
+
+    Parameters
+    ----------
+    source, target : (n, 3) ndarrays
+
+    Returns
+    -------
+    R : (3, 3) ndarray with ``target ~ source @ R.T``
+    trace : float, ``sum(S * diag(D))`` of the SVD (the numerator of the least-squares scale)
+    """
+    U, S, Vt = np.linalg.svd(target.T @ source)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    return U @ D @ Vt, float(np.sum(S * np.diag(D)))
+
+
+def similarity(source: np.ndarray, target: np.ndarray, with_scale: bool):
+    """Least-squares similarity ``target ~ s R source + t`` (Horn / Umeyama closed form).
+
+    Parameters
+    ----------
+    source, target : (n, 3) ndarrays of corresponding points
+    with_scale : estimate ``s``; else ``s = 1`` (a rigid motion)
+
+    Returns
+    -------
+    s : float; R : (3, 3) proper rotation; t : (3,) translation
+    """
+    cs, ct = source.mean(0), target.mean(0)
+    A, B = source - cs, target - ct
+    R, trace = rotation_fit(A, B)
+    s = float(trace / np.sum(A * A)) if with_scale else 1.0
+    t = ct - s * R @ cs
+    return s, R, t
+
+
+MIN_RAY_ANGLE = np.radians(2.0)  # a point needs rays meeting at least this much to be intersected
+
+
+def ray_spread(X: np.ndarray, centres: np.ndarray, s_idx: np.ndarray, p_idx: np.ndarray, n_points: int):
+    """Per point, the largest angle between one of its rays and their mean direction.
+
+    Rays meeting at less than :data:`MIN_RAY_ANGLE` (twice this spread) do not intersect.
+
+    Parameters
+    ----------
+    X : (n_points, 3) ndarray, m (NaN where a point has no coordinates: spread 0)
+    centres : (m, 3) ndarray, projection centres, m
+    s_idx, p_idx : (n_obs,) station and point index of every ray
+
+    Returns
+    -------
+    (n_points,) ndarray, rad
+    """
+    d = X[p_idx] - centres[s_idx]
+    d = np.nan_to_num(d / np.linalg.norm(d, axis=1, keepdims=True))
+    mean = np.zeros((n_points, 3))
+    np.add.at(mean, p_idx, d)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
+    spread = np.zeros(n_points)
+    np.maximum.at(spread, p_idx, np.arccos(np.clip(np.einsum("ni,ni->n", d, mean[p_idx]), -1, 1)))
+    return spread

@@ -223,16 +223,10 @@ def _add_block(R, rows, cols, M):
     R[np.ix_(rows, cols)] += M
 
 
-def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
-    """Form the reduced normal equations (eq. 2.12 / 3.7), solve, back-substitute (eq. 3.8)."""
-    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
-    e = topo.elim
-    R = np.zeros((topo.dim, topo.dim))
-    b = np.zeros(topo.dim)
-    gcols = p * m + np.arange(g)
-
-    # direct terms of every observation on its station (+ global) parameters
-    for s in range(m):
+def _direct_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
+    """Every observation's direct terms on its station (+ global) parameters, and the station terms."""
+    p, q = topo.p, topo.p + topo.g
+    for s in range(topo.n_stations):
         lo, hi = topo.station_start[s], topo.station_start[s + 1]
         if hi == lo:
             continue
@@ -243,7 +237,10 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
         R[p * s:p * s + p, p * s:p * s + p] += t.station_N[s]
         b[p * s:p * s + p] += t.station_b[s]
 
-    # point blocks N_j and right-hand sides of eliminated points
+
+def _point_blocks(topo: Topology, t: Terms):
+    """The eliminated observations' Jacobians, the point blocks' inverse Cholesky factors and Z_o."""
+    e = topo.elim
     if len(e) == topo.n_obs:  # no reduced points: views, not copies
         Jp, Jr, r = t.Jp, t.Jr, t.r
     else:
@@ -258,8 +255,13 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     # G_o = L_j^-1 Jp_o^T (3, 2); Z_o = G_o Jr_o = L_j^-1 K_o, with K_o = Jp_o^T Jr_o never formed
     G = np.matmul(Linv[topo.point[e]], Jp.transpose(0, 2, 1))
     Z = G[:, :, 0:1] * Jr[:, 0:1, :] + G[:, :, 1:2] * Jr[:, 1:2, :]
+    return Jp, Jr, bp, active, Linv, G, Z
 
-    # Schur complement: diagonal station blocks, then every station pair
+
+def _schur(topo: Topology, Jr, bp, Linv, G, Z, R: np.ndarray, b: np.ndarray):
+    """Subtract the eliminated points' terms: diagonal station blocks, every station pair, right-hand side."""
+    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
+    e = topo.elim
     for s in range(m):
         lo, hi = topo.elim_station_start[s], topo.elim_station_start[s + 1]
         if hi > lo:
@@ -277,10 +279,12 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     sums = topo.station_sum @ u
     b[:p * m] -= sums[:, :p].ravel()
     if g:
-        b[gcols] -= sums[:, p:].sum(axis=0)
+        b[p * m + np.arange(g)] -= sums[:, p:].sum(axis=0)
 
-    # reduced points: their observations enter the reduced system directly (the station-station
-    # part is already in the direct terms above)
+
+def _reduced_point_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
+    """Reduced points: their observations enter the reduced system directly (the station-station part is
+    already in the direct terms), then their own terms and the extra reduced terms (distances, priors)."""
     for o in topo.red:
         cs = topo.station_cols(topo.station[o])
         cp = topo.point_cols(topo.point[o])
@@ -297,6 +301,18 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
         R += t.reduced_N
         b += t.reduced_b
 
+
+def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
+    """Form the reduced normal equations (eq. 2.12 / 3.7), solve, back-substitute (eq. 3.8)."""
+    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
+    e = topo.elim
+    R = np.zeros((topo.dim, topo.dim))
+    b = np.zeros(topo.dim)
+    _direct_terms(topo, t, R, b)
+    Jp, Jr, bp, active, Linv, G, Z = _point_blocks(topo, t)
+    _schur(topo, Jr, bp, Linv, G, Z, R, b)
+    _reduced_point_terms(topo, t, R, b)
+
     # Jacobi-scaled Cholesky of the reduced system
     d = np.sqrt(np.diag(R))
     d[d == 0] = 1.0
@@ -310,7 +326,7 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     xr = np.empty((len(e), q))
     xr[:, :p] = x_red[:p * m].reshape(m, p)[topo.station[e]]
     if g:
-        xr[:, p:] = x_red[gcols]
+        xr[:, p:] = x_red[p * m + np.arange(g)]
     Jx = np.einsum("naq,nq->na", Jr, xr)
     Kx = Jp[:, 0] * Jx[:, 0:1] + Jp[:, 1] * Jx[:, 1:2]  # K_o dx_r = Jp_o^T (Jr_o dx_r)
     rhs = bp - topo.point_sum @ Kx

@@ -34,10 +34,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from .distortion import TERMS, correction_and_derivatives
+from .distortion import correction_and_derivatives
 from .dlt import DLTModel, constraints, jacobians, project, q_values
 
 INTERIOR = ("c", "xp", "yp")
+
+
+def global_column(camera: int, k: int, terms, per_camera: bool, interior: bool = False) -> int:
+    """Index within the global parameters of a camera's distortion term ``k`` (0..4 into TERMS), or with
+    ``interior`` of its c (0), xp (1), yp (2) (per-camera mode): each camera's block is its estimated terms,
+    then c, xp, yp."""
+    block = len(terms) + (3 if per_camera else 0)
+    return camera * block + (len(terms) + k if interior else tuple(terms).index(k))
 
 
 def principal_points(a):
@@ -91,11 +99,11 @@ class SelfCalibrationModel(DLTModel):
 
     def term_column(self, camera: int, term: int) -> int:
         """Index within the globals of distortion term ``term`` (0..4) of a camera."""
-        return camera * self.block + self.terms.index(term)
+        return global_column(camera, term, self.terms, self.per_camera)
 
     def interior_column(self, camera: int, k: int) -> int:
         """Index within the globals of c (k = 0), xp (1), yp (2) of a camera (per-camera mode)."""
-        return camera * self.block + len(self.terms) + k
+        return global_column(camera, k, self.terms, self.per_camera, interior=True)
 
     def coefficients(self, extra) -> np.ndarray:
         """(n_cameras, 5) K1..P2 per camera (normalised), estimated or held."""

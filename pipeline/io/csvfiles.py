@@ -12,6 +12,7 @@ endings are accepted.
 from __future__ import annotations
 
 import difflib
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -21,24 +22,52 @@ import pyarrow.compute as pc
 
 from ..errors import PipelineError
 
+log = logging.getLogger("pipeline.import")
+
 _READ = dict(keep_default_na=False, na_filter=False, encoding="utf-8-sig", skipinitialspace=True)
 
 
-def _check_header(columns, required, optional, name):
-    known = set(required) | set(optional)
-    seen = set()
+NEAR_MISS_RATIO = 0.75  # difflib similarity (case folded) above which an unknown column is a misspelt known one
+
+
+def near_miss(column: str, known) -> str | None:
+    """The known column name an unknown one is a near miss of (case, a letter, a prefix), or None.
+
+    ``sigma_X`` and ``sigmax`` are near misses of ``sigma_x``, ``rho`` of ``rho_xy``; ``comment`` and
+    ``image_file`` are no near miss of any observation column.
+    """
+    folded = column.lower().replace(" ", "").replace("-", "_")
+    best, best_ratio = None, 0.0
+    for name in known:
+        target = name.lower()
+        ratio = difflib.SequenceMatcher(None, folded, target).ratio()
+        if folded == target or (len(folded) >= 2 and (folded in target or target in folded)):
+            ratio = 1.0
+        if ratio > best_ratio:
+            best, best_ratio = name, ratio
+    return best if best_ratio >= NEAR_MISS_RATIO else None
+
+
+def _check_header(columns, required, optional, name) -> list[str]:
+    """The header's unknown columns, to be read past; a duplicate, a near miss of a known name or a
+    missing required column is a PipelineError."""
+    known = list(required) + list(optional)
+    seen, unknown = set(), []
     for col in columns:
         if col in seen:
             raise PipelineError("column appears twice", file=name, line=1, column=col)
         seen.add(col)
         if col not in known:
-            match = difflib.get_close_matches(col, sorted(known), n=1, cutoff=0.0)
-            hint = f" (did you mean '{match[0]}'?)" if match else ""
-            raise PipelineError(f"unknown column{hint}; known: {', '.join(required + optional)}",
-                                file=name, line=1, column=col)
+            match = near_miss(col, known)
+            if match is not None:
+                raise PipelineError(f"unknown column, a near miss of '{match}' (known: {', '.join(known)}); "
+                                    "rename it, or give it a name unlike the known ones to have it read past",
+                                    file=name, line=1, column=col)
+            unknown.append(col)
     for col in required:
         if col not in seen:
             raise PipelineError("required column is missing", file=name, line=1, column=col)
+    return unknown
 
 
 def _read_text(path: Path) -> pd.DataFrame:
@@ -70,11 +99,14 @@ def _numbers_from_text(frame: pd.DataFrame, column: str, file: str) -> np.ndarra
 
 def read_csv_strict(path: Path, required: tuple[str, ...], optional: tuple[str, ...] = (),
                     numeric: tuple[str, ...] = ()) -> pd.DataFrame:
-    """Read a CSV with exactly the known columns.
+    """Read a CSV with the known columns (CONTRACT.md's rule on the others).
 
     Identifier columns come back as stripped text; ``numeric`` columns as
-    finite float64.  The result has a ``line`` column (1-based line in the file)
-    and keeps the path in ``frame.attrs["path"]`` for :func:`first_bad`.
+    finite float64.  A column the pipeline does not know is read past with a
+    warning naming it (listed in ``frame.attrs["ignored_columns"]``); one that is a
+    near miss of a known name (:func:`near_miss`) is an error naming both.  The
+    result has a ``line`` column (1-based line in the file) and keeps the path in
+    ``frame.attrs["path"]`` for :func:`first_bad`.
     """
     path = Path(path)
     name = path.name
@@ -83,13 +115,14 @@ def read_csv_strict(path: Path, required: tuple[str, ...], optional: tuple[str, 
     try:
         header = pd.read_csv(path, nrows=0, **_READ)
         columns = [c.strip() for c in header.columns]
-        _check_header(columns, required, optional, name)
+        ignored = _check_header(columns, required, optional, name)
         frame = _read_fast(path, header.columns, columns, numeric)
         if frame is None:
             frame = _read_text(path)
             for col in numeric:
                 if col in frame:
                     frame[col] = _numbers_from_text(frame, col, name)
+        frame = frame.drop(columns=ignored)
     except pd.errors.EmptyDataError:
         raise PipelineError("file is empty (a header line is needed)", file=name) from None
     except pd.errors.ParserError as exc:
@@ -97,6 +130,9 @@ def read_csv_strict(path: Path, required: tuple[str, ...], optional: tuple[str, 
     except UnicodeDecodeError as exc:
         raise PipelineError(f"not UTF-8 text: {exc}", file=name) from None
     frame.attrs["path"] = str(path)
+    frame.attrs["ignored_columns"] = ignored
+    for col in ignored:
+        log.warning("%s: column '%s' is not one the pipeline reads; read past", name, col)
     return frame
 
 

@@ -241,9 +241,11 @@ class Settings:
         return self.stations.camera_of.get(station, self.stations.camera)
 
     def table_records(self) -> dict[str, dict]:
-        """Every table as JSON-ready values (``camera`` as one record per camera)."""
+        """Every table as JSON-ready values (``camera`` as one record per camera, with its derived
+        plate ``format`` and ``sigma_mm``)."""
         out = {name: _record(getattr(self, name)) for name in TABLES if name != "camera"}
-        out["camera"] = {name: _record(cam) for name, cam in self.camera.items()}
+        out["camera"] = {name: _record(cam) | {"format": list(cam.format_mm), "sigma_mm": cam.sigma_mm}
+                         for name, cam in self.camera.items()}
         return {name: out[name] for name in TABLES}
 
 

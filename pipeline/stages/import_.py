@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from ..core import geometry
-from ..io.settings import load_project
+from ..io.settings import Settings, load_settings
 from ..io.csvfiles import first_bad, is_in, read_csv_strict, require_positive, require_text
 from ..errors import PipelineError
 from ..io.tables import StageOutputs, provenance, sha256_of
@@ -52,15 +52,13 @@ def input_files(project_dir: Path) -> dict[str, Path]:
     return files
 
 
-def _station_cameras(stations: pd.Series, config: dict) -> pd.Series:
+def _station_cameras(stations: pd.Series, settings: Settings) -> pd.Series:
     """Camera name of each station from [stations]; an unassigned station is an error."""
-    settings = config["stations"]
-    camera_of = settings["camera_of"]
-    unknown = sorted(set(camera_of) - set(stations))
+    unknown = sorted(set(settings.stations.camera_of) - set(stations))
     if unknown:
         raise PipelineError(f"names a station that has no observations in {OBSERVATIONS}",
                             file="project.toml", column=f"stations.camera_of.{unknown[0]}")
-    cams = stations.map(lambda station: camera_of.get(station, settings["camera"]))
+    cams = stations.map(settings.camera_of_station)
     if cams.isna().any():
         station = stations[cams.isna()].iat[0]
         raise PipelineError(f"station '{station}' has no camera: set stations.camera or list it in "
@@ -68,7 +66,7 @@ def _station_cameras(stations: pd.Series, config: dict) -> pd.Series:
     return cams
 
 
-def read_observations(path: Path, config: dict) -> pd.DataFrame:
+def read_observations(path: Path, settings: Settings) -> pd.DataFrame:
     """observations.csv validated and converted to plate millimetres."""
     file = path.name
     raw = read_csv_strict(path, ("station", "point", "x", "y"), ("sigma_x", "sigma_y", "rho_xy"),
@@ -78,7 +76,7 @@ def read_observations(path: Path, config: dict) -> pd.DataFrame:
     require_text(raw, ("station", "point"), file)
 
     stations = pd.Series(pd.unique(raw["station"]))
-    cam_of_station = dict(zip(stations, _station_cameras(stations, config)))
+    cam_of_station = dict(zip(stations, _station_cameras(stations, settings)))
     camera = raw["station"].map(cam_of_station)
 
     x = raw["x"].to_numpy()
@@ -89,27 +87,26 @@ def read_observations(path: Path, config: dict) -> pd.DataFrame:
     rho = np.zeros(len(raw))
     xs = np.empty(len(raw))
     ys = np.empty(len(raw))
-    for name, cam in config["camera"].items():
+    for name, cam in settings.camera.items():
         rows = (camera == name).to_numpy()
         if not rows.any():
             continue
-        half_w, half_h = cam["format"][0] / 2.0, cam["format"][1] / 2.0
-        if cam["units"] == "px":
-            width, height = cam["image_size"]
+        half_w, half_h = cam.format_mm[0] / 2.0, cam.format_mm[1] / 2.0
+        if cam.units == "px":
+            width, height = cam.image_size
             first_bad(raw, rows & ((x < 0) | (x > width)), file, "x",
                       f"pixel column outside the image (0 to {width:g}) of camera '{name}'")
             first_bad(raw, rows & ((y < 0) | (y > height)), file, "y",
                       f"pixel row outside the image (0 to {height:g}) of camera '{name}'")
-            xs[rows], ys[rows] = geometry.px_to_mm(x[rows], y[rows], cam["pixel_size"], cam["image_size"])
-            scale = cam["pixel_size"]
+            xs[rows], ys[rows] = geometry.px_to_mm(x[rows], y[rows], cam.pixel_size, cam.image_size)
         else:
             first_bad(raw, rows & (np.abs(x) > half_w), file, "x",
                       f"outside the plate format (|x| <= {half_w:g} mm) of camera '{name}'")
             first_bad(raw, rows & (np.abs(y) > half_h), file, "y",
                       f"outside the plate format (|y| <= {half_h:g} mm) of camera '{name}'")
             xs[rows], ys[rows] = x[rows], y[rows]
-            scale = 1.0
-        sx[rows] = sy[rows] = cam["sigma_mm"]
+        scale = cam.unit_mm
+        sx[rows] = sy[rows] = cam.sigma_mm
         if "sigma_x" in raw:
             sx[rows] = raw["sigma_x"].to_numpy()[rows] * scale
         if "sigma_y" in raw:
@@ -134,6 +131,7 @@ def read_observations(path: Path, config: dict) -> pd.DataFrame:
         raise PipelineError(f"station '{first['station']}' measures point '{first['point']}' twice "
                             f"(also line {first['line']})", file=file, line=int(twin["line"]),
                             column="point", value=first["point"])
+    out.attrs["ignored_columns"] = raw.attrs["ignored_columns"]
     return out
 
 
@@ -142,8 +140,10 @@ def read_distances(path: Path) -> pd.DataFrame:
     raw = read_csv_strict(path, ("from", "to", "distance", "sigma"), numeric=("distance", "sigma"))
     require_text(raw, ("from", "to"), file)
     first_bad(raw, (raw["from"] == raw["to"]).to_numpy(), file, "to", "a distance needs two different points")
-    return pd.DataFrame({"from": raw["from"], "to": raw["to"], "distance": require_positive(raw, "distance", file),
-                         "sigma": require_positive(raw, "sigma", file), "line": raw["line"]})
+    out = pd.DataFrame({"from": raw["from"], "to": raw["to"], "distance": require_positive(raw, "distance", file),
+                        "sigma": require_positive(raw, "sigma", file), "line": raw["line"]})
+    out.attrs["ignored_columns"] = raw.attrs["ignored_columns"]
+    return out
 
 
 def read_control(path: Path) -> pd.DataFrame:
@@ -158,6 +158,7 @@ def read_control(path: Path) -> pd.DataFrame:
         out[col] = require_positive(raw, col, file)
     out["line"] = raw["line"]
     first_bad(raw, out.duplicated("point").to_numpy(), file, "point", "control point listed twice")
+    out.attrs["ignored_columns"] = raw.attrs["ignored_columns"]
     return out
 
 
@@ -165,6 +166,51 @@ def _check_known_points(frame: pd.DataFrame, columns, known: np.ndarray, file: s
     for col in columns:
         first_bad(frame, ~is_in(frame[col], known), file, col,
                   f"point is not measured in {OBSERVATIONS}")
+
+
+def _drop_single_ray_points(observations, distances, control, warnings):
+    """Points seen by one station only (and not control) cannot be intersected: dropped, with their distances.
+
+    Returns the observations and distances kept, the dropped points, the lines of the dropped distances
+    and the number of observations read; ``warnings`` is appended to.
+    """
+    rays = observations.groupby("point", sort=False)["station"].size()
+    single = rays.index[(rays < 2).to_numpy()]
+    single = single[~is_in(single, control["point"])]
+    read = int(len(observations))
+    dropped_distances = []
+    if len(single):
+        msg = (f"{len(single)} point(s) seen by one station only were dropped "
+               f"(first: '{single[0]}')")
+        log.warning(msg)
+        warnings.append(msg)
+        observations = observations[~is_in(observations["point"], single)]
+        bad_dist = is_in(distances["from"], single) | is_in(distances["to"], single)
+        if bad_dist.any():
+            msg = f"{int(bad_dist.sum())} distance(s) to dropped points were dropped"
+            log.warning(msg)
+            warnings.append(msg)
+        dropped_distances = distances.loc[bad_dist, "line"].tolist()
+        distances = distances[~bad_dist]
+    return observations, distances, single, dropped_distances, read
+
+
+def _cameras_table(settings: Settings) -> pd.DataFrame:
+    """One row per camera: units, nominal interior (mm), plate format (mm), pixels, sigma (mm)."""
+    return pd.DataFrame([
+        {"camera": name, "units": cam.units, "principal_distance": cam.principal_distance,
+         "xp": cam.principal_point[0], "yp": cam.principal_point[1],
+         "format_width": cam.format_mm[0], "format_height": cam.format_mm[1],
+         "pixel_size": np.nan if cam.pixel_size is None else cam.pixel_size,
+         "image_width": np.nan if cam.image_size is None else cam.image_size[0],
+         "image_height": np.nan if cam.image_size is None else cam.image_size[1],
+         "sigma_mm": cam.sigma_mm} for name, cam in settings.camera.items()])
+
+
+def settings_used(settings: Settings) -> dict:
+    """The settings this stage reads (``camera``, ``stations``), resolved: import/project.json."""
+    records = settings.table_records()
+    return {name: records[name] for name in ("camera", "stations")}
 
 
 def run(project_dir: Path) -> dict:
@@ -180,8 +226,8 @@ def run(project_dir: Path) -> dict:
     if not project_dir.is_dir():
         raise PipelineError("project folder does not exist", file=project_dir)
     files = input_files(project_dir)
-    config = load_project(files["project.toml"])
-    observations = read_observations(files[OBSERVATIONS], config)
+    settings = load_settings(files["project.toml"])
+    observations = read_observations(files[OBSERVATIONS], settings)
     distances = read_distances(files[DISTANCES]) if DISTANCES in files else pd.DataFrame(
         {"from": pd.Series(dtype=str), "to": pd.Series(dtype=str), "distance": pd.Series(dtype=float),
          "sigma": pd.Series(dtype=float), "line": pd.Series(dtype=np.int64)})
@@ -193,25 +239,11 @@ def run(project_dir: Path) -> dict:
     _check_known_points(distances, ("from", "to"), measured, DISTANCES)
     _check_known_points(control, ("point",), measured, CONTROL)
 
-    warnings = []
-    rays = observations.groupby("point", sort=False)["station"].size()
-    single = rays.index[(rays < 2).to_numpy()]
-    single = single[~is_in(single, control["point"])]
-    if len(single):
-        msg = (f"{len(single)} point(s) seen by one station only were dropped "
-               f"(first: '{single[0]}')")
-        log.warning(msg)
-        warnings.append(msg)
-        observations = observations[~is_in(observations["point"], single)]
-        bad_dist = is_in(distances["from"], single) | is_in(distances["to"], single)
-        if bad_dist.any():
-            msg = f"{int(bad_dist.sum())} distance(s) to dropped points were dropped"
-            log.warning(msg)
-            warnings.append(msg)
-        dropped_distances = distances.loc[bad_dist, "line"].tolist()
-        distances = distances[~bad_dist]
-    else:
-        dropped_distances = []
+    warnings = [f"{name}: column '{col}' is not one the pipeline reads; read past"
+                for name, frame in ((OBSERVATIONS, observations), (DISTANCES, distances), (CONTROL, control))
+                for col in frame.attrs.get("ignored_columns", ())]
+    observations, distances, single, dropped_distances, read = _drop_single_ray_points(
+        observations, distances, control, warnings)
 
     per_station = observations.groupby("station", sort=False).agg(
         camera=("camera", "first"), n_points=("point", "size"), first_line=("line", "min")).reset_index()
@@ -227,20 +259,13 @@ def run(project_dir: Path) -> dict:
         columns="_s").reset_index(drop=True)
     points = observations.groupby("point", sort=False).size().rename("n_rays").reset_index()
     points["control"] = is_in(points["point"], control["point"])
-    cameras = pd.DataFrame([
-        {"camera": name, "units": cam["units"], "principal_distance": cam["principal_distance"],
-         "xp": cam["principal_point"][0], "yp": cam["principal_point"][1],
-         "format_width": cam["format"][0], "format_height": cam["format"][1],
-         "pixel_size": np.nan if cam["pixel_size"] is None else cam["pixel_size"],
-         "image_width": np.nan if cam["image_size"] is None else cam["image_size"][0],
-         "image_height": np.nan if cam["image_size"] is None else cam["image_size"][1],
-         "sigma_mm": cam["sigma_mm"]} for name, cam in config["camera"].items()])
+    cameras = _cameras_table(settings)
 
     summary = {
         "stations": int(len(per_station)),
         "points": int(len(points)),
         "observations": int(len(observations)),
-        "observations_read": int(len(observations) + rays[is_in(rays.index, single)].sum()),
+        "observations_read": read,
         "points_dropped_single_station": [str(p) for p in single],
         "distances": int(len(distances)),
         "distance_lines_dropped": [int(v) for v in dropped_distances],
@@ -252,7 +277,7 @@ def run(project_dir: Path) -> dict:
     inputs = {name: sha256_of(path) for name, path in files.items()}
     return {"observations": observations, "stations": per_station, "cameras": cameras, "points": points,
             "distances": distances.reset_index(drop=True), "control": control.reset_index(drop=True),
-            "config": config, "summary": summary, "inputs": inputs}
+            "config": settings_used(settings), "settings": settings, "summary": summary, "inputs": inputs}
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:

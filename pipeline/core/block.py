@@ -1,0 +1,335 @@
+"""A photogrammetric block and its adjustment in rounds of blunder rejection, shared by the triangulate
+stage (the DLT of section 2) and the calibrate stage (the self-calibration of section 3) as equals.
+
+A :class:`Block` holds the image observations (station-major), the stations'
+nominal interior orientation, the control and the distances, as arrays indexed
+by station and point (:mod:`pipeline.io.blocks` builds it from the import
+tables).  :func:`adjust_block` takes a block, its normalisation, an observation
+model built for all its observations (:func:`dlt_model` here, or
+:func:`pipeline.core.selfcal.selfcal_model`) and starting values, and returns a
+:class:`BlockResult`: the final solution with its precision and test, which
+observations were rejected in which round, and whether the rounds and the last
+adjustment converged.
+
+The rounds (data snooping, :mod:`pipeline.core.blunders`): adjust, test every
+image point; reject, per point, the worst observation above the critical value
+and above 1/25 of the round's largest statistic; drop points left without two
+intersecting rays; adjust again.  When nothing fails, observations rejected
+earlier that fit the final solution are re-admitted (twice at most).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import PipelineError
+from ..progress import progress
+from . import blunders, dlt, geometry, normals
+from .datum import Datum, choose_minimal_datum, inner_constraint_datum
+from .gauss_newton import Convergence, Options, Solution, adjust, precision
+
+log = logging.getLogger("pipeline.triangulate")
+
+MIN_POINTS_PER_STATION = 6  # eleven DLT parameters need at least 6 points (eq. 2.2)
+
+
+@dataclass(frozen=True)
+class ImageObservations:
+    """Image measurements, one row per (station, point), station-major.
+
+    station_index, point_index : (n,) int64 indices into the block's stations and points
+    xy : (n, 2) plate coordinates, mm (x right, y up)
+    sigma : (n, 2) a-priori sigma of x and y, mm; rho : (n,) their correlation
+    """
+
+    station_index: np.ndarray
+    point_index: np.ndarray
+    xy: np.ndarray
+    sigma: np.ndarray
+    rho: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.station_index)
+
+    def select(self, rows) -> "ImageObservations":
+        """The observations ``rows`` (boolean mask or indices)."""
+        return ImageObservations(self.station_index[rows], self.point_index[rows], self.xy[rows],
+                                 self.sigma[rows], self.rho[rows])
+
+
+@dataclass(frozen=True)
+class Block:
+    """Everything an adjustment of the block starts from, as arrays.
+
+    station_ids : (m,) text; point_ids : (n,) text, in order of first appearance
+    obs : the image observations
+    interior : (m, 3) nominal c, xp, yp per station, mm; station_camera : (m,) camera names
+    control_index : (k,) point index of each control point; control_X, control_sigma : (k, 3), m
+    distance_ends : (d, 2) point indices; distance, distance_sigma : (d,), m
+    adjustment : the ``[adjustment]`` settings (constraint_weight, max_iterations, reject_blunders, alpha)
+    """
+
+    station_ids: np.ndarray
+    point_ids: np.ndarray
+    obs: ImageObservations
+    interior: np.ndarray
+    station_camera: np.ndarray
+    control_index: np.ndarray
+    control_X: np.ndarray
+    control_sigma: np.ndarray
+    distance_ends: np.ndarray
+    distance: np.ndarray
+    distance_sigma: np.ndarray
+    adjustment: object
+
+    @property
+    def nominal_c(self) -> float:
+        """The image unit of the normalisation: the median nominal principal distance, mm."""
+        return float(np.median(self.interior[:, 0]))
+
+
+@dataclass
+class BlockResult:
+    """An adjusted block (normalised units, :attr:`norm`) and the decisions of its rounds.
+
+    active : (n_obs,) observations in the final adjustment; rejected_round : (n_obs,) the round that
+    rejected each (0: never, or not intersectable from the start); used_points : indices of the points
+    in the solution; test_statistic : (n_active,) T of every active observation (chi-square 2 dof,
+    unscaled); robust_sigma0 : its scale; rounds : one record per round; rounds_exhausted : the rounds
+    stopped at their limit with observations still failing.
+    """
+
+    solution: Solution
+    norm: dlt.Normalisation
+    model: object
+    datum: Datum
+    active: np.ndarray
+    rejected_round: np.ndarray
+    used_points: np.ndarray
+    test_statistic: np.ndarray
+    robust_sigma0: float
+    critical: float
+    rounds: list
+    rounds_exhausted: bool
+
+    @property
+    def convergence(self) -> Convergence:
+        """The last adjustment's convergence (the one whose solution is returned)."""
+        return self.solution.convergence
+
+
+def normalisation(block: Block, X_m: np.ndarray) -> dlt.Normalisation:
+    """Object centroid and scale of the intersected points, image unit the nominal c (:mod:`pipeline.core.dlt`)."""
+    intersected = np.all(np.isfinite(X_m), axis=1)
+    return dlt.Normalisation.from_points(X_m[intersected], block.nominal_c)
+
+
+def datum_of(block: Block) -> Datum:
+    """Control datum with three or more non-collinear control points, else a free network."""
+    n = len(block.control_index)
+    if n == 0:
+        return Datum(kind="free", fix_scale=len(block.distance) == 0)
+    P = block.control_X
+    spread = np.linalg.svd(P - P.mean(0), compute_uv=False) if n >= 3 else np.zeros(3)
+    if n < 3 or spread[1] < 1e-6 * max(spread[0], 1e-300):
+        raise PipelineError(f"{n} control point(s) cannot define the datum (at least 3, not on one line, are "
+                            "needed); remove control.csv for a free network", file="control.csv")
+    return Datum(kind="control", fix_scale=False)
+
+
+def model_inputs(block: Block, norm: dlt.Normalisation) -> dict:
+    """The arguments every observation model of the block shares, in normalised units (all observations).
+
+    Returns a dict with ``xy`` (n, 2), ``whiten`` (n, 2, 2), ``interior`` (m, 3), ``constraint_sigma``
+    (eq. 2.10: ``sigma_ref / sqrt(k)``), ``control`` (point index, coordinates, whitening) or None and
+    ``distances`` (ends a, b, distance, sigma) or None; point indices are the block's.
+    """
+    c0 = norm.c0
+    obs = block.obs
+    k = float(block.adjustment.constraint_weight)
+    sigma_ref = float(np.median(obs.sigma[:, 0] / c0))
+    control = None
+    if len(block.control_index):
+        Lc = np.zeros((len(block.control_index), 3, 3))
+        Lc[:, [0, 1, 2], [0, 1, 2]] = 1.0 / (block.control_sigma / norm.scale)
+        control = (block.control_index, norm.points_to_normal(block.control_X), Lc)
+    distances = None
+    if len(block.distance):
+        distances = (block.distance_ends[:, 0], block.distance_ends[:, 1], block.distance / norm.scale,
+                     block.distance_sigma / norm.scale)
+    return {"xy": obs.xy / c0, "whiten": dlt.whitening(obs.sigma[:, 0] / c0, obs.sigma[:, 1] / c0, obs.rho),
+            "interior": block.interior / c0, "constraint_sigma": sigma_ref / np.sqrt(k), "control": control,
+            "distances": distances}
+
+
+def dlt_model(block: Block, norm: dlt.Normalisation, which=(0, 1, 2, 3, 4)) -> dlt.DLTModel:
+    """The DLT model of section 2 (eq. 2.6, constraints ``which`` of eq. 2.4) for all observations."""
+    return dlt.DLTModel(which=which, **model_inputs(block, norm))
+
+
+def _round_topology(block: Block, model, active: np.ndarray, point_map: np.ndarray, n_used: int):
+    reduced = np.unique(np.concatenate(model.distances[:2])) if model.distances is not None else np.zeros(0, int)
+    return normals.Topology(block.obs.station_index[active], point_map[block.obs.point_index[active]],
+                            len(block.station_ids), n_used, p=model.p, g=model.g, reduced_points=reduced)
+
+
+def _round_datum(block: Block, datum: Datum, model, X_used: np.ndarray) -> Datum:
+    """A free network's minimal datum for this round's points (scale held when no distance is left)."""
+    if datum.kind != "free":
+        return datum
+    scaled = model.distances is not None and len(model.distances[0]) > 0
+    if len(block.distance) and not scaled:
+        log.warning("no distance has both end points left in the block: the scale is arbitrary")
+    return choose_minimal_datum(X_used, np.arange(len(X_used)), not scaled)
+
+
+def _adjust_round(block: Block, model, datum: Datum, active: np.ndarray, a, X, extra, options: Options):
+    """One round: the model of the active observations adjusted to convergence, with its precision.
+
+    Returns the solution, the round's model and datum, the points in it and the map from the block's
+    point indices to the round's (-1: not in it).
+    """
+    used_points = np.unique(block.obs.point_index[active])
+    point_map = np.full(len(block.point_ids), -1, np.int64)
+    point_map[used_points] = np.arange(len(used_points))
+    round_model = model.restricted(active, point_map)
+    topo = _round_topology(block, round_model, active, point_map, len(used_points))
+    datum = _round_datum(block, datum, round_model, X[used_points])
+    sol = adjust(round_model, a, X[used_points], extra, topo, datum, options)
+    precision(sol)  # the point covariances too: the round that rejects nothing is the final one
+    return sol, round_model, datum, used_points, point_map
+
+
+def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray, X_m: np.ndarray,
+                 extra: np.ndarray | None = None, quadratic_stop: bool = True) -> BlockResult:
+    """Adjust the block with rounds of blunder rejection.
+
+    Parameters
+    ----------
+    block : the block; norm : its normalisation (:func:`normalisation`)
+    model : the observation model of all observations (:func:`dlt_model` or the self-calibration's)
+    a_mm : (m, 11) starting DLT parameters, mm / m; X_m : (n, 3) starting points, m (NaN: not intersected,
+        left out)
+    extra : (g,) starting global parameters (normalised); quadratic_stop : see :class:`Options`
+
+    Returns
+    -------
+    BlockResult; a free network is moved to the datum of inner constraints over its points.
+    """
+    settings = block.adjustment
+    extra = np.zeros(0) if extra is None else np.asarray(extra, float)
+    options = Options(max_iterations=int(settings.max_iterations), alpha=float(settings.alpha),
+                      quadratic_stop=quadratic_stop)
+    a = norm.dlt_to_normal(a_mm)
+    X = norm.points_to_normal(X_m)
+    X_ref = X.copy()
+    datum = datum_of(block)
+    p_idx = block.obs.point_index
+    active = np.all(np.isfinite(X_m), axis=1)[p_idx].copy()  # points that could not be intersected stay out
+    rejected_round = np.zeros(len(block.obs), np.int64)
+    is_control = np.isin(np.arange(len(block.point_ids)), block.control_index)
+    critical = blunders.critical_value(options.alpha)
+    rounds, readmitted, exhausted = [], 0, False
+    for rnd in progress(range(1, options.max_rounds + 2), "blunder rounds"):
+        sol, round_model, datum, used_points, point_map = _adjust_round(block, model, datum, active, a, X, extra,
+                                                                        options)
+        a, extra = sol.params, sol.extra
+        X[used_points] = sol.X
+        T, robust_sigma0, _ = blunders.test_statistics(sol)
+        rounds.append({"round": rnd, "observations": int(active.sum()), "sigma0": sol.sigma0,
+                       "robust_sigma0": robust_sigma0, "iterations": len(sol.iterations),
+                       "converged": sol.convergence.converged})
+        log.info("round %d: %d observations, sigma0 %.3f (robust %.3f), %d iterations", rnd, int(active.sum()),
+                 sol.sigma0, robust_sigma0, len(sol.iterations))
+        if not settings.reject_blunders:
+            break
+        if rnd > options.max_rounds:
+            exhausted = True
+            log.warning("blunder rejection stopped after %d rounds with observations still failing the test: "
+                        "a systematic error (the model, the control or the sigmas) rather than blunders?",
+                        options.max_rounds)
+            break
+        stat = T / robust_sigma0 ** 2
+        worst = blunders.worst_per_point(stat, sol.topo.point)
+        # the largest errors first: a gross error swamps the residuals of its neighbours, so
+        # each round rejects (per point, the worst) down to 1/25 of the round's largest statistic
+        flag = worst & (stat > max(critical, stat.max() / 25.0))
+        if not flag.any():
+            # converged: give back every rejected observation the final block accepts
+            back = blunders.readmit(block, sol, round_model, norm, active, rejected_round, point_map,
+                                    robust_sigma0, critical)
+            if not back.any() or readmitted >= 2:
+                break
+            active |= back
+            rejected_round[back] = 0
+            readmitted += 1
+            continue
+        idx = np.flatnonzero(active)[flag]
+        active[idx] = False
+        rejected_round[idx] = rnd
+        centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a])
+        active = blunders.drop_unintersectable(block, active, is_control, rejected_round, rnd, centres, X)
+        check_stations(block, active)
+    # the loop always ends on an adjustment of the active observations, with its precision and test
+    if datum.kind == "free":
+        sol = inner_constraint_datum(sol, round_model, X_ref[used_points], with_scale=datum.fix_scale)
+    return BlockResult(solution=sol, norm=norm, model=round_model, datum=datum, active=active,
+                       rejected_round=rejected_round, used_points=used_points, test_statistic=T,
+                       robust_sigma0=robust_sigma0, critical=critical, rounds=rounds, rounds_exhausted=exhausted)
+
+
+def check_stations(block: Block, active: np.ndarray):
+    """Every station keeps at least :data:`MIN_POINTS_PER_STATION` observations, else a PipelineError."""
+    counts = np.bincount(block.obs.station_index[active], minlength=len(block.station_ids))
+    weak = np.flatnonzero(counts < MIN_POINTS_PER_STATION)
+    if len(weak):
+        s = block.station_ids[weak[0]]
+        raise PipelineError(f"station '{s}' keeps only {counts[weak[0]]} point(s) after blunder rejection; at "
+                            f"least {MIN_POINTS_PER_STATION} are needed to orient it", file="observations.csv",
+                            column="station", value=s)
+
+
+def intersect(block: Block, a: np.ndarray, wanted: np.ndarray, max_condition: float = 1e8) -> np.ndarray:
+    """Linear forward intersection (eq. 2.2 multiplied out) of the points ``wanted``; NaN where not possible.
+
+    Each ray gives ``(a1 - x a9) X + (a2 - x a10) Y + (a3 - x a11) Z = x - a4`` and the same in y;
+    the 3x3 normal equations of every point are summed and solved at once.  Rays meeting at less than
+    :data:`pipeline.core.geometry.MIN_RAY_ANGLE` (one camera site) do not intersect.
+
+    Parameters
+    ----------
+    a : (m, 11) DLT parameters, mm / m; wanted : point indices
+
+    Returns
+    -------
+    (n_points, 3) ndarray, m (NaN for points not wanted or not intersectable)
+    """
+    n_points = len(block.point_ids)
+    sel = np.isin(block.obs.point_index, wanted)
+    s_idx, p_idx = block.obs.station_index[sel], block.obs.point_index[sel]
+    x, y = block.obs.xy[sel, 0], block.obs.xy[sel, 1]
+    A = a[s_idx]
+    rows = np.concatenate([A[:, 0:3] - x[:, None] * A[:, 8:11], A[:, 4:7] - y[:, None] * A[:, 8:11]])
+    rhs = np.concatenate([x - A[:, 3], y - A[:, 7]])
+    pts = np.concatenate([p_idx, p_idx])
+    N = np.zeros((n_points, 3, 3))
+    b = np.zeros((n_points, 3))
+    np.add.at(N, pts, rows[:, :, None] * rows[:, None, :])
+    np.add.at(b, pts, rows * rhs[:, None])
+    rays = np.bincount(p_idx, minlength=n_points)
+    X = np.full((n_points, 3), np.nan)
+    ok = rays >= 2
+    ok[ok] = np.linalg.cond(N[ok]) < max_condition
+    X[ok] = np.linalg.solve(N[ok], b[ok][:, :, None])[:, :, 0]
+    centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a])
+    X[geometry.ray_spread(X, centres, s_idx, p_idx, n_points) < geometry.MIN_RAY_ANGLE / 2] = np.nan
+    return X
+
+
+def replace_adjustment(block: Block, **changes) -> Block:
+    """The block with some ``[adjustment]`` settings changed (tests, benchmarks)."""
+    return dataclasses.replace(block, adjustment=dataclasses.replace(block.adjustment, **changes))

@@ -1,0 +1,254 @@
+"""The tables of an adjusted block: from the import's tables to a :class:`pipeline.core.block.Block`, and from
+a :class:`pipeline.core.block.BlockResult` to the tables both adjustment stages write
+(``points``, ``stations``, ``station_covariance``, ``residuals`` and ``summary.json``; CONTRACT.md).
+
+Units in the tables: object coordinates m, covariances m^2, image residuals and sigmas mm, DLT
+parameters in mm plate and m object coordinates (eq. 2.2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from ..core import dlt, geometry
+from ..core.block import Block, BlockResult, ImageObservations
+from ..core.covariance import numeric_jacobian, propagate
+from ..core.distortion import TERMS
+from ..core.gauss_newton import CONVERGENCE_CRITERION
+from ..errors import PipelineError
+from .paths import BlockFolder, ImportFolder
+from .tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
+
+DLT_NAMES = [f"a{i + 1}" for i in range(11)]
+
+
+def read_import(folder: ImportFolder) -> dict:
+    """The import stage's tables (``observations``, ``stations``, ``cameras``, ``points``, ``distances``,
+    ``control``), its ``summary`` and the SHA-256 of the project's inputs (``inputs``)."""
+    folder.require()
+    tables = {name: read_parquet(folder.table(name)) for name in ImportFolder.TABLES}
+    tables["inputs"] = read_provenance(folder.observations)["inputs"]
+    return tables
+
+
+def read_block(folder: BlockFolder) -> dict:
+    """An adjusted block's ``stations`` and ``points`` tables."""
+    folder.require()
+    return {"stations": read_parquet(folder.stations), "points": read_parquet(folder.points)}
+
+
+def load_block(tables: dict, adjustment) -> tuple[Block, pd.DataFrame]:
+    """Index the import tables: stations in import order, points in order of first appearance.
+
+    Returns the block and the observation table in the block's (station-major) order, whose
+    ``station``, ``point``, ``sigma_x``, ``sigma_y`` and ``line`` the residual table repeats.
+    """
+    obs = tables["observations"].reset_index(drop=True)
+    stations = tables["stations"]
+    cameras = tables["cameras"].set_index("camera")
+    station_ids = stations["station"].to_numpy()
+    point_ids = np.asarray(pd.unique(obs["point"]))
+    obs = obs.assign(station_index=pd.Categorical(obs["station"], categories=station_ids).codes.astype(np.int64),
+                     point_index=pd.Categorical(obs["point"], categories=point_ids).codes.astype(np.int64))
+    if np.any(np.diff(obs["station_index"].to_numpy()) < 0):
+        obs = obs.sort_values("station_index", kind="stable").reset_index(drop=True)
+    cam = cameras.loc[stations["camera"]]
+    index = pd.Index(point_ids)
+    control, distances = tables["control"], tables["distances"]
+    block = Block(
+        station_ids=station_ids, point_ids=point_ids,
+        obs=ImageObservations(obs["station_index"].to_numpy(), obs["point_index"].to_numpy(),
+                              obs[["x", "y"]].to_numpy(), obs[["sigma_x", "sigma_y"]].to_numpy(),
+                              obs["rho_xy"].to_numpy()),
+        interior=np.column_stack([cam["principal_distance"].to_numpy(), cam["xp"].to_numpy(), cam["yp"].to_numpy()]),
+        station_camera=stations["camera"].to_numpy(),
+        control_index=index.get_indexer(control["point"]).astype(np.int64),
+        control_X=control[["X", "Y", "Z"]].to_numpy(float),
+        control_sigma=control[["sigma_X", "sigma_Y", "sigma_Z"]].to_numpy(float),
+        distance_ends=np.column_stack([index.get_indexer(distances["from"]),
+                                       index.get_indexer(distances["to"])]).astype(np.int64).reshape(-1, 2),
+        distance=distances["distance"].to_numpy(float), distance_sigma=distances["sigma"].to_numpy(float),
+        adjustment=adjustment)
+    return block, obs
+
+
+def start_values(block: Block, stations: pd.DataFrame, points: pd.DataFrame,
+                 where: str = "triangulate/stations.parquet"):
+    """DLT parameters (m, 11) and points (n, 3; NaN where a point has no coordinates) in the block's order,
+    from an earlier stage's tables."""
+    row = pd.Index(stations["station"]).get_indexer(block.station_ids)
+    if (row < 0).any():
+        raise PipelineError("station of the import is not in the triangulate stage's output (run make "
+                            "triangulate again)", file=where, column="station", value=block.station_ids[row < 0][0])
+    a = stations[DLT_NAMES].to_numpy()[row]
+    row = pd.Index(points["point"]).get_indexer(block.point_ids)
+    have = row >= 0
+    X = np.full((len(block.point_ids), 3), np.nan)
+    X[have] = points[["X", "Y", "Z"]].to_numpy()[row[have]]
+    return a, X
+
+
+def station_table(a_mm: np.ndarray, block: Block) -> pd.DataFrame:
+    """Contract columns: a1..a11, the projection centre and T (eq. 3.12), c, xp, yp (eq. 3.10, 3.11)."""
+    rows = []
+    for sid, a in zip(block.station_ids, a_mm):
+        phys = geometry.physical_from_dlt(a)
+        T = phys["T"]
+        az, el, sw = geometry.terrestrial_angles(T)
+        row = {"station": sid}
+        row |= {f"a{i + 1}": a[i] for i in range(11)}
+        row |= {"Xc": phys["centre"][0], "Yc": phys["centre"][1], "Zc": phys["centre"][2]}
+        row |= {f"r{i + 1}{j + 1}": T[i, j] for i in range(3) for j in range(3)}
+        row |= {"c": phys["c"], "xp": phys["xp"], "yp": phys["yp"], "cy": phys["cy"],
+                "azimuth_deg": np.degrees(az), "elevation_deg": np.degrees(el), "swing_deg": np.degrees(sw)}
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    table.insert(1, "camera", block.station_camera)
+    return table
+
+
+def dlt_covariance_mm(C_norm: np.ndarray, a_norm: np.ndarray, norm: dlt.Normalisation) -> np.ndarray:
+    """(m, 11, 11) covariance of the DLT parameters in mm / m units (through the Jacobian of the unit change).
+
+    Parameters
+    ----------
+    C_norm : (11 m, 11 m) or larger covariance of the normalised reduced parameters (stations first)
+    a_norm : (m, 11) normalised DLT parameters
+    """
+    m = len(a_norm)
+    out = np.empty((m, 11, 11))
+    for s in range(m):
+        J = numeric_jacobian(lambda a: norm.dlt_from_normal(a[None, :])[0], a_norm[s])
+        out[s] = propagate(J, C_norm[11 * s:11 * s + 11, 11 * s:11 * s + 11])
+    return out
+
+
+def points_table(block: Block, result: BlockResult) -> pd.DataFrame:
+    """The adjusted points (contract columns) with their a-posteriori covariances and ray counts."""
+    sol, norm, used = result.solution, result.norm, result.used_points
+    X = norm.points_from_normal(sol.X)
+    cov = sol.point_cov * norm.scale ** 2
+    n_rays = np.bincount(block.obs.point_index[result.active], minlength=len(block.point_ids))[used]
+    points = pd.DataFrame({"point": block.point_ids[used], "X": X[:, 0], "Y": X[:, 1], "Z": X[:, 2],
+                           "cov_XX": cov[:, 0, 0], "cov_XY": cov[:, 0, 1], "cov_XZ": cov[:, 0, 2],
+                           "cov_YY": cov[:, 1, 1], "cov_YZ": cov[:, 1, 2], "cov_ZZ": cov[:, 2, 2],
+                           "n_rays": n_rays})
+    for axis in "XYZ":
+        points[f"sigma_{axis}"] = np.sqrt(points[f"cov_{axis}{axis}"])
+    return points
+
+
+def station_tables(block: Block, result: BlockResult) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The stations (contract columns and sigmas of a1..a11) and their 11x11 covariances, one row per parameter."""
+    sol, norm = result.solution, result.norm
+    stations = station_table(norm.dlt_from_normal(sol.params), block)
+    Cs = dlt_covariance_mm(sol.C_reduced * sol.sigma0 ** 2, sol.params, norm)
+    cov_rows = [{"station": sid, "parameter": DLT_NAMES[i]} | {n: Cs[k, i, j] for j, n in enumerate(DLT_NAMES)}
+                for k, sid in enumerate(block.station_ids) for i in range(11)]
+    stations = stations.join(pd.DataFrame(np.sqrt(np.diagonal(Cs, axis1=1, axis2=2)),
+                                          columns=[f"sigma_{n}" for n in DLT_NAMES]))
+    return stations, pd.DataFrame(cov_rows)
+
+
+def residuals_table(block: Block, obs: pd.DataFrame, result: BlockResult) -> pd.DataFrame:
+    """Residuals of every observation at the final parameters, rejected ones included (mm), with w."""
+    sol, norm, active = result.solution, result.norm, result.active
+    point_map = np.full(len(block.point_ids), -1, np.int64)
+    point_map[result.used_points] = np.arange(len(result.used_points))
+    pj = point_map[block.obs.point_index]
+    have = pj >= 0
+    v = np.full((len(obs), 2), np.nan)
+    v[have] = result.model.image_residuals(sol.params, sol.extra, block.obs.station_index[have], sol.X[pj[have]],
+                                           block.obs.xy[have] / norm.c0) * norm.c0
+    w = np.full(len(obs), np.nan)
+    w[active] = np.sqrt(np.maximum(result.test_statistic, 0.0)) / result.robust_sigma0
+    L = dlt.whitening(block.obs.sigma[:, 0], block.obs.sigma[:, 1], block.obs.rho)
+    white = np.einsum("nij,nj->ni", L, v)
+    out = ~active & have
+    w[out] = np.linalg.norm(white[out], axis=1) / result.robust_sigma0
+    redundancy_number = np.full(len(obs), np.nan)
+    redundancy_number[active] = 1.0 - 0.5 * np.trace(sol.leverage, axis1=1, axis2=2)
+    return pd.DataFrame({"station": obs["station"], "point": obs["point"], "vx": v[:, 0], "vy": v[:, 1],
+                         "w": w, "outlier": ~active, "rejected_in_round": result.rejected_round,
+                         "redundancy_number": redundancy_number, "sigma_x": obs["sigma_x"],
+                         "sigma_y": obs["sigma_y"], "line": obs["line"]})
+
+
+def _datum_text(block: Block, result: BlockResult) -> str:
+    model = result.model
+    n_dist = 0 if model.distances is None else len(model.distances[0])
+    if result.datum.kind == "control":
+        return f"control: {len(block.control_index)} points as weighted observations (eq. 3.3)"
+    return (f"free network: inner constraints over {len(result.used_points)} object points"
+            + (f"; scale from {n_dist} distance(s)" if n_dist else "; scale arbitrary (no distances)"))
+
+
+def summary_record(block: Block, result: BlockResult, rms_residual_um: float) -> dict:
+    """The adjustment statistics of summary.json (contract keys first), convergence included."""
+    sol, norm, model = result.solution, result.norm, result.model
+    cov = sol.point_cov * norm.scale ** 2
+    point_sigma = np.sqrt((cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2]) / 3)
+    f, _ = dlt.constraints(sol.params, model.station_interior(sol.extra), model.hard)
+    used = result.used_points
+    lost = [str(p) for p in block.point_ids[np.setdiff1d(np.arange(len(block.point_ids)), used)]]
+    convergence = result.convergence
+    return {
+        "sigma0": sol.sigma0, "iterations": len(sol.iterations), "redundancy": int(sol.redundancy),
+        "rms_residual_um": rms_residual_um,
+        "converged": bool(convergence.converged),
+        "last_correction_m": float(convergence.last_step * norm.scale),
+        "max_iterations": int(convergence.max_iterations),
+        "datum": _datum_text(block, result), "datum_kind": result.datum.kind,
+        "observations": int(len(block.obs)), "observations_used": int(result.active.sum()),
+        "observations_rejected": int((~result.active).sum()), "points": int(len(used)), "points_rejected": lost,
+        "stations": int(len(block.station_ids)),
+        "constraint_weight_k": float(block.adjustment.constraint_weight),
+        "constraints": [f"F{i + 1}" for i in model.hard], "max_constraint_violation": float(np.abs(f).max()),
+        "convergence": CONVERGENCE_CRITERION,
+        "iteration_history": [{"iteration": i.number, "sum_squares": i.sum_squares,
+                               "max_point_correction_m": i.max_point_correction * norm.scale, "step": i.step}
+                              for i in sol.iterations],
+        "blunder_test": {"statistic": "T = v' R^-1 v / sigma0_robust^2, chi-square 2 dof per image point",
+                         "alpha": float(block.adjustment.alpha), "critical_value": result.critical,
+                         "rounds": result.rounds, "converged": not result.rounds_exhausted},
+        "point_sigma_mean_mm": float(point_sigma.mean() * 1e3), "point_sigma_max_mm": float(point_sigma.max() * 1e3),
+    }
+
+
+def block_tables(block: Block, obs: pd.DataFrame, result: BlockResult, extra_summary: dict) -> dict:
+    """The stage's tables (contract columns first) and summary from an adjusted block."""
+    stations, station_cov = station_tables(block, result)
+    residuals = residuals_table(block, obs, result)
+    v = residuals[["vx", "vy"]].to_numpy()
+    rms = float(np.sqrt(np.mean(v[result.active] ** 2)) * 1e3)
+    summary = summary_record(block, result, rms) | extra_summary
+    for k in TERMS:
+        summary.setdefault(k, 0.0)
+        summary.setdefault(f"sigma_{k}", None)
+    return {"points": points_table(block, result), "stations": stations, "station_covariance": station_cov,
+            "residuals": residuals, "summary": summary}
+
+
+def interior_spread(stations: pd.DataFrame) -> dict:
+    """Per camera: mean and spread (standard deviation) of c, xp, yp over its stations (eq. 3.10, 3.11)."""
+    out = {}
+    for cam, rows in stations.groupby("camera", sort=False):
+        out[cam] = {f"{q}_{stat}": float(getattr(rows[q], stat)()) for q in ("c", "xp", "yp")
+                    for stat in ("mean", "std")}
+        out[cam]["stations"] = int(len(rows))
+    return out
+
+
+def write_block(folder: BlockFolder, out: dict, inputs: dict):
+    """The tables of an adjusted block, published together (points.parquet, the Make target, last)."""
+    record = provenance(folder.stage, inputs)
+    with StageOutputs(folder.folder, record, last="points.parquet") as files:
+        for name in BlockFolder.TABLES:
+            files.parquet(f"{name}.parquet", out[name])
+        files.json("summary.json", out["summary"] | {"provenance": record})
+
+
+def read_summary(folder: BlockFolder) -> dict:
+    """An adjusted block's summary.json."""
+    return read_json(folder.summary)
