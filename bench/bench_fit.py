@@ -1,7 +1,8 @@
 """The fit stage on 1,000,000 points, and the hyperboloid adjustment against ODRPACK95.
 
 * the whole stage (read, robust Gauss-Helmert fit, deviations, ring fits, write) in a fresh process
-  on 1,000,000 points of a deformed tower with correlated 3x3 covariances; target: under 15 s;
+  on 1,000,000 points of a deformed tower with correlated 3x3 covariances; target: under 15 s, and
+  the adjustment converged (``shape.json`` ``converged``);
 * the adjustment alone against ODRPACK95 implicit ODR (PyPI odrpack) on the same 100,000 points,
   weights and start, timed in the same run.
 """
@@ -20,7 +21,8 @@ import numpy as np
 import pandas as pd
 
 from pipeline.core import hyperboloid as hb
-from pipeline.io.settings import SCHEMA
+from pipeline.io.paths import BuildPaths
+from pipeline.io.tables import StageOutputs, provenance
 
 REPO = Path(__file__).resolve().parent.parent
 N_POINTS = 1_000_000
@@ -42,35 +44,56 @@ def tower_points(n: int, seed: int = 1):
     return X, cov
 
 
-def write_build(build: Path, X: np.ndarray, cov: np.ndarray):
-    """A build folder as the calibrate stage leaves it (points, stations, summary) plus the import's settings."""
-    (build / "import").mkdir(parents=True)
-    (build / "calibrate").mkdir(parents=True)
-    config = {table: {k.name: k.default for k in keys} for table, keys in SCHEMA.items()}
-    config["design"] |= {"shape": "hyperboloid", "throat_radius": 25.0, "c": 56.04, "throat_height": 78.0,
-                         "bottom_height": 8.0, "top_height": 100.0, "wall_thickness": 0.14}
-    config["fit"]["azimuth_reference_bearing"] = 0.0
-    (build / "import" / "project.json").write_text(json.dumps(config))
+PROJECT_TOML = """\
+[project]
+name = "bench tower"
+epoch = "1979-06-14"
+
+[camera.main]
+units = "mm"
+principal_distance = 400.0
+format = [180.0, 130.0]
+sigma = 0.02
+
+[stations]
+camera = "main"
+
+[design]
+shape = "hyperboloid"
+throat_radius = 25.0
+c = 56.04
+throat_height = 78.0
+bottom_height = 8.0
+top_height = 100.0
+wall_thickness = 0.14
+
+[fit]
+azimuth_reference_bearing = 0.0
+"""
+
+
+def write_build(project: Path, build: Path, X: np.ndarray, cov: np.ndarray):
+    """A project folder (its project.toml) and a build folder as the calibrate stage leaves it (points,
+    stations, summary)."""
+    project.mkdir(parents=True, exist_ok=True)
+    (project / "project.toml").write_text(PROJECT_TOML)
     names = np.char.add("P", np.arange(len(X)).astype(str))
     frame = pd.DataFrame({"point": names, "X": X[:, 0], "Y": X[:, 1], "Z": X[:, 2],
                           "cov_XX": cov[:, 0, 0], "cov_XY": cov[:, 0, 1], "cov_XZ": cov[:, 0, 2],
                           "cov_YY": cov[:, 1, 1], "cov_YZ": cov[:, 1, 2], "cov_ZZ": cov[:, 2, 2], "n_rays": 4})
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    table = pa.Table.from_pandas(frame, preserve_index=False)
-    meta = {b"tower_inspect": json.dumps({"stage": "calibrate", "inputs": {}}).encode()}
-    pq.write_table(table.replace_schema_metadata(meta), build / "calibrate" / "points.parquet")
-    pd.DataFrame({"station": ["S1"], "Xc": [0.0], "Yc": [120.0], "Zc": [1.5]}).to_parquet(
-        build / "calibrate" / "stations.parquet")
-    (build / "calibrate" / "summary.json").write_text(json.dumps({"datum_kind": "control"}))
+    folder = BuildPaths(build).calibrate
+    with StageOutputs(folder.folder, provenance("calibrate", {}), last=folder.points.name) as files:
+        files.parquet(folder.points.name, frame)
+        files.parquet(folder.stations.name, pd.DataFrame({"station": ["S1"], "Xc": [0.0], "Yc": [120.0],
+                                                          "Zc": [1.5]}))
+        files.json(folder.summary.name, {"datum_kind": "control"})
 
 
 def run() -> bool:
     X, cov = tower_points(N_POINTS)
     with tempfile.TemporaryDirectory() as tmp:
         build = Path(tmp) / "build"
-        write_build(build, X, cov)
+        write_build(Path(tmp), build, X, cov)
         env = dict(os.environ, PYTHONPATH=str(REPO))
         start = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "pipeline", "fit", tmp, "--build", str(build)], env=env,
@@ -79,10 +102,11 @@ def run() -> bool:
         if proc.returncode:
             raise RuntimeError(proc.stderr)
         shape = json.loads((build / "fit" / "shape.json").read_text())
-    ok = wall < 15.0
-    print(f"fit stage, {N_POINTS:,} points (fresh process): {wall:6.2f} s, {shape['iterations']} iterations, "
-          f"sigma0 {shape['sigma0']:.3f}, {len(shape['points_excluded'])} excluded  "
-          f"[target 15 s: {'met' if ok else 'MISSED'}]")
+    met = wall < 15.0
+    ok = met and shape["converged"]
+    print(f"fit stage, {N_POINTS:,} points (fresh process): {wall:6.2f} s, {shape['iterations']} iterations "
+          f"({'converged' if shape['converged'] else 'NOT converged'}), sigma0 {shape['sigma0']:.3f}, "
+          f"{len(shape['points_excluded'])} excluded  [target 15 s: {'met' if met else 'MISSED'}]")
 
     Xb, cb = X[:N_BASELINE], cov[:N_BASELINE]
     start = time.perf_counter()

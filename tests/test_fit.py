@@ -3,32 +3,62 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
+import json
+import logging
 
 import numpy as np
 import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.stages import fit
-from pipeline.io.csvfiles import read_meridian_table
-
-from pipeline.core import hyperboloid as hb
-
 from pipeline import simulate
-from pipeline.io.settings import SCHEMA
+from pipeline.core import hyperboloid as hb
+from pipeline.core import shell_frame
 from pipeline.errors import PipelineError
+from pipeline.io.csvfiles import read_meridian_table
+from pipeline.io.settings import load_settings
+from pipeline.io.tables import StageOutputs, provenance
+from pipeline.stages import fit
 
 SIGMA = 0.005  # m per coordinate
 
+PROJECT_TOML = """\
+[project]
+name = "test tower"
+epoch = "1979-06-14"
 
-def default_config():
-    config = {table: {k.name: k.default for k in keys} for table, keys in SCHEMA.items()}
-    tower = simulate.Tower()
-    config["design"] |= {"shape": "hyperboloid", "throat_radius": tower.throat_radius, "c": tower.c,
-                         "throat_height": tower.throat_height, "bottom_height": tower.bottom_height,
-                         "top_height": tower.top_height, "wall_thickness": tower.wall_thickness}
-    config["fit"] |= {"azimuth_reference_target": "M01R13"}
-    return config
+[camera.main]
+units = "mm"
+principal_distance = 400.0
+format = [180.0, 130.0]
+sigma = 0.02
+
+[stations]
+camera = "main"
+"""
+
+
+def design_toml(tower=None) -> str:
+    tower = tower or simulate.Tower()
+    return (f'[design]\nshape = "hyperboloid"\nthroat_radius = {tower.throat_radius!r}\nc = {tower.c!r}\n'
+            f"throat_height = {tower.throat_height!r}\nbottom_height = {tower.bottom_height!r}\n"
+            f"top_height = {tower.top_height!r}\nwall_thickness = {tower.wall_thickness!r}\n")
+
+
+def settings_from(folder, text: str):
+    """Settings as the stage reads them: ``text`` written to ``folder/project.toml`` and loaded."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "project.toml").write_text(text)
+    return load_settings(folder / "project.toml")
+
+
+FIT_TOML = '[fit]\nazimuth_reference_target = "M01R13"\n'
+
+
+@pytest.fixture(scope="module")
+def settings(tmp_path_factory):
+    return settings_from(tmp_path_factory.mktemp("project"), PROJECT_TOML + design_toml() + FIT_TOML)
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +66,12 @@ def survey():
     return simulate.simulate(simulate.cet_iasi_spec())
 
 
-def inputs_from(points_xyz, names, seed=0, config=None, datum="control", scale=None):
+def with_table(settings, name: str, **changes):
+    """A variant of one table of ``settings``."""
+    return dataclasses.replace(settings, **{name: dataclasses.replace(getattr(settings, name), **changes)})
+
+
+def inputs_from(points_xyz, names, settings, seed=0, datum="control", scale=None):
     """Calibrate-stage-like points: coordinates with noise drawn from their (varied, correlated) covariances."""
     rng = np.random.default_rng(seed)
     n = len(points_xyz)
@@ -47,7 +82,7 @@ def inputs_from(points_xyz, names, seed=0, config=None, datum="control", scale=N
                           "cov_XX": cov[:, 0, 0], "cov_XY": cov[:, 0, 1], "cov_XZ": cov[:, 0, 2],
                           "cov_YY": cov[:, 1, 1], "cov_YZ": cov[:, 1, 2], "cov_ZZ": cov[:, 2, 2], "n_rays": 4})
     return {"points": frame, "stations": pd.DataFrame({"station": [], "Xc": [], "Yc": [], "Zc": []}),
-            "datum_kind": datum, "config": config or default_config(), "design_table": None}, cov
+            "datum_kind": datum, "settings": settings, "design_table": None}, cov
 
 
 def true_xyz(survey):
@@ -55,17 +90,17 @@ def true_xyz(survey):
     return t[["X", "Y", "Z"]].to_numpy(), t["point"].to_numpy()
 
 
-def test_deviations_match_the_truth_within_their_sigmas(survey):
+def test_deviations_match_the_truth_within_their_sigmas(survey, settings):
     """RMS(deviation - true deviation) <= 1.2 RMS(sigma_deviation), three seeds; the true deviation
     is the true point's distance from the best fit to the true points (same weights)."""
     P, names = true_xyz(survey)
     diffs, sigmas = [], []
     for seed in range(3):
-        inputs, cov = inputs_from(P, names, seed)
+        inputs, cov = inputs_from(P, names, settings, seed)
         out = fit.run(inputs)
         truth_fit = hb.fit(P, cov)
         rho, z = hb.tower_coordinates(P, truth_fit.params)
-        true_d, _ = hb.orthogonal_distance(rho, z, truth_fit.params[3], truth_fit.params[4])
+        true_d, _, _ = hb.orthogonal_distance(rho, z, truth_fit.params[3], truth_fit.params[4])
         dev = out["deviations"]
         diffs.append(dev["deviation_mm"].to_numpy() - true_d * 1e3)
         sigmas.append(dev["sigma_deviation_mm"].to_numpy())
@@ -74,15 +109,16 @@ def test_deviations_match_the_truth_within_their_sigmas(survey):
         sig = np.array([s[f"sigma_{k}"] for k in hb.PARAMETERS])
         assert np.all(np.abs(est - truth_fit.params) < 3 * sig)
         assert not s["points_excluded"]  # the real deformation (bulges of 25-50 mm) stays in the fit
+        assert s["converged"] and s["last_step"] < 1e-10
     rms_diff = np.sqrt(np.mean(np.concatenate(diffs) ** 2))
     rms_sigma = np.sqrt(np.mean(np.concatenate(sigmas) ** 2))
     assert rms_diff <= 1.2 * rms_sigma, (rms_diff, rms_sigma)
     assert rms_diff >= 0.5 * rms_sigma  # the sigmas are not inflated either
 
 
-def test_identical_deviations_in_a_moved_object_frame(survey):
+def test_identical_deviations_in_a_moved_object_frame(survey, settings):
     P, names = true_xyz(survey)
-    inputs, cov = inputs_from(P, names, seed=4)
+    inputs, cov = inputs_from(P, names, settings, seed=4)
     base = fit.run(inputs)["deviations"]
     R = Rotation.from_euler("zyx", [70, -40, 125], degrees=True).as_matrix()
     t = np.array([-3000.0, 1500.0, 250.0])
@@ -101,10 +137,10 @@ def test_identical_deviations_in_a_moved_object_frame(survey):
     assert np.max(np.abs(other["design_deviation_mm"].to_numpy(float) - base["design_deviation_mm"].to_numpy(float))) < 1e-6
 
 
-def test_azimuth_height_and_lean_in_the_site_frame(survey):
+def test_azimuth_height_and_lean_in_the_site_frame(survey, settings):
     """The simulator's site frame is levelled (Z up); meridian 1 is azimuth 0, clockwise from above."""
     P, names = true_xyz(survey)
-    inputs, _ = inputs_from(P, names, seed=5)
+    inputs, _ = inputs_from(P, names, settings, seed=5)
     out = fit.run(inputs)
     dev = out["deviations"].set_index("point")
     truth = survey.true_points.set_index("point")
@@ -127,10 +163,76 @@ def test_azimuth_height_and_lean_in_the_site_frame(survey):
     assert out["shape"]["base_radius_m"] == pytest.approx(tower.radius(tower.bottom_height), abs=0.05)
 
 
-def test_design_deviation_recovers_the_simulated_deformation(survey):
+def test_the_published_azimuth_reference_reproduces_the_azimuths(survey, settings):
+    """azimuth_zero_direction / azimuth_clockwise of shape.json: unit, perpendicular to the axis, and
+    with :func:`shell_frame.azimuths` they give azimuth_deg back, in both senses."""
+    P, names = true_xyz(survey)
+    for sense in ("clockwise", "anticlockwise"):
+        inputs, _ = inputs_from(P, names, with_table(settings, "fit", azimuth_sense=sense), seed=13)
+        out = fit.run(inputs)
+        s, dev = out["shape"], out["deviations"]
+        u, axis = np.array(s["azimuth_zero_direction"]), np.array(s["axis_direction"])
+        assert s["azimuth_clockwise"] is (sense == "clockwise")
+        assert abs(np.linalg.norm(u) - 1) < 1e-12 and abs(u @ axis) < 1e-12
+        X = dev[["X", "Y", "Z"]].to_numpy()
+        az = shell_frame.azimuths(X, np.array([s["X0"], s["Y0"], s["Z0"]]), axis, u, s["azimuth_clockwise"])
+        assert np.max(np.abs((az - dev["azimuth_deg"].to_numpy() + 180) % 360 - 180)) < 1e-9
+        ref = X[dev["point"].to_numpy() == "M01R13"][0] - np.array([s["X0"], s["Y0"], s["Z0"]])
+        assert (ref - (ref @ axis) * axis) @ u > 0.999 * np.linalg.norm(ref - (ref @ axis) * axis)
+
+
+def test_an_adjustment_stopped_early_says_so(survey, settings, caplog):
+    P, names = true_xyz(survey)
+    inputs, _ = inputs_from(P, names, settings, seed=14)
+    with caplog.at_level(logging.WARNING, logger="pipeline.fit"):
+        out = fit.run(inputs, max_iterations=1)
+    s = out["shape"]
+    assert s["converged"] is False and s["iterations"] == 1
+    assert s["last_step"] > 1e-10 and "relative to r" in s["last_step_unit"]
+    assert s["convergence"]["gauss_helmert"]["max_iterations"] == 1
+    lines = [r for r in caplog.records if "Gauss-Helmert" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].levelno == logging.WARNING
+    assert "did not converge" in lines[0].getMessage()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="pipeline.fit"):
+        assert fit.run(inputs)["shape"]["converged"] is True
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+
+
+def write_calibrate(build, inputs):
+    """A build folder as the calibrate stage leaves it."""
+    with StageOutputs(build / "calibrate", provenance("calibrate", {"observations.csv": "0" * 64}),
+                      last="points.parquet") as files:
+        files.parquet("points.parquet", inputs["points"])
+        files.parquet("stations.parquet", pd.DataFrame({"station": ["S1"], "Xc": [0.0], "Yc": [120.0],
+                                                        "Zc": [1.5]}))
+        files.json("summary.json", {"datum_kind": inputs["datum_kind"]})
+
+
+def test_main_reads_project_toml_and_writes_convergence_and_azimuth_keys(survey, tmp_path):
+    P, names = true_xyz(survey)
+    settings = settings_from(tmp_path / "project",
+                             PROJECT_TOML + design_toml() + '[fit]\nazimuth_reference_station = "S1"\n')
+    inputs, _ = inputs_from(P, names, settings, seed=15)
+    write_calibrate(tmp_path / "build", inputs)
+    fit.main(tmp_path / "project", tmp_path / "build")
+    shape = json.loads((tmp_path / "build" / "fit" / "shape.json").read_text())
+    assert shape["converged"] is True and isinstance(shape["last_step"], float) and shape["last_step_unit"]
+    assert shape["azimuth_reference"] == "station S1" and shape["azimuth_clockwise"] is True
+    assert len(shape["azimuth_zero_direction"]) == 3
+    for key in (*hb.PARAMETERS, "sigma0", "iterations", *(f"sigma_{k}" for k in hb.PARAMETERS)):  # the contract
+        assert key in shape
+    dev = pd.read_parquet(tmp_path / "build" / "fit" / "deviations.parquet")
+    assert list(dev.columns[:7]) == ["point", "azimuth_deg", "height_m", "deviation_mm", "sigma_deviation_mm",
+                                     "radial_deviation_mm", "design_deviation_mm"]
+    fit.main(tmp_path / "project", tmp_path / "build", max_iterations=1)
+    assert json.loads((tmp_path / "build" / "fit" / "shape.json").read_text())["converged"] is False
+
+
+def test_design_deviation_recovers_the_simulated_deformation(survey, settings):
     """design_deviation_mm against the simulator's normal displacement from the design shape."""
     P, names = true_xyz(survey)
-    inputs, _ = inputs_from(P, names, seed=6)
+    inputs, _ = inputs_from(P, names, settings, seed=6)
     dev = fit.run(inputs)["deviations"].set_index("point")
     truth = survey.true_points.set_index("point")
     diff = dev["design_deviation_mm"].to_numpy(float) - truth.loc[dev.index, "normal_displacement_mm"].to_numpy()
@@ -141,9 +243,9 @@ def test_design_deviation_recovers_the_simulated_deformation(survey):
                        truth.loc[dev.index, "normal_displacement_mm"].to_numpy())[0, 1] > 0.9
 
 
-def test_a_point_off_the_shell_is_excluded_and_does_not_pull_the_fit(survey):
+def test_a_point_off_the_shell_is_excluded_and_does_not_pull_the_fit(survey, settings):
     P, names = true_xyz(survey)
-    clean, cov = inputs_from(P, names, seed=7)
+    clean, cov = inputs_from(P, names, settings, seed=7)
     without = copy.deepcopy(clean)
     without["points"] = without["points"][~without["points"]["point"].isin(["M10R05", "M20R20"])]
     ref = fit.run(without)["shape"]  # the fit the outliers must not change
@@ -157,6 +259,7 @@ def test_a_point_off_the_shell_is_excluded_and_does_not_pull_the_fit(survey):
     out = fit.run(dirty)
     s = out["shape"]
     assert set(s["points_excluded"]) == {"M10R05", "M20R20"}
+    assert s["convergence"]["outlier_rounds"]["converged"] and s["convergence"]["outlier_rounds"]["iterations"] > 1
     for k in hb.PARAMETERS:
         assert abs(s[k] - ref[k]) < 1e-6 * s[f"sigma_{k}"], k
     dev = out["deviations"].set_index("point")
@@ -164,45 +267,40 @@ def test_a_point_off_the_shell_is_excluded_and_does_not_pull_the_fit(survey):
     assert dev.loc["M10R05", "exceeds_tolerance"]
 
 
-def test_meridian_table_and_two_hyperbolas_agree_with_the_hyperboloid(survey, tmp_path):
+def test_meridian_table_and_two_hyperbolas_agree_with_the_hyperboloid(survey, settings, tmp_path):
     P, names = true_xyz(survey)
-    inputs, _ = inputs_from(P, names, seed=8)
+    inputs, _ = inputs_from(P, names, settings, seed=8)
     hyper = fit.run(inputs)["deviations"]["design_deviation_mm"].to_numpy(float)
     tower = simulate.Tower()
     heights = np.linspace(0.0, 110.0, 2201)
     table = tmp_path / "meridian.csv"
     pd.DataFrame({"height_m": heights, "radius_m": tower.radius(heights)}).to_csv(table, index=False)
-    tab = copy.deepcopy(inputs)
-    tab["config"]["design"] |= {"shape": "meridian-table", "meridian_table": "meridian.csv"}
-    tab["design_table"] = read_meridian_table(table)
+    tab = dict(inputs, settings=with_table(settings, "design", shape="meridian-table", meridian_table="meridian.csv"),
+               design_table=read_meridian_table(table))
     assert np.max(np.abs(fit.run(tab)["deviations"]["design_deviation_mm"].to_numpy(float) - hyper)) < 0.05
-    two = copy.deepcopy(inputs)
-    two["config"]["design"] |= {"shape": "two-hyperbolas", "c_lower": tower.c, "c_upper": tower.c}
+    two = dict(inputs, settings=with_table(settings, "design", shape="two-hyperbolas", c_lower=tower.c,
+                                           c_upper=tower.c))
     assert np.max(np.abs(fit.run(two)["deviations"]["design_deviation_mm"].to_numpy(float) - hyper)) < 1e-9
 
 
-def test_without_design_and_in_a_free_network(survey):
+def test_without_design_and_in_a_free_network(survey, tmp_path):
     P, names = true_xyz(survey)
-    config = default_config()
-    config["design"] = {k: None for k in config["design"]}
-    config["tolerance"]["deviation_mm"] = None
-    inputs, _ = inputs_from(P, names, seed=9, config=config, datum="free")
+    bare = settings_from(tmp_path, PROJECT_TOML + FIT_TOML)
+    inputs, _ = inputs_from(P, names, bare, seed=9, datum="free")
     out = fit.run(inputs)
     assert out["deviations"]["design_deviation_mm"].isna().all()
     assert out["shape"]["tolerance_mm"] == 100.0 and out["shape"]["tolerance_against"].startswith("best-fit")
     assert not out["shape"]["axis_tilt"]["determinable"]
+    assert out["shape"]["design"] is None
 
 
-def test_bad_settings_are_one_line_errors(survey, tmp_path):
+def test_bad_settings_are_one_line_errors(survey, settings, tmp_path):
     P, names = true_xyz(survey)
-    inputs, _ = inputs_from(P, names, seed=10)
-    inputs["config"]["fit"]["azimuth_reference_target"] = "NOPE"
+    inputs, _ = inputs_from(P, names, with_table(settings, "fit", azimuth_reference_target="NOPE"), seed=10)
     with pytest.raises(PipelineError, match="fit.azimuth_reference_target.*NOPE"):
         fit.run(inputs)
-    inputs["config"]["fit"]["azimuth_reference_target"] = "M01R13"
-    inputs["config"]["design"]["c"] = None
-    with pytest.raises(PipelineError, match="design.c"):
-        fit.run(inputs)
+    with pytest.raises(PipelineError, match="design.c"):  # at load: the shape's keys (settings.py)
+        settings_from(tmp_path / "no-c", PROJECT_TOML + design_toml().replace("c = 56.04\n", ""))
     bad = tmp_path / "m.csv"
     bad.write_text("height_m,radius_m\n0,40\n10,abc\n")
     with pytest.raises(PipelineError, match="line 3, column radius_m: value 'abc'"):
@@ -211,10 +309,10 @@ def test_bad_settings_are_one_line_errors(survey, tmp_path):
         fit.read_inputs(tmp_path, tmp_path)
 
 
-def test_points_that_are_no_tower_are_a_one_line_error(survey):
+def test_points_that_are_no_tower_are_a_one_line_error(survey, settings):
     rng = np.random.default_rng(11)
     flat = np.column_stack([rng.uniform(0, 1, 100), rng.uniform(0, 1, 100), np.zeros(100)])  # a calibration sheet
-    inputs, _ = inputs_from(flat, np.array([f"P{i}" for i in range(100)]), seed=12)
-    inputs["config"]["fit"]["azimuth_reference_target"] = "P0"
+    inputs, _ = inputs_from(flat, np.array([f"P{i}" for i in range(100)]),
+                            with_table(settings, "fit", azimuth_reference_target="P0"), seed=12)
     with pytest.raises(PipelineError, match="no hyperboloid of revolution fits the 100 calibrated points"):
         fit.run(inputs)

@@ -1,5 +1,5 @@
-"""The hyperboloid of section 4 (pipeline/hyperboloid.py): derivatives, starting values, the
-Gauss-Helmert fit against truth, invariance under rigid motions, distances."""
+"""The hyperboloid of section 4 (pipeline/core/hyperboloid.py): derivatives, starting values, the
+Gauss-Helmert fit against truth, invariance under rigid motions, distances, convergence reports."""
 
 from __future__ import annotations
 
@@ -100,7 +100,7 @@ def test_deviations_do_not_depend_on_the_object_frame():
     def deviations(X, C, up):
         result = hb.fit(X, C, up=up)
         rho, z = hb.tower_coordinates(X, result.params)
-        d, _ = hb.orthogonal_distance(rho, z, result.params[3], result.params[4])
+        d, _, _ = hb.orthogonal_distance(rho, z, result.params[3], result.params[4])
         return d, z, hb.normal_deviation_sigma(X, C, result)
 
     base = deviations(P, cov, None)
@@ -120,7 +120,8 @@ def test_orthogonal_distance_equals_a_dense_search():
     r, c = 25.0, 56.04
     z = rng.uniform(-70, 22, 200)
     rho = r * np.sqrt(1 + (z / c) ** 2) + rng.uniform(-3, 3, 200)
-    d, _ = hb.orthogonal_distance(rho, z, r, c)
+    d, _, conv = hb.orthogonal_distance(rho, z, r, c)
+    assert conv.converged and conv.last_step < hb.DISTANCE_TOLERANCE
     t = np.linspace(-2.0, 1.0, 400_001)
     curve = np.column_stack([r * np.cosh(t), c * np.sinh(t)])
     for k in range(0, 200, 20):
@@ -179,14 +180,48 @@ def test_corrections_are_the_adjustments_and_with_isotropic_weights_the_orthogon
     X = surface_points(TRUE, 300, seed=3) + np.random.default_rng(3).normal(0, 0.05, (300, 3))
     cov = iso(len(X))
     result = hb.fit(X, cov)
-    v = hb.corrections(X, cov, result.params)
+    v, conv = hb.corrections(X, cov, result.params)
+    assert conv.converged and conv.last_step < hb.CORRECTION_TOLERANCE and conv.iterations <= 20
     np.testing.assert_allclose(v, result.corrections, atol=1e-9)
     rho, z = hb.tower_coordinates(X, result.params)
-    d, _ = hb.orthogonal_distance(rho, z, result.params[3], result.params[4])
+    d, _, _ = hb.orthogonal_distance(rho, z, result.params[3], result.params[4])
     e, _, _ = hb.condition(X, result.params)
     np.testing.assert_allclose(np.sign(e) * np.linalg.norm(v, axis=1), d, atol=1e-9)
     # with anisotropic weights the correction is not orthogonal: eq. 4.14 is then not the distance
     L = np.random.default_rng(4).normal(0, 0.5, (300, 3, 3)) * SIGMA + np.eye(3) * SIGMA
     aniso = np.matmul(L, L.transpose(0, 2, 1))
-    w = hb.corrections(X, aniso, result.params)
+    w, _ = hb.corrections(X, aniso, result.params)
     assert np.max(np.abs(np.linalg.norm(w, axis=1) - np.abs(d))) > 1e-4
+
+
+def test_convergence_is_reported():
+    """The adjustment says whether it met its criterion and how large its last step was."""
+    X = surface_points(TRUE, 500, seed=9) + np.random.default_rng(9).normal(0, SIGMA, (500, 3))
+    done = hb.fit(X, iso(len(X)))
+    assert done.convergence.converged and done.iterations == done.convergence.iterations < hb.MAX_ITERATIONS
+    assert done.convergence.last_step < hb.TOLERANCE
+    stopped = hb.fit(X, iso(len(X)), max_iterations=1)
+    assert not stopped.convergence.converged
+    assert stopped.iterations == 1 == stopped.convergence.max_iterations
+    assert stopped.convergence.last_step > hb.TOLERANCE
+    assert set(stopped.convergence.record()) == {"converged", "iterations", "max_iterations", "last_step",
+                                                 "criterion"}
+    # the iterations that stopped short report their last step too
+    _, _, short = hb.orthogonal_distance(np.array([30.0, 26.0]), np.array([-40.0, 10.0]), 25.0, 56.04, iterations=1)
+    assert not short.converged and short.last_step > hb.DISTANCE_TOLERANCE
+    L = np.random.default_rng(4).normal(0, 0.5, (500, 3, 3)) * SIGMA + np.eye(3) * SIGMA
+    _, short = hb.corrections(X, np.matmul(L, L.transpose(0, 2, 1)), done.params, iterations=1)
+    assert not short.converged and short.last_step > hb.CORRECTION_TOLERANCE
+    with pytest.raises(ValueError, match="at least 1"):
+        hb.fit(X, iso(len(X)), max_iterations=0)
+
+
+def test_normal_sums_are_chunked_without_changing_them(monkeypatch):
+    """The normal equations summed over chunks of 7 points equal one sum (eq. 4.13)."""
+    X = surface_points(TRUE, 300, seed=10) + np.random.default_rng(10).normal(0, SIGMA, (300, 3))
+    whole = hb.fit(X, iso(len(X)))
+    monkeypatch.setattr(hb, "CHUNK", 7)
+    chunked = hb.fit(X, iso(len(X)))
+    np.testing.assert_allclose(chunked.params, whole.params, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(chunked.cov, whole.cov, rtol=1e-8)
+    np.testing.assert_allclose(hb.corrections(X, iso(len(X)), whole.params)[0], whole.corrections, atol=1e-9)

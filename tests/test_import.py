@@ -295,3 +295,81 @@ def test_a_stage_before_its_inputs_says_so(make_project, tmp_path, capsys):
 def test_a_priori_sigma_must_be_positive(make_project, key):
     toml = MM_PROJECT.replace('sigma = 0.003', f'sigma = 0.003\n{key} = 0.0')
     expect_error(make_project(toml=toml), "project.toml", f"camera.main.{key}", "must be positive")
+
+
+# --- columns the pipeline does not know (CONTRACT.md) -------------------------------------------
+
+def test_a_surveyors_extra_columns_are_read_past_with_a_warning(make_project, tmp_path, caplog):
+    rows = [r + f",plate {i},IMG_{i:04d}.tif" for i, r in enumerate(observation_rows())]
+    folder = make_project(observations=csv(*rows, header="station,point,x,y,comment,image_file"),
+                          distances="from,to,distance,sigma,note\nP0,P7,12.5,0.002,taped twice\n")
+    plain = import_survey.run(make_project(name="plain", distances="from,to,distance,sigma\nP0,P7,12.5,0.002\n"))
+    with caplog.at_level("WARNING"):
+        out = import_survey.run(folder)
+    warned = " | ".join(out["summary"]["warnings"])
+    for name, col in (("observations.csv", "comment"), ("observations.csv", "image_file"), ("distances.csv", "note")):
+        assert f"{name}: column '{col}' is not one the pipeline reads; read past" in warned
+        assert f"column '{col}'" in caplog.text
+    pd.testing.assert_frame_equal(out["observations"], plain["observations"])
+    pd.testing.assert_frame_equal(out["distances"], plain["distances"])
+
+
+@pytest.mark.parametrize("header,column,known", [
+    ("station,point,x,y,sigma_X,sigma_y", "sigma_X", "sigma_x"),  # case
+    ("station,point,x,y,sigmax,sigmay", "sigmax", "sigma_x"),  # a letter
+    ("station,point,x,y,rho", "rho", "rho_xy"),  # a prefix: a correlation must not be read past
+    ("Station,point,x,y", "Station", "station"),
+])
+def test_a_near_miss_of_a_known_column_is_an_error_naming_both(make_project, header, column, known):
+    n_extra = header.count(",") - 3
+    rows = [r + ",0.1" * n_extra for r in observation_rows()]
+    if header.startswith("Station"):
+        rows = observation_rows()
+    expect_error(make_project(observations=csv(*rows, header=header)), "observations.csv", "line 1",
+                 f"column {column}", f"did you mean '{known}'")
+
+
+def test_control_near_miss_in_lower_case(make_project):
+    header = "point,X,Y,Z,sigma_x,sigma_Y,sigma_Z\n"
+    expect_error(make_project(control=header + "P1,1,2,3,1,1,1\n"), "control.csv", "column sigma_x",
+                 "did you mean 'sigma_X'")
+
+
+# --- settings: types and ranges are checked at load ---------------------------------------------
+
+@pytest.mark.parametrize("table,key,value,why", [
+    ("adjustment", "max_iterations", "2.9", "whole number"),
+    ("adjustment", "max_iterations", "0", "must lie in [1, inf]"),
+    ("adjustment", "constraint_weight", "0", "must be positive"),
+    ("adjustment", "constraint_weight", "-5.0", "must be positive"),
+    ("adjustment", "alpha", "1.5", "must lie in (0, 1)"),
+    ("adjustment", "alpha", "0", "must lie in (0, 1)"),
+    ("fit", "outlier_k", "-1", "must be positive"),
+    ("calibration", "correlation_limit", "2", "must lie in (0, 1]"),
+    ("tolerance", "deviation_mm", "-70", "must be positive"),
+    ("design", "throat_radius", "-25.0", "must be positive"),
+    ("design", "c", "0", "must be positive"),
+])
+def test_settings_out_of_range_are_refused(make_project, table, key, value, why):
+    toml = MM_PROJECT + f"\n[{table}]\n{key} = {value}\n"
+    text = expect_error(make_project(toml=toml), "project.toml", f"column {table}.{key}", why)
+    assert f"value {value!r}" in text or f"value {float(value)!r}" in text or f"value {int(float(value))!r}" in text
+
+
+def test_design_top_must_lie_above_its_bottom(make_project):
+    toml = MM_PROJECT + "\n[design]\nbottom_height = 10.0\ntop_height = 5.0\n"
+    expect_error(make_project(toml=toml), "project.toml", "design.top_height", "must lie above its bottom")
+
+
+def test_settings_split_rewrites_only_the_tables_that_changed(make_project, tmp_path):
+    from pipeline.io.settings import load_settings, write_table_records
+
+    folder = make_project()
+    out = tmp_path / "settings"
+    assert len(write_table_records(load_settings(folder / "project.toml"), out)) == 8
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    (folder / "project.toml").write_text(MM_PROJECT + "\n[fit]\noutlier_k = 6.0\n")
+    assert write_table_records(load_settings(folder / "project.toml"), out) == ["fit"]
+    after = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    assert [name for name in before if before[name] != after[name]] == ["fit.json"]
+    assert json.loads((out / "fit.json").read_text())["outlier_k"] == 6.0

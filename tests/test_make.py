@@ -68,3 +68,36 @@ def test_help_lists_targets_and_variables():
     for word in ("import", "triangulate", "calibrate", "fit", "render", "report", "reports", "test", "bench",
                  "clean", "PROJECT_DIR", "BUILD_DIR"):
         assert word in out
+
+
+def test_a_fit_setting_reruns_fit_and_what_follows_only(tmp_path):
+    """project.toml is split into one file per table: a [fit] key leaves the adjustments up to date."""
+    project = tmp_path / "survey"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
+    make("calibrate", *args)
+    for stage in ("import", "triangulate", "calibrate"):
+        assert make("-q", stage, *args, check=False).returncode == 0, stage
+    time.sleep(0.05)
+    toml = (project / "project.toml").read_text()
+    assert "[fit]" in toml and "outlier_k" not in toml
+    (project / "project.toml").write_text(toml.replace("[fit]\n", "[fit]\noutlier_k = 6.0\n"))
+    for stage in ("import", "triangulate", "calibrate"):
+        assert make("-q", stage, *args, check=False).returncode == 0, stage  # nothing to redo
+    for stage in ("fit", "render", "report"):
+        assert make("-q", stage, *args, check=False).returncode == 1, stage  # stale
+    time.sleep(0.05)
+    (project / "project.toml").write_text(toml.replace("[fit]\n", "[adjustment]\nalpha = 0.002\n\n[fit]\n"))
+    assert make("-q", "import", *args, check=False).returncode == 0
+    assert make("-q", "triangulate", *args, check=False).returncode == 1
+
+
+def test_an_invalid_setting_stops_make_with_the_one_line_message(tmp_path):
+    project = tmp_path / "survey"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    toml = (project / "project.toml").read_text()
+    (project / "project.toml").write_text(toml.replace("[fit]\n", "[fit]\noutlier_k = -1\n"))
+    proc = make("import", f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}", check=False)
+    assert proc.returncode != 0
+    assert "error: project.toml, column fit.outlier_k: value -1: must be positive" in proc.stderr
+    assert not (tmp_path / "out" / "import").exists()

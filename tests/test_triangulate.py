@@ -12,6 +12,7 @@ from pipeline.core import dlt
 
 from pipeline import simulate
 
+from pipeline.stages import import_ as import_survey
 from pipeline.stages import triangulate
 from pipeline.errors import PipelineError
 
@@ -212,3 +213,30 @@ def test_one_or_two_control_points_are_an_error(tmp_path):
     survey = simulate.simulate(clean_spec(control=("M01R05", "M19R05")))
     with pytest.raises(PipelineError, match="cannot define the datum"):
         run_triangulate(survey_tables(survey, tmp_path / "c"))
+
+
+@pytest.mark.parametrize("stage", ["triangulate", "calibrate"])
+def test_a_capped_iteration_count_is_reported_as_not_converged(stage, tmp_path, caplog):
+    """max_iterations = 1 stops the adjustment early: summary.json says so and the stage warns in one line."""
+    import json
+    import shutil
+
+    from pipeline.stages import calibrate
+
+    project = tmp_path / "p"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    toml = (project / "project.toml").read_text()
+    build = tmp_path / "b"
+    import_survey.main(project, build)
+    triangulate.main(project, build)
+    summary = json.loads((build / "triangulate" / "summary.json").read_text())
+    assert summary["converged"] is True and summary["last_correction_m"] < 1e-4  # a full step below 1e-4 spread
+    converged_step = summary["last_correction_m"]
+    (project / "project.toml").write_text(toml + "\n[adjustment]\nmax_iterations = 1\nreject_blunders = false\n")
+    with caplog.at_level("WARNING"):
+        {"triangulate": triangulate, "calibrate": calibrate}[stage].main(project, build)
+    summary = json.loads((build / stage / "summary.json").read_text())
+    assert summary["converged"] is False and summary["iterations"] == 1 and summary["max_iterations"] == 1
+    assert summary["last_correction_m"] > converged_step
+    lines = [r.getMessage() for r in caplog.records if "without converging" in r.getMessage()]
+    assert len(lines) == 1 and f"{stage}: the adjustment stopped at 1 iterations" in lines[0]

@@ -30,7 +30,8 @@ from ..errors import PipelineError
 from ..progress import progress
 from . import blunders, dlt, geometry, normals
 from .datum import Datum, choose_minimal_datum, inner_constraint_datum
-from .gauss_newton import Convergence, Options, Solution, adjust, precision
+from .convergence import Convergence
+from .gauss_newton import Options, Solution, adjust, precision
 
 log = logging.getLogger("pipeline.triangulate")
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import normals
+from .convergence import Convergence
 from .datum import Datum, datum_terms
 
 log = logging.getLogger("pipeline.adjust")
@@ -63,17 +64,6 @@ class Iteration:
     sum_squares: float
     max_point_correction: float
     step: float
-
-
-@dataclass(frozen=True)
-class Convergence:
-    """Whether an iterative estimate met its criterion, in how many iterations, and its last step."""
-
-    converged: bool
-    iterations: int
-    max_iterations: int
-    last_step: float  # the last iteration's largest correction, in the estimator's units
-    criterion: str = CONVERGENCE_CRITERION
 
 
 @dataclass
@@ -167,7 +157,7 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
     redundancy = model.redundancy(topo, datum)
     sigma0 = float(np.sqrt(ss / redundancy)) if redundancy > 0 else float("nan")
     convergence = Convergence(converged=converged, iterations=len(iterations), max_iterations=options.max_iterations,
-                              last_step=max_dx)
+                              last_step=max_dx, criterion=CONVERGENCE_CRITERION)
     return Solution(params=params, X=X, extra=extra, sigma0=sigma0, redundancy=redundancy, sum_squares=ss,
                     iterations=iterations, convergence=convergence, topo=topo, terms=t, reduced=red)
 

@@ -15,12 +15,16 @@ The adjustment is the Gauss-Helmert model of eq. 4.8-4.13: one condition per poi
 coordinates as observations with their 3x3 covariance, the seven parameters unknown. At each
 iteration the condition is linearised at the current corrected points ``Xbar = X + v`` (so that
 the iterations converge to the least-squares solution, not only its first approximation); the
-normal equations are summed point by point (eq. 4.13) in chunks, so memory does not grow with
-the number of points beyond the points themselves.
+normal equations are summed point by point (eq. 4.13) in chunks of :data:`CHUNK` points
+(:func:`_linearised_chunks`), so memory does not grow with the number of points beyond the
+points themselves.
 
 To be free of the singularity of (alpha, omega) at an axis along X, the adjustment runs in an
 internal frame whose z is the approximate axis (alpha, omega near 0 there); parameters and their
 covariance are carried back to the object frame at the end.
+
+Every iterative function here says whether it converged: :class:`Convergence` (the adjustment,
+:func:`corrections`, :func:`orthogonal_distance`).
 """
 
 from __future__ import annotations
@@ -29,23 +33,41 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .convergence import Convergence
+
+from .covariance import numeric_jacobian
+
 PARAMETERS = ("X0", "Y0", "Z0", "r", "c", "alpha", "omega")
 CHUNK = 200_000  # points per block of the normal-equation sums (eq. 4.13)
+MAX_ITERATIONS = 50  # Gauss-Helmert iterations at most
+TOLERANCE = 1e-10  # Gauss-Helmert: largest parameter change, lengths relative to r, angles in rad
+STEP_UNIT = "largest parameter change of the last iteration: X0, Y0, Z0, r, c relative to r; alpha, omega in rad"
+CORRECTION_TOLERANCE = 1e-12  # m, largest change of a corrected point (corrections)
+DISTANCE_TOLERANCE = 1e-15  # Newton step in the hyperbola parameter t (orthogonal_distance)
 
 
 def axis_direction(alpha: float, omega: float) -> np.ndarray:
-    """Third row of T (eq. 4.5): the tower axis in the object frame."""
+    """Third row of T (eq. 4.5): the tower axis in the object frame.
+
+    Parameters
+    ----------
+    alpha, omega : float, rad
+
+    Returns
+    -------
+    (3,) ndarray, unit vector
+    """
     return np.array([np.sin(alpha), -np.cos(alpha) * np.sin(omega), np.cos(alpha) * np.cos(omega)])
 
 
 def angles_of_axis(n: np.ndarray) -> tuple[float, float]:
-    """(alpha, omega) with :func:`axis_direction` equal to the unit vector ``n``."""
+    """(alpha, omega) in rad with :func:`axis_direction` equal to the unit vector ``n`` (3,)."""
     n = np.asarray(n, float) / np.linalg.norm(n)
     return float(np.arcsin(np.clip(n[0], -1.0, 1.0))), float(np.arctan2(-n[1], n[2]))
 
 
 def rotation_T(alpha: float, omega: float) -> np.ndarray:
-    """T of eq. 4.5 at kappa = 0 (object to tower axes)."""
+    """T of eq. 4.5 at kappa = 0 (object to tower axes): (3, 3) ndarray from alpha, omega in rad."""
     ca, sa, co, so = np.cos(alpha), np.sin(alpha), np.cos(omega), np.sin(omega)
     return np.array([[ca, sa * so, -sa * co],
                      [0.0, co, so],
@@ -55,9 +77,16 @@ def rotation_T(alpha: float, omega: float) -> np.ndarray:
 def condition(X: np.ndarray, p: np.ndarray):
     """Eq. 4.6 and its derivatives (eq. 4.9).
 
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m
+    p : (7,) ndarray, X0, Y0, Z0, r, c (m), alpha, omega (rad)
+
     Returns
     -------
-    e : (n,) condition values; B : (n, 3) de/dX; A : (n, 7) de/d(X0, Y0, Z0, r, c, alpha, omega)
+    e : (n,) ndarray, m^2, condition values
+    B : (n, 3) ndarray, m, de/dX
+    A : (n, 7) ndarray, de/d(X0, Y0, Z0, r, c, alpha, omega) (m; m^2/rad for the angles)
     """
     X0, r, c, alpha, omega = p[0:3], p[3], p[4], p[5], p[6]
     S = X - X0
@@ -77,12 +106,23 @@ def condition(X: np.ndarray, p: np.ndarray):
     return e, B, A
 
 
-def algebraic_start(X: np.ndarray) -> np.ndarray:
-    """Initial (X0, r, c, axis) from an algebraic quadric fit: the 10 coefficients of
-    ``x'Mx + 2b'x + d = 0`` by SVD on centred, scaled coordinates; the axis is the eigenvector of M
-    whose eigenvalue has the other sign, the centre ``-M^-1 b``.
+def algebraic_start(X: np.ndarray):
+    """Initial values from an algebraic quadric fit.
 
-    Returns (centre (3,), r, c, axis (3,)) in the object frame.
+    The 10 coefficients of ``x'Mx + 2b'x + d = 0`` by SVD on centred, scaled coordinates; the axis
+    is the eigenvector of M whose eigenvalue has the other sign, the centre ``-M^-1 b``.
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m
+
+    Returns
+    -------
+    centre : (3,) ndarray, m; r, c : float, m; axis : (3,) ndarray, unit (all in the object frame)
+
+    Raises
+    ------
+    ValueError when the points do not lie on a hyperboloid of one sheet.
     """
     centroid = X.mean(axis=0)
     scale = float(np.sqrt(np.mean(np.sum((X - centroid) ** 2, axis=1))))
@@ -112,15 +152,30 @@ def algebraic_start(X: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Fit:
-    """The adjusted hyperboloid, in the object frame."""
+    """The adjusted hyperboloid, in the object frame.
 
-    params: np.ndarray  # X0, Y0, Z0, r, c, alpha, omega
-    cov: np.ndarray  # (7, 7), a posteriori (sigma0^2 N^-1)
+    Attributes
+    ----------
+    params : (7,) ndarray, X0, Y0, Z0, r, c (m), alpha, omega (rad)
+    cov : (7, 7) ndarray, a posteriori (sigma0^2 N^-1)
+    sigma0 : float, a posteriori standard deviation of unit weight
+    redundancy : int, n - 7
+    corrections : (n, 3) ndarray, m, v of eq. 4.10: Xbar = X + v lies on the surface
+    sum_squares : float, sum v' W v
+    convergence : Convergence of the Gauss-Helmert iterations
+    """
+
+    params: np.ndarray
+    cov: np.ndarray
     sigma0: float
     redundancy: int
-    iterations: int
-    corrections: np.ndarray  # (n, 3) v of eq. 4.10: Xbar = X + v lies on the surface
-    sum_squares: float  # sum v' W v
+    corrections: np.ndarray
+    sum_squares: float
+    convergence: Convergence
+
+    @property
+    def iterations(self) -> int:
+        return self.convergence.iterations
 
     @property
     def axis(self) -> np.ndarray:
@@ -128,7 +183,7 @@ class Fit:
 
 
 def _frame(axis: np.ndarray) -> np.ndarray:
-    """A rotation R with R @ axis = e_z (rows: two perpendiculars, then the axis)."""
+    """A rotation R (3, 3) with R @ axis = e_z (rows: two perpendiculars, then the axis)."""
     a = axis / np.linalg.norm(axis)
     helper = np.eye(3)[np.argmin(np.abs(a))]
     u = np.cross(helper, a)
@@ -136,58 +191,116 @@ def _frame(axis: np.ndarray) -> np.ndarray:
     return np.stack([u, np.cross(a, u), a])
 
 
-def gauss_helmert(X: np.ndarray, cov: np.ndarray, start: np.ndarray, max_iterations: int = 50,
-                  tol: float = 1e-10):
+def _chunks(n: int):
+    """Slices of at most :data:`CHUNK` of ``n`` points."""
+    for lo in range(0, n, CHUNK):
+        yield slice(lo, min(n, lo + CHUNK))
+
+
+def _linearised_chunks(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray):
+    """Eq. 4.8-4.9 linearised at the corrected points ``Xbar``, chunk by chunk (eq. 4.13).
+
+    Yields, per chunk, ``(sl, w, B, A, G)``: the chunk's slice, the misclosure
+    ``w = e(Xbar) + B (X - Xbar)`` (n,), B (n, 3), A (n, 7) and ``G = B Sigma B'`` (n,).
+    A caller may update ``Xbar[sl]`` before asking for the next chunk.
+    """
+    for sl in _chunks(len(X)):
+        e, B, A = condition(Xbar[sl], p)
+        w = e + np.einsum("ij,ij->i", B, X[sl] - Xbar[sl])
+        G = np.einsum("ni,nij,nj->n", B, cov[sl], B)
+        yield sl, w, B, A, G
+
+
+def _normal_sums(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray):
+    """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13."""
+    N = np.zeros((7, 7))
+    C = np.zeros(7)
+    for _, w, _, A, G in _linearised_chunks(X, Xbar, cov, p):
+        N += (A / G[:, None]).T @ A
+        C += (A / G[:, None]).T @ w
+    return N, C
+
+
+def _correct(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p_old: np.ndarray, delta: np.ndarray) -> float:
+    """Eq. 4.12 for lambda and eq. 4.10 for v: updates ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
+    ss = 0.0
+    for sl, w, B, A, G in _linearised_chunks(X, Xbar, cov, p_old):
+        lam = -(w + A @ delta) / G
+        Xbar[sl] = X[sl] + np.einsum("nij,nj->ni", cov[sl], B) * lam[:, None]
+        ss += float(np.sum(lam * lam * G))
+    return ss
+
+
+def gauss_helmert(X: np.ndarray, cov: np.ndarray, start: np.ndarray, max_iterations: int = MAX_ITERATIONS,
+                  tol: float = TOLERANCE):
     """Iterated Gauss-Helmert adjustment (eq. 4.8-4.13) in the frame of ``X``.
 
     ``B v + A Delta = -w`` with ``w = e(Xbar) + B (X - Xbar)`` linearised at the corrected points;
     ``G = B Sigma B'``, ``N = sum A'A / G``, ``Delta = -N^-1 sum A' w / G``,
-    ``v = -Sigma B' (w + A Delta) / G``.  Stops when every parameter change is below ``tol``
-    times its own scale (m for X0, r, c; rad for the angles).
+    ``v = -Sigma B' (w + A Delta) / G``.
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m
+    cov : (n, 3, 3) ndarray, m^2
+    start : (7,) ndarray, initial X0, Y0, Z0, r, c (m), alpha, omega (rad)
+    max_iterations : int >= 1
+    tol : converged when every parameter change is below ``tol`` times its own scale (r for
+        X0, Y0, Z0, r, c; 1 rad for the angles)
+
+    Returns
+    -------
+    p : (7,) ndarray, the parameters
+    N : (7, 7) ndarray, the normal matrix at the solution (for the covariance)
+    v : (n, 3) ndarray, m, the corrections
+    sum_squares : float, sum v'Wv
+    convergence : Convergence, ``last_step`` as :data:`STEP_UNIT` says
     """
+    if max_iterations < 1:
+        raise ValueError("max_iterations must be at least 1")
     p = np.asarray(start, float).copy()
-    n = len(X)
     Xbar = X.copy()
+    converged = False
     for it in range(1, max_iterations + 1):
-        N = np.zeros((7, 7))
-        C = np.zeros(7)
-        for lo in range(0, n, CHUNK):
-            hi = min(n, lo + CHUNK)
-            e, B, A = condition(Xbar[lo:hi], p)
-            w = e + np.einsum("ij,ij->i", B, X[lo:hi] - Xbar[lo:hi])
-            G = np.einsum("ni,nij,nj->n", B, cov[lo:hi], B)
-            N += (A / G[:, None]).T @ A
-            C += (A / G[:, None]).T @ w
+        N, C = _normal_sums(X, Xbar, cov, p)
         delta = -np.linalg.solve(N, C)
         p = p + delta
-        ss = 0.0
-        for lo in range(0, n, CHUNK):
-            hi = min(n, lo + CHUNK)
-            e, B, A = condition(Xbar[lo:hi], p - delta)
-            w = e + np.einsum("ij,ij->i", B, X[lo:hi] - Xbar[lo:hi])
-            G = np.einsum("ni,nij,nj->n", B, cov[lo:hi], B)
-            lam = -(w + A @ delta) / G
-            Xbar[lo:hi] = X[lo:hi] + np.einsum("nij,nj->ni", cov[lo:hi], B) * lam[:, None]
-            ss += float(np.sum(lam * lam * G))
+        ss = _correct(X, Xbar, cov, p - delta, delta)
         scale = np.array([p[3], p[3], p[3], p[3], p[3], 1.0, 1.0])  # lengths relative to the throat radius
+        step = np.abs(delta) / np.abs(scale)
         if np.all(np.abs(delta) < tol * scale):
+            converged = True
             break
-    # the normal matrix at the solution, for the covariance
-    N = np.zeros((7, 7))
-    for lo in range(0, n, CHUNK):
-        hi = min(n, lo + CHUNK)
-        _, B, A = condition(Xbar[lo:hi], p)
-        G = np.einsum("ni,nij,nj->n", B, cov[lo:hi], B)
-        N += (A / G[:, None]).T @ A
-    return p, N, Xbar - X, ss, it
+    N, _ = _normal_sums(X, Xbar, cov, p)
+    convergence = Convergence(converged, it, max_iterations, float(step.max()),
+                              f"every parameter change below {tol:g} ({STEP_UNIT})")
+    return p, N, Xbar - X, ss, convergence
 
 
-def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterations: int = 50) -> Fit:
-    """The best-fitting hyperboloid of revolution to points ``X`` (n, 3) with covariances ``cov`` (n, 3, 3).
+def _angles_to_object(R: np.ndarray, flip: float):
+    """(alpha, omega) internal -> object frame: the map whose Jacobian carries the covariance back."""
+    return lambda a: np.array(angles_of_axis(flip * R.T @ axis_direction(a[0], a[1])))
 
-    ``up``: a direction the tower axis should point along (default: the object frame's +Z when
-    the axis is within 60 degrees of it, else the sense that puts most of the shell below the
-    throat, as in every real tower).
+
+def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterations: int = MAX_ITERATIONS) -> Fit:
+    """The best-fitting hyperboloid of revolution (eq. 4.7: sum v'Wv smallest).
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m, n >= 8
+    cov : (n, 3, 3) ndarray, m^2, the points' covariances
+    up : (3,) ndarray or None, a direction the tower axis should point along (default: the object
+        frame's +Z when the axis is within 60 degrees of it, else the sense that puts most of the
+        shell below the throat, as in every real tower)
+    max_iterations : int, Gauss-Helmert iterations at most
+
+    Returns
+    -------
+    Fit in the object frame; ``convergence.converged`` is False when ``max_iterations`` ran out.
+
+    Raises
+    ------
+    ValueError for fewer than 8 points or points on no hyperboloid of one sheet.
     """
     X = np.asarray(X, float)
     cov = np.asarray(cov, float)
@@ -198,8 +311,8 @@ def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterat
     origin = centre
     Xi = (X - origin) @ R.T
     covi = np.matmul(np.matmul(R, cov), R.T)
-    p, N, v_i, ss, iterations = gauss_helmert(Xi, covi, np.array([0.0, 0.0, 0.0, r, c, 0.0, 0.0]),
-                                              max_iterations)
+    p, N, v_i, ss, convergence = gauss_helmert(Xi, covi, np.array([0.0, 0.0, 0.0, r, c, 0.0, 0.0]),
+                                               max_iterations)
     redundancy = len(X) - 7
     sigma0 = float(np.sqrt(ss / redundancy)) if redundancy > 0 else float("nan")
     cov_i = np.linalg.inv(N) * sigma0 ** 2
@@ -207,7 +320,8 @@ def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterat
     n_i = axis_direction(p[5], p[6])
     n_obj = R.T @ n_i
     if up is None:
-        up = np.array([0.0, 0.0, 1.0]) if abs(n_obj[2]) > 0.5 else -n_obj * np.sign(np.mean((X - (R.T @ p[0:3] + origin)) @ n_obj))
+        below = np.sign(np.mean((X - (R.T @ p[0:3] + origin)) @ n_obj))  # most of the shell below the throat
+        up = np.array([0.0, 0.0, 1.0]) if abs(n_obj[2]) > 0.5 else -n_obj * below
     flip = float(np.sign(n_obj @ np.asarray(up, float))) or 1.0
     n_obj = flip * n_obj
     alpha, omega = angles_of_axis(n_obj)
@@ -216,40 +330,66 @@ def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterat
     J[0:3, 0:3] = R.T
     J[3, 3] = np.sign(p[3])
     J[4, 4] = np.sign(p[4])
-    h = 1e-7
-    for k in (5, 6):  # d(alpha, omega)_object / d(alpha, omega)_internal, numerically (smooth away from |D| = 1)
-        dp = np.zeros(2)
-        dp[k - 5] = h
-        plus = angles_of_axis(flip * R.T @ axis_direction(p[5] + dp[0], p[6] + dp[1]))
-        minus = angles_of_axis(flip * R.T @ axis_direction(p[5] - dp[0], p[6] - dp[1]))
-        J[5:7, k] = (np.array(plus) - np.array(minus)) / (2 * h)
-    return Fit(params=params, cov=J @ cov_i @ J.T, sigma0=sigma0, redundancy=redundancy, iterations=iterations,
-               corrections=v_i @ R, sum_squares=ss)
+    # d(alpha, omega)_object / d(alpha, omega)_internal (smooth away from |D| = 1)
+    J[5:7, 5:7] = numeric_jacobian(_angles_to_object(R, flip), p[5:7])
+    return Fit(params=params, cov=J @ cov_i @ J.T, sigma0=sigma0, redundancy=redundancy, corrections=v_i @ R,
+               sum_squares=ss, convergence=convergence)
 
 
-def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: int = 20) -> np.ndarray:
-    """The correction vectors v of eq. 4.10 for fixed parameters: the smallest ``v' W v`` that puts
-    ``X + v`` on the surface (``v = Sigma B' lambda``, iterated at the corrected point)."""
+def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: int = 20):
+    """The correction vectors v of eq. 4.10 for fixed parameters.
+
+    The smallest ``v' W v`` that puts ``X + v`` on the surface (``v = Sigma B' lambda``, iterated
+    at the corrected point, chunk by chunk).
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m
+    cov : (n, 3, 3) ndarray, m^2
+    params : (7,) ndarray, as :attr:`Fit.params`
+    iterations : int, per chunk at most
+
+    Returns
+    -------
+    v : (n, 3) ndarray, m
+    convergence : Convergence, ``last_step`` the largest change of a corrected point (m) in the
+        last iteration of any chunk, ``iterations`` the most any chunk took
+    """
     X = np.asarray(X, float)
     v = np.zeros_like(X)
-    for lo in range(0, len(X), CHUNK):
-        hi = min(len(X), lo + CHUNK)
-        Xbar = X[lo:hi].copy()
-        for _ in range(iterations):
+    converged, used, last = True, 0, 0.0
+    for sl in _chunks(len(X)):
+        Xbar = X[sl].copy()
+        done = False
+        for it in range(1, iterations + 1):
             e, B, _ = condition(Xbar, params)
-            w = e + np.einsum("ij,ij->i", B, X[lo:hi] - Xbar)
-            SB = np.einsum("nij,nj->ni", cov[lo:hi], B)
-            new = X[lo:hi] - SB * (w / np.einsum("ni,ni->n", B, SB))[:, None]
+            w = e + np.einsum("ij,ij->i", B, X[sl] - Xbar)
+            SB = np.einsum("nij,nj->ni", cov[sl], B)
+            new = X[sl] - SB * (w / np.einsum("ni,ni->n", B, SB))[:, None]
             step = np.abs(new - Xbar).max()
             Xbar = new
-            if step < 1e-12:
+            if step < CORRECTION_TOLERANCE:
+                done = True
                 break
-        v[lo:hi] = Xbar - X[lo:hi]
-    return v
+        converged, used, last = converged and done, max(used, it), max(last, float(step))
+        v[sl] = Xbar - X[sl]
+    criterion = f"largest change of a corrected point below {CORRECTION_TOLERANCE:g} m"
+    return v, Convergence(converged, used, iterations, last, criterion)
 
 
 def tower_coordinates(X: np.ndarray, params: np.ndarray):
-    """(rho, z): distance from the axis and height along it (0 at the throat) of every point."""
+    """Distance from the axis and height along it of every point.
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m
+    params : (7,) ndarray, as :attr:`Fit.params`
+
+    Returns
+    -------
+    rho : (n,) ndarray, m, from the axis
+    z : (n,) ndarray, m, along the axis, 0 at the throat, positive towards the top
+    """
     S = np.asarray(X, float) - params[0:3]
     n = axis_direction(params[5], params[6])
     z = S @ n
@@ -257,37 +397,73 @@ def tower_coordinates(X: np.ndarray, params: np.ndarray):
     return rho, z
 
 
-def orthogonal_distance(rho: np.ndarray, z: np.ndarray, r: float, c: float, iterations: int = 30):
-    """Signed shortest distance (outward positive) from meridian points (rho, z) to the hyperbola
-    ``rho^2 / r^2 - z^2 / c^2 = 1``, and the foot point's parameter t (rho = r cosh t, z = c sinh t).
+def radius_at(z, r: float, c: float):
+    """Radius ``r sqrt(1 + (z / c)^2)`` (m) of the hyperboloid at heights ``z`` (m) from the throat."""
+    return r * np.sqrt(1.0 + (z / c) ** 2)
 
-    Newton on the stationarity of the squared distance in t, from t = asinh(z / c).
+
+def orthogonal_distance(rho: np.ndarray, z: np.ndarray, r: float, c: float, iterations: int = 30):
+    """Signed shortest distance from meridian points to the hyperbola ``rho^2 / r^2 - z^2 / c^2 = 1``.
+
+    Newton on the stationarity of the squared distance in the foot point's parameter t
+    (``rho = r cosh t, z = c sinh t``), from ``t = asinh(z / c)``.
+
+    Parameters
+    ----------
+    rho, z : (n,) ndarrays, m, as :func:`tower_coordinates`
+    r, c : float, m
+    iterations : int, Newton steps at most
+
+    Returns
+    -------
+    d : (n,) ndarray, m, outward positive
+    t : (n,) ndarray, the foot points' parameters
+    convergence : Convergence, ``last_step`` the largest Newton step in t (dimensionless)
     """
     t = np.arcsinh(z / c)
-    for _ in range(iterations):
+    converged = False
+    for it in range(1, iterations + 1):
         ch, sh = np.cosh(t), np.sinh(t)
         dr, dz = rho - r * ch, z - c * sh
         f = -dr * r * sh - dz * c * ch
         fp = (r * sh) ** 2 - dr * r * ch + (c * ch) ** 2 - dz * c * sh
         step = f / fp
         t = t - step
-        if np.all(np.abs(step) < 1e-15):
+        if np.all(np.abs(step) < DISTANCE_TOLERANCE):
+            converged = True
             break
     ch, sh = np.cosh(t), np.sinh(t)
     d = np.hypot(rho - r * ch, z - c * sh)
-    outside = rho > r * np.sqrt(1.0 + (z / c) ** 2)
-    return np.where(outside, d, -d), t
+    outside = rho > radius_at(z, r, c)
+    last = float(np.abs(step).max()) if len(t) else 0.0
+    convergence = Convergence(converged, it, iterations, last,
+                              f"every Newton step in t below {DISTANCE_TOLERANCE:g} (t dimensionless)")
+    return np.where(outside, d, -d), t, convergence
 
 
 def radial_deviation(rho: np.ndarray, z: np.ndarray, r: float, c: float) -> np.ndarray:
-    """Horizontal (perpendicular to the axis) deviation from the surface at the point's height, outward positive."""
-    return rho - r * np.sqrt(1.0 + (z / c) ** 2)
+    """Horizontal (perpendicular to the axis) deviation (n,), m, from the surface at the point's
+    height, outward positive; ``rho``, ``z`` (n,) m as :func:`tower_coordinates`."""
+    return rho - radius_at(z, r, c)
 
 
 def normal_deviation_sigma(X: np.ndarray, cov: np.ndarray, result: Fit) -> np.ndarray:
-    """sigma of the normal deviation: the point's covariance along the surface normal plus the
-    shape parameters' covariance through ``d = e / |grad e|`` (their correlation, which only lowers
-    it for a point that took part in the fit, is left out: the figure is on the safe side)."""
+    """sigma of the normal deviation.
+
+    The point's covariance along the surface normal plus the shape parameters' covariance through
+    ``d = e / |grad e|`` (their correlation, which only lowers it for a point that took part in the
+    fit, is left out: the figure is on the safe side).
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m
+    cov : (n, 3, 3) ndarray, m^2
+    result : Fit
+
+    Returns
+    -------
+    (n,) ndarray, m
+    """
     e, B, A = condition(np.asarray(X, float), result.params)
     g = np.linalg.norm(B, axis=1)
     normal = B / g[:, None]

@@ -41,7 +41,8 @@ def near_miss(column: str, known) -> str | None:
     for name in known:
         target = name.lower()
         ratio = difflib.SequenceMatcher(None, folded, target).ratio()
-        if folded == target or (len(folded) >= 2 and (folded in target or target in folded)):
+        shorter = min(len(folded), len(target))
+        if folded == target or (shorter >= 3 and (folded in target or target in folded)):
             ratio = 1.0
         if ratio > best_ratio:
             best, best_ratio = name, ratio
@@ -60,8 +61,8 @@ def _check_header(columns, required, optional, name) -> list[str]:
         if col not in known:
             match = near_miss(col, known)
             if match is not None:
-                raise PipelineError(f"unknown column, a near miss of '{match}' (known: {', '.join(known)}); "
-                                    "rename it, or give it a name unlike the known ones to have it read past",
+                raise PipelineError(f"unknown column (did you mean '{match}'?): a near miss of a known name is an error; "
+                                    f"known: {', '.join(known)}",
                                     file=name, line=1, column=col)
             unknown.append(col)
     for col in required:
