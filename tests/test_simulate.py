@@ -44,7 +44,7 @@ def test_cet_iasi_matches_the_paper_configuration():
     obs = result["observations"]
     centres = truth.set_index("station").loc[obs["station"], ["Xc", "Yc", "Zc"]].to_numpy()
     dist = np.linalg.norm(pts.loc[obs["point"], ["X", "Y", "Z"]].to_numpy() - centres, axis=1)
-    scale = np.median(dist) / (cam["principal_distance"] * 1e-3)
+    scale = np.median(dist) / (cam.principal_distance * 1e-3)
     assert 200 < scale < 300
 
 
