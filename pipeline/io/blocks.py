@@ -249,6 +249,14 @@ def write_block(folder: BlockFolder, out: dict, inputs: dict):
         files.json("summary.json", out["summary"] | {"provenance": record})
 
 
+def warn_if_not_converged(stage: str, summary: dict, log):
+    """One warning line when the block adjustment stopped at its iteration limit."""
+    if not summary["converged"]:
+        log.warning("%s: the adjustment stopped at %d iterations without converging (last largest point "
+                    "correction %.3g m): raise [adjustment] max_iterations", stage, summary["max_iterations"],
+                    summary["last_correction_m"])
+
+
 def read_summary(folder: BlockFolder) -> dict:
     """An adjusted block's summary.json."""
     return read_json(folder.summary)

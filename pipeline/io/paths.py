@@ -14,6 +14,11 @@ from pathlib import Path
 from ..errors import PipelineError
 
 
+def folder_file(name: str) -> property:
+    """A property giving ``<folder>/<name>``: one line per artifact."""
+    return property(lambda self: self.folder / name, doc=f"``{name}`` in this stage's folder")
+
+
 class StageFolder:
     """The output folder of one stage; ``target`` is the file Make builds it by (published last)."""
 
@@ -26,9 +31,7 @@ class StageFolder:
     def file(self, name: str) -> Path:
         return self.folder / name
 
-    @property
-    def summary(self) -> Path:
-        return self.folder / "summary.json"
+    summary = folder_file("summary.json")
 
     def require(self) -> "StageFolder":
         """This folder, or a PipelineError saying which stage to run first."""
@@ -39,21 +42,18 @@ class StageFolder:
 
 
 class ImportFolder(StageFolder):
+    """The validated measurements and the project's tables (plate mm, m)."""
+
     stage, target = "import", "observations.parquet"
     TABLES = ("stations", "cameras", "points", "distances", "control", "observations")
 
     def table(self, name: str) -> Path:
-        """``<name>.parquet`` of :data:`TABLES`."""
+        """``<name>.parquet``, one of :data:`TABLES`."""
         return self.folder / f"{name}.parquet"
 
-    @property
-    def observations(self) -> Path:
-        return self.table("observations")
+    observations = folder_file("observations.parquet")
 
-    @property
-    def project(self) -> Path:
-        """The resolved settings, defaults filled in (for the record; stages read project.toml)."""
-        return self.folder / "project.json"
+    project = folder_file("project.json")  # the settings the import read, resolved (for the record)
 
 
 class BlockFolder(StageFolder):
@@ -67,69 +67,32 @@ class BlockFolder(StageFolder):
         self.stage = stage
 
     def table(self, name: str) -> Path:
+        """``<name>.parquet``, one of :data:`TABLES`."""
         return self.folder / f"{name}.parquet"
 
-    @property
-    def points(self) -> Path:
-        return self.table("points")
-
-    @property
-    def stations(self) -> Path:
-        return self.table("stations")
-
-    @property
-    def station_covariance(self) -> Path:
-        return self.table("station_covariance")
-
-    @property
-    def residuals(self) -> Path:
-        return self.table("residuals")
+    points = folder_file("points.parquet")
+    stations = folder_file("stations.parquet")
+    station_covariance = folder_file("station_covariance.parquet")
+    residuals = folder_file("residuals.parquet")
 
 
-class FitFolder(StageFolder):
-    stage, target = "fit", "deviations.parquet"
-
-    @property
-    def shape(self) -> Path:
-        return self.folder / "shape.json"
-
-    @property
-    def deviations(self) -> Path:
-        return self.folder / "deviations.parquet"
+def stage_folder(name: str, stage: str, target: str, doc: str, **files: str) -> type:
+    """A :class:`StageFolder` class with one property per file (``attribute = file name``)."""
+    namespace = {"__doc__": doc, "stage": stage, "target": target}
+    namespace |= {attr: folder_file(file) for attr, file in files.items()}
+    return type(name, (StageFolder,), namespace)
 
 
-class RenderFolder(StageFolder):
-    stage, target = "render", "figures.json"
-
-    @property
-    def figures(self) -> Path:
-        return self.folder / "figures.json"
-
-    @property
-    def stats(self) -> Path:
-        return self.folder / "stats.json"
-
-    @property
-    def deviation_grid(self) -> Path:
-        return self.folder / "deviation_grid.csv"
-
-
-class ReportFolder(StageFolder):
-    """The report stage writes into the build folder itself."""
-
-    stage, target = "report", "report.pdf"
-
-    @property
-    def pdf(self) -> Path:
-        return self.folder / "report.pdf"
-
-    @property
-    def targets_csv(self) -> Path:
-        return self.folder / "targets.csv"
-
-    @property
-    def deviation_grid_csv(self) -> Path:
-        return self.folder / "deviation_grid.csv"
+FitFolder = stage_folder("FitFolder", "fit", "deviations.parquet",
+                         "The best-fit hyperboloid and every target's deviation (CONTRACT.md).",
+                         shape="shape.json", deviations="deviations.parquet")
+RenderFolder = stage_folder("RenderFolder", "render", "figures.json",
+                            "The report's figures (PNG, listed in figures.json), its statistics, the gridded "
+                            "deviations.", figures="figures.json", stats="stats.json",
+                            deviation_grid="deviation_grid.csv")
+ReportFolder = stage_folder("ReportFolder", "report", "report.pdf",
+                            "The report stage writes into the build folder itself.", pdf="report.pdf",
+                            targets_csv="targets.csv", deviation_grid_csv="deviation_grid.csv")
 
 
 class BuildPaths:

@@ -117,10 +117,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     out = run(tables, block_io.read_block(paths.triangulate), settings)
     block_io.write_block(paths.calibrate, out, tables["inputs"])
     s = out["summary"]
-    if not s["converged"]:
-        log.warning("calibrate: the adjustment stopped at %d iterations without converging (last largest point "
-                    "correction %.3g m): raise [adjustment] max_iterations", s["max_iterations"],
-                    s["last_correction_m"])
+    block_io.warn_if_not_converged("calibrate", s, log)
     log.info("calibrate: sigma0 %.3f, %d iterations, RMS residual %.1f um, %d of %d observations rejected; "
              "K1 %.3e, K2 %.3e, K3 %.3e, P1 %.3e, P2 %.3e", s["sigma0"], s["iterations"], s["rms_residual_um"],
              s["observations_rejected"], s["observations"], *(s[t] for t in TERMS))

@@ -54,10 +54,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     out = run(tables, settings)
     block_io.write_block(paths.triangulate, out, tables["inputs"])
     s = out["summary"]
-    if not s["converged"]:
-        log.warning("triangulate: the adjustment stopped at %d iterations without converging (last largest point "
-                    "correction %.3g m): raise [adjustment] max_iterations", s["max_iterations"],
-                    s["last_correction_m"])
+    block_io.warn_if_not_converged("triangulate", s, log)
     log.info("triangulate: sigma0 %.3f, %d iterations, RMS residual %.1f um, %d of %d observations rejected, "
              "%s", s["sigma0"], s["iterations"], s["rms_residual_um"], s["observations_rejected"],
              s["observations"], s["datum"])
