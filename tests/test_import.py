@@ -373,3 +373,10 @@ def test_settings_split_rewrites_only_the_tables_that_changed(make_project, tmp_
     after = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
     assert [name for name in before if before[name] != after[name]] == ["fit.json"]
     assert json.loads((out / "fit.json").read_text())["outlier_k"] == 6.0
+
+
+def test_readme_lists_every_key_as_the_settings_define_it():
+    from conftest import REPO
+    from pipeline.io.settings import schema_as_markdown
+
+    assert schema_as_markdown() in (REPO / "README.md").read_text()
