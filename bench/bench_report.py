@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def run() -> bool:
-    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"} | {"PYTHONPATH": str(REPO)}
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"PYTHONPATH": str(REPO)}
     times = {}
     with tempfile.TemporaryDirectory() as tmp:
         project = Path(tmp) / "cet-iasi"

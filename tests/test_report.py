@@ -17,20 +17,31 @@ from PIL import Image
 from conftest import REPO
 
 
+ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"PYTHONPATH": str(REPO)}
+
+
+def run_stage(stage, project, build):
+    """One stage in a child process without DISPLAY."""
+    proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)],
+                          env=ENV, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def pdf_text(path):
+    """The PDF's text, whitespace collapsed to single spaces."""
+    text = subprocess.run(["pdftotext", "-layout", str(path), "-"], capture_output=True, text=True, check=True).stdout
+    return " ".join(text.split())
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     """The whole pipeline on a copy of cet-iasi, every stage in a child process without DISPLAY."""
     project = tmp_path_factory.mktemp("rep") / "cet-iasi"
     shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
     build = project.parent / "build"
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"PYTHONPATH": str(REPO)}
     for stage in ("import", "triangulate", "calibrate", "fit", "render", "report"):
-        proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)],
-                              env=env, capture_output=True, text=True)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-    text = subprocess.run(["pdftotext", "-layout", str(build / "report.pdf"), "-"], capture_output=True, text=True,
-                          check=True).stdout
-    return build, " ".join(text.split())
+        run_stage(stage, project, build)
+    return build, pdf_text(build / "report.pdf")
 
 
 def test_summary_figures_equal_the_stage_outputs(built):
@@ -99,3 +110,45 @@ def test_tables_beside_the_pdf(built):
     assert np.nanmax(np.abs(grid.to_numpy())) <= np.abs(dev["deviation_mm"]).max() + 1e-6  # linear: no overshoot
     # periodic: the columns at 0 and 360 deg are the same field
     np.testing.assert_allclose(grid["0"].to_numpy(), grid["360"].to_numpy(), atol=1e-6, equal_nan=True)
+
+
+NOT_FINAL = "stopped at its iteration limit without converging"
+
+
+def _report_after_editing(built, tmp_path, file, changes):
+    """The report stage alone on a copy of the build whose ``file`` (JSON) has ``changes``: its PDF text."""
+    build, _ = built
+    copy = tmp_path / "build"
+    shutil.copytree(build, copy)
+    record = json.loads((copy / file).read_text())
+    (copy / file).write_text(json.dumps(record | changes))
+    run_stage("report", build.parent / "cet-iasi", copy)
+    return pdf_text(copy / "report.pdf")
+
+
+def test_a_converged_build_says_nothing_about_iteration_limits(built):
+    _, text = built
+    assert NOT_FINAL not in text
+
+
+def test_an_unconverged_calibration_is_stated(built, tmp_path):
+    text = _report_after_editing(built, tmp_path, "calibrate/summary.json",
+                                 {"converged": False, "last_correction_m": 0.012})
+    line = ("The calibrate adjustment stopped at its iteration limit without converging (last largest point "
+            "correction 0.012 m): its results are not final.")
+    assert text.count(line) == 2  # on the summary page and in the adjustment quality
+    first = text.index(line)
+    assert first < text.index("Largest outward")  # the summary page
+    assert text.index("3 Adjustment quality", first) < text.rindex(line) < text.index("4 Camera calibration", first)
+    assert "shape fit (Gauss-Helmert" not in text and "triangulate adjustment" not in text
+
+
+def test_an_unconverged_shape_fit_is_stated(built, tmp_path):
+    text = _report_after_editing(built, tmp_path, "fit/shape.json", {"converged": False, "last_step": 0.00034})
+    line = ("The shape fit (Gauss-Helmert adjustment of the hyperboloid) stopped at its iteration limit without "
+            "converging (last step 0.00034): its results are not final.")
+    assert text.count(line) == 2  # on the summary page and in the fitted shape
+    first = text.index(line)
+    assert first < text.index("Largest outward")  # the summary page
+    assert text.index("5 The fitted shape", first) < text.rindex(line) < text.index("6 Deviation maps", first)
+    assert "calibrate adjustment" not in text

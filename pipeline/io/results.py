@@ -1,0 +1,76 @@
+"""What the earlier stages left in a build folder: the inputs that the render and report stages share.
+
+One reader, so that neither stage imports the other: :func:`read_results` (fit, calibrate,
+triangulate and import outputs), :func:`read_observations` (the image measurements, for the
+residual figure) and :func:`read_render_outputs` (the render stage's figures and statistics, for the
+report).  Every path comes from :class:`pipeline.io.paths.BuildPaths`, and a missing stage is
+reported by :meth:`pipeline.io.paths.StageFolder.require`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pandas as pd
+
+from .paths import BuildPaths
+from .tables import read_json, read_parquet, read_provenance
+
+
+@dataclass(frozen=True)
+class Results:
+    """The outputs of the fit, calibrate, triangulate and import stages.
+
+    Attributes
+    ----------
+    deviations : DataFrame, one row per target (``fit/deviations.parquet``): ``point``,
+        ``azimuth_deg``, ``height_m`` (along the axis from the throat), ``deviation_mm`` (outward
+        positive), ``sigma_deviation_mm``, ``radial_deviation_mm``, ``design_deviation_mm`` (Float64,
+        NA without a design), ``excluded``, ``exceeds_tolerance``, ``X``, ``Y``, ``Z`` (m, object frame)
+    shape : dict, ``fit/shape.json`` (the fitted hyperboloid, its sigmas, the azimuth convention)
+    calibrate : dict, ``calibrate/summary.json``
+    triangulate : dict, ``triangulate/summary.json``
+    stations : DataFrame, ``calibrate/stations.parquet`` (one row per photograph)
+    points : DataFrame, ``calibrate/points.parquet`` (one row per target, ``cov_XX`` ... in m^2)
+    residuals : DataFrame, ``calibrate/residuals.parquet``, keyed by ``station``, ``point``
+    import_summary : dict, ``import/summary.json``
+    inputs : dict, file name -> SHA-256 of the project's input files (the fit's provenance)
+    """
+
+    deviations: pd.DataFrame
+    shape: dict
+    calibrate: dict
+    triangulate: dict
+    stations: pd.DataFrame
+    points: pd.DataFrame
+    residuals: pd.DataFrame
+    import_summary: dict
+    inputs: dict
+
+
+def read_results(paths: BuildPaths) -> Results:
+    """The fit's, calibrate's, triangulate's and import's outputs (a PipelineError when the fit has not run)."""
+    fit = paths.fit.require()
+    cal = paths.calibrate
+    return Results(
+        deviations=read_parquet(fit.deviations),
+        shape=read_json(fit.shape),
+        calibrate=read_json(cal.summary),
+        triangulate=read_json(paths.triangulate.summary),
+        stations=read_parquet(cal.stations),
+        points=read_parquet(cal.points),
+        residuals=read_parquet(cal.residuals),
+        import_summary=read_json(paths.import_.summary),
+        inputs=read_provenance(fit.deviations)["inputs"],
+    )
+
+
+def read_observations(paths: BuildPaths) -> pd.DataFrame:
+    """The image measurements as imported: ``station``, ``point``, ``x``, ``y`` (plate units), ..."""
+    return read_parquet(paths.import_.require().observations)
+
+
+def read_render_outputs(paths: BuildPaths) -> tuple[list[dict], dict]:
+    """The render stage's figure records (``figures.json``) and statistics (``stats.json``)."""
+    render = paths.render.require()
+    return read_json(render.figures)["figures"], read_json(render.stats)

@@ -1,0 +1,125 @@
+"""What the report's template prints: the context of ``templates/report.html.j2``, and the per-target table.
+
+Everything is read from the stage outputs (:class:`pipeline.io.results.Results`, the render
+stage's figures and statistics); nothing is computed here that the template then would not print.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import importlib.metadata
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .. import __version__
+from ..io.results import Results
+
+PACKAGES = ("numpy", "scipy", "pandas", "pyarrow", "pyvista", "vtk", "jinja2", "weasyprint")
+REJECTED_LISTED = 40  # rejected observations listed with their test values
+
+
+def targets_table(results: Results) -> pd.DataFrame:
+    """The per-target table of the appendix and of targets.csv: one row per target, in the fit's order.
+
+    Columns: ``point``; ``X_m``, ``Y_m``, ``Z_m`` (object frame) with ``sigma_X_mm`` ...; ``n_rays``;
+    ``azimuth_deg``, ``height_m``, ``height_above_base_m``; the deviations (mm, outward positive)
+    ``deviation_mm``, ``sigma_deviation_mm``, ``radial_deviation_mm``, ``design_deviation_mm``;
+    the flags ``excluded_from_fit``, ``beyond_tolerance``.
+    """
+    dev = results.deviations
+    pts = results.points.set_index("point").loc[dev["point"]]
+    return pd.DataFrame({
+        "point": dev["point"].to_numpy(), "X_m": pts["X"].to_numpy(), "Y_m": pts["Y"].to_numpy(),
+        "Z_m": pts["Z"].to_numpy(),
+        "sigma_X_mm": np.sqrt(pts["cov_XX"].to_numpy()) * 1e3, "sigma_Y_mm": np.sqrt(pts["cov_YY"].to_numpy()) * 1e3,
+        "sigma_Z_mm": np.sqrt(pts["cov_ZZ"].to_numpy()) * 1e3, "n_rays": pts["n_rays"].to_numpy(),
+        "azimuth_deg": dev["azimuth_deg"].to_numpy(), "height_m": dev["height_m"].to_numpy(),
+        "height_above_base_m": dev["height_above_base_m"].to_numpy(),
+        "deviation_mm": dev["deviation_mm"].to_numpy(), "sigma_deviation_mm": dev["sigma_deviation_mm"].to_numpy(),
+        "radial_deviation_mm": dev["radial_deviation_mm"].to_numpy(),
+        "design_deviation_mm": dev["design_deviation_mm"].astype(float).to_numpy(),
+        "excluded_from_fit": dev["excluded"].to_numpy(), "beyond_tolerance": dev["exceeds_tolerance"].to_numpy(),
+    })
+
+
+def versions() -> dict:
+    """tower-inspect's version and those of the packages the results depend on."""
+    out = {"tower-inspect": __version__}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def config_lines(cfg: dict) -> list[tuple[str, str]]:
+    """The configuration as ``table.key = value`` pairs (keys left at no value are left out), the
+    ``camera`` tables last."""
+    out = []
+    for table, values in sorted(cfg.items(), key=lambda item: item[0] == "camera"):
+        items = values.items() if table != "camera" else (
+            (f"{cam}.{k}", v) for cam, keys in values.items() for k, v in keys.items())
+        for key, value in items:
+            if value is None or value == {} or value == "":
+                continue
+            out.append((f"{table}.{key}", json.dumps(value, default=str)))
+    return out
+
+
+def convergence(results: Results) -> dict[str, list[str]]:
+    """One sentence per adjustment that stopped at its iteration limit without converging.
+
+    Reads ``converged`` (absent: converged, as in builds before it was published) and
+    ``last_correction_m`` of the triangulate and calibrate summaries, ``converged`` and ``last_step``
+    of the shape.  Returns the sentences of the block adjustments (``adjustment``), of the shape fit
+    (``shape``) and all of them (``all``, for the summary page).
+    """
+    adjustment = []
+    for name, summary in (("triangulate", results.triangulate), ("calibrate", results.calibrate)):
+        if not summary.get("converged", True):
+            last = summary.get("last_correction_m")
+            detail = f" (last largest point correction {last:.3g} m)" if last is not None else ""
+            adjustment.append(f"The {name} adjustment stopped at its iteration limit without converging{detail}: "
+                              f"its results are not final.")
+    shape = []
+    if not results.shape.get("converged", True):
+        last = results.shape.get("last_step")
+        detail = f" (last step {last:.3g})" if last is not None else ""
+        shape.append(f"The shape fit (Gauss-Helmert adjustment of the hyperboloid) stopped at its iteration limit "
+                     f"without converging{detail}: its results are not final.")
+    return {"adjustment": adjustment, "shape": shape, "all": adjustment + shape}
+
+
+def context(results: Results, cfg: dict, figures: list[dict], stats: dict, render_dir: Path) -> dict:
+    """Everything the template prints.
+
+    Parameters
+    ----------
+    results : the earlier stages' outputs
+    cfg : the project's settings, defaults filled in, one record per table
+        (:meth:`pipeline.io.settings.Settings.table_records`)
+    figures : the render stage's figure records (``render/figures.json``)
+    stats : the render stage's statistics (``render/stats.json``)
+    render_dir : the folder of the figures' PNG files (absolute)
+    """
+    cal = results.calibrate
+    res = results.residuals
+    rejected = res[res["outlier"] & (res["rejected_in_round"] > 0)].sort_values("w", ascending=False)
+    targets = targets_table(results)
+    return {
+        "project": cfg["project"], "cameras": cfg["camera"], "config": cfg, "calibration": cal,
+        "shape": results.shape, "stats": stats, "import_summary": results.import_summary,
+        "figures": {f["file"].rsplit(".", 1)[0]: f for f in figures}, "figure_list": figures,
+        "render_dir": Path(render_dir).as_uri(),
+        "rejected": rejected.head(REJECTED_LISTED).to_dict("records"), "rejected_total": int(len(rejected)),
+        "not_intersected": int((res["outlier"] & (res["rejected_in_round"] == 0)).sum()),
+        "targets": targets.to_dict("records"), "stations": results.stations.to_dict("records"),
+        "processed": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "versions": versions(), "inputs": cal.get("provenance", {}).get("inputs", {}),
+        "config_lines": config_lines(cfg), "convergence": convergence(results),
+        "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
+    }

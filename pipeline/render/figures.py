@@ -1,0 +1,124 @@
+"""Every figure of the report, in the order the report shows them, with its title and caption.
+
+:func:`render_figures` draws them into a folder and returns the records of ``render/figures.json``
+(number, file, title, caption, the data range each shows, pixels, share of drawn pixels), the
+statistics of ``render/stats.json`` and the gridded field of ``render/deviation_grid.csv``.
+
+The deviation maps are *unrolled* (cylindrical development: azimuth against height); the field
+between targets is :func:`pipeline.render.grid.deviation_grid`.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..io.results import Results
+from . import histograms, maps, network, sections
+from .grid import grid_table, used_grid
+from .plotting import CONTOUR_MM
+from .stats import summary_stats
+
+
+class FigureList:
+    """The figures drawn so far, numbered in the order they are added."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.records: list[dict] = []
+
+    def add(self, name: str, title: str, caption: str, draw, *args):
+        """Draw ``draw(folder / name, *args) -> (img, range)`` and record it as the next figure."""
+        img, rng = draw(self.folder / name, *args)
+        self.records.append({"number": len(self.records) + 1, "file": name, "title": title, "caption": caption,
+                             "range": rng, "pixels": [int(img.shape[1]), int(img.shape[0])],
+                             "ink_share": float(np.mean(np.any(img < 245, axis=2)))})
+
+
+def render_figures(results: Results, observations: pd.DataFrame, design, design_table: pd.DataFrame | None,
+                   folder: Path) -> dict:
+    """Draw every figure into ``folder``.
+
+    Parameters
+    ----------
+    results : the fit, calibrate and import outputs (:func:`pipeline.io.results.read_results`)
+    observations : DataFrame, the imported image measurements (``station``, ``point``, ``x``, ``y``)
+    design : :class:`pipeline.io.settings.Design`, the design shape (``shape`` None: no design)
+    design_table : DataFrame ``height_m``, ``radius_m`` (shape = "meridian-table"), else None
+    folder : where the PNG files go
+
+    Returns
+    -------
+    dict with ``figures`` (list of figure records), ``stats`` (dict) and ``grid`` (DataFrame,
+    deviation mm by height_m x azimuth)
+    """
+    start = time.perf_counter()
+    dev = results.deviations
+    figs = FigureList(folder)
+    grid = used_grid(dev, "deviation_mm")
+    _best_fit_map(figs, dev, results.shape, grid)
+    _network_and_residuals(figs, results, observations)
+    figs.add("histograms.png", "Distributions",
+             "Left: normalised residuals of the accepted image points (sqrt of the test statistic over sigma0) with "
+             "the expected chi distribution with 2 degrees of freedom (red). Right: deviations from the best fit with "
+             "the normal curve of their RMS sigma (black): wider means real deformation beyond the noise.",
+             histograms.histograms, results.residuals, dev)
+    if dev["design_deviation_mm"].astype(float).notna().any():
+        _design_map(figs, dev, results.shape, design)
+    figs.add("shell_views.png", "The shell coloured by its deviation",
+             "The fitted surface coloured by the interpolated deviation from the best fit (the field of Figure 1), "
+             "seen horizontally from four azimuths; grey where no targets are.",
+             maps.shell_views, dev["deviation_mm"].to_numpy(), results.shape, grid)
+    _sections(figs, dev, results.shape, sections.design_radius_of(design, design_table))
+    stats = summary_stats(dev, results.shape, results.calibrate) | {"time_s": time.perf_counter() - start}
+    return {"figures": figs.records, "stats": stats, "grid": grid_table(grid)}
+
+
+def _best_fit_map(figs: FigureList, dev: pd.DataFrame, shape: dict, grid):
+    reference, sense = shape["azimuth_reference"], shape["azimuth_sense"]
+    figs.add("map_best_fit.png", "Unrolled deviation map, best-fit hyperboloid",
+             f"Signed normal deviation from the best-fitting hyperboloid (outward positive), developed "
+             f"cylindrically: azimuth against height along the axis from the throat. Linear interpolation on the "
+             f"Delaunay triangulation of the targets (periodic in azimuth), nothing painted beyond the targets; "
+             f"contours every {CONTOUR_MM:.0f} mm; black dots: targets; yellow: beyond the "
+             f"{float(shape['tolerance_mm']):.0f} mm tolerance. Azimuth 0 = {reference}, increasing {sense}.",
+             maps.unrolled_map, dev, "deviation_mm", reference, sense, grid)
+
+
+def _network_and_residuals(figs: FigureList, results: Results, observations: pd.DataFrame):
+    figs.add("network.png", "The photogrammetric network",
+             "Plan view in the tower frame: camera sites (red) with the viewing direction of every plate, targets "
+             "coloured by the number of photographs that measure them.",
+             network.network_plan, results.stations, results.points, results.deviations, results.shape)
+    factor = network.residual_magnification(observations, results.residuals)
+    figs.add("residuals.png", "Image residuals",
+             f"Residual vectors on the plates of the 12 stations with the most points, magnified {factor:g} times; "
+             f"red: observations rejected by the blunder test.",
+             network.residual_vectors, network.residuals_on_plates(results.residuals, observations), factor)
+
+
+def _design_map(figs: FigureList, dev: pd.DataFrame, shape: dict, design):
+    figs.add("map_design.png", "Unrolled deviation map, design shape",
+             f"Deviation from the design shape ({design.shape}, throat on the fitted throat centre, axis "
+             f"on the fitted axis), along the design normal, outward positive; otherwise as Figure 1.",
+             maps.unrolled_map, dev, "design_deviation_mm", shape["azimuth_reference"], shape["azimuth_sense"],
+             used_grid(dev, "design_deviation_mm"))
+
+
+def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of):
+    factor = sections.magnification(dev["radial_deviation_mm"])
+    figs.add("meridians.png", "Meridian sections",
+             f"Radius against height at 8 azimuths: best fit (grey), design (green, dashed), and the targets within "
+             f"5 deg of the azimuth at the best-fit radius plus their radial deviation magnified {factor:g} times "
+             f"(red).",
+             sections.meridian_sections, dev, shape, radius_of, factor)
+    figs.add("rings.png", "Ring sections",
+             f"Horizontal sections at the base, the quarter heights, the throat and the top (heights from the "
+             f"throat): best-fit circle (grey), design (green, dashed), "
+             f"targets within 2 m of the height at the best-fit radius plus their radial deviation magnified "
+             f"{factor:g} times (red). Plan view, azimuth 0 along +x, increasing {shape['azimuth_sense']}.",
+             sections.ring_sections, dev, shape, sections.section_heights(dev["height_m"].to_numpy()), radius_of,
+             factor)

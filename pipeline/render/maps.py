@@ -1,0 +1,123 @@
+"""The deviation maps: the unrolled (cylindrical development) map and the shell seen from four sides."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pyvista as pv
+
+from .frame import sense_sign
+from .plotting import CONTOUR_MM, WIDTH, plotter, save, symmetric_limit
+
+
+def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: str, grid):
+    """Azimuth against height, the interpolated deviation, labelled contours, targets, exceedances.
+
+    Parameters
+    ----------
+    path : where the PNG goes
+    dev : DataFrame, one row per target: ``azimuth_deg``, ``height_m`` (m from the throat),
+        ``column`` (mm), ``excluded``, ``exceeds_tolerance``
+    column : the deviation shown (``deviation_mm`` or ``design_deviation_mm``)
+    reference, sense : what azimuth 0 is and which way it increases (printed on the map)
+    grid : (azimuths (na,) deg, heights (nh,) m, field (nh, na) mm), :func:`pipeline.render.grid.deviation_grid`
+
+    Returns
+    -------
+    img : (h, w, 3) uint8 ndarray; range : dict, what the map shows (for figures.json)
+    """
+    values = dev[column].astype(float).to_numpy()
+    ok = np.isfinite(values) & ~dev["excluded"].to_numpy()
+    az, h = dev["azimuth_deg"].to_numpy()[ok], dev["height_m"].to_numpy()[ok]
+    ga, gh, G = grid
+    limit = symmetric_limit(values[ok])
+    # x = azimuth (deg), y = height (m); the view stretches the height so that the map is about 3:1
+    yscale = 360.0 / 3.0 / max(np.ptp(gh), 1e-9)
+    A, H = np.meshgrid(ga, gh)
+    mesh = pv.StructuredGrid(A, H * yscale, np.zeros_like(A))
+    mesh.point_data["deviation"] = G.ravel(order="F")
+    mesh = mesh.threshold(value=(-1e9, 1e9), scalars="deviation")  # drop the cells beyond the targets
+    p = plotter(size=(WIDTH, 760))
+    bar = dict(title="deviation (mm)", n_labels=int(round(2 * limit / CONTOUR_MM / 2)) + 1, fmt="%.0f",
+               vertical=True, position_x=0.87, position_y=0.2, height=0.6, width=0.035, title_font_size=24,
+               label_font_size=22)
+    p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
+    _contours(p, mesh, np.arange(-limit, limit + 1e-9, CONTOUR_MM))
+    targets = pv.PolyData(np.column_stack([az, h * yscale, np.full(len(az), 0.2)]))
+    p.add_mesh(targets, color="black", point_size=4, render_points_as_spheres=True)
+    over = ok & dev["exceeds_tolerance"].to_numpy()
+    if over.any():
+        o = pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[over], dev["height_m"].to_numpy()[over] * yscale,
+                                         np.full(over.sum(), 0.3)]))
+        p.add_mesh(o, color="yellow", point_size=14, render_points_as_spheres=True)
+    p.show_bounds(bounds=[0, 360, gh.min() * yscale, gh.max() * yscale, 0, 0],
+                  axes_ranges=[0, 360, gh.min(), gh.max(), 0, 0], xtitle="azimuth (deg)",
+                  ytitle="height from the throat (m)", n_xlabels=13, n_ylabels=6, fmt="%.0f",
+                  font_size=22, location="outer", use_2d=True, grid=False)
+    p.add_text(f"azimuth 0 = {reference}, increasing {sense} -->", position="lower_left", font_size=16)
+    p.view_xy()
+    p.enable_parallel_projection()
+    p.camera.zoom(1.55)
+    img = save(p, path)
+    return img, {"x": [0.0, 360.0], "y_m": [float(gh.min()), float(gh.max())],
+                 "values_mm": [float(np.nanmin(values[ok])), float(np.nanmax(values[ok]))],
+                 "colour_limit_mm": float(limit), "height_scale": float(yscale)}
+
+
+def _contours(p: pv.Plotter, mesh, levels: np.ndarray):
+    """Contour lines of the mesh's ``deviation`` at ``levels`` (mm), each labelled once, near the middle
+    of its points."""
+    lines = mesh.contour(isosurfaces=levels, scalars="deviation")
+    if not lines.n_points:
+        return
+    p.add_mesh(lines, color="black", line_width=1.2)
+    pts = lines.points
+    vals = lines.point_data["deviation"]
+    label_pts, labels = [], []
+    for lev in levels:
+        sel = np.flatnonzero(np.abs(vals - lev) < 1e-6)
+        if len(sel) < 8:
+            continue
+        k = sel[len(sel) // 2]
+        label_pts.append(pts[k] + [0, 0, 0.1])
+        labels.append(f"{lev:+.0f}")
+    if label_pts:
+        p.add_point_labels(np.array(label_pts), labels, font_size=20, point_size=1, shape_opacity=0.6,
+                           shape_color="white", always_visible=True, show_points=False)
+
+
+def shell_views(path, deviation_mm: np.ndarray, shape: dict, grid):
+    """The fitted shell coloured by the deviation field, seen horizontally from azimuths 0, 90, 180, 270.
+
+    Parameters
+    ----------
+    path : where the PNG goes
+    deviation_mm : (n,) ndarray, mm, every target's deviation (sets the colour limit)
+    shape : dict, ``fit/shape.json`` (``r``, ``c`` in m; the azimuth sense)
+    grid : (azimuths (na,) deg, heights (nh,) m, field (nh, na) mm)
+
+    Returns
+    -------
+    img : (h, w, 3) uint8 ndarray; range : dict
+    """
+    ga, gh, G = grid
+    r, c = shape["r"], shape["c"]
+    A, H = np.meshgrid(np.radians(ga), gh)
+    R = r * np.sqrt(1 + (H / c) ** 2)
+    # tower frame: x towards azimuth 0, y towards azimuth 90 (the sense of the maps)
+    s = sense_sign(shape)
+    mesh = pv.StructuredGrid(R * np.cos(A), s * R * np.sin(A), H)
+    mesh.point_data["deviation"] = G.ravel(order="F")
+    mesh = mesh.threshold(value=(-1e9, 1e9), scalars="deviation")
+    limit = symmetric_limit(deviation_mm)
+    p = plotter(shape=(1, 4), size=(WIDTH, 620))
+    for k, view_az in enumerate((0, 90, 180, 270)):
+        p.subplot(0, k)
+        p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), show_scalar_bar=(k == 3),
+                   scalar_bar_args=dict(title="deviation (mm)", fmt="%.0f", title_font_size=22, label_font_size=20,
+                                        position_x=0.1, position_y=0.02, width=0.8, height=0.1))
+        t = np.radians(view_az)
+        p.camera_position = [(300 * np.cos(t), s * 300 * np.sin(t), 0.0), (0, 0, -20.0), (0, 0, 1)]
+        p.add_text(f"from azimuth {view_az}", font_size=12, position="upper_edge")
+    img = save(p, path)
+    return img, {"values_mm": [float(np.nanmin(G)), float(np.nanmax(G))], "colour_limit_mm": float(limit)}

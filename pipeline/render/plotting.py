@@ -1,0 +1,58 @@
+"""Off-screen PyVista plotters and their screenshots.
+
+Every figure gets its own :func:`plotter` with its own theme (:func:`theme`): nothing here changes
+``pyvista.global_theme``, so no setting leaks between figures, tests or other callers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyvista as pv
+from PIL import Image
+
+WIDTH = 1600  # px, figure width
+CONTOUR_MM = 10.0  # contour interval of the maps, and the step of their colour limits
+
+
+def theme() -> pv.themes.Theme:
+    """A fresh copy of PyVista's document theme (white background) with the report's font."""
+    t = pv.themes.DocumentTheme()
+    t.font.family = "arial"
+    return t
+
+
+def plotter(shape=(1, 1), size=(WIDTH, 900)) -> pv.Plotter:
+    """An off-screen plotter of ``shape`` (rows, columns) subplots and ``size`` (width, height) px."""
+    return pv.Plotter(off_screen=True, shape=shape, window_size=size, border=False, theme=theme())
+
+
+def save(p: pv.Plotter, path, margin: int = 12) -> np.ndarray:
+    """Screenshot, closed, cropped to what is drawn (plus ``margin`` px) and written to ``path`` as PNG.
+
+    Returns
+    -------
+    img : (h, w, 3) uint8 ndarray, the image written
+    """
+    img = p.screenshot(return_img=True)
+    p.close()
+    ink = np.any(img < 250, axis=2)
+    rows, cols = np.flatnonzero(ink.any(axis=1)), np.flatnonzero(ink.any(axis=0))
+    if len(rows) and len(cols):
+        img = img[max(rows[0] - margin, 0):rows[-1] + margin + 1, max(cols[0] - margin, 0):cols[-1] + margin + 1]
+    Image.fromarray(img).save(path)
+    return img
+
+
+def symmetric_limit(values: np.ndarray) -> float:
+    """The colour limit (mm): the next multiple of :data:`CONTOUR_MM` above the largest finite |value|."""
+    m = float(np.nanmax(np.abs(values))) if np.isfinite(values).any() else 1.0
+    return CONTOUR_MM * np.ceil(max(m, 1e-3) / CONTOUR_MM)
+
+
+def chart(p: pv.Plotter, row: int, col: int, title: str, xlabel: str, ylabel: str) -> pv.Chart2D:
+    """A 2-D chart in subplot (``row``, ``col``) of ``p``."""
+    p.subplot(row, col)
+    ch = pv.Chart2D(x_label=xlabel, y_label=ylabel)
+    ch.title = title
+    p.add_chart(ch)
+    return ch

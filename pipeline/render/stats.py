@@ -1,0 +1,98 @@
+"""Every number the report prints about the deviations and the adjustment (render/stats.json)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+THROAT_ZONE_M = 10.0  # the throat zone of the statistics: within this height of the throat
+SECTOR_DEG = 45.0  # the sectors of the statistics, centred on azimuth 0, 45, ...
+
+
+def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
+    """The summary numbers, from the stage outputs (the report prints these and nothing else).
+
+    Parameters
+    ----------
+    dev : DataFrame, ``fit/deviations.parquet``: one row per target, deviations in mm, heights in m
+    shape : dict, ``fit/shape.json`` (``tolerance_mm``, ``tolerance_source``, ``tolerance_against``)
+    cal : dict, ``calibrate/summary.json``
+    """
+    used = dev[~dev["excluded"]]
+    d = used["deviation_mm"].to_numpy()
+    i_out = int(np.argmax(dev["deviation_mm"].where(~dev["excluded"], -np.inf)))
+    i_in = int(np.argmin(dev["deviation_mm"].where(~dev["excluded"], np.inf)))
+    design = dev["design_deviation_mm"].astype(float)
+    has_design = bool(design.notna().any())
+    beyond = int(dev["exceeds_tolerance"].sum())
+    tol = float(shape["tolerance_mm"])
+    sigma_rms = float(np.sqrt(np.mean(used["sigma_deviation_mm"] ** 2)))
+    accuracy_goal = 0.2 * tol
+    stats = {
+        "largest_outward": _target(dev.iloc[i_out]), "largest_inward": _target(dev.iloc[i_in]),
+        "rms_deviation_mm": float(np.sqrt(np.mean(d ** 2))), "sigma_deviation_rms_mm": sigma_rms,
+        "mean_deviation_mm": float(d.mean()), "sd_deviation_mm": float(d.std(ddof=1)),
+        "percentiles_mm": {str(q): float(np.percentile(d, q)) for q in (1, 5, 25, 50, 75, 95, 99)},
+        "design_rms_mm": float(np.sqrt(np.nanmean(design ** 2))) if has_design else None,
+        "design_max_mm": float(design.abs().max()) if has_design else None,
+        "targets": int(len(dev)), "targets_used": int(len(used)), "beyond_tolerance": beyond,
+        "beyond_tolerance_share": beyond / len(dev), "tolerance_mm": tol, "tolerance_source": shape["tolerance_source"],
+        "tolerance_against": shape["tolerance_against"], "verdict": _verdict(beyond, len(dev), tol, has_design),
+        "accuracy_goal_mm": accuracy_goal, "accuracy_met": sigma_rms <= accuracy_goal,
+        "sigma0": cal["sigma0"], "iterations": cal["iterations"], "rms_residual_um": cal["rms_residual_um"],
+        "redundancy": cal["redundancy"], "observations": cal["observations"],
+        "observations_rejected": cal["observations_rejected"], "points": cal["points"], "stations": cal["stations"],
+        "point_sigma_mean_mm": cal["point_sigma_mean_mm"], "point_sigma_max_mm": cal["point_sigma_max_mm"],
+    }
+    stats["by_zone"] = by_zone(used["height_m"].to_numpy(), d)
+    stats["by_sector"] = by_sector(dev)
+    return stats
+
+
+def _target(row: pd.Series) -> dict:
+    """Where a target is and its deviation (mm), for the summary's largest deviations."""
+    return {"point": str(row["point"]), "deviation_mm": float(row["deviation_mm"]),
+            "sigma_mm": float(row["sigma_deviation_mm"]), "azimuth_deg": float(row["azimuth_deg"]),
+            "height_m": float(row["height_m"]),
+            "height_above_base_m": None if pd.isna(row["height_above_base_m"]) else float(row["height_above_base_m"])}
+
+
+def _verdict(beyond: int, targets: int, tol: float, has_design: bool) -> str:
+    """The summary's one-line verdict against the tolerance ``tol`` (mm)."""
+    if beyond == 0:
+        return "within tolerance: every target is within {:.0f} mm of the {}".format(
+            tol, "design" if has_design else "best-fit surface")
+    return "{} of {} targets ({:.1f} %) are beyond the {:.0f} mm tolerance: see the maps".format(
+        beyond, targets, 100.0 * beyond / targets, tol)
+
+
+def by_zone(z: np.ndarray, d: np.ndarray) -> dict:
+    """Deviations by zone: below, within and above :data:`THROAT_ZONE_M` of the throat.
+
+    Parameters
+    ----------
+    z : (n,) ndarray, m, heights from the throat of the targets used
+    d : (n,) ndarray, mm, their deviations
+    """
+    zones = {"lower shell": z < -THROAT_ZONE_M, "throat zone": np.abs(z) <= THROAT_ZONE_M, "upper shell": z > THROAT_ZONE_M}
+    out = {}
+    for name, m in zones.items():
+        if m.any():
+            out[name] = {"targets": int(m.sum()), "rms_mm": float(np.sqrt(np.mean(d[m] ** 2))),
+                         "min_mm": float(d[m].min()), "max_mm": float(d[m].max())}
+    return out
+
+
+def by_sector(dev: pd.DataFrame) -> list[dict]:
+    """Deviations in eight sectors of 45 deg centred on azimuth 0, 45, ... (excluded targets left out)."""
+    sector = np.round(dev["azimuth_deg"].to_numpy() / SECTOR_DEG).astype(int) % 8
+    out = []
+    for k in range(8):
+        m = (sector == k) & ~dev["excluded"].to_numpy()
+        if m.any():
+            dk = dev["deviation_mm"].to_numpy()[m]
+            out.append({"centre_deg": 45 * k, "targets": int(m.sum()),
+                        "rms_mm": float(np.sqrt(np.mean(dk ** 2))), "min_mm": float(dk.min()),
+                        "max_mm": float(dk.max()),
+                        "beyond_tolerance": int(dev["exceeds_tolerance"].to_numpy()[m].sum())})
+    return out
