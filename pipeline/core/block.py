@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,12 +30,15 @@ from ..errors import PipelineError
 from ..progress import progress
 from . import blunders, dlt, geometry, normals
 from .datum import Datum, choose_minimal_datum, inner_constraint_datum
+from .localise import localise
 from .convergence import Convergence
 from .gauss_newton import Options, Solution, adjust, precision
 
 log = logging.getLogger("pipeline.triangulate")
 
 MIN_POINTS_PER_STATION = 6  # eleven DLT parameters need at least 6 points (eq. 2.2)
+LEVEL_SHARE = 1 / 25  # each round examines the targets whose worst statistic is above this part of the largest
+SPREAD_SHARE = 1 / 4  # ... and decides without a located error only for those above this part
 
 
 @dataclass(frozen=True)
@@ -98,10 +101,13 @@ class BlockResult:
     """An adjusted block (normalised units, :attr:`norm`) and the decisions of its rounds.
 
     active : (n_obs,) observations in the final adjustment; rejected_round : (n_obs,) the round that
-    rejected each (0: never, or not intersectable from the start); used_points : indices of the points
-    in the solution; test_statistic : (n_active,) T of every active observation (chi-square 2 dof,
-    unscaled); robust_sigma0 : its scale; rounds : one record per round; rounds_exhausted : the rounds
-    stopped at their limit with observations still failing.
+    rejected each (0: never, or not intersectable from the start); reasons : (n_obs,) why each
+    observation out of the adjustment is out ("" for those in it); undetermined : point index -> why
+    the target could not be determined; used_points : indices of the points in the solution;
+    test : the final round's test of every active observation (with the stations' variance factors);
+    misfit : round 1's systematic misfit (:func:`pipeline.core.blunders.misfit`) or None; rounds :
+    one record per round; rounds_exhausted : the rounds stopped at their limit with observations
+    still failing.
     """
 
     solution: Solution
@@ -110,9 +116,11 @@ class BlockResult:
     datum: Datum
     active: np.ndarray
     rejected_round: np.ndarray
+    reasons: np.ndarray
+    undetermined: dict
     used_points: np.ndarray
-    test_statistic: np.ndarray
-    robust_sigma0: float
+    test: blunders.TestStatistics
+    misfit: dict | None
     critical: float
     rounds: list
     rounds_exhausted: bool
@@ -121,6 +129,23 @@ class BlockResult:
     def convergence(self) -> Convergence:
         """The last adjustment's convergence (the one whose solution is returned)."""
         return self.solution.convergence
+
+
+@dataclass
+class _RoundState:
+    """What the rounds have decided so far (observations in, the round that rejected each, reasons)."""
+
+    active: np.ndarray
+    rejected_round: np.ndarray
+    reasons: np.ndarray
+    undetermined: dict = field(default_factory=dict)
+    readmitted: int = 0
+
+    def reject(self, rows, rnd: int, reason):
+        rows = np.asarray(rows, np.int64)
+        self.active[rows] = False
+        self.rejected_round[rows] = rnd
+        self.reasons[rows] = reason
 
 
 def normalisation(block: Block, X_m: np.ndarray) -> dlt.Normalisation:
@@ -205,9 +230,55 @@ def _adjust_round(block: Block, model, datum: Datum, active: np.ndarray, a, X, e
     return sol, round_model, datum, used_points, point_map
 
 
+def _image_radius(block: Block) -> np.ndarray:
+    """(n_obs,) distance of every image point from its station's nominal principal point, mm."""
+    pp = block.interior[block.obs.station_index, 1:3]
+    return np.hypot(block.obs.xy[:, 0] - pp[:, 0], block.obs.xy[:, 1] - pp[:, 1])
+
+
+def _reject_flagged(block, sol, model, norm, state, point_map, flagged, ts, alpha, is_control, rnd, misfit):
+    """Reject what the flagged observations point at: the located gross error, or the whole target.
+
+    A gross error spreads into the residuals of the observations it shares a station, a target or the
+    scale with; so a decision that is not a located error (a target not determinable, the plain test's
+    worst ray) is taken only for a target whose statistic is among the round's largest (at least
+    :data:`SPREAD_SHARE` of the largest), and is otherwise left to the next round.
+    """
+    stat = ts.stat[np.searchsorted(np.flatnonzero(state.active), flagged)]
+    if misfit is not None:  # a systematic misfit: no localisation, only the grossest go
+        state.reject(flagged, rnd, "gross beyond the misfit: statistic above the largest expected in the block")
+        return
+    decisions = localise(block, sol, model, norm, state.active, point_map, flagged, ts.factors, alpha, is_control)
+    largest = dict(zip(block.obs.point_index[flagged], stat >= SPREAD_SHARE * ts.stat.max()))
+    if not decisions.located and not any(largest[j] for j in decisions.undetermined) \
+            and not any(largest[block.obs.point_index[row]] for row in decisions.reject):
+        largest = dict.fromkeys(largest, True)  # nothing else to act on: the deferred decisions are the largest
+    for row in decisions.reject:
+        if row in decisions.located or largest[block.obs.point_index[row]]:
+            state.reject([row], rnd, decisions.reasons[row])
+    for j, reason in decisions.undetermined.items():
+        if largest[j]:
+            rows = np.flatnonzero(state.active & (block.obs.point_index == j))
+            state.reject(rows, rnd, f"target not determinable: {reason}")
+            state.undetermined[int(j)] = reason
+
+
+def _drop_lost_targets(block, state, is_control, rnd, a, X):
+    """Targets left with fewer than two rays, or rays too narrow, after a round's rejections."""
+    before = state.active.copy()
+    centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a])
+    state.active = blunders.drop_unintersectable(block, state.active, is_control, state.rejected_round, rnd,
+                                                 centres, X)
+    lost = before & ~state.active
+    state.reasons[lost] = "its target was left with fewer than two intersecting rays"
+    for j in np.unique(block.obs.point_index[lost]):
+        state.undetermined.setdefault(int(j), "fewer than two intersecting rays left after the rejections")
+    check_stations(block, state.active)
+
+
 def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray, X_m: np.ndarray,
                  extra: np.ndarray | None = None, quadratic_stop: bool = True) -> BlockResult:
-    """Adjust the block with rounds of blunder rejection.
+    """Adjust the block with rounds of blunder rejection (module docstring).
 
     Parameters
     ----------
@@ -225,62 +296,66 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
     extra = np.zeros(0) if extra is None else np.asarray(extra, float)
     options = Options(max_iterations=int(settings.max_iterations), alpha=float(settings.alpha),
                       quadratic_stop=quadratic_stop)
-    a = norm.dlt_to_normal(a_mm)
-    X = norm.points_to_normal(X_m)
+    a, X = norm.dlt_to_normal(a_mm), norm.points_to_normal(X_m)
     X_ref = X.copy()
     datum = datum_of(block)
-    p_idx = block.obs.point_index
-    active = np.all(np.isfinite(X_m), axis=1)[p_idx].copy()  # points that could not be intersected stay out
-    rejected_round = np.zeros(len(block.obs), np.int64)
+    intersected = np.all(np.isfinite(X_m), axis=1)[block.obs.point_index]
+    state = _RoundState(active=intersected.copy(), rejected_round=np.zeros(len(block.obs), np.int64),
+                        reasons=np.where(intersected, "", "target not intersectable from the approximations"
+                                         ).astype(object))
     is_control = np.isin(np.arange(len(block.point_ids)), block.control_index)
     critical = blunders.critical_value(options.alpha)
-    rounds, readmitted, exhausted = [], 0, False
+    radius, camera = _image_radius(block), np.unique(block.station_camera, return_inverse=True)[1]
+    rounds, exhausted, misfit, last = [], False, None, options.max_rounds + 1
     for rnd in progress(range(1, options.max_rounds + 2), "blunder rounds"):
-        sol, round_model, datum, used_points, point_map = _adjust_round(block, model, datum, active, a, X, extra,
-                                                                        options)
+        sol, round_model, datum, used_points, point_map = _adjust_round(block, model, datum, state.active, a, X,
+                                                                        extra, options)
         a, extra = sol.params, sol.extra
         X[used_points] = sol.X
-        T, robust_sigma0, _ = blunders.test_statistics(sol)
-        rounds.append({"round": rnd, "observations": int(active.sum()), "sigma0": sol.sigma0,
-                       "robust_sigma0": robust_sigma0, "iterations": len(sol.iterations),
-                       "converged": sol.convergence.converged})
-        log.info("round %d: %d observations, sigma0 %.3f (robust %.3f), %d iterations", rnd, int(active.sum()),
-                 sol.sigma0, robust_sigma0, len(sol.iterations))
-        if not settings.reject_blunders:
+        ts = blunders.statistics(sol, block.obs.station_index[state.active], len(block.station_ids))
+        rounds.append(_round_record(rnd, state, sol, ts))
+        if not settings.reject_blunders or rnd >= last:
             break
+        if rnd == 1:
+            misfit = blunders.misfit(ts, radius[state.active], camera[block.obs.station_index[state.active]],
+                                     options.alpha)
+            last = 2 if misfit is not None else last
         if rnd > options.max_rounds:
             exhausted = True
-            log.warning("blunder rejection stopped after %d rounds with observations still failing the test: "
-                        "a systematic error (the model, the control or the sigmas) rather than blunders?",
-                        options.max_rounds)
             break
-        stat = T / robust_sigma0 ** 2
-        worst = blunders.worst_per_point(stat, sol.topo.point)
-        # the largest errors first: a gross error swamps the residuals of its neighbours, so
-        # each round rejects (per point, the worst) down to 1/25 of the round's largest statistic
-        flag = worst & (stat > max(critical, stat.max() / 25.0))
+        level = blunders.gross_level(options.alpha, int(state.active.sum())) if misfit is not None else critical
+        flag = blunders.worst_per_point(ts.stat, sol.topo.point) & (ts.stat > max(level, LEVEL_SHARE * ts.stat.max()))
         if not flag.any():
-            # converged: give back every rejected observation the final block accepts
-            back = blunders.readmit(block, sol, round_model, norm, active, rejected_round, point_map,
-                                    robust_sigma0, critical)
-            if not back.any() or readmitted >= 2:
+            # nothing fails: give back every rejected observation the final block accepts (twice at most)
+            back = blunders.readmit(block, sol, round_model, norm, state.active, state.rejected_round, point_map,
+                                    ts.factors, critical)
+            if not back.any() or state.readmitted >= 2 or misfit is not None:
                 break
-            active |= back
-            rejected_round[back] = 0
-            readmitted += 1
+            state.active |= back
+            state.rejected_round[back], state.reasons[back] = 0, ""
+            state.readmitted += 1
             continue
-        idx = np.flatnonzero(active)[flag]
-        active[idx] = False
-        rejected_round[idx] = rnd
-        centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a])
-        active = blunders.drop_unintersectable(block, active, is_control, rejected_round, rnd, centres, X)
-        check_stations(block, active)
+        _reject_flagged(block, sol, round_model, norm, state, point_map, np.flatnonzero(state.active)[flag], ts,
+                        options.alpha, is_control, rnd, misfit)
+        _drop_lost_targets(block, state, is_control, rnd, a, X)
     # the loop always ends on an adjustment of the active observations, with its precision and test
     if datum.kind == "free":
         sol = inner_constraint_datum(sol, round_model, X_ref[used_points], with_scale=datum.fix_scale)
-    return BlockResult(solution=sol, norm=norm, model=round_model, datum=datum, active=active,
-                       rejected_round=rejected_round, used_points=used_points, test_statistic=T,
-                       robust_sigma0=robust_sigma0, critical=critical, rounds=rounds, rounds_exhausted=exhausted)
+    return BlockResult(solution=sol, norm=norm, model=round_model, datum=datum, active=state.active,
+                       rejected_round=state.rejected_round, reasons=state.reasons, undetermined=state.undetermined,
+                       used_points=used_points, test=ts, misfit=misfit, critical=critical, rounds=rounds,
+                       rounds_exhausted=exhausted)
+
+
+def _round_record(rnd: int, state: _RoundState, sol: Solution, ts: blunders.TestStatistics) -> dict:
+    factors = np.sqrt(ts.factors)
+    record = {"round": rnd, "observations": int(state.active.sum()), "sigma0": sol.sigma0,
+              "variance_factor_median": float(np.median(factors)), "variance_factor_min": float(factors.min()),
+              "variance_factor_max": float(factors.max()), "iterations": len(sol.iterations),
+              "converged": sol.convergence.converged}
+    log.info("round %d: %d observations, sigma0 %.3f (stations' factors %.2f to %.2f), %d iterations", rnd,
+             record["observations"], sol.sigma0, factors.min(), factors.max(), len(sol.iterations))
+    return record
 
 
 def check_stations(block: Block, active: np.ndarray):

@@ -21,6 +21,10 @@ from .paths import BlockFolder, ImportFolder
 from .tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
 
 DLT_NAMES = [f"a{i + 1}" for i in range(11)]
+# a target whose observations all have redundancy above this in every direction is checked by the test: a
+# gross error there shows in its residual by at least this part (minimal detectable error 4.1 / sqrt(0.1)
+# = 13 sigma at alpha 0.001 and power 0.8)
+MIN_REDUNDANCY = 0.1
 
 
 def read_import(folder: ImportFolder) -> dict:
@@ -136,6 +140,11 @@ def points_table(block: Block, result: BlockResult) -> pd.DataFrame:
                            "n_rays": n_rays})
     for axis in "XYZ":
         points[f"sigma_{axis}"] = np.sqrt(points[f"cov_{axis}{axis}"])
+    # internal reliability: the smallest redundancy of any of the target's observations in any direction
+    least = np.ones(len(block.point_ids))
+    np.minimum.at(least, block.obs.point_index[result.active], result.test.redundancy_min)
+    points["min_redundancy"] = least[used]
+    points["checked"] = points["min_redundancy"] >= MIN_REDUNDANCY
     return points
 
 
@@ -162,15 +171,16 @@ def residuals_table(block: Block, obs: pd.DataFrame, result: BlockResult) -> pd.
     v[have] = result.model.image_residuals(sol.params, sol.extra, block.obs.station_index[have], sol.X[pj[have]],
                                            block.obs.xy[have] / norm.c0) * norm.c0
     w = np.full(len(obs), np.nan)
-    w[active] = np.sqrt(np.maximum(result.test_statistic, 0.0)) / result.robust_sigma0
+    w[active] = result.test.w
     L = dlt.whitening(block.obs.sigma[:, 0], block.obs.sigma[:, 1], block.obs.rho)
     white = np.einsum("nij,nj->ni", L, v)
-    out = ~active & have
-    w[out] = np.linalg.norm(white[out], axis=1) / result.robust_sigma0
+    out = ~active & have  # against the prediction, scaled by the station's variance factor
+    w[out] = np.linalg.norm(white[out], axis=1) / np.sqrt(result.test.factors[block.obs.station_index[out]])
     redundancy_number = np.full(len(obs), np.nan)
     redundancy_number[active] = 1.0 - 0.5 * np.trace(sol.leverage, axis1=1, axis2=2)
     return pd.DataFrame({"station": obs["station"], "point": obs["point"], "vx": v[:, 0], "vy": v[:, 1],
                          "w": w, "outlier": ~active, "rejected_in_round": result.rejected_round,
+                         "rejection_reason": result.reasons.astype(str),
                          "redundancy_number": redundancy_number, "sigma_x": obs["sigma_x"],
                          "sigma_y": obs["sigma_y"], "line": obs["line"]})
 
@@ -209,24 +219,43 @@ def summary_record(block: Block, result: BlockResult, rms_residual_um: float) ->
         "iteration_history": [{"iteration": i.number, "sum_squares": i.sum_squares,
                                "max_point_correction_m": i.max_point_correction * norm.scale, "step": i.step}
                               for i in sol.iterations],
-        "blunder_test": {"statistic": "T = v' R^-1 v / sigma0_robust^2, chi-square 2 dof per image point",
+        "blunder_test": {"statistic": "T = v' R^+ v / s_k^2 per image point, s_k^2 its station's variance factor; "
+                                      "chi-square with rank(R) dof, as the chi-square(2) value of equal tail",
                          "alpha": float(block.adjustment.alpha), "critical_value": result.critical,
-                         "rounds": result.rounds, "converged": not result.rounds_exhausted},
+                         "rounds": result.rounds, "converged": not result.rounds_exhausted,
+                         "misfit": result.misfit,
+                         "observations_rejected": int((result.rejected_round > 0).sum()),
+                         "share_rejected": float((result.rejected_round > 0).sum() / len(block.obs))},
+        "variance_components": {str(sid): float(np.sqrt(f)) for sid, f in zip(block.station_ids, result.test.factors)},
+        "points_not_determinable": [{"point": str(block.point_ids[j]), "reason": reason}
+                                    for j, reason in sorted(result.undetermined.items())],
         "point_sigma_mean_mm": float(point_sigma.mean() * 1e3), "point_sigma_max_mm": float(point_sigma.max() * 1e3),
+        # a gross error along the base of two rays cannot be detected: such targets are not checked there
+        "points_two_rays": int(np.sum(np.bincount(block.obs.point_index[result.active],
+                                                  minlength=len(block.point_ids))[used] == 2)),
+        "min_redundancy_checked": MIN_REDUNDANCY,
     }
 
 
-def block_tables(block: Block, obs: pd.DataFrame, result: BlockResult, extra_summary: dict) -> dict:
-    """The stage's tables (contract columns first) and summary from an adjusted block."""
+def block_tables(stage: str, block: Block, obs: pd.DataFrame, result: BlockResult, extra_summary: dict) -> dict:
+    """The stage's tables (contract columns first) and summary from an adjusted block.
+
+    The summary's ``warnings`` start with the model-misfit warning of ``stage`` where round 1 found one.
+    """
     stations, station_cov = station_tables(block, result)
     residuals = residuals_table(block, obs, result)
     v = residuals[["vx", "vy"]].to_numpy()
     rms = float(np.sqrt(np.mean(v[result.active] ** 2)) * 1e3)
     summary = summary_record(block, result, rms) | extra_summary
+    summary["warnings"] = [w for w in [misfit_warning(stage, summary)] if w]
+    if result.rounds_exhausted:
+        summary["warnings"].append(ROUNDS_EXHAUSTED)
     for k in TERMS:
         summary.setdefault(k, 0.0)
         summary.setdefault(f"sigma_{k}", None)
-    return {"points": points_table(block, result), "stations": stations, "station_covariance": station_cov,
+    points = points_table(block, result)
+    summary["points_not_checked"] = int((~points["checked"]).sum())
+    return {"points": points, "stations": stations, "station_covariance": station_cov,
             "residuals": residuals, "summary": summary}
 
 
@@ -247,6 +276,26 @@ def write_block(folder: BlockFolder, out: dict, inputs: dict):
         for name in BlockFolder.TABLES:
             files.parquet(f"{name}.parquet", out[name])
         files.json("summary.json", out["summary"] | {"provenance": record})
+
+
+ROUNDS_EXHAUSTED = ("the blunder rounds stopped at their limit with observations still failing the test: look "
+                    "for a systematic error (control that does not fit, a lens model too simple, sigmas too "
+                    "small) before trusting the rejections")
+MISFIT_ADVICE = {
+    "triangulate": "the nominal lens (no distortion, nominal c, xp, yp) does not fit the images: the calibrate "
+                   "stage models it; check the camera's sigma, or the control, if the misfit stays there",
+    "calibrate": "the lens model of eq. 3.1 or the control does not fit the images: check the camera's sigma "
+                 "(the residuals are larger than it says), the control points, and the distortion terms",
+}
+
+
+def misfit_warning(stage: str, summary: dict) -> str | None:
+    """The one-line warning of a systematic misfit found in round 1 (the rounds then stopped early)."""
+    misfit = summary["blunder_test"]["misfit"]
+    if misfit is None:
+        return None
+    return (f"{stage}: model misfit, not blunders ({misfit['reason']}); the observations are kept for the next "
+            f"stage, only {summary['blunder_test']['observations_rejected']} gross one(s) out: {MISFIT_ADVICE[stage]}")
 
 
 def warn_if_not_converged(stage: str, summary: dict, log):

@@ -27,7 +27,8 @@ def targets_table(results: Results) -> pd.DataFrame:
     Columns: ``point``; ``X_m``, ``Y_m``, ``Z_m`` (object frame) with ``sigma_X_mm`` ...; ``n_rays``;
     ``azimuth_deg``, ``height_m``, ``height_above_base_m``; the deviations (mm, outward positive)
     ``deviation_mm``, ``sigma_deviation_mm``, ``radial_deviation_mm``, ``design_deviation_mm``;
-    the flags ``excluded_from_fit``, ``beyond_tolerance``.
+    the flags ``excluded_from_fit``, ``beyond_tolerance`` and ``checked`` (by the blunder test in every
+    direction, calibrate/points.parquet).
     """
     dev = results.deviations
     pts = results.points.set_index("point").loc[dev["point"]]
@@ -42,6 +43,7 @@ def targets_table(results: Results) -> pd.DataFrame:
         "radial_deviation_mm": dev["radial_deviation_mm"].to_numpy(),
         "design_deviation_mm": dev["design_deviation_mm"].astype(float).to_numpy(),
         "excluded_from_fit": dev["excluded"].to_numpy(), "beyond_tolerance": dev["exceeds_tolerance"].to_numpy(),
+        "checked": pts["checked"].to_numpy() if "checked" in pts else np.ones(len(dev), bool),
     })
 
 
@@ -94,6 +96,19 @@ def convergence(results: Results) -> dict[str, list[str]]:
     return {"adjustment": adjustment, "shape": shape, "all": adjustment + shape}
 
 
+def variance_components(calibrate: dict) -> dict:
+    """The stations' variance components (square roots of the factors) as the report states them."""
+    comps = calibrate.get("variance_components") or {}
+    if not comps:
+        return {"summary": "not estimated"}
+    values = np.array(list(comps.values()))
+    names = list(comps)
+    lo, hi = int(np.argmin(values)), int(np.argmax(values))
+    return {"summary": f"{len(values)} photographs; median {np.median(values):.2f}, from {values[lo]:.2f} "
+                       f"({names[lo]}) to {values[hi]:.2f} ({names[hi]}) times the a-priori sigma; each "
+                       "observation is tested against its photograph's"}
+
+
 def context(results: Results, cfg: dict, figures: list[dict], stats: dict, render_dir: Path) -> dict:
     """Everything the template prints.
 
@@ -121,5 +136,6 @@ def context(results: Results, cfg: dict, figures: list[dict], stats: dict, rende
         "processed": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "versions": versions(), "inputs": cal.get("provenance", {}).get("inputs", {}),
         "config_lines": config_lines(cfg), "convergence": convergence(results),
+        "variance": variance_components(cal),
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
     }

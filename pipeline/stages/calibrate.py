@@ -36,10 +36,6 @@ from ..io.settings import Settings, load_settings
 
 log = logging.getLogger("pipeline.calibrate")
 
-ROUNDS_EXHAUSTED = ("the blunder rounds stopped at their limit with observations still failing the test: look "
-                    "for a systematic error (control that does not fit, a lens model too simple, sigmas too "
-                    "small) before trusting the rejections")
-
 
 def setup_of(settings: Settings, station_camera: np.ndarray) -> calibration.CalibrationSetup:
     """The calibration's setup from the settings: cameras in station order of first use."""
@@ -97,9 +93,8 @@ def run(tables: dict, triangulated: dict, settings: Settings) -> dict:
         result = blocks.adjust_block(block, norm, calibration.selfcal_model(block, norm, setup), a_mm, X_m,
                                      calibration.start_globals(block, setup, a_mm), quadratic_stop=False)
         cal = calibration.calibration_results(result, setup, block.nominal_c)
-        if result.rounds_exhausted:
-            cal["warnings"].append(ROUNDS_EXHAUSTED)
-        out = block_io.block_tables(block, obs, result, {})
+        out = block_io.block_tables("calibrate", block, obs, result, {})
+        cal["warnings"] = out["summary"]["warnings"] + cal["warnings"]
         out["summary"] = _summary(out, cal, setup, start)
         stations = out["stations"]
         cov = out["station_covariance"][block_io.DLT_NAMES].to_numpy().reshape(len(stations), 11, 11)

@@ -44,7 +44,7 @@ def run(tables: dict, settings: Settings) -> dict:
         norm = blocks.normalisation(block, X)
         result = blocks.adjust_block(block, norm, blocks.dlt_model(block, norm), a, X)
         info |= {"time_initial_values_s": t_init, "time_total_s": time.perf_counter() - start}
-        return block_io.block_tables(block, obs, result, {"initial_values": info})
+        return block_io.block_tables("triangulate", block, obs, result, {"initial_values": info})
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:
@@ -55,6 +55,8 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     block_io.write_block(paths.triangulate, out, tables["inputs"])
     s = out["summary"]
     block_io.warn_if_not_converged("triangulate", s, log)
+    for w in s["warnings"]:
+        log.warning("%s", w)
     log.info("triangulate: sigma0 %.3f, %d iterations, RMS residual %.1f um, %d of %d observations rejected, "
              "%s", s["sigma0"], s["iterations"], s["rms_residual_um"], s["observations_rejected"],
              s["observations"], s["datum"])

@@ -1,0 +1,169 @@
+"""Locating the gross error of a target before rejecting anything (issue: a good ray rejected, the blunder kept).
+
+A target whose worst observation fails the test (:mod:`pipeline.core.blunders`) is
+examined ray by ray: each of its ``n`` rays is left out in turn, the target is
+intersected again from the other ``n - 1`` with the stations' orientations (and the
+lens model) held, and those ``n - 1`` rays are tested together: their whitened
+squared residuals, each scaled by its station's variance factor, summed, against
+chi-square with ``2 (n - 1) - 3`` degrees of freedom at the test's alpha.
+
+An alternative *explains* the misfit when the rest agree without the ray left out and that ray
+disagrees with them (its prediction from the rest fails chi-square(2) at alpha):
+
+* exactly one alternative explains it: that observation is the gross error;
+* more than one does (a target seen twice always: nothing can tell which ray is wrong; three
+  rays with the error along the epipolar line of the other two): the target's observations are all
+  taken out and the target is *not determinable*, with the reason;
+* none does (two gross errors in one target, or a failure at the edge of significance): the worst
+  observation is rejected, as the plain test would, and the next round looks again.
+
+Control points are not examined: their coordinates are observations too; their worst ray goes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.stats
+
+from . import dlt
+
+GAUSS_NEWTON_STEPS = 3  # re-intersection from the full solution's point: a few steps suffice
+
+
+@dataclass
+class Decisions:
+    """What the localisation decided: observations to reject with their reasons, targets not determinable.
+
+    ``located`` lists the rejections of a located gross error; the others (a control point's worst ray,
+    the worst ray where no single ray explains the misfit) are the plain test's.
+    """
+
+    reject: list = field(default_factory=list)  # block observation indices
+    reasons: dict = field(default_factory=dict)  # observation index -> reason
+    located: set = field(default_factory=set)  # observation indices whose gross error was located
+    undetermined: dict = field(default_factory=dict)  # point index -> reason
+
+
+def _corrected_image(block, sol, model, norm, rows, X):
+    """Image coordinates of observations ``rows`` corrected by the lens model (normalised units)."""
+    st = block.obs.station_index[rows]
+    v = model.image_residuals(sol.params, sol.extra, st, X, block.obs.xy[rows] / norm.c0)
+    return v + dlt.project(sol.params[st], X)[0]
+
+
+def _problems(groups):
+    """For groups of rays (lists of observation indices), every leave-one-out problem.
+
+    Returns the left-out ray of each problem, the group of each problem, and per member
+    (ray of a problem) its observation index and problem index.
+    """
+    left, group, member, member_problem = [], [], [], []
+    p = 0
+    for g, rays in enumerate(groups):
+        for e in rays:
+            left.append(e)
+            group.append(g)
+            others = [o for o in rays if o != e]
+            member += others
+            member_problem += [p] * len(others)
+            p += 1
+    return np.array(left), np.array(group), np.array(member), np.array(member_problem)
+
+
+def _reintersect(block, sol, c_img, L, s2, member, member_problem, X0):
+    """Gauss-Newton intersection of every problem's point from its member rays, orientations held.
+
+    Returns the points (P, 3) and each member's scaled whitened residual (M, 2).
+    """
+    X = X0.copy()
+    a = sol.params[block.obs.station_index[member]]
+    w = 1.0 / np.sqrt(s2)
+    for _ in range(GAUSS_NEWTON_STEPS):
+        proj, _, J_X = dlt.jacobians(a, X[member_problem])
+        r = np.einsum("nij,nj->ni", L, c_img - proj) * w[:, None]
+        J = np.matmul(L, J_X) * w[:, None, None]
+        N = np.zeros((len(X), 3, 3))
+        b = np.zeros((len(X), 3))
+        np.add.at(N, member_problem, np.matmul(J.transpose(0, 2, 1), J))
+        np.add.at(b, member_problem, np.einsum("nji,nj->ni", J, r))
+        X = X + np.linalg.solve(N, b[:, :, None])[:, :, 0]
+    proj, _ = dlt.project(a, X[member_problem])
+    return X, np.einsum("nij,nj->ni", L, c_img - proj) * w[:, None]
+
+
+def _whitening(block, norm, rows):
+    obs = block.obs
+    return dlt.whitening(obs.sigma[rows, 0] / norm.c0, obs.sigma[rows, 1] / norm.c0, obs.rho[rows])
+
+
+def localise(block, sol, model, norm, active, point_map, candidates, factors, alpha, is_control) -> Decisions:
+    """Decide, for the flagged observations ``candidates`` (block indices, one per target), what to reject.
+
+    Parameters
+    ----------
+    block, sol, model, norm : the block and the round's solution, model (normalised units) and normalisation
+    active : (n_obs,) observations in the round; point_map : block point index -> the round's (-1: none)
+    candidates : block observation indices, the worst failing observation of each flagged target
+    factors : (m,) the stations' variance factors; alpha : the test's significance level
+    is_control : (n_points,) control points (not examined: their worst observation goes)
+    """
+    out = Decisions()
+    obs = block.obs
+    cand_points = obs.point_index[candidates]
+    order = np.argsort(obs.point_index[active], kind="stable")
+    act = np.flatnonzero(active)[order]
+    act_points = obs.point_index[act]
+    groups, owners = [], []
+    for cand, j in zip(candidates, cand_points):
+        lo, hi = np.searchsorted(act_points, [j, j + 1])
+        rays = list(act[lo:hi])
+        if is_control[j]:
+            out.reject.append(cand)
+            out.reasons[cand] = "worst ray of a control point"
+        elif len(rays) <= 2:
+            out.undetermined[j] = (f"seen by {len(rays)} photographs: which of its rays holds the gross error "
+                                   "cannot be told")
+        else:
+            groups.append(rays)
+            owners.append((cand, j))
+    if not groups:
+        return out
+    left, group, member, member_problem = _problems(groups)
+    X0 = sol.X[point_map[obs.point_index[left]]]
+    c_img = _corrected_image(block, sol, model, norm, member, sol.X[point_map[obs.point_index[member]]])
+    L = _whitening(block, norm, member)
+    X, r = _reintersect(block, sol, c_img, L, factors[obs.station_index[member]], member, member_problem, X0)
+    chi2 = np.bincount(member_problem, weights=np.sum(r * r, axis=1), minlength=len(left))
+    n_rest = np.bincount(member_problem, minlength=len(left))
+    p_rest = scipy.stats.chi2.sf(chi2, 2 * n_rest - 3)
+    c_left = _corrected_image(block, sol, model, norm, left, X)
+    proj, _ = dlt.project(sol.params[obs.station_index[left]], X)
+    w_left = np.sqrt(np.sum(np.einsum("nij,nj->ni", _whitening(block, norm, left), c_left - proj) ** 2, axis=1)
+                     / factors[obs.station_index[left]])
+    # an alternative explains the misfit when the rest agree without the ray left out and that ray does not
+    # agree with them (chi-square(2) at alpha: the prediction of a ray from the others)
+    explains = (p_rest > alpha) & (w_left ** 2 > -2.0 * np.log(alpha))
+    _decide(out, owners, group, left, explains, w_left, n_rest)
+    return out
+
+
+def _decide(out: Decisions, owners, group, left, explains, w_left, n_rest):
+    """Per target: the one ray that explains the misfit, or not determinable (several do), or the worst."""
+    for g, (cand, j) in enumerate(owners):
+        mine = np.flatnonzero(group == g)
+        passing = mine[explains[mine]]
+        n = int(n_rest[mine[0]]) + 1
+        if len(passing) == 1:
+            e = int(left[passing[0]])
+            out.reject.append(e)
+            out.located.add(e)
+            out.reasons[e] = (f"gross error located: w = {w_left[passing[0]]:.1f} against the other {n - 1} rays, "
+                              "which agree")
+        elif len(passing) > 1:
+            out.undetermined[j] = (f"{len(passing)} of its {n} rays could each hold the gross error (each disagrees "
+                                   "with the others, which agree without it)")
+        else:
+            out.reject.append(cand)
+            out.reasons[cand] = f"worst ray of its target; no single ray explains the misfit ({n} rays)"
