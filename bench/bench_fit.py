@@ -1,8 +1,13 @@
 """The fit stage on 1,000,000 points, and the hyperboloid adjustment against ODRPACK95.
 
-* the whole stage (read, robust Gauss-Helmert fit, deviations, ring fits, write) in a fresh process
-  on 1,000,000 points of a deformed tower with correlated 3x3 covariances; target: under 15 s, and
-  the adjustment converged (``shape.json`` ``converged``);
+* the whole stage (read, Gauss-Helmert fit in exclusion rounds, deviations, ring fits, zones,
+  write) in a fresh process on 1,000,000 points of a deformed tower with correlated 3x3
+  covariances; target: under 15 s, and the adjustment converged (``shape.json`` ``converged``);
+* the neighbour step alone on the same 1,000,000 points (its share of the stage): the neighbours
+  on the fitted shell (:func:`pipeline.core.shell_zones.shell_neighbours`, a k-d tree), the
+  neighbour test of the exclusion rounds (:func:`~pipeline.core.shell_zones.local_test`, once per
+  round) and the deformation zones (:func:`~pipeline.core.shell_zones.deformation_zones`), from
+  the stage's own parameters and deviations;
 * the adjustment alone against ODRPACK95 implicit ODR (PyPI odrpack) on the same 100,000 points,
   weights and start, timed in the same run.
 """
@@ -21,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.core import hyperboloid as hb
+from pipeline.core import shell_zones
 from pipeline.io.paths import BuildPaths
 from pipeline.io.tables import StageOutputs, provenance
 
@@ -89,6 +95,25 @@ def write_build(project: Path, build: Path, X: np.ndarray, cov: np.ndarray):
         files.json(folder.summary.name, {"datum_kind": "control"})
 
 
+def neighbour_step(X: np.ndarray, shape: dict, deviations: pd.DataFrame) -> str:
+    """Time the neighbour step of the fit stage on its own output: neighbours, one neighbour test,
+    the zones (s, wall clock); one line of text."""
+    params = np.array([shape[k] for k in hb.PARAMETERS])
+    d = deviations["deviation_mm"].to_numpy() * 1e-3
+    sigma = deviations["sigma_deviation_mm"].to_numpy() * 1e-3
+    keep = ~deviations["excluded"].to_numpy()
+    t0 = time.perf_counter()
+    neighbours = shell_zones.shell_neighbours(X, params)
+    t1 = time.perf_counter()
+    shell_zones.local_test(d, sigma, neighbours, keep, float(shape["outlier_test"]["k"]))
+    t2 = time.perf_counter()
+    _, zones = shell_zones.deformation_zones(d, sigma, neighbours, keep, deviations["azimuth_deg"].to_numpy(),
+                                             deviations["height_m"].to_numpy(), deviations["point"].to_numpy())
+    t3 = time.perf_counter()
+    return (f"neighbour step, {len(X):,} points: {t3 - t0:.2f} s (neighbours {t1 - t0:.2f} s, neighbour test "
+            f"{t2 - t1:.2f} s per round, {len(zones)} zones {t3 - t2:.2f} s)")
+
+
 def run() -> bool:
     X, cov = tower_points(N_POINTS)
     with tempfile.TemporaryDirectory() as tmp:
@@ -102,11 +127,14 @@ def run() -> bool:
         if proc.returncode:
             raise RuntimeError(proc.stderr)
         shape = json.loads((build / "fit" / "shape.json").read_text())
+        deviations = pd.read_parquet(build / "fit" / "deviations.parquet")
     met = wall < 15.0
     ok = met and shape["converged"]
     print(f"fit stage, {N_POINTS:,} points (fresh process): {wall:6.2f} s, {shape['iterations']} iterations "
           f"({'converged' if shape['converged'] else 'NOT converged'}), sigma0 {shape['sigma0']:.3f}, "
-          f"{len(shape['points_excluded'])} excluded  [target 15 s: {'met' if met else 'MISSED'}]")
+          f"{len(shape['points_excluded'])} excluded, {len(shape['deformation_zones'])} deformation zones  "
+          f"[target 15 s: {'met' if met else 'MISSED'}]")
+    print(neighbour_step(X, shape, deviations))
 
     Xb, cb = X[:N_BASELINE], cov[:N_BASELINE]
     start = time.perf_counter()

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import resource
 import subprocess
@@ -41,6 +42,33 @@ def scene(n_points=N_POINTS, sigma=0.0026):
     spec = ring_network(n_points)
     cam = dataclasses.replace(spec.camera, distortion={}, principal_point=(0.0, 0.0))
     return simulate.simulate(dataclasses.replace(spec, camera=cam, noise_sigma=sigma, apriori_sigma=sigma))
+
+
+def distorted_scene(n_points=N_POINTS, sigma=0.0026, k1=2.9e-7):
+    """The same block through an uncalibrated lens: K1 puts the plate corner (110 mm) 0.39 mm off, about
+    150 noise sigmas (as ~100 px on a 24-megapixel camera)."""
+    spec = ring_network(n_points)
+    cam = dataclasses.replace(spec.camera, distortion={"K1": k1}, principal_point=(0.0, 0.0))
+    return simulate.simulate(dataclasses.replace(spec, camera=cam, noise_sigma=sigma, apriori_sigma=sigma))
+
+
+def misfit_case(clean_wall: float, clean_summary: dict) -> bool:
+    """Triangulate the distorted block: a model misfit, at most two rounds, at most 1 % rejected, and no more
+    time than the clean block's with one round more."""
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "distorted"
+        simulate.write_project(distorted_scene(), folder, {"name": "distorted", "epoch": "2026-01-01"})
+        wall, _ = whole_stage(folder, Path(tmp) / "build")
+        s = json.loads((Path(tmp) / "build" / "triangulate" / "summary.json").read_text())
+    rounds, clean_rounds = len(s["blunder_test"]["rounds"]), len(clean_summary["blunder_test"]["rounds"])
+    share = s["blunder_test"]["share_rejected"]
+    allowed = clean_wall * (clean_rounds + 1) / clean_rounds
+    ok = s["blunder_test"]["misfit"] is not None and rounds <= 2 and share <= 0.01 and wall <= allowed
+    print(f"uncalibrated lens (0.39 mm at the plate corner): {wall:6.2f} s, {rounds} round(s) (clean block: "
+          f"{clean_rounds}, {clean_wall:.2f} s), {100 * share:.2f} % rejected, misfit: "
+          f"{(s['blunder_test']['misfit'] or {}).get('reason')}  [targets: misfit said, <= 2 rounds, <= 1 %, "
+          f"<= {allowed:.1f} s: {'met' if ok else 'MISSED'}]")
+    return ok
 
 
 def whole_stage(folder: Path, build: Path):
@@ -85,6 +113,7 @@ def run() -> bool:
         folder = Path(tmp) / "bench"
         simulate.write_project(survey, folder, {"name": "benchmark", "epoch": "2026-01-01"})
         wall, peak = whole_stage(folder, Path(tmp) / "build")
+        clean_summary = json.loads((Path(tmp) / "build" / "triangulate" / "summary.json").read_text())
         tables = import_survey.run(folder)
     n_obs = len(tables["observations"])
     print(f"network: {tables['summary']['stations']} stations, {tables['summary']['points']:,} points, "
@@ -93,6 +122,8 @@ def run() -> bool:
     ok_all &= ok
     print(f"whole stage (fresh process): {wall:6.2f} s, peak memory {peak:,.0f} MB  "
           f"[targets 20 s, 2 GB: {'met' if ok else 'MISSED'}]")
+
+    ok_all &= misfit_case(wall, clean_summary)
 
     with threadpoolctl.threadpool_limits(1):
         block, _ = load_block(tables, tables["settings"].adjustment)

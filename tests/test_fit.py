@@ -225,6 +225,14 @@ def test_main_reads_project_toml_and_writes_convergence_and_azimuth_keys(survey,
     dev = pd.read_parquet(tmp_path / "build" / "fit" / "deviations.parquet")
     assert list(dev.columns[:7]) == ["point", "azimuth_deg", "height_m", "deviation_mm", "sigma_deviation_mm",
                                      "radial_deviation_mm", "design_deviation_mm"]
+    # the exclusion's reason and test value, the zone of deformation (docs/fit.md), as written
+    assert dev["excluded_reason"].isna().all() and dev["exclusion_statistic"].dtype == float
+    assert dev["zone"].dtype.kind == "i" and set(dev["zone"]) >= {-1}
+    assert shape["outlier_test"]["rule"].startswith("isolated targets only")
+    assert shape["deformation_zone_rule"]["sigma_level"] == 3.0 and isinstance(shape["deformation_zones"], list)
+    for zone in shape["deformation_zones"]:
+        assert (dev["zone"] == zone["zone"]).sum() == zone["targets"]
+        assert zone["centre_height_above_base_m"] == pytest.approx(zone["centre_height_m"] + 78.0)
     fit.main(tmp_path / "project", tmp_path / "build", max_iterations=1)
     assert json.loads((tmp_path / "build" / "fit" / "shape.json").read_text())["converged"] is False
 
@@ -265,6 +273,10 @@ def test_a_point_off_the_shell_is_excluded_and_does_not_pull_the_fit(survey, set
     dev = out["deviations"].set_index("point")
     assert dev.loc["M10R05", "excluded"] and dev.loc["M10R05", "deviation_mm"] > 1000
     assert dev.loc["M10R05", "exceeds_tolerance"]
+    # each with its reason: alone against its neighbours on the shell (tests/test_shell_exclusion.py)
+    for name in ("M10R05", "M20R20"):
+        assert dev.loc[name, "excluded_reason"].startswith("isolated: ")
+        assert dev.loc[name, "exclusion_statistic"] > s["outlier_test"]["k"]
 
 
 def test_meridian_table_and_two_hyperbolas_agree_with_the_hyperboloid(survey, settings, tmp_path):

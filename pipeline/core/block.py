@@ -31,7 +31,6 @@ from ..progress import progress
 from . import blunders, dlt, geometry, normals
 from .datum import Datum, choose_minimal_datum, inner_constraint_datum
 from .localise import localise
-from .convergence import Convergence
 from .gauss_newton import Options, Solution, adjust, precision
 
 log = logging.getLogger("pipeline.triangulate")
@@ -124,11 +123,6 @@ class BlockResult:
     critical: float
     rounds: list
     rounds_exhausted: bool
-
-    @property
-    def convergence(self) -> Convergence:
-        """The last adjustment's convergence (the one whose solution is returned)."""
-        return self.solution.convergence
 
 
 @dataclass
@@ -248,7 +242,8 @@ def _reject_flagged(block, sol, model, norm, state, point_map, flagged, ts, alph
     if misfit is not None:  # a systematic misfit: no localisation, only the grossest go
         state.reject(flagged, rnd, "gross beyond the misfit: statistic above the largest expected in the block")
         return
-    decisions = localise(block, sol, model, norm, state.active, point_map, flagged, ts.factors, alpha, is_control)
+    decisions = localise(block, sol, model, norm, state.active, point_map, flagged, stat, ts.factors, alpha,
+                         is_control)
     largest = dict(zip(block.obs.point_index[flagged], stat >= SPREAD_SHARE * ts.stat.max()))
     if not decisions.located and not any(largest[j] for j in decisions.undetermined) \
             and not any(largest[block.obs.point_index[row]] for row in decisions.reject):

@@ -12,8 +12,10 @@ disagrees with them (its prediction from the rest fails chi-square(2) at alpha):
 
 * exactly one alternative explains it: that observation is the gross error;
 * more than one does (a target seen twice always: nothing can tell which ray is wrong; three
-  rays with the error along the epipolar line of the other two): the target's observations are all
-  taken out and the target is *not determinable*, with the reason;
+  rays with the error along the epipolar line of the other two): where the failure is gross (its
+  statistic above :data:`GROSS_FACTOR` critical values) the target's observations are all taken out
+  and the target is *not determinable*, with the reason, since a wrong choice would misplace it by
+  much; a small failure loses only its worst ray, as with the plain test;
 * none does (two gross errors in one target, or a failure at the edge of significance): the worst
   observation is rejected, as the plain test would, and the next round looks again.
 
@@ -30,6 +32,8 @@ import scipy.stats
 from . import dlt
 
 GAUSS_NEWTON_STEPS = 3  # re-intersection from the full solution's point: a few steps suffice
+GROSS_FACTOR = 4.0  # a failure above this many critical values (w above twice its critical value) is gross
+MAX_CONDITION = 1e10  # of a re-intersection's 3x3 normal matrix (normalised units): beyond, the rays do not meet
 
 
 @dataclass
@@ -75,11 +79,13 @@ def _problems(groups):
 def _reintersect(block, sol, c_img, L, s2, member, member_problem, X0):
     """Gauss-Newton intersection of every problem's point from its member rays, orientations held.
 
-    Returns the points (P, 3) and each member's scaled whitened residual (M, 2).
+    Returns the points (P, 3), each member's scaled whitened residual (M, 2) and which problems could be
+    solved (P,): their rays intersect.
     """
     X = X0.copy()
     a = sol.params[block.obs.station_index[member]]
     w = 1.0 / np.sqrt(s2)
+    solvable = np.ones(len(X), bool)
     for _ in range(GAUSS_NEWTON_STEPS):
         proj, _, J_X = dlt.jacobians(a, X[member_problem])
         r = np.einsum("nij,nj->ni", L, c_img - proj) * w[:, None]
@@ -88,9 +94,12 @@ def _reintersect(block, sol, c_img, L, s2, member, member_problem, X0):
         b = np.zeros((len(X), 3))
         np.add.at(N, member_problem, np.matmul(J.transpose(0, 2, 1), J))
         np.add.at(b, member_problem, np.einsum("nji,nj->ni", J, r))
-        X = X + np.linalg.solve(N, b[:, :, None])[:, :, 0]
+        # the rest's rays may not intersect (all from one site: nearly one ray): such an alternative
+        # cannot show that the rest agree
+        solvable &= np.linalg.cond(N) < MAX_CONDITION
+        X[solvable] += np.linalg.solve(N[solvable], b[solvable][:, :, None])[:, :, 0]
     proj, _ = dlt.project(a, X[member_problem])
-    return X, np.einsum("nij,nj->ni", L, c_img - proj) * w[:, None]
+    return X, np.einsum("nij,nj->ni", L, c_img - proj) * w[:, None], solvable
 
 
 def _whitening(block, norm, rows):
@@ -98,7 +107,7 @@ def _whitening(block, norm, rows):
     return dlt.whitening(obs.sigma[rows, 0] / norm.c0, obs.sigma[rows, 1] / norm.c0, obs.rho[rows])
 
 
-def localise(block, sol, model, norm, active, point_map, candidates, factors, alpha, is_control) -> Decisions:
+def localise(block, sol, model, norm, active, point_map, candidates, stat, factors, alpha, is_control) -> Decisions:
     """Decide, for the flagged observations ``candidates`` (block indices, one per target), what to reject.
 
     Parameters
@@ -106,6 +115,7 @@ def localise(block, sol, model, norm, active, point_map, candidates, factors, al
     block, sol, model, norm : the block and the round's solution, model (normalised units) and normalisation
     active : (n_obs,) observations in the round; point_map : block point index -> the round's (-1: none)
     candidates : block observation indices, the worst failing observation of each flagged target
+    stat : their test statistics (chi-square(2) equivalent)
     factors : (m,) the stations' variance factors; alpha : the test's significance level
     is_control : (n_points,) control points (not examined: their worst observation goes)
     """
@@ -115,8 +125,8 @@ def localise(block, sol, model, norm, active, point_map, candidates, factors, al
     order = np.argsort(obs.point_index[active], kind="stable")
     act = np.flatnonzero(active)[order]
     act_points = obs.point_index[act]
-    groups, owners = [], []
-    for cand, j in zip(candidates, cand_points):
+    groups, owners, cand_stat = [], [], []
+    for cand, j, s_c in zip(candidates, cand_points, stat):
         lo, hi = np.searchsorted(act_points, [j, j + 1])
         rays = list(act[lo:hi])
         if is_control[j]:
@@ -128,13 +138,15 @@ def localise(block, sol, model, norm, active, point_map, candidates, factors, al
         else:
             groups.append(rays)
             owners.append((cand, j))
+            cand_stat.append(s_c)
     if not groups:
         return out
     left, group, member, member_problem = _problems(groups)
     X0 = sol.X[point_map[obs.point_index[left]]]
     c_img = _corrected_image(block, sol, model, norm, member, sol.X[point_map[obs.point_index[member]]])
     L = _whitening(block, norm, member)
-    X, r = _reintersect(block, sol, c_img, L, factors[obs.station_index[member]], member, member_problem, X0)
+    X, r, solvable = _reintersect(block, sol, c_img, L, factors[obs.station_index[member]], member,
+                                  member_problem, X0)
     chi2 = np.bincount(member_problem, weights=np.sum(r * r, axis=1), minlength=len(left))
     n_rest = np.bincount(member_problem, minlength=len(left))
     p_rest = scipy.stats.chi2.sf(chi2, 2 * n_rest - 3)
@@ -144,13 +156,16 @@ def localise(block, sol, model, norm, active, point_map, candidates, factors, al
                      / factors[obs.station_index[left]])
     # an alternative explains the misfit when the rest agree without the ray left out and that ray does not
     # agree with them (chi-square(2) at alpha: the prediction of a ray from the others)
-    explains = (p_rest > alpha) & (w_left ** 2 > -2.0 * np.log(alpha))
-    _decide(out, owners, group, left, explains, w_left, n_rest)
+    critical = -2.0 * np.log(alpha)
+    explains = solvable & (p_rest > alpha) & (w_left ** 2 > critical)
+    gross = {j: s_c > GROSS_FACTOR * critical for (c, j), s_c in zip(owners, cand_stat)}
+    _decide(out, owners, group, left, explains, w_left, n_rest, gross)
     return out
 
 
-def _decide(out: Decisions, owners, group, left, explains, w_left, n_rest):
-    """Per target: the one ray that explains the misfit, or not determinable (several do), or the worst."""
+def _decide(out: Decisions, owners, group, left, explains, w_left, n_rest, gross):
+    """Per target: the one ray that explains the misfit, or not determinable (several do and the failure is
+    gross), or the worst."""
     for g, (cand, j) in enumerate(owners):
         mine = np.flatnonzero(group == g)
         passing = mine[explains[mine]]
@@ -159,11 +174,15 @@ def _decide(out: Decisions, owners, group, left, explains, w_left, n_rest):
             e = int(left[passing[0]])
             out.reject.append(e)
             out.located.add(e)
-            out.reasons[e] = (f"gross error located: w = {w_left[passing[0]]:.1f} against the other {n - 1} rays, "
-                              "which agree")
-        elif len(passing) > 1:
+            out.reasons[e] = (f"gross error located: {w_left[passing[0]]:.1f} sigma off its prediction from the other "
+                              f"{n - 1} rays, which agree")
+        elif len(passing) > 1 and gross[j]:
             out.undetermined[j] = (f"{len(passing)} of its {n} rays could each hold the gross error (each disagrees "
                                    "with the others, which agree without it)")
+        elif len(passing) > 1:
+            out.reject.append(cand)
+            out.reasons[cand] = (f"worst ray of its target; a small error that {len(passing)} of its {n} rays could "
+                                 "each hold")
         else:
             out.reject.append(cand)
             out.reasons[cand] = f"worst ray of its target; no single ray explains the misfit ({n} rays)"

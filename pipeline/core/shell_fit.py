@@ -1,8 +1,9 @@
 """The shell's robust fit and every point's deviations from the fitted surface and the design.
 
 * :func:`robust_fit`: rounds of the Gauss-Helmert fit (:func:`pipeline.core.hyperboloid.fit`) and
-  a robust test; a point is excluded when ``|d - median(d)| > k 1.4826 MAD(d)`` **and**
-  ``|d| > 3 sigma_d``, the worst first.
+  the neighbour test of :func:`pipeline.core.shell_zones.local_test`: only a target that disagrees
+  with its neighbours on the shell is excluded, the worst first; a coherent group of large
+  deviations is the deformation the survey is for, and stays in the fit.
 * :func:`point_deviations`: radial, linearised (``e / |grad e|``) and eq. 4.10/4.14 deviations.
 * :func:`design_deviations`, :func:`edge_radii`: against the design meridian
   (:func:`pipeline.core.design.design_radius`), placed on the fitted throat and axis.
@@ -17,12 +18,13 @@ import numpy as np
 
 from ..errors import PipelineError
 from . import hyperboloid as hb
+from . import shell_zones
 from .design import design_radius
 
-MAD_TO_SIGMA = 1.4826
 MAX_ROUNDS = 10  # robust rounds at most
 MIN_POINTS = 8  # on the shell, after the exclusions
-ROUND_CRITERION = "a round excludes no point; last_step: points excluded in the last round"
+ROUND_CRITERION = ("a round excludes no point and takes none back; last_step: points excluded or taken back in "
+                   "the last round")
 
 
 @dataclass(frozen=True)
@@ -33,10 +35,12 @@ class RobustFit:
     ----------
     fit : :class:`pipeline.core.hyperboloid.Fit`, of the points not excluded
     excluded : (n,) bool ndarray
-    rounds : list of dict (round, points, sigma0, robust_scale_mm, excluded)
+    rounds : list of dict (round, points, sigma0, robust_scale_mm, floor_mm, excluded, taken_back)
     rho, z : (n,) ndarrays, m, :func:`pipeline.core.hyperboloid.tower_coordinates`
     d : (n,) ndarray, m, orthogonal deviation, outward positive
     sigma : (n,) ndarray, m, its sigma
+    neighbours : (n, m) int ndarray, :func:`pipeline.core.shell_zones.shell_neighbours`
+    test : :class:`pipeline.core.shell_zones.LocalTest` of every point against the final fit
     convergence : Convergence of the rounds
     distance_convergence : Convergence of the orthogonal distances of the last round
     """
@@ -48,59 +52,73 @@ class RobustFit:
     z: np.ndarray
     d: np.ndarray
     sigma: np.ndarray
+    neighbours: np.ndarray
+    test: shell_zones.LocalTest
     convergence: hb.Convergence
     distance_convergence: hb.Convergence
 
 
 def robust_fit(X: np.ndarray, cov: np.ndarray, k: float, up=None, max_rounds: int = MAX_ROUNDS,
                max_iterations: int = hb.MAX_ITERATIONS) -> RobustFit:
-    """Fit, exclude points failing the robust test, fit again, until none fails.
+    """Fit, exclude the isolated points off the shell, fit again, until the excluded are those failing.
+
+    Each round fits the points not excluded, computes every point's deviation and
+    :func:`pipeline.core.shell_zones.local_test` against its neighbours on the shell (found once,
+    on the first fit); of the points in the fit that fail, the worst go (``|d - median|`` down to a
+    quarter of the largest: a gross outlier tilts the fit, which moves the others' deviations), and
+    an excluded point that passes against the new fit is taken back.
 
     Parameters
     ----------
     X : (n, 3) ndarray, m
     cov : (n, 3, 3) ndarray, m^2
-    k : float, the test's multiple of the robust scale 1.4826 MAD
+    k : float, sigma level of the neighbour test (``[fit] outlier_k``; ``np.inf``: no exclusion)
     up : as :func:`pipeline.core.hyperboloid.fit`
     max_rounds : int
     max_iterations : int, Gauss-Helmert iterations per round
 
     Returns
     -------
-    RobustFit; ``convergence.converged`` is False when ``max_rounds`` ran out with points still
-    failing (those of the last round are then excluded but were in the fit).
+    RobustFit; ``convergence.converged`` is False when ``max_rounds`` ran out with the excluded
+    still changing (those of the last round are then excluded but were in the fit).
 
     Raises
     ------
     PipelineError when fewer than 8 points remain; ValueError, LinAlgError from the fit.
     """
     excluded = np.zeros(len(X), bool)
-    rounds = []
-    converged = False
+    rounds, neighbours, converged = [], None, False
     for rnd in range(1, max_rounds + 1):
         keep = ~excluded
-        result = hb.fit(X[keep], cov[keep], up=up, max_iterations=max_iterations)
+        on_shell = (X, cov) if keep.all() else (X[keep], cov[keep])  # no copy of 1e6 covariances
+        result = hb.fit(*on_shell, up=up, max_iterations=max_iterations)
         rho, z = hb.tower_coordinates(X, result.params)
         d, _, distance_convergence = hb.orthogonal_distance(rho, z, result.params[3], result.params[4])
         sigma = hb.normal_deviation_sigma(X, cov, result)
-        med = np.median(d[keep])
-        mad = np.median(np.abs(d[keep] - med))
-        fails = (np.abs(d - med) > k * MAD_TO_SIGMA * mad) & (np.abs(d) > 3 * sigma) & keep
+        if neighbours is None:
+            neighbours = shell_zones.shell_neighbours(X, result.params)
+        test = shell_zones.local_test(d, sigma, neighbours, keep, k)
+        new = test.fails & keep
+        back = excluded & ~test.fails & (test.count > 0)
+        if new.any():
+            size = np.abs(test.residual)
+            new &= size >= size[new].max() / 4  # the worst first
         rounds.append({"round": rnd, "points": int(keep.sum()), "sigma0": result.sigma0,
-                       "robust_scale_mm": float(MAD_TO_SIGMA * mad * 1e3), "excluded": int(fails.sum())})
-        if not fails.any():
+                       "robust_scale_mm": test.robust_scale * 1e3, "floor_mm": test.floor * 1e3,
+                       "excluded": int(new.sum()), "taken_back": int(back.sum())})
+        if not (new.any() or back.any()):
             converged = True
             break
-        # the worst first: a gross outlier inflates nothing (median, MAD) but tilts the fit
-        worst = np.abs(d - med) >= max(k * MAD_TO_SIGMA * mad, np.abs(d[fails] - med).max() / 4)
-        excluded |= fails & worst
+        excluded = (excluded & ~back) | new
         if (~excluded).sum() < MIN_POINTS:
             raise PipelineError(f"fewer than {MIN_POINTS} points remain on the shell after excluding outliers",
                                 file="calibrate/points.parquet")
-    convergence = hb.Convergence(converged, len(rounds), max_rounds, float(rounds[-1]["excluded"]),
+    last = rounds[-1]
+    convergence = hb.Convergence(converged, len(rounds), max_rounds, float(last["excluded"] + last["taken_back"]),
                                  ROUND_CRITERION)
     return RobustFit(fit=result, excluded=excluded, rounds=rounds, rho=rho, z=z, d=d, sigma=sigma,
-                     convergence=convergence, distance_convergence=distance_convergence)
+                     neighbours=neighbours, test=test, convergence=convergence,
+                     distance_convergence=distance_convergence)
 
 
 @dataclass(frozen=True)

@@ -202,7 +202,7 @@ def summary_record(block: Block, result: BlockResult, rms_residual_um: float) ->
     f, _ = dlt.constraints(sol.params, model.station_interior(sol.extra), model.hard)
     used = result.used_points
     lost = [str(p) for p in block.point_ids[np.setdiff1d(np.arange(len(block.point_ids)), used)]]
-    convergence = result.convergence
+    convergence = result.solution.convergence  # the last adjustment's, whose solution is returned
     return {
         "sigma0": sol.sigma0, "iterations": len(sol.iterations), "redundancy": int(sol.redundancy),
         "rms_residual_um": rms_residual_um,
@@ -272,10 +272,10 @@ def interior_spread(stations: pd.DataFrame) -> dict:
 def write_block(folder: BlockFolder, out: dict, inputs: dict):
     """The tables of an adjusted block, published together (points.parquet, the Make target, last)."""
     record = provenance(folder.stage, inputs)
-    with StageOutputs(folder.folder, record, last="points.parquet") as files:
+    with StageOutputs(folder.folder, record, last=folder.target) as files:
         for name in BlockFolder.TABLES:
-            files.parquet(f"{name}.parquet", out[name])
-        files.json("summary.json", out["summary"] | {"provenance": record})
+            files.parquet(folder.table(name).name, out[name])
+        files.json(folder.summary.name, out["summary"] | {"provenance": record})
 
 
 ROUNDS_EXHAUSTED = ("the blunder rounds stopped at their limit with observations still failing the test: look "

@@ -212,8 +212,9 @@ class FitSettings:
                                                   doc="azimuth 0 as a bearing in the object frame")
     azimuth_sense: str = key("clockwise", kind="str", choices=("clockwise", "anticlockwise"),
                              doc="sense of increasing azimuth, seen from above")
-    outlier_k: float = key(5.0, kind="float", doc="points off the shell, excluded from the fit: deviation from "
-                           "the median beyond k x 1.4826 x MAD and 3 sigma", **POSITIVE)
+    outlier_k: float = key(5.0, kind="float", doc="isolated targets off the shell, excluded from the fit: sigma "
+                           "level of the test of a target's deviation against the median of its 8 neighbours' "
+                           "(docs/fit.md)", **POSITIVE)
 
 
 # table name in project.toml -> its dataclass (``camera`` holds one Camera per name)

@@ -96,6 +96,15 @@ def convergence(results: Results) -> dict[str, list[str]]:
     return {"adjustment": adjustment, "shape": shape, "all": adjustment + shape}
 
 
+def excluded_targets(dev: pd.DataFrame) -> list[dict]:
+    """The targets excluded from the fit, with their deviation, statistic and reason (fit/deviations.parquet)."""
+    if "excluded_reason" not in dev:
+        return []
+    rows = dev[dev["excluded"]]
+    return rows[["point", "deviation_mm", "sigma_deviation_mm", "exclusion_statistic", "excluded_reason"]
+                ].to_dict("records")
+
+
 def variance_components(calibrate: dict) -> dict:
     """The stations' variance components (square roots of the factors) as the report states them."""
     comps = calibrate.get("variance_components") or {}
@@ -137,5 +146,6 @@ def context(results: Results, cfg: dict, figures: list[dict], stats: dict, rende
         "versions": versions(), "inputs": cal.get("provenance", {}).get("inputs", {}),
         "config_lines": config_lines(cfg), "convergence": convergence(results),
         "variance": variance_components(cal),
+        "excluded": excluded_targets(results.deviations),
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
     }

@@ -7,12 +7,16 @@ design meridian table when the design is one); writes ``<build>/fit/shape.json``
 
 1. :func:`pipeline.core.shell_fit.robust_fit`: the Gauss-Helmert adjustment of eq. 4.6-4.13
    (:mod:`pipeline.core.hyperboloid`), each point weighted by the inverse of its covariance, in
-   rounds that exclude points off the shell (``[fit] outlier_k``).
+   rounds that exclude isolated points off the shell: those that disagree with their neighbours
+   (:mod:`pipeline.core.shell_zones`; ``[fit] outlier_k`` is the test's sigma level).
 2. :func:`pipeline.core.shell_fit.point_deviations`: radial, linearised and eq. 4.14 deviations
    beside the exact orthogonal distance; the design (:func:`pipeline.core.design.design_radius`)
    placed on the fitted throat and axis, and the tolerance.
 3. :mod:`pipeline.core.shell_frame`: azimuths (the reference is published in ``shape.json``), the
    tilt of the axis and circles fitted ring by ring.
+4. :func:`pipeline.core.shell_zones.deformation_zones`: connected groups of neighbouring targets
+   deviating beyond 3 sigma with one sign (``shape.json`` ``deformation_zones``, the ``zone``
+   column).
 
 Convergence is reported, not assumed: ``shape.json`` says ``converged`` and ``last_step`` of the
 final adjustment (and of every other iterative step under ``convergence``); a warning is logged
@@ -29,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from ..core import hyperboloid as hb
-from ..core import shell_fit, shell_frame
+from ..core import shell_fit, shell_frame, shell_zones
 from ..errors import PipelineError
 from ..io.csvfiles import read_meridian_table
 from ..io.paths import BuildPaths
@@ -69,7 +73,7 @@ def _nullable(values: np.ndarray | None, n: int):
 
 def _deviation_table(points: pd.DataFrame, X: np.ndarray, robust: shell_fit.RobustFit,
                      dev: shell_fit.PointDeviations, az: np.ndarray, design_radial, design_dev, tol: float,
-                     throat_height) -> pd.DataFrame:
+                     throat_height, zone: np.ndarray) -> pd.DataFrame:
     """fit/deviations.parquet: one row per point (../shared/CONTRACT.md and docs/fit.md)."""
     n, z, v = len(X), robust.z, dev.v
     against = design_dev if design_dev is not None else robust.d
@@ -87,6 +91,9 @@ def _deviation_table(points: pd.DataFrame, X: np.ndarray, robust: shell_fit.Robu
         "correction_length_mm": dev.correction_length * 1e3,
         "height_above_base_m": z + float(throat_height) if throat_height is not None else np.full(n, np.nan),
         "excluded": robust.excluded,
+        "excluded_reason": pd.array(shell_zones.exclusion_reasons(robust.test, robust.excluded), dtype="string"),
+        "exclusion_statistic": robust.test.statistic,
+        "zone": zone,
         "exceeds_tolerance": np.abs(against * 1e3) > tol,
         "X": X[:, 0], "Y": X[:, 1], "Z": X[:, 2],
     })
@@ -116,8 +123,11 @@ def _shape_record(points: pd.DataFrame, robust: shell_fit.RobustFit, dev: shell_
         "points": int(len(points)),
         "points_used": int((~excluded).sum()),
         "points_excluded": [str(p) for p in points["point"].to_numpy()[excluded]],
-        "outlier_test": {"rule": f"|d - median(d)| > {k:g} x 1.4826 x MAD(d) and |d| > 3 sigma_d, in rounds "
-                                 "(the worst first)", "k": k, "rounds": robust.rounds},
+        "outlier_test": {"rule": shell_zones.rule_text(k), "k": k, "neighbours": shell_zones.NEIGHBOURS,
+                         "gross_floor_robust_scales": shell_zones.GROSS_FLOOR,
+                         "gross_floor_mm": robust.test.floor * 1e3,
+                         "coherent_fraction": shell_zones.COHERENT_FRACTION,
+                         "coherent_neighbours": shell_zones.COHERENT_NEIGHBOURS, "rounds": robust.rounds},
         "parameters": list(hb.PARAMETERS),
         "correlation": corr.tolist(),
         "axis_direction": result.axis.tolist(),
@@ -137,6 +147,18 @@ def _shape_record(points: pd.DataFrame, robust: shell_fit.RobustFit, dev: shell_
         "tolerance_source": tol[1],
         "tolerance_against": "design" if has_design else "best-fit surface (no design given)",
     }
+
+
+def _zones(robust: shell_fit.RobustFit, az: np.ndarray, names: np.ndarray, throat_height):
+    """The zones of deformation (:func:`pipeline.core.shell_zones.deformation_zones`), their heights also
+    above the base where the design's throat height is given (else None)."""
+    zone, zones = shell_zones.deformation_zones(robust.d, robust.sigma, robust.neighbours, ~robust.excluded, az,
+                                                robust.z, names)
+    for record in zones:
+        for name in ("height_min", "height_max", "centre_height", "peak_height"):
+            record[f"{name}_above_base_m"] = (record[f"{name}_m"] + float(throat_height)
+                                              if throat_height is not None else None)
+    return zone, zones
 
 
 def _warn_unconverged(robust: shell_fit.RobustFit, dev: shell_fit.PointDeviations):
@@ -177,7 +199,9 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     az = shell_frame.azimuths(X, centre, axis, u, clockwise)
     design_radial, design_dev = shell_fit.design_deviations(design, robust.rho, robust.z, *meridian)
     tol = shell_fit.tolerance(settings.tolerance, design)
-    deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, tol[0], design.throat_height)
+    zone, zones = _zones(robust, az, points["point"].to_numpy(), design.throat_height)
+    deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, tol[0], design.throat_height,
+                                  zone)
     shape = _shape_record(points, robust, dev, k, {"u": u, "text": text, "clockwise": clockwise}, tol,
                           design_dev is not None)
     keep = ~robust.excluded
@@ -186,6 +210,8 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
         "axis_tilt": (shell_frame.axis_tilt(centre, axis, design, robust.z[keep], u, clockwise)
                       if inputs.get("datum_kind") == "control" else dict(FREE_NETWORK)),
         "rings": shell_frame.ring_fits(az, robust.z, dev.radial * 1e3, keep, RING_BANDS),
+        "deformation_zones": zones,
+        "deformation_zone_rule": shell_zones.zone_rule(),
         "time_s": time.perf_counter() - start,
     }
     shape |= shell_fit.edge_radii(params, design, *meridian)
@@ -205,8 +231,9 @@ def main(project_dir: Path, build_dir: Path, max_iterations: int = hb.MAX_ITERAT
         files.json(folder.shape.name, out["shape"] | {"provenance": record})
         files.parquet(folder.deviations.name, out["deviations"])
     s = out["shape"]
-    log.info("fit: r %.4f m, c %.3f m, sigma0 %.3f, %d iterations%s, %d of %d points excluded, RMS deviation "
-             "%.1f mm (sigma %.1f mm), %d beyond the %.0f mm tolerance", s["r"], s["c"], s["sigma0"],
-             s["iterations"], "" if s["converged"] else " (not converged)", len(s["points_excluded"]), s["points"],
-             s["deviation_rms_mm"], s["sigma_deviation_rms_mm"], s["points_beyond_tolerance"], s["tolerance_mm"])
+    log.info("fit: r %.4f m, c %.3f m, sigma0 %.3f, %d iterations%s, %d of %d points excluded (isolated), RMS "
+             "deviation %.1f mm (sigma %.1f mm), %d beyond the %.0f mm tolerance, %d zones of deformation", s["r"],
+             s["c"], s["sigma0"], s["iterations"], "" if s["converged"] else " (not converged)",
+             len(s["points_excluded"]), s["points"], s["deviation_rms_mm"], s["sigma_deviation_rms_mm"],
+             s["points_beyond_tolerance"], s["tolerance_mm"], len(s["deformation_zones"]))
     return out

@@ -31,6 +31,7 @@ from ..core import geometry
 from ..io.settings import Settings, load_settings
 from ..io.csvfiles import first_bad, is_in, read_csv_strict, require_positive, require_text
 from ..errors import PipelineError
+from ..io.paths import BuildPaths
 from ..io.tables import StageOutputs, provenance, sha256_of
 
 log = logging.getLogger("pipeline.import")
@@ -284,12 +285,13 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     """Run the import stage and publish its outputs in ``<build_dir>/import/``."""
     start = time.perf_counter()
     result = run(project_dir)
-    record = provenance("import", result["inputs"])
-    with StageOutputs(Path(build_dir) / "import", record, last="observations.parquet") as out:
-        for name in ("stations", "cameras", "points", "distances", "control", "observations"):
-            out.parquet(f"{name}.parquet", result[name])
-        out.json("project.json", result["config"])
-        out.json("summary.json", result["summary"] | {"provenance": record})
+    folder = BuildPaths(build_dir).import_
+    record = provenance(folder.stage, result["inputs"])
+    with StageOutputs(folder.folder, record, last=folder.target) as out:
+        for name in folder.TABLES:
+            out.parquet(folder.table(name).name, result[name])
+        out.json(folder.project.name, result["config"])
+        out.json(folder.summary.name, result["summary"] | {"provenance": record})
     s = result["summary"]
     log.info("import: %d observations, %d stations, %d points, %d distances, %d control points in %.2f s",
              s["observations"], s["stations"], s["points"], s["distances"], s["control_points"],
