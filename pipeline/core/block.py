@@ -31,7 +31,7 @@ from ..progress import progress
 from . import blunders, dlt, geometry, normals
 from .datum import Datum, choose_minimal_datum, inner_constraint_datum
 from .localise import localise
-from .gauss_newton import Options, Solution, adjust, precision
+from .gauss_newton import Options, Solution, adjust, point_covariances, precision
 
 log = logging.getLogger("pipeline.triangulate")
 
@@ -220,7 +220,7 @@ def _adjust_round(block: Block, model, datum: Datum, active: np.ndarray, a, X, e
     topo = _round_topology(block, round_model, active, point_map, len(used_points))
     datum = _round_datum(block, datum, round_model, X[used_points])
     sol = adjust(round_model, a, X[used_points], extra, topo, datum, options)
-    precision(sol)  # the point covariances too: the round that rejects nothing is the final one
+    precision(sol, points=False)  # the leverages for the test; the point covariances of the last round only
     return sol, round_model, datum, used_points, point_map
 
 
@@ -334,6 +334,7 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
                         options.alpha, is_control, rnd, misfit)
         _drop_lost_targets(block, state, is_control, rnd, a, X)
     # the loop always ends on an adjustment of the active observations, with its precision and test
+    point_covariances(sol)
     if datum.kind == "free":
         sol = inner_constraint_datum(sol, round_model, X_ref[used_points], with_scale=datum.fix_scale)
     return BlockResult(solution=sol, norm=norm, model=round_model, datum=datum, active=state.active,

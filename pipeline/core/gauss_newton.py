@@ -39,6 +39,10 @@ CONVERGENCE_CRITERION = ("largest point correction below 1e-8 of the object's RM
                          "steady to 1e-10")
 
 
+# a factorisation formed a full step shorter than this (normalised units) from the solution serves its precision
+PRECISION_REUSE_STEP = 1e-6
+
+
 @dataclass(frozen=True)
 class Options:
     """Settings of one adjustment.
@@ -151,9 +155,10 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
             # of the order of tol; no need to take it
             converged = True
             break
-    if not (max_dx < 1e-6 and step == 1.0):
+    if not (max_dx < PRECISION_REUSE_STEP and step == 1.0):
         red = normals.reduce_and_solve(topo, t)  # factorisation at the solution, for the precision
-    # (else the last factorisation was formed a negligible step away: its precision is the solution's)
+    # (else the last factorisation was formed a negligible step away: its precision is the solution's to
+    # the step's relative size, 1e-6 at most)
     redundancy = model.redundancy(topo, datum)
     sigma0 = float(np.sqrt(ss / redundancy)) if redundancy > 0 else float("nan")
     convergence = Convergence(converged=converged, iterations=len(iterations), max_iterations=options.max_iterations,
@@ -167,6 +172,14 @@ def precision(sol: Solution, points: bool = True) -> Solution:
     C = normals.reduced_inverse(sol.reduced)
     cov, h = normals.point_covariances_and_leverage(sol.topo, sol.terms, sol.reduced, C, points)
     sol.C_reduced = C
-    sol.point_cov = cov * sol.sigma0 ** 2
+    sol.point_cov = cov * sol.sigma0 ** 2 if points else None
     sol.leverage = h
+    return sol
+
+
+def point_covariances(sol: Solution) -> Solution:
+    """The point covariances (scaled by sigma0^2) of a solution whose :func:`precision` left them out."""
+    cov, _ = normals.point_covariances_and_leverage(sol.topo, sol.terms, sol.reduced, sol.C_reduced, points=True,
+                                                    leverage=False)
+    sol.point_cov = cov * sol.sigma0 ** 2
     return sol

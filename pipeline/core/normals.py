@@ -353,8 +353,10 @@ def reduced_inverse(red: Reduced) -> np.ndarray:
     return inv * red.scale[:, None] * red.scale[None, :]
 
 
-def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np.ndarray, points: bool = True):
-    """3x3 covariance blocks of all points and the 2x2 leverage ``h_o = A_o C A_o^T`` of every observation.
+def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np.ndarray, points: bool = True,
+                                   leverage: bool = True):
+    """3x3 covariance blocks of all points and the 2x2 leverage ``h_o = A_o C A_o^T`` of every observation
+    (each only where asked for: ``points``, ``leverage``; the other is returned as zeros).
 
     ``C`` is :func:`reduced_inverse`.  Both are in whitened units (multiply the
     covariances by sigma0^2).  Points are taken in groups that share the same
@@ -392,6 +394,8 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
             ZC = (Zexp.reshape(-1, dim) @ Csub).reshape(n_pts, 3, dim)  # one GEMM for the group
             inner = np.eye(3) + np.einsum("nid,njd->nij", ZC, Zexp)
             cov[j] = np.matmul(np.matmul(Lj.transpose(0, 2, 1), inner), Lj)
+        if not leverage:
+            continue
         # leverage: Jt = E - G Zexp with G = Jp L^-T; h = Jt C Jt^T + G G^T
         Jp = t.Jp[e[obs]]  # (n_pts, k, 2, 3)
         G = np.matmul(Jp, Lj.transpose(0, 2, 1)[:, None])
@@ -405,7 +409,7 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     for j in topo.reduced_points:
         cp = topo.point_cols(j)
         cov[j] = C[np.ix_(cp, cp)]
-    for o in topo.red:
+    for o in (topo.red if leverage else ()):
         cols = np.concatenate([topo.station_cols(topo.station[o]), topo.point_cols(topo.point[o])])
         A = np.concatenate([t.Jr[o], t.Jp[o]], axis=1)
         h[o] = A @ C[np.ix_(cols, cols)] @ A.T

@@ -180,7 +180,7 @@ def residuals_table(block: Block, obs: pd.DataFrame, result: BlockResult) -> pd.
     redundancy_number[active] = 1.0 - 0.5 * np.trace(sol.leverage, axis1=1, axis2=2)
     return pd.DataFrame({"station": obs["station"], "point": obs["point"], "vx": v[:, 0], "vy": v[:, 1],
                          "w": w, "outlier": ~active, "rejected_in_round": result.rejected_round,
-                         "rejection_reason": result.reasons.astype(str),
+                         "rejection_reason": pd.Categorical(result.reasons.astype(str)),
                          "redundancy_number": redundancy_number, "sigma_x": obs["sigma_x"],
                          "sigma_y": obs["sigma_y"], "line": obs["line"]})
 
