@@ -38,6 +38,7 @@ log = logging.getLogger("pipeline.triangulate")
 MIN_POINTS_PER_STATION = 6  # eleven DLT parameters need at least 6 points (eq. 2.2)
 LEVEL_SHARE = 1 / 25  # each round examines the targets whose worst statistic is above this part of the largest
 SPREAD_SHARE = 1 / 4  # ... and decides without a located error only for those above this part
+MISFIT_DISTANCE_SHARE = 0.02  # in round 1 a distance contradicts the others only when this far off
 
 
 @dataclass(frozen=True)
@@ -314,6 +315,11 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
         if rnd == 1:
             misfit = blunders.misfit(ts, radius[state.active], camera[block.obs.station_index[state.active]],
                                      options.alpha)
+            # a lens not (yet) calibrated bends the block by up to about 1 %, whether or not round 1 shows it as
+            # a misfit: only a distance wrong by more than that is evidence here; the stage judges the adjusted
+            # distances in their sigmas at the end (pipeline.io.blocks.check_scale)
+            _check_distances(block, norm, sol, blunders.gross_level(options.alpha, len(block.obs)),
+                             MISFIT_DISTANCE_SHARE)
             last = 2 if misfit is not None else last
         if rnd > options.max_rounds:
             exhausted = True
@@ -352,6 +358,55 @@ def _round_record(rnd: int, state: _RoundState, sol: Solution, ts: blunders.Test
     log.info("round %d: %d observations, sigma0 %.3f (stations' factors %.2f to %.2f), %d iterations", rnd,
              record["observations"], sol.sigma0, factors.min(), factors.max(), len(sol.iterations))
     return record
+
+
+def _check_distances(block: Block, norm, sol: Solution, level: float, share: float):
+    """Round 1: two measured distances that the images say cannot both be right are a contradiction to
+    name, not a reason to reject the rays of their end points.
+
+    Each distance's end points are intersected from their rays alone (orientations held, no distance),
+    and the ratios of measured to intersected lengths compared: they agree where the distances agree (the
+    common ratio is the scale).  A distance is named when its ratio differs from the median ratio by more
+    than the level the largest of the block's statistics reaches with probability alpha (in the sigmas of
+    the distance and of the intersection) and by more than ``share`` of its length.
+    """
+    if len(block.distance) < 2:
+        return
+    a_mm = norm.dlt_from_normal(sol.params)
+    ends = np.unique(block.distance_ends)
+    X = intersect(block, a_mm, ends)
+    ia, ib = block.distance_ends[:, 0], block.distance_ends[:, 1]
+    image = np.linalg.norm(X[ia] - X[ib], axis=1)
+    ok = np.isfinite(image)
+    if ok.sum() < 2:
+        return
+    ratio = block.distance / image
+    common = float(np.median(ratio[ok]))
+    # the intersection's own sigma: an image sigma at the target's distance, per end point
+    sigma = np.hypot(block.distance_sigma, np.sqrt(2.0) * _intersection_sigma(block, a_mm, X, ends)[[ia, ib]].max(0))
+    off = block.distance - common * image
+    bad = np.flatnonzero(ok & ((off / sigma) ** 2 > level) & (np.abs(off) > share * block.distance))
+    if not len(bad):
+        return
+    k = int(bad[np.argmax(np.abs(off[bad]))])
+    names = [f"{block.point_ids[e[0]]}-{block.point_ids[e[1]]} {d:g} m" for e, d in zip(block.distance_ends,
+                                                                                       block.distance)]
+    raise PipelineError(
+        f"the distance {names[k]} (+- {block.distance_sigma[k]:g}) contradicts the others ({'; '.join(n for j, n in enumerate(names) if j != k)}): "
+        f"with their scale the images make it {common * image[k]:.4f} m ({off[k] / sigma[k]:+.0f} sigma); check the "
+        "distances", file="distances.csv", column="distance", value=float(block.distance[k]))
+
+
+def _intersection_sigma(block: Block, a_mm: np.ndarray, X: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n_points,) rough sigma (m) of an intersected point: its rays' image sigma at its distance."""
+    centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a_mm])
+    out = np.zeros(len(block.point_ids))
+    sel = np.isin(block.obs.point_index, points)
+    s_idx, p_idx = block.obs.station_index[sel], block.obs.point_index[sel]
+    rng = np.linalg.norm(X[p_idx] - centres[s_idx], axis=1)
+    per_ray = block.obs.sigma[sel, 0] / block.interior[s_idx, 0] * rng
+    np.maximum.at(out, p_idx, np.nan_to_num(per_ray))
+    return out
 
 
 def check_stations(block: Block, active: np.ndarray):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import scipy.stats
 
 from ..core import dlt, geometry
 from ..core.block import Block, BlockResult, ImageObservations
@@ -185,6 +186,39 @@ def residuals_table(block: Block, obs: pd.DataFrame, result: BlockResult) -> pd.
                          "sigma_y": obs["sigma_y"], "line": obs["line"]})
 
 
+def distance_check(block: Block, result: BlockResult, alpha: float) -> list[dict]:
+    """Every measured distance against the adjusted block: measured, adjusted, residual in its sigmas.
+
+    A distance whose residual exceeds the two-sided normal quantile of alpha (3.3 sigma at 0.001) is
+    ``contradicts``: the distances disagree with each other or with the images.
+    """
+    sol, norm = result.solution, result.norm
+    point_map = np.full(len(block.point_ids), -1, np.int64)
+    point_map[result.used_points] = np.arange(len(result.used_points))
+    X = norm.points_from_normal(sol.X)
+    limit = float(scipy.stats.norm.isf(alpha / 2))
+    out = []
+    for (ia, ib), d, s in zip(block.distance_ends, block.distance, block.distance_sigma):
+        a, b = point_map[ia], point_map[ib]
+        record = {"from": str(block.point_ids[ia]), "to": str(block.point_ids[ib]), "measured_m": float(d),
+                  "sigma_m": float(s), "adjusted_m": None, "residual_sigma": None, "contradicts": False,
+                  "used": bool(a >= 0 and b >= 0)}
+        if record["used"]:
+            adjusted = float(np.linalg.norm(X[a] - X[b]))
+            record |= {"adjusted_m": adjusted, "residual_sigma": (d - adjusted) / s,
+                       "contradicts": bool(abs(d - adjusted) > limit * s)}
+        out.append(record)
+    return out
+
+
+def scale_of(block: Block, result: BlockResult) -> str:
+    """Where the block's scale comes from: "control", "distances" or "arbitrary" (nothing gives it)."""
+    if result.datum.kind == "control":
+        return "control"
+    model = result.model
+    return "distances" if model.distances is not None and len(model.distances[0]) else "arbitrary"
+
+
 def _datum_text(block: Block, result: BlockResult) -> str:
     model = result.model
     n_dist = 0 if model.distances is None else len(model.distances[0])
@@ -209,7 +243,8 @@ def summary_record(block: Block, result: BlockResult, rms_residual_um: float) ->
         "converged": bool(convergence.converged),
         "last_correction_m": float(convergence.last_step * norm.scale),
         "max_iterations": int(convergence.max_iterations),
-        "datum": _datum_text(block, result), "datum_kind": result.datum.kind,
+        "datum": _datum_text(block, result), "datum_kind": result.datum.kind, "scale": scale_of(block, result),
+        "distances": distance_check(block, result, float(block.adjustment.alpha)),
         "observations": int(len(block.obs)), "observations_used": int(result.active.sum()),
         "observations_rejected": int((~result.active).sum()), "points": int(len(used)), "points_rejected": lost,
         "stations": int(len(block.station_ids)),
@@ -296,6 +331,21 @@ def misfit_warning(stage: str, summary: dict) -> str | None:
         return None
     return (f"{stage}: model misfit, not blunders ({misfit['reason']}); the observations are kept for the next "
             f"stage, only {summary['blunder_test']['observations_rejected']} gross one(s) out: {MISFIT_ADVICE[stage]}")
+
+
+def check_scale(summary: dict, file: str = "distances.csv"):
+    """The measured distances agree with the block, or a PipelineError naming them with both values (not
+    judged where the model misfits the images: that misfit, said in its own warning, bends the block)."""
+    bad = [d for d in summary["distances"] if d["contradicts"]]
+    if not bad or summary["blunder_test"]["misfit"] is not None:  # a misfitting model bends the block
+        return
+    d = bad[0]
+    others = "; ".join(f"{o['from']}-{o['to']} {o['measured_m']:g} m, adjusted {o['adjusted_m']:.4f} m"
+                       for o in summary["distances"] if o is not d and o["used"])
+    raise PipelineError(f"the distance {d['from']}-{d['to']} measured {d['measured_m']:g} m +- {d['sigma_m']:g} "
+                        f"disagrees with the block: adjusted {d['adjusted_m']:.4f} m ({d['residual_sigma']:+.1f} "
+                        f"sigma){'; the others: ' + others if others else ''}: the distances contradict each "
+                        "other or the images; check them", file=file, column="distance", value=d["measured_m"])
 
 
 def warn_if_not_converged(stage: str, summary: dict, log):

@@ -7,12 +7,20 @@ file is read again as text, so that the first bad cell can be named exactly:
 a :class:`PipelineError` with the file, the line (the header is line 1), the
 column and the value as written.  A UTF-8 byte-order mark and Windows line
 endings are accepted.
+
+Structure is checked before any value: a header with a duplicate name or
+separated by semicolons or tabs, and a row with more or fewer fields than the
+header (a trailing comma, an unquoted decimal comma), are errors at their
+line.  The fast path pays one ``bytes.count`` for this; the per-line count is
+made only on the text path.  Echoed values are cut to :data:`SHOWN_CHARS`.
 """
 
 from __future__ import annotations
 
+import csv
 import difflib
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +35,7 @@ log = logging.getLogger("pipeline.import")
 _READ = dict(keep_default_na=False, na_filter=False, encoding="utf-8-sig", skipinitialspace=True)
 
 
+SHOWN_CHARS = 60  # an echoed value longer than this is cut (with an ellipsis and its full length)
 NEAR_MISS_RATIO = 0.75  # difflib similarity (case folded) above which an unknown column is a misspelt known one
 
 
@@ -49,21 +58,95 @@ def near_miss(column: str, known) -> str | None:
     return best if best_ratio >= NEAR_MISS_RATIO else None
 
 
+def shown(value):
+    """``value`` as an error may echo it: text over :data:`SHOWN_CHARS` characters is cut, with an
+    ellipsis and its full length."""
+    if isinstance(value, str) and len(value) > SHOWN_CHARS:
+        return f"{value[:SHOWN_CHARS]}... ({len(value):,} characters)"
+    return value
+
+
+_SEPARATORS = ((";", "';' (semicolons)"), ("\t", "tabs"))
+_INTEGER = re.compile(r"[+-]?\d+")
+_DIGITS = re.compile(r"\d+")
+
+
+def _header_fields(path: Path) -> tuple[str, list[str]]:
+    """The header line (BOM and line end removed) and its fields as written (stripped)."""
+    with open(path, "rb") as f:
+        first = f.readline()
+    line = first.decode("utf-8-sig").rstrip("\r\n")
+    fields = next(csv.reader([line], skipinitialspace=True), [])
+    return line, [f.strip() for f in fields]
+
+
+def _check_layout(line: str, fields: list[str], name: str):
+    """A header separated by semicolons or tabs, or naming a column twice, is an error at line 1."""
+    for sep, what in _SEPARATORS:
+        if line.count(sep) > line.count(","):
+            raise PipelineError(f"the file is separated by {what}, not commas", file=name, line=1)
+    seen = set()
+    for col in fields:
+        if col in seen:
+            raise PipelineError(f"column '{shown(col)}' appears twice in the header", file=name, line=1)
+        seen.add(col)
+
+
+def _field_counts(path: Path):
+    """(line, fields) of each non-blank line after the header, fields as written.
+
+    Without quotes a line is split at its commas (bytes operations); with quotes the csv module
+    reads the records (a quoted field may hold commas and line breaks; ``line`` is where a record
+    starts).
+    """
+    data = path.read_bytes()
+    if b'"' not in data:
+        for i, raw in enumerate(data.split(b"\n")[1:], start=2):
+            if raw.strip():
+                yield i, raw.decode("utf-8").rstrip("\r").split(",")
+        return
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        reader = csv.reader(f, skipinitialspace=True)
+        next(reader, None)
+        start = reader.line_num + 1
+        for fields in reader:
+            if any(v.strip() for v in fields):
+                yield start, fields
+            start = reader.line_num + 1
+
+
+def _check_fields(path: Path, columns: list[str], numeric, name: str):
+    """Every data row has as many fields as the header, or a PipelineError names the first that has not."""
+    n = len(columns)
+    for line, fields in _field_counts(path):
+        if len(fields) == n:
+            continue
+        message = f"line {line} has {len(fields)} fields, the header has {n}"
+        if len(fields) == n + 1 and not fields[-1].strip():
+            message += ": a trailing comma? remove it"
+        elif len(fields) > n:
+            first = min((columns.index(c) for c in numeric if c in columns), default=0)
+            for a, b in zip(fields[first:], fields[first + 1:]):
+                a, b = a.strip(), b.strip()
+                if _INTEGER.fullmatch(a) and _DIGITS.fullmatch(b):
+                    message += f": a decimal comma in '{a},{b}'? write {a}.{b}, or quote the value"
+                    break
+        raise PipelineError(message, file=name)  # the message names the line: "name: line 7 has ..."
+
+
 def _check_header(columns, required, optional, name) -> list[str]:
-    """The header's unknown columns, to be read past; a duplicate, a near miss of a known name or a
-    missing required column is a PipelineError."""
+    """The header's unknown columns, to be read past; a near miss of a known name or a missing
+    required column is a PipelineError."""
     known = list(required) + list(optional)
     seen, unknown = set(), []
-    for col in columns:
-        if col in seen:
-            raise PipelineError("column appears twice", file=name, line=1, column=col)
+    for col in columns:  # a name twice is refused before, by _check_layout
         seen.add(col)
         if col not in known:
             match = near_miss(col, known)
             if match is not None:
                 raise PipelineError(f"unknown column (did you mean '{match}'?): a near miss of a known name is an error; "
                                     f"known: {', '.join(known)}",
-                                    file=name, line=1, column=col)
+                                    file=name, line=1, column=shown(col))
             unknown.append(col)
     for col in required:
         if col not in seen:
@@ -94,7 +177,7 @@ def _numbers_from_text(frame: pd.DataFrame, column: str, file: str) -> np.ndarra
             why = "must be a finite number (NaN and infinity are not measurements)"
         except ValueError:
             why = "not a number"
-        raise PipelineError(why, file=file, line=int(frame["line"].iat[i]), column=column, value=raw)
+        raise PipelineError(why, file=file, line=int(frame["line"].iat[i]), column=column, value=shown(raw))
     return values
 
 
@@ -115,10 +198,12 @@ def read_csv_strict(path: Path, required: tuple[str, ...], optional: tuple[str, 
         raise PipelineError("required file is missing", file=path)
     try:
         header = pd.read_csv(path, nrows=0, **_READ)
+        _check_layout(*_header_fields(path), name)
         columns = [c.strip() for c in header.columns]
         ignored = _check_header(columns, required, optional, name)
         frame = _read_fast(path, header.columns, columns, numeric)
         if frame is None:
+            _check_fields(path, columns, numeric, name)
             frame = _read_text(path)
             for col in numeric:
                 if col in frame:
@@ -149,8 +234,11 @@ def _read_fast(path: Path, raw_columns, columns, numeric):
         return None
     frame.columns = columns
     n_lines = data.count(b"\n") + (0 if data.endswith(b"\n") else 1)
-    if n_lines != len(frame) + 1:
+    if n_lines != len(frame) + 1 or _first_row_commas(data) not in (None, len(columns) - 1):
         return None
+    # A first row with more fields than the header would shift the columns (pandas' implicit index);
+    # a later longer row is a ParserError and a shorter one leaves its last cell missing: all three
+    # go to the text path, whose _check_fields names the line.
     for col in columns:
         if col in numeric:
             if not np.isfinite(frame[col].to_numpy()).all():
@@ -164,6 +252,15 @@ def _read_fast(path: Path, raw_columns, columns, numeric):
                 frame[col] = stripped
     frame["line"] = np.arange(len(frame), dtype=np.int64) + 2
     return frame
+
+
+def _first_row_commas(data: bytes) -> int | None:
+    """The commas of the first line after the header (None: no such line); O(1) in the file size."""
+    start = data.find(b"\n") + 1
+    if start == 0 or start == len(data):
+        return None
+    end = data.find(b"\n", start)
+    return data.count(b",", start, len(data) if end < 0 else end)
 
 
 def _raw_cell(path: str, line: int, column: str) -> str:
@@ -183,7 +280,7 @@ def first_bad(frame: pd.DataFrame, mask, file: str, column: str, message: str):
         value = frame[column].iat[i]
         if not isinstance(value, str) and "path" in frame.attrs:
             value = _raw_cell(frame.attrs["path"], line, column)
-    raise PipelineError(message, file=file, line=line, column=column, value=value)
+    raise PipelineError(message, file=file, line=line, column=column, value=shown(value))
 
 
 def require_text(frame: pd.DataFrame, columns, file: str):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import datetime as dt
 import importlib.metadata
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +119,12 @@ def variance_components(calibrate: dict) -> dict:
                        "observation is tested against its photograph's"}
 
 
+def processed_at() -> dt.datetime:
+    """The report's "Processed" time (UTC): ``SOURCE_DATE_EPOCH`` (seconds) when set, else now."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    return dt.datetime.fromtimestamp(int(epoch), dt.timezone.utc) if epoch else dt.datetime.now(dt.timezone.utc)
+
+
 def context(results: Results, cfg: dict, figures: list[dict], stats: dict, render_dir: Path) -> dict:
     """Everything the template prints.
 
@@ -142,7 +149,7 @@ def context(results: Results, cfg: dict, figures: list[dict], stats: dict, rende
         "rejected": rejected.head(REJECTED_LISTED).to_dict("records"), "rejected_total": int(len(rejected)),
         "not_intersected": int((res["outlier"] & (res["rejected_in_round"] == 0)).sum()),
         "targets": targets.to_dict("records"), "stations": results.stations.to_dict("records"),
-        "processed": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "processed": processed_at().strftime("%Y-%m-%d %H:%M UTC"),
         "versions": versions(), "inputs": cal.get("provenance", {}).get("inputs", {}),
         "config_lines": config_lines(cfg), "convergence": convergence(results),
         "variance": variance_components(cal),

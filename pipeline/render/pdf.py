@@ -11,6 +11,7 @@ import weasyprint
 
 TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
 TEMPLATE = "report.html.j2"
+FIGURES_URL = "figures:"  # the figures' URL in the HTML; WeasyPrint names an image by its URL's MD5
 
 
 def _number(v, fmt="%.1f"):
@@ -32,8 +33,27 @@ def render_html(ctx: dict) -> str:
     return env.get_template(TEMPLATE).render(**ctx)
 
 
-def pdf_bytes(html: str) -> bytes:
-    """The HTML printed to PDF (images and the stylesheet resolved against ``templates/``)."""
+class _Fetcher(weasyprint.URLFetcher):
+    """WeasyPrint's fetcher, with ``figures:/<file>`` read from the figures' folder."""
+
+    def __init__(self, figures_dir: Path | None):
+        super().__init__()
+        self.figures_dir = figures_dir
+
+    def fetch(self, url, headers=None):
+        if url.startswith(FIGURES_URL) and self.figures_dir is not None:
+            url = (Path(self.figures_dir) / url[len(FIGURES_URL):].lstrip("/")).resolve().as_uri()
+        return super().fetch(url, headers)
+
+
+def pdf_bytes(html: str, figures_dir: Path | None = None) -> bytes:
+    """The HTML printed to PDF (the stylesheet resolved against ``templates/``, ``figures:/<file>`` in
+    ``figures_dir``).
+
+    Byte for byte the same for the same HTML and images: the images are named by their URL, which
+    names no folder; WeasyPrint writes no creation or modification date unless the HTML's
+    ``<meta name="dcterms.created">`` gives one (the template gives none), and no file ID.
+    """
     for noisy in ("fontTools", "weasyprint"):  # font subsetting logs every table at INFO
         logging.getLogger(noisy).setLevel(logging.WARNING)
-    return weasyprint.HTML(string=html, base_url=str(TEMPLATES)).write_pdf()
+    return weasyprint.HTML(string=html, base_url=str(TEMPLATES), url_fetcher=_Fetcher(figures_dir)).write_pdf()

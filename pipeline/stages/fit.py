@@ -55,8 +55,14 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
     design_table = None
     if settings.design.shape == "meridian-table":
         design_table = read_meridian_table(Path(project_dir) / settings.design.meridian_table)
+    summary = read_json(calibrate.summary)
+    if summary.get("scale") == "arbitrary":
+        raise PipelineError("is missing or gives no usable distance, and there is no control.csv: the block has no "
+                            "scale, so no deviation in millimetres can be given; add measured distances between "
+                            "targets (two or more, far apart) or three or more control points",
+                            file="distances.csv")
     return {"points": read_parquet(calibrate.points), "stations": read_parquet(calibrate.stations),
-            "datum_kind": read_json(calibrate.summary).get("datum_kind", "free"),
+            "datum_kind": summary.get("datum_kind", "free"),
             "settings": settings, "design_table": design_table,
             "inputs": read_provenance(calibrate.points)["inputs"]}
 

@@ -144,7 +144,22 @@ def read_distances(path: Path) -> pd.DataFrame:
     out = pd.DataFrame({"from": raw["from"], "to": raw["to"], "distance": require_positive(raw, "distance", file),
                         "sigma": require_positive(raw, "sigma", file), "line": raw["line"]})
     out.attrs["ignored_columns"] = raw.attrs["ignored_columns"]
+    _check_pairs_once(out, file)
     return out
+
+
+def _check_pairs_once(distances: pd.DataFrame, file: str):
+    """A pair of targets measured twice is a contradiction to settle by the surveyor, not by the adjustment."""
+    pair = [tuple(sorted(p)) for p in zip(distances["from"], distances["to"])]
+    seen = {}
+    for i, key in enumerate(pair):
+        if key in seen:
+            j = seen[key]
+            raise PipelineError(f"the pair {key[0]}-{key[1]} is listed twice: {distances['distance'].iat[j]:g} m "
+                                f"(line {distances['line'].iat[j]}) and {distances['distance'].iat[i]:g} m; keep "
+                                "one measured distance per pair (their mean, if both are sound)", file=file,
+                                line=int(distances["line"].iat[i]), column="to", value=key[1])
+        seen[key] = i
 
 
 def read_control(path: Path) -> pd.DataFrame:

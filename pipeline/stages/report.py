@@ -4,7 +4,10 @@ and beside it the per-target table and the gridded deviation field as CSV.
 Reads the outputs of every earlier stage (:mod:`pipeline.io.results`), the render stage's figures
 and the settings of ``project.toml`` (printed as read, defaults filled in); writes
 ``<build>/targets.csv``, ``<build>/deviation_grid.csv`` and, last (the Make target),
-``<build>/report.pdf``, each all or nothing through :func:`pipeline.io.tables.write_atomically`.
+``<build>/report.pdf``, all or none through :func:`pipeline.io.tables.write_all_atomically`
+(the three temporaries first, then the renames, the PDF last).  The PDF is reproducible: the figures
+are named ``figures:/<file>`` in the HTML (no build path in the PDF), the "Processed" time is
+``SOURCE_DATE_EPOCH`` when set (:func:`pipeline.render.document.processed_at`).
 What the template prints is :mod:`pipeline.render.document`; the printing is :mod:`pipeline.render.pdf`.
 """
 
@@ -17,7 +20,7 @@ from pathlib import Path
 from ..io.paths import BuildPaths
 from ..io.results import Results, read_render_outputs, read_results
 from ..io.settings import Settings, load_settings
-from ..io.tables import write_atomically
+from ..io.tables import write_all_atomically
 from ..render import document, pdf
 
 log = logging.getLogger("pipeline.report")
@@ -35,8 +38,10 @@ def run(results: Results, settings: Settings, figures: list[dict], stats: dict, 
     render_dir : the folder of the figures' PNG files
     """
     ctx = document.context(results, settings.table_records(), figures, stats, Path(render_dir).resolve())
+    ctx["render_dir"] = pdf.FIGURES_URL  # the images by name, not by the build folder's path
     targets = document.targets_table(results).to_csv(index=False, float_format="%.4f")
-    return {"targets.csv": targets.encode(), "report.pdf": pdf.pdf_bytes(pdf.render_html(ctx)), "context": ctx}
+    return {"targets.csv": targets.encode(), "report.pdf": pdf.pdf_bytes(pdf.render_html(ctx), render_dir),
+            "context": ctx}
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:
@@ -46,9 +51,9 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     out = run(read_results(paths), load_settings(Path(project_dir) / "project.toml"), figures, stats,
               paths.render.folder)
     files = paths.report
-    write_atomically(files.targets_csv, out["targets.csv"])
-    write_atomically(files.deviation_grid_csv, paths.render.deviation_grid.read_bytes())
-    write_atomically(files.pdf, out["report.pdf"])  # the Make target, last
+    write_all_atomically({files.targets_csv: out["targets.csv"],
+                          files.deviation_grid_csv: paths.render.deviation_grid.read_bytes(),
+                          files.pdf: out["report.pdf"]})  # the Make target, last
     log.info("report: %s (%d figures, %d targets) in %.1f s", files.pdf, len(figures), len(out["context"]["targets"]),
              time.perf_counter() - start)
     return out

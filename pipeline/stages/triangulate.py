@@ -52,6 +52,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     settings = load_settings(Path(project_dir) / "project.toml")
     tables = block_io.read_import(paths.import_)
     out = run(tables, settings)
+    block_io.check_scale(out["summary"])
     block_io.write_block(paths.triangulate, out, tables["inputs"])
     s = out["summary"]
     block_io.warn_if_not_converged("triangulate", s, log)
