@@ -60,6 +60,19 @@ CALIBRATE_OUT := $(BUILD_DIR)/calibrate/points.parquet
 FIT_OUT := $(BUILD_DIR)/fit/deviations.parquet
 RENDER_OUT := $(BUILD_DIR)/render/figures.json
 REPORT_OUT := $(BUILD_DIR)/report.pdf
+# every other file a stage writes: grouped with its target (&:), so that a deleted one is rebuilt
+IMPORT_ALSO := $(addprefix $(BUILD_DIR)/import/,stations.parquet cameras.parquet points.parquet distances.parquet \
+               control.parquet project.json summary.json)
+block_also = $(addprefix $(BUILD_DIR)/$(1)/,stations.parquet station_covariance.parquet residuals.parquet summary.json)
+FIT_ALSO := $(BUILD_DIR)/fit/shape.json
+RENDER_ALSO := $(addprefix $(BUILD_DIR)/render/,stats.json deviation_grid.csv)
+REPORT_ALSO := $(addprefix $(BUILD_DIR)/,targets.csv deviation_grid.csv)
+IMPORT_ALL := $(IMPORT_OUT) $(IMPORT_ALSO)
+TRIANGULATE_ALL := $(TRIANGULATE_OUT) $(call block_also,triangulate)
+CALIBRATE_ALL := $(CALIBRATE_OUT) $(call block_also,calibrate)
+FIT_ALL := $(FIT_OUT) $(FIT_ALSO)
+RENDER_ALL := $(RENDER_OUT) $(RENDER_ALSO)
+REPORT_ALL := $(REPORT_OUT) $(REPORT_ALSO)
 
 .PHONY: help import triangulate calibrate fit render report reports test bench clean venv sysdeps
 .DEFAULT_GOAL := help
@@ -75,12 +88,12 @@ help: ## list the targets and variables
 	@echo "  BUILD_DIR    where the outputs go (default build/PROJECT)"
 	@echo "  PYTHON       the interpreter that creates .venv (default python3, 3.11 or newer)"
 
-import: $(IMPORT_OUT) ## validate the project's measurements (build/<project>/import/)
-triangulate: $(TRIANGULATE_OUT) ## DLT block triangulation, eq. 2.2-2.12 (PROIECT5)
-calibrate: $(CALIBRATE_OUT) ## self-calibrating block adjustment, eq. 3.1-3.12 (ETALON)
-fit: $(FIT_OUT) ## best-fitting hyperboloid and deviations, eq. 4.6-4.14 (CONFORM)
-render: $(RENDER_OUT) ## off-screen figures for the report
-report: $(REPORT_OUT) ## the PDF inspection report, build/<project>/report.pdf
+import: $(IMPORT_ALL) ## validate the project's measurements (build/<project>/import/)
+triangulate: $(TRIANGULATE_ALL) ## DLT block triangulation, eq. 2.2-2.12 (PROIECT5)
+calibrate: $(CALIBRATE_ALL) ## self-calibrating block adjustment, eq. 3.1-3.12 (ETALON)
+fit: $(FIT_ALL) ## best-fitting hyperboloid and deviations, eq. 4.6-4.14 (CONFORM)
+render: $(RENDER_ALL) ## off-screen figures for the report
+report: $(REPORT_ALL) ## the PDF inspection report, build/<project>/report.pdf
 
 reports: ## the report of every sample project
 	@set -e; for p in $(SAMPLE_PROJECTS); do $(MAKE) --no-print-directory report PROJECT=$$p; done
@@ -88,28 +101,28 @@ reports: ## the report of every sample project
 $(ALL_SETTINGS): | $(VENV_STAMP)
 	$(RUN) settings $(PROJECT_DIR) --out $(SETTINGS_DIR)
 
-$(IMPORT_OUT): $(filter-out $(PROJECT_DIR)/project.toml,$(INPUTS)) $(call settings,camera stations) \
+$(IMPORT_ALL) &: $(filter-out $(PROJECT_DIR)/project.toml,$(INPUTS)) $(call settings,camera stations) \
                $(COMMON_CODE) $(PKG)/stages/import_.py | $(VENV_STAMP)
 	$(RUN) import $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(TRIANGULATE_OUT): $(IMPORT_OUT) $(call settings,adjustment) $(COMMON_CODE) $(BLOCK_CODE) \
+$(TRIANGULATE_ALL) &: $(IMPORT_ALL) $(call settings,adjustment) $(COMMON_CODE) $(BLOCK_CODE) \
                     $(PKG)/stages/triangulate.py | $(VENV_STAMP)
 	$(RUN) triangulate $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(CALIBRATE_OUT): $(TRIANGULATE_OUT) $(call settings,adjustment calibration camera) $(COMMON_CODE) $(BLOCK_CODE) \
+$(CALIBRATE_ALL) &: $(TRIANGULATE_ALL) $(call settings,adjustment calibration camera) $(COMMON_CODE) $(BLOCK_CODE) \
                   $(addprefix $(PKG)/core/,selfcal.py calibration.py) $(PKG)/stages/calibrate.py | $(VENV_STAMP)
 	$(RUN) calibrate $(PROJECT_DIR) --build $(BUILD_DIR)
 
 # the fit also reads a design meridian table, a CSV in the project folder
-$(FIT_OUT): $(CALIBRATE_OUT) $(call settings,design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
+$(FIT_ALL) &: $(CALIBRATE_ALL) $(call settings,design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
             $(PKG)/stages/fit.py $(wildcard $(PROJECT_DIR)/*.csv) | $(VENV_STAMP)
 	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(RENDER_OUT): $(FIT_OUT) $(call settings,project design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
+$(RENDER_ALL) &: $(FIT_ALL) $(call settings,project design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
                $(RENDER_CODE) $(PKG)/stages/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(REPORT_OUT): $(RENDER_OUT) $(ALL_SETTINGS) $(COMMON_CODE) $(RENDER_CODE) $(PKG)/stages/report.py \
+$(REPORT_ALL) &: $(RENDER_ALL) $(ALL_SETTINGS) $(COMMON_CODE) $(RENDER_CODE) $(PKG)/stages/report.py \
                $(wildcard $(ROOT)/templates/*) | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
 

@@ -1,7 +1,8 @@
 """Command line: ``python -m pipeline <stage> <project-dir> --build <dir>``.
 
-Only parses arguments, sets up logging and maps a :class:`PipelineError` to one
-line on stderr and exit status 2.  Each stage's work is its module's ``main``.
+Only parses arguments, sets up logging and maps a :class:`PipelineError`, or an
+error of the file system (an unreadable input, a build path that is a file), to
+one line on stderr and exit status 2.  Each stage's work is its module's ``main``.
 """
 
 from __future__ import annotations
@@ -65,6 +66,10 @@ def main(argv=None) -> int:
         return 0
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the file system: an unreadable input, a build path that is a file or read-only
+        where = exc.filename if exc.filename is not None else "?"
+        print(f"error: {where}: {exc.strerror or exc} (check the path and its permissions)", file=sys.stderr)
         return 2
 
 

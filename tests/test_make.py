@@ -101,3 +101,37 @@ def test_an_invalid_setting_stops_make_with_the_one_line_message(tmp_path):
     assert proc.returncode != 0
     assert "error: project.toml, column fit.outlier_k: value -1: must be positive" in proc.stderr
     assert not (tmp_path / "out" / "import").exists()
+
+
+def test_a_deleted_output_is_rebuilt(tmp_path):
+    """Every file a stage writes is a target of its rule: deleting one makes the stage stale."""
+    project = tmp_path / "survey"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
+    make("fit", *args)
+    shape = tmp_path / "out" / "fit" / "shape.json"
+    shape.unlink()
+    assert make("-q", "fit", *args, check=False).returncode == 1
+    assert make("-q", "calibrate", *args, check=False).returncode == 0
+    make("fit", *args)
+    assert shape.is_file()
+    (tmp_path / "out" / "calibrate" / "residuals.parquet").unlink()
+    assert make("-q", "calibrate", *args, check=False).returncode == 1
+
+
+def test_file_system_errors_are_one_line(tmp_path):
+    from pipeline.__main__ import main as cli
+
+    project = tmp_path / "survey"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    build_file = tmp_path / "not-a-folder"
+    build_file.write_text("")
+    proc = subprocess.run([str(REPO / ".venv" / "bin" / "python"), "-m", "pipeline", "import", str(project),
+                           "--build", str(build_file)], capture_output=True, text=True, cwd=REPO,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr
+    (project / "observations.csv").unlink()
+    (project / "observations.csv").mkdir()  # a folder where a file should be
+    assert cli(["import", str(project), "--build", str(tmp_path / "b")]) == 2
