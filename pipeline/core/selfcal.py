@@ -8,7 +8,7 @@ correction equal the projective ones of eq. 2.2::
 
 with ``xbar = x - xp``, ``ybar = y - yp`` and the principal point of the
 observation's station.  One set K1..P2 per camera, shared by its stations
-(the *global* parameters of :mod:`pipeline.normals`, reduced with the
+(the *global* parameters of :mod:`pipeline.core.normals`, reduced with the
 stations: the (5 + 11m) system of eq. 3.7).
 
 Interior orientation, two ways (``[calibration] interior``):
@@ -26,7 +26,7 @@ Interior orientation, two ways (``[calibration] interior``):
 A-priori K1..P2 (camera sigmas) are direct observations of the globals; terms
 not estimated are held at the camera's values (default 0).
 
-Units: normalised as in :mod:`pipeline.dlt` (image coordinates over c0), so
+Units: normalised as in :mod:`pipeline.core.dlt` (image coordinates over c0), so
 ``K1_n = K1 c0^2``, ``K2_n = K2 c0^4``, ``K3_n = K3 c0^6``, ``P_n = P c0``.
 """
 
@@ -64,7 +64,7 @@ def principal_points(a):
 class SelfCalibrationModel(DLTModel):
     """Observation equations 3.1 and constraints F1, F2 (+ F3..F5) in normalised units.
 
-    Parameters (beyond :class:`pipeline.dlt.DLTModel`'s)
+    Parameters (beyond :class:`pipeline.core.dlt.DLTModel`'s)
     ----------
     station_camera : (m,) camera index of every station
     n_cameras : number of cameras

@@ -3,7 +3,7 @@
 Reads ``project.toml``, ``observations.csv`` and, where present,
 ``distances.csv`` and ``control.csv`` from the project folder; checks every
 cell; converts pixel measurements to plate millimetres (x right, y up, origin
-at the image centre: :func:`pipeline.geometry.px_to_mm`); and writes to
+at the image centre: :func:`pipeline.core.geometry.px_to_mm`); and writes to
 ``<build>/import/``:
 
 * ``observations.parquet``: station, point, camera, x, y, sigma_x, sigma_y (mm),

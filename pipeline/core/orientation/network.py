@@ -223,7 +223,7 @@ def refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad, iteratio
 
     Keeps the incremental orientation from drifting (a relative orientation close
     to a critical surface bends the model; resections inherit the bend).  Uses the
-    DLT adjustment of :mod:`pipeline.adjust` with a minimal datum; gross errors
+    DLT adjustment of :mod:`pipeline.core.gauss_newton` with a minimal datum; gross errors
     are not tested here, only damped: rays more than 20 sigma off after the
     first pass are left out of the second.
     """
