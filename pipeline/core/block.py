@@ -254,8 +254,7 @@ def _reject_flagged(block, sol, model, norm, state, point_map, flagged, ts, alph
             state.reject([row], rnd, decisions.reasons[row])
     for j, reason in decisions.undetermined.items():
         if largest[j]:
-            rows = np.flatnonzero(state.active & (block.obs.point_index == j))
-            state.reject(rows, rnd, f"target not determinable: {reason}")
+            state.reject(decisions.rays[j], rnd, f"target not determinable: {reason}")
             state.undetermined[int(j)] = reason
 
 

@@ -48,6 +48,7 @@ class Decisions:
     reasons: dict = field(default_factory=dict)  # observation index -> reason
     located: set = field(default_factory=set)  # observation indices whose gross error was located
     undetermined: dict = field(default_factory=dict)  # point index -> reason
+    rays: dict = field(default_factory=dict)  # point index -> its active observation indices (undetermined)
 
 
 def _corrected_image(block, sol, model, norm, rows, X):
@@ -133,6 +134,7 @@ def localise(block, sol, model, norm, active, point_map, candidates, stat, facto
             out.reject.append(cand)
             out.reasons[cand] = "worst ray of a control point"
         elif len(rays) <= 2:
+            out.rays[j] = rays
             out.undetermined[j] = (f"seen by {len(rays)} photographs: which of its rays holds the gross error "
                                    "cannot be told")
         else:
@@ -160,6 +162,7 @@ def localise(block, sol, model, norm, active, point_map, candidates, stat, facto
     explains = solvable & (p_rest > alpha) & (w_left ** 2 > critical)
     gross = {j: s_c > GROSS_FACTOR * critical for (c, j), s_c in zip(owners, cand_stat)}
     _decide(out, owners, group, left, explains, w_left, n_rest, gross)
+    out.rays |= {j: groups[g] for g, (_, j) in enumerate(owners) if j in out.undetermined}
     return out
 
 
