@@ -9,6 +9,17 @@
 
 ROOT := $(patsubst %/,%,$(dir $(abspath $(lastword $(MAKEFILE_LIST)))))
 
+# A project or build folder whose path holds a space cannot be a Make target: such a call runs again
+# through links without spaces (tools/linked-make.sh); everything below sees paths without spaces.
+empty :=
+space := $(empty) $(empty)
+ifneq ($(findstring $(space),$(PROJECT_DIR)$(BUILD_DIR)),)
+GOALS := $(or $(MAKECMDGOALS),help)
+.PHONY: $(GOALS)
+$(GOALS):
+	@$(ROOT)/tools/linked-make.sh "$(ROOT)" "$(PROJECT_DIR)" "$(BUILD_DIR)" $(MAKE) --no-print-directory $@
+else
+
 ifdef PROJECT_DIR
 PROJECT ?= $(notdir $(abspath $(PROJECT_DIR)))
 else
@@ -155,3 +166,5 @@ bench: | $(VENV_STAMP) $(BENCH_STAMP) ## timing benchmarks, as ratios against ba
 
 clean: ## remove build/ (keeps .venv)
 	rm -rf $(ROOT)/build
+
+endif

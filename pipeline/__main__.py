@@ -69,7 +69,10 @@ def main(argv=None) -> int:
         return 2
     except OSError as exc:  # the file system: an unreadable input, a build path that is a file or read-only
         where = exc.filename if exc.filename is not None else "?"
-        print(f"error: {where}: {exc.strerror or exc} (check the path and its permissions)", file=sys.stderr)
+        if isinstance(exc, (FileExistsError, NotADirectoryError)):
+            print(f"error: {where}: is a file where a folder is needed (check the build path)", file=sys.stderr)
+        else:
+            print(f"error: {where}: {exc.strerror or exc} (check the path and its permissions)", file=sys.stderr)
         return 2
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import textwrap
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
+CET_IASI = REPO / "sample_projects" / "cet-iasi"
 
 MM_PROJECT = """
 [project]
@@ -68,11 +70,11 @@ def survey_tables(survey, folder, project=None, extra_tables=None):
     return import_survey.run(folder)
 
 
-def similarity_fit(source, target, with_scale):
-    """Least-squares similarity of source onto target (Umeyama), returns the moved source.
+def similarity(source, target, with_scale):
+    """Least-squares similarity of source onto target (Umeyama): s, R, t with target ~ s R source + t.
 
-    Kept here rather than imported from ``pipeline.adjust``: the tests judge the pipeline's
-    coordinates with a transform of their own.
+    Kept here rather than imported from the pipeline: the tests judge the pipeline's coordinates with a
+    transform of their own.
     """
     cs, ct = source.mean(0), target.mean(0)
     A, B = source - cs, target - ct
@@ -81,4 +83,31 @@ def similarity_fit(source, target, with_scale):
     D[2, 2] = np.sign(np.linalg.det(U @ Vt))
     R = U @ D @ Vt
     s = np.sum(S * np.diag(D)) / np.sum(A * A) if with_scale else 1.0
-    return s * A @ R.T + ct
+    return s, R, ct - s * R @ cs
+
+
+def similarity_fit(source, target, with_scale):
+    """The source moved onto the target by their least-squares similarity (:func:`similarity`)."""
+    s, R, t = similarity(source, target, with_scale)
+    return s * source @ R.T + t
+
+
+def sample_copy(tmp_path, name="p") -> Path:
+    """A copy of the cet-iasi sample project folder, to mutate."""
+    folder = tmp_path / name
+    shutil.copytree(CET_IASI, folder)
+    return folder
+
+
+def run_until_error(folder, build, capsys, stages=("import", "triangulate", "calibrate", "fit")):
+    """Run the stages in turn through the command line; return the failing stage and its error lines
+    (None and [] if all ran).  A failing stage must exit 2."""
+    from pipeline.__main__ import main as cli
+
+    for stage in stages:
+        code = cli([stage, str(folder), "--build", str(build)])
+        if code:
+            assert code == 2
+            lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+            return stage, lines
+    return None, []

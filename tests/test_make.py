@@ -37,6 +37,22 @@ def test_import_is_a_file_target_outside_the_repo(tmp_path):
     assert target.stat().st_mtime_ns > first
 
 
+def test_paths_with_spaces_and_non_ascii_letters_work(tmp_path):
+    """Make cannot name a file with a space as a target: such folders are reached through links."""
+    project = tmp_path / "my towers" / "Turnul răcire 2"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    build = tmp_path / "out put" / "ţurn"
+    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={build}")
+    make("import", *args)
+    assert (build / "import" / "observations.parquet").is_file()
+    assert make("-q", "import", *args, check=False).returncode == 0  # up to date through the links too
+    time.sleep(0.05)
+    (project / "observations.csv").touch()
+    assert make("-q", "import", *args, check=False).returncode == 1
+    proc = make("import", f"PROJECT_DIR={tmp_path / 'no such folder'}", check=False)
+    assert proc.returncode != 0 and "the project folder does not exist" in proc.stderr
+
+
 def test_report_is_the_end_of_a_chain_of_file_targets(tmp_path):
     project = tmp_path / "survey"
     shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
@@ -99,7 +115,7 @@ def test_an_invalid_setting_stops_make_with_the_one_line_message(tmp_path):
     (project / "project.toml").write_text(toml.replace("[fit]\n", "[fit]\noutlier_k = -1\n"))
     proc = make("import", f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}", check=False)
     assert proc.returncode != 0
-    assert "error: project.toml, column fit.outlier_k: value -1: must be positive" in proc.stderr
+    assert "error: project.toml, column fit.outlier_k: value -1: must lie in [2, 100]" in proc.stderr
     assert not (tmp_path / "out" / "import").exists()
 
 

@@ -3,36 +3,18 @@ go wrong stops with one line naming what to add or which distances disagree."""
 
 from __future__ import annotations
 
-import shutil
-
 import pytest
 
-from pipeline.__main__ import main as cli
-
-from conftest import REPO
-
-CET = REPO / "sample_projects" / "cet-iasi"
+from conftest import run_until_error, sample_copy
 
 
 def sample(tmp_path, distances):
-    folder = tmp_path / "p"
-    shutil.copytree(CET, folder)
+    folder = sample_copy(tmp_path)
     if distances is None:
         (folder / "distances.csv").unlink()
     else:
         (folder / "distances.csv").write_text("from,to,distance,sigma\n" + distances)
     return folder
-
-
-def run_until_error(folder, build, capsys):
-    """Run the stages in turn; return the failing stage and its stderr lines (None if all ran)."""
-    for stage in ("import", "triangulate", "calibrate", "fit"):
-        code = cli([stage, str(folder), "--build", str(build)])
-        if code:
-            assert code == 2
-            lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
-            return stage, lines
-    return None, []
 
 
 def test_no_distances_no_report(tmp_path, capsys):
@@ -58,7 +40,7 @@ def test_contradicting_distances_are_named_with_both_values(tmp_path, capsys):
     rows = "M01R01,M04R01,20.355,0.002\nM19R01,M22R01,25.0,0.002\n"
     stage, lines = run_until_error(sample(tmp_path, rows), tmp_path / "b", capsys)
     assert stage == "triangulate" and len(lines) == 1
-    assert "contradicts the others" in lines[0] and "20.355" in lines[0] and "25 m" in lines[0]
+    assert "contradict each other" in lines[0] and "20.355" in lines[0] and "25 m" in lines[0]
     assert not (tmp_path / "b" / "triangulate").exists()
 
 

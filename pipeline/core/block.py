@@ -28,7 +28,9 @@ import numpy as np
 
 from ..errors import PipelineError
 from ..progress import progress
-from . import blunders, dlt, geometry, normals
+from . import blunders, diagnosis, dlt, normals
+from .consistency import check_control_fit, check_distances
+from .intersection import leave_one_out, station_centres
 from .datum import Datum, choose_minimal_datum, inner_constraint_datum
 from .localise import localise
 from .gauss_newton import Options, Solution, adjust, point_covariances, precision
@@ -39,6 +41,12 @@ MIN_POINTS_PER_STATION = 6  # eleven DLT parameters need at least 6 points (eq. 
 LEVEL_SHARE = 1 / 25  # each round examines the targets whose worst statistic is above this part of the largest
 SPREAD_SHARE = 1 / 4  # ... and decides without a located error only for those above this part
 MISFIT_DISTANCE_SHARE = 0.02  # in round 1 a distance contradicts the others only when this far off
+# ... and before the adjustment, on the initial values, only when a factor of two off: one gross error in the
+# images can put the initial values a quarter out, which the first adjustment mends
+INITIAL_DISTANCE_SHARE = 1.0
+FAR_FROM_START = 50.0  # an image point this many times the median miss from the initial values is gross ...
+FAR_SHARE_OF_FORMAT = 0.05  # ... when it is also this share of the largest image radius off (5 mm on a plate)
+FAR_DOMINANCE = 3.0  # ... and its target's other rays agree within this part of that share
 
 
 @dataclass(frozen=True)
@@ -225,6 +233,57 @@ def _adjust_round(block: Block, model, datum: Datum, active: np.ndarray, a, X, e
     return sol, round_model, datum, used_points, point_map
 
 
+def _reject_far_from_start(block: Block, state: _RoundState, a_mm: np.ndarray, X_m: np.ndarray,
+                           is_control: np.ndarray):
+    """Before round 1: a typing error of millimetres in an image coordinate is left out of round 1.
+
+    A target is examined when one of its rays misses the starting values (their DLT) by more than
+    :data:`FAR_FROM_START` times the median miss and by more than :data:`FAR_SHARE_OF_FORMAT` of the
+    largest image radius; of its rays (three or more), the one whose leaving out makes the others agree
+    (their misses below a third of that share, its own above the share) is the error.  Smaller gross
+    errors are the rounds' to find, which they do better.  One such error bent the first adjustment so far
+    (sigma0 26 and no convergence in 30 iterations for one plate coordinate 74 mm off) that the test could
+    not find it and the distances' check blamed them; like every rejection it is given back at the end if
+    it fits the final block.
+    """
+    rows = np.flatnonzero(state.active)
+    obs = block.obs
+    xy, _ = dlt.project(a_mm[obs.station_index[rows]], X_m[obs.point_index[rows]])
+    miss_mm = np.linalg.norm(xy - obs.xy[rows], axis=1)
+    miss = np.linalg.norm((xy - obs.xy[rows]) / obs.sigma[rows], axis=1)
+    limit = FAR_FROM_START * max(float(np.median(miss)), 1.0)
+    floor_mm = FAR_SHARE_OF_FORMAT * float(_image_radius(block).max())
+    pts = obs.point_index[rows]
+    rays = np.bincount(pts, minlength=len(block.point_ids))
+    far = []
+    for j in np.unique(pts[~((miss <= limit) | (miss_mm <= floor_mm))]):  # a few targets, if any
+        if rays[j] < 3:  # two rays cannot tell which one is wrong: the rounds decide it (not determinable)
+            continue
+        row, own, others = leave_one_out(block, a_mm, rows[pts == j])
+        if own > floor_mm and others < floor_mm / FAR_DOMINANCE:
+            far.append(row)
+    if far:
+        state.reject(far, 1, f"gross before the adjustment: {floor_mm:.2g} mm or more from where the target's other "
+                             "rays put it")
+        _drop_lost_targets(block, state, is_control, 1, a_mm, X_m)
+        log.info("%d image point(s) %.2g mm or more from where their targets' other rays put them left out of "
+                 "round 1", len(far), floor_mm)
+
+
+def _guarded_round(block: Block, model, datum: Datum, active: np.ndarray, a, X, extra, options: Options, norm,
+                   rnd: int):
+    """:func:`_adjust_round`, a numerical breakdown turned into the diagnosis of :mod:`pipeline.core.diagnosis`."""
+    try:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            out = _adjust_round(block, model, datum, active, a, X, extra, options)
+    except np.linalg.LinAlgError as exc:
+        raise diagnosis.singular_block(block, norm.points_from_normal(X), active, rnd, str(exc)) from None
+    sol = out[0]
+    if not (np.isfinite(sol.sigma0) and np.all(np.isfinite(sol.X)) and np.all(np.isfinite(sol.params))):
+        raise diagnosis.singular_block(block, norm.points_from_normal(X), active, rnd, "values not finite")
+    return out
+
+
 def _image_radius(block: Block) -> np.ndarray:
     """(n_obs,) distance of every image point from its station's nominal principal point, mm."""
     pp = block.interior[block.obs.station_index, 1:3]
@@ -261,7 +320,7 @@ def _reject_flagged(block, sol, model, norm, state, point_map, flagged, ts, alph
 def _drop_lost_targets(block, state, is_control, rnd, a, X):
     """Targets left with fewer than two rays, or rays too narrow, after a round's rejections."""
     before = state.active.copy()
-    centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a])
+    centres = station_centres(a)
     state.active = blunders.drop_unintersectable(block, state.active, is_control, state.rejected_round, rnd,
                                                  centres, X)
     lost = before & ~state.active
@@ -292,19 +351,23 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
     options = Options(max_iterations=int(settings.max_iterations), alpha=float(settings.alpha),
                       quadratic_stop=quadratic_stop)
     a, X = norm.dlt_to_normal(a_mm), norm.points_to_normal(X_m)
-    X_ref = X.copy()
+    X_ref, X_initial = X.copy(), np.asarray(X_m, float)
     datum = datum_of(block)
     intersected = np.all(np.isfinite(X_m), axis=1)[block.obs.point_index]
     state = _RoundState(active=intersected.copy(), rejected_round=np.zeros(len(block.obs), np.int64),
                         reasons=np.where(intersected, "", "target not intersectable from the approximations"
                                          ).astype(object))
     is_control = np.isin(np.arange(len(block.point_ids)), block.control_index)
+    if settings.reject_blunders:
+        _reject_far_from_start(block, state, a_mm, X_m, is_control)
     critical = blunders.critical_value(options.alpha)
+    gross = blunders.gross_level(options.alpha, len(block.obs))
+    check_distances(block, a_mm, gross, INITIAL_DISTANCE_SHARE)  # a gross contradiction before it bends the block
     radius, camera = _image_radius(block), np.unique(block.station_camera, return_inverse=True)[1]
     rounds, exhausted, misfit, last = [], False, None, options.max_rounds + 1
     for rnd in progress(range(1, options.max_rounds + 2), "blunder rounds"):
-        sol, round_model, datum, used_points, point_map = _adjust_round(block, model, datum, state.active, a, X,
-                                                                        extra, options)
+        sol, round_model, datum, used_points, point_map = _guarded_round(block, model, datum, state.active, a, X,
+                                                                         extra, options, norm, rnd)
         a, extra = sol.params, sol.extra
         X[used_points] = sol.X
         ts = blunders.statistics(sol, block.obs.station_index[state.active], len(block.station_ids))
@@ -317,8 +380,8 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
             # a lens not (yet) calibrated bends the block by up to about 1 %, whether or not round 1 shows it as
             # a misfit: only a distance wrong by more than that is evidence here; the stage judges the adjusted
             # distances in their sigmas at the end (pipeline.io.blocks.check_scale)
-            _check_distances(block, norm, sol, blunders.gross_level(options.alpha, len(block.obs)),
-                             MISFIT_DISTANCE_SHARE)
+            check_distances(block, norm.dlt_from_normal(sol.params), gross, MISFIT_DISTANCE_SHARE)
+            check_control_fit(block, norm.points_from_normal(X), X_initial, options.alpha)
             last = 2 if misfit is not None else last
         if rnd > options.max_rounds:
             exhausted = True
@@ -339,6 +402,8 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
                         options.alpha, is_control, rnd, misfit)
         _drop_lost_targets(block, state, is_control, rnd, a, X)
     # the loop always ends on an adjustment of the active observations, with its precision and test
+    if len(block.distance) and len(round_model.distances[0]) < len(block.distance):
+        _explain_lost_distances(block, norm.dlt_from_normal(sol.params), state, gross, datum)
     point_covariances(sol)
     if datum.kind == "free":
         sol = inner_constraint_datum(sol, round_model, X_ref[used_points], with_scale=datum.fix_scale)
@@ -346,6 +411,23 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
                        rejected_round=state.rejected_round, reasons=state.reasons, undetermined=state.undetermined,
                        used_points=used_points, test=ts, misfit=misfit, critical=critical, rounds=rounds,
                        rounds_exhausted=exhausted)
+
+
+def _explain_lost_distances(block: Block, a_mm: np.ndarray, state: _RoundState, level: float, datum: Datum):
+    """A distance lost an end point to the rejections: the distances may contradict each other or the images
+    (their end points' rays blamed for it).  A PipelineError naming the contradiction (judged with all the
+    rays, orientations held); else, when every distance is lost from a free network, one naming the targets
+    whose rejections took the scale."""
+    check_distances(block, a_mm, level, share=0.0)
+    n_left = sum(state.active[block.obs.point_index == i].any() and state.active[block.obs.point_index == j].any()
+                 for i, j in block.distance_ends)
+    if n_left or datum.kind != "free":
+        return
+    lost = [str(block.point_ids[j]) for j in np.unique(block.distance_ends)
+            if not state.active[block.obs.point_index == j].any()]
+    raise PipelineError(f"every measured distance lost an end point to the blunder test ({', '.join(lost)}: all "
+                        "their rays rejected), so the block has no scale; check those targets' image measurements "
+                        "and the distances", file="distances.csv")
 
 
 def _round_record(rnd: int, state: _RoundState, sol: Solution, ts: blunders.TestStatistics) -> dict:
@@ -359,55 +441,6 @@ def _round_record(rnd: int, state: _RoundState, sol: Solution, ts: blunders.Test
     return record
 
 
-def _check_distances(block: Block, norm, sol: Solution, level: float, share: float):
-    """Round 1: two measured distances that the images say cannot both be right are a contradiction to
-    name, not a reason to reject the rays of their end points.
-
-    Each distance's end points are intersected from their rays alone (orientations held, no distance),
-    and the ratios of measured to intersected lengths compared: they agree where the distances agree (the
-    common ratio is the scale).  A distance is named when its ratio differs from the median ratio by more
-    than the level the largest of the block's statistics reaches with probability alpha (in the sigmas of
-    the distance and of the intersection) and by more than ``share`` of its length.
-    """
-    if len(block.distance) < 2:
-        return
-    a_mm = norm.dlt_from_normal(sol.params)
-    ends = np.unique(block.distance_ends)
-    X = intersect(block, a_mm, ends)
-    ia, ib = block.distance_ends[:, 0], block.distance_ends[:, 1]
-    image = np.linalg.norm(X[ia] - X[ib], axis=1)
-    ok = np.isfinite(image)
-    if ok.sum() < 2:
-        return
-    ratio = block.distance / image
-    common = float(np.median(ratio[ok]))
-    # the intersection's own sigma: an image sigma at the target's distance, per end point
-    sigma = np.hypot(block.distance_sigma, np.sqrt(2.0) * _intersection_sigma(block, a_mm, X, ends)[[ia, ib]].max(0))
-    off = block.distance - common * image
-    bad = np.flatnonzero(ok & ((off / sigma) ** 2 > level) & (np.abs(off) > share * block.distance))
-    if not len(bad):
-        return
-    k = int(bad[np.argmax(np.abs(off[bad]))])
-    names = [f"{block.point_ids[e[0]]}-{block.point_ids[e[1]]} {d:g} m" for e, d in zip(block.distance_ends,
-                                                                                       block.distance)]
-    raise PipelineError(
-        f"the distance {names[k]} (+- {block.distance_sigma[k]:g}) contradicts the others ({'; '.join(n for j, n in enumerate(names) if j != k)}): "
-        f"with their scale the images make it {common * image[k]:.4f} m ({off[k] / sigma[k]:+.0f} sigma); check the "
-        "distances", file="distances.csv", column="distance", value=float(block.distance[k]))
-
-
-def _intersection_sigma(block: Block, a_mm: np.ndarray, X: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(n_points,) rough sigma (m) of an intersected point: its rays' image sigma at its distance."""
-    centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a_mm])
-    out = np.zeros(len(block.point_ids))
-    sel = np.isin(block.obs.point_index, points)
-    s_idx, p_idx = block.obs.station_index[sel], block.obs.point_index[sel]
-    rng = np.linalg.norm(X[p_idx] - centres[s_idx], axis=1)
-    per_ray = block.obs.sigma[sel, 0] / block.interior[s_idx, 0] * rng
-    np.maximum.at(out, p_idx, np.nan_to_num(per_ray))
-    return out
-
-
 def check_stations(block: Block, active: np.ndarray):
     """Every station keeps at least :data:`MIN_POINTS_PER_STATION` observations, else a PipelineError."""
     counts = np.bincount(block.obs.station_index[active], minlength=len(block.station_ids))
@@ -417,43 +450,6 @@ def check_stations(block: Block, active: np.ndarray):
         raise PipelineError(f"station '{s}' keeps only {counts[weak[0]]} point(s) after blunder rejection; at "
                             f"least {MIN_POINTS_PER_STATION} are needed to orient it", file="observations.csv",
                             column="station", value=s)
-
-
-def intersect(block: Block, a: np.ndarray, wanted: np.ndarray, max_condition: float = 1e8) -> np.ndarray:
-    """Linear forward intersection (eq. 2.2 multiplied out) of the points ``wanted``; NaN where not possible.
-
-    Each ray gives ``(a1 - x a9) X + (a2 - x a10) Y + (a3 - x a11) Z = x - a4`` and the same in y;
-    the 3x3 normal equations of every point are summed and solved at once.  Rays meeting at less than
-    :data:`pipeline.core.geometry.MIN_RAY_ANGLE` (one camera site) do not intersect.
-
-    Parameters
-    ----------
-    a : (m, 11) DLT parameters, mm / m; wanted : point indices
-
-    Returns
-    -------
-    (n_points, 3) ndarray, m (NaN for points not wanted or not intersectable)
-    """
-    n_points = len(block.point_ids)
-    sel = np.isin(block.obs.point_index, wanted)
-    s_idx, p_idx = block.obs.station_index[sel], block.obs.point_index[sel]
-    x, y = block.obs.xy[sel, 0], block.obs.xy[sel, 1]
-    A = a[s_idx]
-    rows = np.concatenate([A[:, 0:3] - x[:, None] * A[:, 8:11], A[:, 4:7] - y[:, None] * A[:, 8:11]])
-    rhs = np.concatenate([x - A[:, 3], y - A[:, 7]])
-    pts = np.concatenate([p_idx, p_idx])
-    N = np.zeros((n_points, 3, 3))
-    b = np.zeros((n_points, 3))
-    np.add.at(N, pts, rows[:, :, None] * rows[:, None, :])
-    np.add.at(b, pts, rows * rhs[:, None])
-    rays = np.bincount(p_idx, minlength=n_points)
-    X = np.full((n_points, 3), np.nan)
-    ok = rays >= 2
-    ok[ok] = np.linalg.cond(N[ok]) < max_condition
-    X[ok] = np.linalg.solve(N[ok], b[ok][:, :, None])[:, :, 0]
-    centres = np.stack([geometry.physical_from_dlt(row)["centre"] for row in a])
-    X[geometry.ray_spread(X, centres, s_idx, p_idx, n_points) < geometry.MIN_RAY_ANGLE / 2] = np.nan
-    return X
 
 
 def replace_adjustment(block: Block, **changes) -> Block:

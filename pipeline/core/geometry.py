@@ -266,3 +266,59 @@ def ray_spread(X: np.ndarray, centres: np.ndarray, s_idx: np.ndarray, p_idx: np.
     spread = np.zeros(n_points)
     np.maximum.at(spread, p_idx, np.arccos(np.clip(np.einsum("ni,ni->n", d, mean[p_idx]), -1, 1)))
     return spread
+
+
+def centre_jacobian(a: np.ndarray) -> np.ndarray:
+    """(m, 3, 11) derivative of the projection centre by the DLT parameters, for (m, 11) parameters.
+
+    The centre C solves ``M C = -b`` with ``M`` the rows (a1 a2 a3), (a5 a6 a7), (a9 a10 a11) and
+    ``b = (a4, a8, 1)`` (eq. 2.2: the point whose ray has no direction); so ``dC = -M^-1 (dM C + db)``.
+    """
+    a = np.atleast_2d(a)
+    M = a[:, [0, 1, 2, 4, 5, 6, 8, 9, 10]].reshape(-1, 3, 3)
+    b = np.stack([a[:, 3], a[:, 7], np.ones(len(a))], axis=1)
+    Minv = np.linalg.inv(M)
+    C = -np.einsum("sij,sj->si", Minv, b)
+    J = np.zeros((len(a), 3, 11))
+    for row, cols in enumerate(((0, 1, 2), (4, 5, 6), (8, 9, 10))):
+        J[:, :, list(cols)] = -Minv[:, :, row, None] * C[:, None, :]
+    J[:, :, 3] = -Minv[:, :, 0]
+    J[:, :, 7] = -Minv[:, :, 1]
+    return J
+
+
+# a station's targets are nearly on a line / a plane when the second / third singular value of their spread
+# is below these shares of the first (the cet-iasi sample's 48 photographs: at least 0.63 and 0.09)
+WEAK_SPREAD = (0.1, 0.02)
+
+
+def target_spread(X: np.ndarray, station_index: np.ndarray, point_index: np.ndarray, n_stations: int):
+    """Per station, how far its targets are from lying on a line and on a plane.
+
+    Parameters
+    ----------
+    X : (n_points, 3) target coordinates (NaN: not known); station_index, point_index : (n,) of the rays
+
+    Returns
+    -------
+    line, plane : (m,) second and third singular value of the station's centred targets over the first
+    (0 with fewer than three known targets); count : (m,) its known targets
+    """
+    line, plane, count = np.zeros(n_stations), np.zeros(n_stations), np.zeros(n_stations, np.int64)
+    known = np.all(np.isfinite(X[point_index]), axis=1)
+    for k in range(n_stations):  # one 3x3 SVD per photograph
+        P = X[point_index[known & (station_index == k)]]
+        count[k] = len(P)
+        if len(P) >= 3:
+            sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
+            line[k], plane[k] = sv[1] / max(sv[0], 1e-300), sv[2] / max(sv[0], 1e-300)
+    return line, plane, count
+
+
+def spread_text(line: float, plane: float) -> str | None:
+    """What a station's target spread says (:func:`target_spread`), or None when it is sound."""
+    if line < WEAK_SPREAD[0]:
+        return "lie nearly on one line"
+    if plane < WEAK_SPREAD[1]:
+        return "lie nearly on one plane"
+    return None

@@ -14,6 +14,7 @@ import numpy as np
 from ..errors import PipelineError
 from . import geometry, orientation
 from .block import Block
+from .consistency import check_control
 
 log = logging.getLogger("pipeline.triangulate")
 
@@ -52,6 +53,7 @@ def approximate(block: Block) -> tuple[np.ndarray, np.ndarray, dict]:
             "points_not_intersectable_first": [str(p) for p in block.point_ids[~init.known][:20]]}
     X = np.where(init.known[:, None], X, np.nan)
     if len(block.control_index) >= 3:
+        check_control(block, X)
         ci = block.control_index
         ok = init.known[ci]
         s, Rt, t = geometry.similarity(X[ci[ok]], block.control_X[ok], with_scale=True)

@@ -28,6 +28,11 @@ DLT_NAMES = [f"a{i + 1}" for i in range(11)]
 MIN_REDUNDANCY = 0.1
 
 
+# outside this range sigma0 says the stated image sigmas are wrong (the sample: 0.98; real surveys 0.8-1.3)
+SIGMA0_RANGE = (0.5, 2.0)
+WEAK_CENTRE_FACTOR = 10.0  # a projection centre this many times less precise than the median's is weak
+
+
 def read_import(folder: ImportFolder) -> dict:
     """The import stage's tables (``observations``, ``stations``, ``cameras``, ``points``, ``distances``,
     ``control``), its ``summary`` and the SHA-256 of the project's inputs (``inputs``)."""
@@ -158,7 +163,34 @@ def station_tables(block: Block, result: BlockResult) -> tuple[pd.DataFrame, pd.
                 for k, sid in enumerate(block.station_ids) for i in range(11)]
     stations = stations.join(pd.DataFrame(np.sqrt(np.diagonal(Cs, axis1=1, axis2=2)),
                                           columns=[f"sigma_{n}" for n in DLT_NAMES]))
+    J = geometry.centre_jacobian(stations[list(DLT_NAMES)].to_numpy())
+    C_centre = np.einsum("sij,sjk,slk->sil", J, Cs, J)
+    for i, n in enumerate(("Xc", "Yc", "Zc")):
+        stations[f"sigma_{n}"] = np.sqrt(C_centre[:, i, i])
     return stations, pd.DataFrame(cov_rows)
+
+
+def weak_stations(block: Block, result: BlockResult, stations: pd.DataFrame) -> list[str]:
+    """A warning per station whose targets lie nearly on a line or a plane
+    (:func:`pipeline.core.geometry.target_spread`) or whose projection centre's sigma is beyond
+    :data:`WEAK_CENTRE_FACTOR` times the stations' median: the photograph holds the block weakly there."""
+    X = np.full((len(block.point_ids), 3), np.nan)
+    X[result.used_points] = result.norm.points_from_normal(result.solution.X)
+    active = result.active
+    line, plane, count = geometry.target_spread(X, block.obs.station_index[active], block.obs.point_index[active],
+                                                len(block.station_ids))
+    centre_sigma = np.sqrt(np.sum(stations[["sigma_Xc", "sigma_Yc", "sigma_Zc"]].to_numpy() ** 2, axis=1))
+    median = float(np.median(centre_sigma))
+    out = []
+    for k, sid in enumerate(block.station_ids):
+        shape = geometry.spread_text(line[k], plane[k])
+        if shape is None and not centre_sigma[k] > WEAK_CENTRE_FACTOR * median:
+            continue
+        out.append(f"station {sid}: its {count[k]} targets {shape or 'hold its orientation weakly'} (spread ratios "
+                   f"{line[k]:.2g}, {plane[k]:.2g}): its projection centre is known to {centre_sigma[k]:.3g} m only "
+                   f"(the stations' median {median:.2g} m); add targets spread across the photograph and in depth, "
+                   "or leave it out")
+    return out
 
 
 def residuals_table(block: Block, obs: pd.DataFrame, result: BlockResult) -> pd.DataFrame:
@@ -189,14 +221,17 @@ def residuals_table(block: Block, obs: pd.DataFrame, result: BlockResult) -> pd.
 def distance_check(block: Block, result: BlockResult, alpha: float) -> list[dict]:
     """Every measured distance against the adjusted block: measured, adjusted, residual in its sigmas.
 
-    A distance whose residual exceeds the two-sided normal quantile of alpha (3.3 sigma at 0.001) is
-    ``contradicts``: the distances disagree with each other or with the images.
+    A distance whose residual exceeds the two-sided normal quantile of alpha (3.3 sigma at 0.001; times
+    sigma0 where that is above one) is ``contradicts``: the distances disagree with each other or with the
+    images.
     """
     sol, norm = result.solution, result.norm
     point_map = np.full(len(block.point_ids), -1, np.int64)
     point_map[result.used_points] = np.arange(len(result.used_points))
     X = norm.points_from_normal(sol.X)
-    limit = float(scipy.stats.norm.isf(alpha / 2))
+    # a sigma0 above one says the images were weighted too high (the stated sigmas too small): the distances
+    # are judged in the images' precision as it is, not as it was stated
+    limit = float(scipy.stats.norm.isf(alpha / 2)) * max(1.0, float(sol.sigma0))
     out = []
     for (ia, ib), d, s in zip(block.distance_ends, block.distance, block.distance_sigma):
         a, b = point_map[ia], point_map[ib]
@@ -285,6 +320,11 @@ def block_tables(stage: str, block: Block, obs: pd.DataFrame, result: BlockResul
     summary["warnings"] = [w for w in [misfit_warning(stage, summary)] if w]
     if result.rounds_exhausted:
         summary["warnings"].append(ROUNDS_EXHAUSTED)
+    summary["warnings"] += weak_stations(block, result, stations)
+    if not SIGMA0_RANGE[0] <= summary["sigma0"] <= SIGMA0_RANGE[1]:
+        summary["warnings"].append(
+            f"{stage}: sigma0 {summary['sigma0']:.3g}: the residuals are {summary['sigma0']:.3g} times the stated image "
+            "sigmas (camera sigma, or sigma_x / sigma_y): correct them; every precision given is scaled by sigma0")
     for k in TERMS:
         summary.setdefault(k, 0.0)
         summary.setdefault(f"sigma_{k}", None)

@@ -47,6 +47,10 @@ def key(default=None, *, kind: str, doc: str, unit: str = "", choices: tuple = (
 
 
 POSITIVE = dict(low=0.0, low_open=True)
+# an image coordinate's sigma as a share of the format's diagonal: 1e-8 is a hundredth of the best
+# comparator's (about 1 um on 230 mm), 1e-2 a measurement that no longer locates a target; outside, a sigma
+# is a typing error and would make the normal equations singular
+SIGMA_SHARE_OF_FORMAT = (1e-8, 1e-2)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -77,7 +81,8 @@ class Camera:
     image_size: tuple | None = key(None, kind="pair", unit="px", doc="image width, height (units = \"px\")",
                                    **POSITIVE)
     sigma: float = key(REQUIRED, kind="float", unit="units",
-                       doc="a-priori standard deviation of one image coordinate", **POSITIVE)
+                       doc="a-priori standard deviation of one image coordinate; between 1e-8 and 1e-2 of the "
+                           "format's diagonal", **POSITIVE)
     sigma_principal_distance: float | None = key(
         None, kind="float", unit="mm", doc="a-priori sigma of c for the calibrate stage (default: c free)",
         **POSITIVE)
@@ -156,11 +161,15 @@ class Calibration:
 class Adjustment:
     """``[adjustment]``: the block adjustments (triangulate and calibrate stages)."""
 
+    # below 1e3 the constraints no longer hold the interior orientation (k = 1: 50 of the sample's observations
+    # rejected, k = 1e-3: a distance contradicted); above 1e9 the normal equations lose the digits of the
+    # observations in float64 (1e10: no convergence in calibrate, 1e12: not positive definite); docs/robust.md
     constraint_weight: float = key(1e8, kind="float", doc="k of eq. 2.10: weight of each DLT constraint relative "
-                                   "to one image coordinate", **POSITIVE)
-    max_iterations: int = key(30, kind="int", low=1, doc="Gauss-Newton iterations at most, per adjustment")
+                                   "to one image coordinate", low=1e3, high=1e9)
+    max_iterations: int = key(30, kind="int", low=1, high=1000,
+                              doc="Gauss-Newton iterations at most, per adjustment")
     reject_blunders: bool = key(True, kind="bool", doc="data snooping: reject gross errors in rounds")
-    alpha: float = key(0.001, kind="float", low=0.0, high=1.0, low_open=True, high_open=True,
+    alpha: float = key(0.001, kind="float", low=1e-9, high=0.1,
                        doc="significance level of the blunder test, per image point")
 
 
@@ -214,7 +223,7 @@ class FitSettings:
                              doc="sense of increasing azimuth, seen from above")
     outlier_k: float = key(5.0, kind="float", doc="isolated targets off the shell, excluded from the fit: sigma "
                            "level of the test of a target's deviation against the median of its 8 neighbours' "
-                           "(docs/fit.md)", **POSITIVE)
+                           "(docs/fit.md)", low=2.0, high=100.0)
 
 
 # table name in project.toml -> its dataclass (``camera`` holds one Camera per name)
@@ -374,6 +383,12 @@ def _check_camera(name: str, cam: Camera, file: str) -> Camera:
             if v != int(v):
                 raise PipelineError("must be positive whole pixels", file=file, column=f"{where}.image_size",
                                     value=v)
+    diagonal = math.hypot(*cam.format_mm)
+    low, high = (share * diagonal / cam.unit_mm for share in SIGMA_SHARE_OF_FORMAT)
+    if not low <= cam.sigma <= high:
+        raise PipelineError(f"an image sigma must lie between {SIGMA_SHARE_OF_FORMAT[0]:g} and "
+                            f"{SIGMA_SHARE_OF_FORMAT[1]:g} of the format's diagonal ({low:.3g} to {high:.3g} "
+                            f"{cam.units})", file=file, column=f"{where}.sigma", value=cam.sigma)
     return cam
 
 

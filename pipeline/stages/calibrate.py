@@ -28,7 +28,7 @@ import pandas as pd
 import threadpoolctl
 
 from ..core import block as blocks
-from ..core import calibration
+from ..core import calibration, intersection
 from ..core.distortion import TERMS
 from ..io import blocks as block_io
 from ..io.paths import BuildPaths
@@ -87,7 +87,7 @@ def run(tables: dict, triangulated: dict, settings: Settings) -> dict:
         # distortion it does not model is largest) are intersected again: this stage tests them itself
         missing = ~np.all(np.isfinite(X_m), axis=1)
         if missing.any():
-            X_m[missing] = blocks.intersect(block, a_mm, np.flatnonzero(missing))[missing]
+            X_m[missing] = intersection.intersect(block, a_mm, np.flatnonzero(missing))[missing]
         setup = setup_of(settings, block.station_camera)
         norm = blocks.normalisation(block, X_m)
         result = blocks.adjust_block(block, norm, calibration.selfcal_model(block, norm, setup), a_mm, X_m,

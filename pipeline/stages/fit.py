@@ -44,6 +44,9 @@ log = logging.getLogger("pipeline.fit")
 
 STAGE = "fit"
 RING_BANDS = 12  # height bands of the ring-by-ring circle fits
+# a fitted throat radius this share off the design's is a wrong scale or design, not a deformation (towers in
+# service deviate by centimetres on radii of 25-60 m)
+DESIGN_RADIUS_SHARE = 0.1
 FREE_NETWORK = {"determinable": False, "reason": "free network: the object frame has no vertical (give control "
                 "points in a levelled frame to measure the lean of the axis)"}
 
@@ -178,6 +181,20 @@ def _warn_unconverged(robust: shell_fit.RobustFit, dev: shell_fit.PointDeviation
         log.warning("fit: not converged: %s (shape.json: convergence)", ", ".join(others))
 
 
+def _check_against_design(r: float, design, meridian):
+    """A fitted throat radius that differs from the design's by more than :data:`DESIGN_RADIUS_SHARE` is
+    not a deformation but a wrong scale (or the design of another tower): a PipelineError saying so."""
+    design_r = design.throat_radius
+    if design_r is None and meridian[1] is not None:
+        design_r = float(np.min(meridian[1]))
+    if design_r is None or abs(r / design_r - 1.0) <= DESIGN_RADIUS_SHARE:
+        return
+    raise PipelineError(f"the fitted throat radius {r:.4g} m is {r / design_r:.3g} times the design's {design_r:g} m: "
+                        "no shell deforms so; the block's scale is wrong (check the units and values of "
+                        "distances.csv or control.csv) or [design] describes another tower", file="project.toml",
+                        column="design.throat_radius", value=design_r)
+
+
 def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     """Fit the shell and compute the deviations.
 
@@ -198,6 +215,7 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
         raise PipelineError(f"no hyperboloid of revolution fits the {len(X)} calibrated points ({exc}): is this "
                             "a cooling tower survey?", file="calibrate/points.parquet") from None
     params, axis, centre = robust.fit.params, robust.fit.axis, robust.fit.params[0:3]
+    _check_against_design(params[3], design, meridian)
     dev = shell_fit.point_deviations(X, cov, params, robust.rho, robust.z)
     centres = dict(zip(stations["station"], stations[["Xc", "Yc", "Zc"]].to_numpy(float)))
     u, text = shell_frame.azimuth_reference(settings.fit, X, points["point"].to_numpy(), centres, centre, axis)

@@ -38,6 +38,11 @@ log = logging.getLogger("pipeline.import")
 
 MIN_POINTS_PER_STATION = 6  # eleven DLT parameters need at least 6 points (eq. 2.2)
 
+# a row's image sigma against its camera's: beyond a factor of 1000 either way it is a typing error
+SIGMA_SPREAD = 1e3
+# a distance's sigma against its length: 1e-8 is ten times better than the best interferometer in the
+# field; above a tenth the distance carries no scale worth the name
+DISTANCE_SIGMA_SHARE = (1e-8, 0.1)
 OBSERVATIONS = "observations.csv"
 DISTANCES = "distances.csv"
 CONTROL = "control.csv"
@@ -112,9 +117,10 @@ def read_observations(path: Path, settings: Settings) -> pd.DataFrame:
             sx[rows] = raw["sigma_x"].to_numpy()[rows] * scale
         if "sigma_y" in raw:
             sy[rows] = raw["sigma_y"].to_numpy()[rows] * scale
-    for col in ("sigma_x", "sigma_y"):
+    for col, values in (("sigma_x", sx), ("sigma_y", sy)):
         if col in raw:
             require_positive(raw, col, file)
+            _check_sigma_spread(raw, values, camera, settings, col, file)
     if "rho_xy" in raw:
         rho = raw["rho_xy"].to_numpy()
         first_bad(raw, np.abs(rho) >= 1.0, file, "rho_xy", "correlation must lie strictly between -1 and 1")
@@ -136,6 +142,19 @@ def read_observations(path: Path, settings: Settings) -> pd.DataFrame:
     return out
 
 
+def _check_sigma_spread(raw: pd.DataFrame, sigma_mm: np.ndarray, camera: pd.Series, settings: Settings, col: str,
+                        file: str):
+    """A row's sigma within :data:`SIGMA_SPREAD` of its camera's: beyond, it is a typing error (a weight
+    1e6 times the others' makes the normal equations singular in float64)."""
+    for name, cam in settings.camera.items():
+        rows = (camera == name).to_numpy()
+        ratio = sigma_mm[rows] / cam.sigma_mm
+        bad = np.zeros(len(raw), bool)
+        bad[rows] = (ratio > SIGMA_SPREAD) | (ratio < 1.0 / SIGMA_SPREAD)
+        first_bad(raw, bad, file, col, f"more than {SIGMA_SPREAD:g} times off the sigma of camera '{name}' "
+                                       f"({cam.sigma:g} {cam.units}): a typing error?")
+
+
 def read_distances(path: Path) -> pd.DataFrame:
     file = path.name
     raw = read_csv_strict(path, ("from", "to", "distance", "sigma"), numeric=("distance", "sigma"))
@@ -144,6 +163,12 @@ def read_distances(path: Path) -> pd.DataFrame:
     out = pd.DataFrame({"from": raw["from"], "to": raw["to"], "distance": require_positive(raw, "distance", file),
                         "sigma": require_positive(raw, "sigma", file), "line": raw["line"]})
     out.attrs["ignored_columns"] = raw.attrs["ignored_columns"]
+    share = out["sigma"].to_numpy() / out["distance"].to_numpy()
+    low, high = DISTANCE_SIGMA_SHARE
+    first_bad(raw, share < low, file, "sigma", f"below {low:g} of its distance: no instrument measures so well (a "
+                                               "typing error in the distance or its sigma?)")
+    first_bad(raw, share > high, file, "sigma", f"above {high:g} of its distance: such a distance gives no scale "
+                                                "(a typing error in the distance or its sigma?)")
     _check_pairs_once(out, file)
     return out
 

@@ -40,6 +40,7 @@ def rotation_T(R):
 
 
 MAX_ORIENTATION_POINTS = 5000  # points used to orient the stations; all are intersected afterwards
+FAR_FROM_MEDIAN = 30.0  # before a refinement, a ray this many times the median error off is left out
 
 
 def initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold_px: float,
@@ -224,8 +225,9 @@ def refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad, iteratio
     Keeps the incremental orientation from drifting (a relative orientation close
     to a critical surface bends the model; resections inherit the bend).  Uses the
     DLT adjustment of :mod:`pipeline.core.gauss_newton` with a minimal datum; gross errors
-    are not tested here, only damped: rays more than 20 sigma off after the
-    first pass are left out of the second.
+    are not tested here, only damped: rays more than :data:`FAR_FROM_MEDIAN` times the median error
+    (and 20 sigma) off before the first pass are left out of it, and rays more than 20 sigma off after
+    the first pass out of the second.
     """
     oriented = np.asarray(sorted(oriented))
     s_idx = obs.station_index
@@ -246,11 +248,21 @@ def refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad, iteratio
     point_map = np.full(len(X), -1)
     point_map[pts] = np.arange(len(pts))
     xy = obs.xy / c0
+    use &= ~bad
+    # a ray far beyond the others before the first pass (a gross error of millimetres) would pull it apart
+    sel = np.flatnonzero(use)
+    xy0, _ = dlt.project(a[station_map[s_idx[sel]]], X[p_idx[sel]])
+    err0 = np.linalg.norm(xy0 - obs.xy[sel], axis=1) / (sigma_n * c0)
+    far = sel[~(err0 <= max(20.0, FAR_FROM_MEDIAN * float(np.median(err0))))]
+    use[far] = False
+    bad[far] = True
     for rnd in range(2):
         sel = np.flatnonzero(use)
         rays = np.bincount(point_map[p_idx[sel]], minlength=len(pts))
         sel = sel[rays[point_map[p_idx[sel]]] >= 2]
         sub_pts = np.unique(point_map[p_idx[sel]])
+        if len(sub_pts) < 7:  # the first pass left (almost) every ray far off: it diverged
+            return R, C + shift, X + shift, np.inf
         remap = np.full(len(pts), -1)
         remap[sub_pts] = np.arange(len(sub_pts))
         sig = np.full(len(sel), sigma_n)

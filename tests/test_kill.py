@@ -1,0 +1,98 @@
+"""SIGKILL at a random moment in every stage, then the stage again: what the killed run left is whole or
+absent (never a torn Parquet, JSON or PDF), the rerun leaves no temporaries, and its outputs are
+byte-identical to those of an undisturbed run in another build folder (report.pdf included)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import CET_IASI, REPO
+
+STAGES = ("import", "triangulate", "calibrate", "fit", "render", "report")
+ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {
+    "PYTHONPATH": str(REPO), "SOURCE_DATE_EPOCH": "1700000000"}
+
+
+def command(stage, build):
+    return [sys.executable, "-m", "pipeline", stage, str(CET_IASI), "--build", str(build)]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The undisturbed chain, with each stage's duration."""
+    build = tmp_path_factory.mktemp("kill") / "reference"
+    durations = {}
+    for stage in STAGES:
+        start = time.perf_counter()
+        proc = subprocess.run(command(stage, build), env=ENV, capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        durations[stage] = time.perf_counter() - start
+    return build, durations
+
+
+def stage_files(build, stage):
+    """The files a stage publishes (its folder, or the report's files at the top of the build folder)."""
+    if stage == "report":
+        return {p.name: p for p in build.iterdir() if p.is_file() and not p.name.startswith(".")}
+    folder = build / stage
+    return {p.name: p for p in folder.iterdir()} if folder.is_dir() else {}
+
+
+def assert_whole(files: dict):
+    """Every published file reads as what it claims to be."""
+    for name, path in files.items():
+        if name.endswith(".parquet"):
+            pd.read_parquet(path)
+        elif name.endswith(".json"):
+            json.loads(path.read_text())
+        elif name.endswith(".pdf"):
+            data = path.read_bytes()
+            assert data.startswith(b"%PDF") and data.rstrip().endswith(b"%%EOF"), name
+        elif name.endswith(".png"):
+            assert path.read_bytes().startswith(b"\x89PNG"), name
+
+
+def without_timings(value):
+    """A JSON value with its measured durations and provenance times left out (they differ run to run)."""
+    if isinstance(value, dict):
+        return {k: without_timings(v) for k, v in value.items() if not (k.startswith("time") or k.endswith("_s")
+                                                                          or k in ("created", "started"))}
+    if isinstance(value, list):
+        return [without_timings(v) for v in value]
+    return value
+
+
+def test_a_killed_stage_leaves_nothing_torn_and_its_rerun_is_identical(reference, tmp_path):
+    ref_build, durations = reference
+    build = tmp_path / "killed"
+    rng = np.random.default_rng(20261216)
+    killed_running = 0
+    for stage in STAGES:
+        proc = subprocess.Popen(command(stage, build), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(rng.uniform(0.1, 0.95) * durations[stage])
+        killed_running += proc.poll() is None
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert_whole(stage_files(build, stage))
+        rerun = subprocess.run(command(stage, build), env=ENV, capture_output=True, text=True)
+        assert rerun.returncode == 0, rerun.stderr[-2000:]
+        ours, theirs = stage_files(build, stage), stage_files(ref_build, stage)
+        assert sorted(ours) == sorted(theirs), stage
+        for name, path in ours.items():
+            if name.endswith(".json"):
+                mine, ref = json.loads(path.read_text()), json.loads(theirs[name].read_text())
+                assert without_timings(mine) == without_timings(ref), (stage, name)
+            else:
+                assert path.read_bytes() == theirs[name].read_bytes(), (stage, name)
+    assert killed_running >= 4, killed_running  # the kills hit running stages, not finished ones
+    leftovers = [str(p) for p in build.rglob(".*tmp*")]
+    assert not leftovers, leftovers
