@@ -60,8 +60,8 @@ ALL_SETTINGS := $(call settings,project camera stations calibration adjustment d
 # the code each stage runs
 PKG := $(ROOT)/pipeline
 COMMON_CODE := $(wildcard $(PKG)/*.py $(PKG)/io/*.py) $(addprefix $(PKG)/core/,convergence.py covariance.py distortion.py geometry.py)
-BLOCK_CODE := $(addprefix $(PKG)/core/,block.py blunders.py covariance.py datum.py dlt.py gauss_newton.py \
-              initial.py normals.py) $(wildcard $(PKG)/core/orientation/*.py)
+BLOCK_CODE := $(addprefix $(PKG)/core/,block.py blunders.py consistency.py covariance.py datum.py diagnosis.py dlt.py \
+              gauss_newton.py initial.py intersection.py localise.py normals.py) $(wildcard $(PKG)/core/orientation/*.py)
 SHAPE_CODE := $(PKG)/core/design.py $(PKG)/core/covariance.py $(wildcard $(PKG)/core/hyperboloid*.py $(PKG)/core/shell*.py)
 RENDER_CODE := $(wildcard $(PKG)/render/*.py)
 
