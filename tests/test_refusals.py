@@ -68,12 +68,13 @@ def test_row_sigmas_within_the_spread_are_read(tmp_path, capsys):
     assert run_until_error(folder, tmp_path / "b", capsys, stages=("import",)) == (None, [])
 
 
-@pytest.mark.parametrize("sigma,why", [("1e-300", "below 1e-08 of its distance"),
-                                       ("1e300", "above 0.1 of its distance")])
-def test_a_distance_sigma_out_of_all_proportion_is_refused(tmp_path, capsys, sigma, why):
+@pytest.mark.parametrize("distance,sigma,why", [("20.355", "1e-300", "below 1e-08 of its distance"),
+                                                ("20.355", "1e300", "above 0.1 of its distance"),
+                                                ("1e9", "0.002", "below 1e-08 of its distance")])
+def test_a_distance_sigma_out_of_all_proportion_is_refused(tmp_path, capsys, distance, sigma, why):
     folder = sample_copy(tmp_path)
     text = (folder / "distances.csv").read_text().splitlines()
-    text[1] = ",".join(text[1].split(",")[:3] + [sigma])
+    text[1] = ",".join(text[1].split(",")[:2] + [distance, sigma])
     (folder / "distances.csv").write_text("\n".join(text) + "\n")
     one_error(tmp_path, capsys, folder, "import", "distances.csv, line 2, column sigma", why)
 
@@ -248,3 +249,10 @@ def test_a_read_only_build_folder_is_one_line(tmp_path, capsys):
     finally:
         build.chmod(0o755)
     assert code == 2 and len(lines) == 1 and "permission" in lines[0].lower()
+
+
+def test_a_principal_distance_ten_times_wrong_is_named_as_the_interior_orientation(tmp_path, capsys):
+    folder = sample_copy(tmp_path)
+    toml = (folder / "project.toml").read_text().replace("principal_distance = 401.35", "principal_distance = 4013.5")
+    (folder / "project.toml").write_text(toml)
+    one_error(tmp_path, capsys, folder, "triangulate", "cannot be oriented consistently", "interior orientation")
