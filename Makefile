@@ -45,7 +45,7 @@ INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
 # The split runs while this Makefile is read, so that Make compares the files' times as they are now;
 # an invalid project.toml stops here with the pipeline's one-line message.
 SETTINGS_DIR := $(BUILD_DIR)/settings
-STAGE_GOALS := import triangulate calibrate fit render report
+STAGE_GOALS := import triangulate calibrate fit compare render report
 ifneq ($(filter $(STAGE_GOALS) $(BUILD_DIR)/%,$(MAKECMDGOALS)),)
 ifneq ($(wildcard $(VENV_STAMP)),)
 SETTINGS_ERROR := $(shell PYTHONPATH=$(ROOT) $(PY) -m pipeline settings $(PROJECT_DIR) --out $(SETTINGS_DIR) 2>&1 >/dev/null | tail -1)
@@ -55,7 +55,12 @@ endif
 endif
 endif
 settings = $(addprefix $(SETTINGS_DIR)/,$(addsuffix .json,$(1)))
-ALL_SETTINGS := $(call settings,project camera stations calibration adjustment design tolerance fit)
+ALL_SETTINGS := $(call settings,project camera stations calibration adjustment design tolerance fit monitoring)
+
+# [monitoring] previous: the earlier epoch, built beside this build folder under its folder's name (CONTRACT.md)
+PREVIOUS := $(if $(wildcard $(SETTINGS_DIR)/monitoring.json),$(shell $(PY) -c 'import json,sys; print(json.load(open(sys.argv[1])).get("previous") or "")' $(SETTINGS_DIR)/monitoring.json))
+PREV_DIR := $(if $(PREVIOUS),$(abspath $(PROJECT_DIR)/$(PREVIOUS)))
+PREV_BUILD := $(if $(PREVIOUS),$(abspath $(BUILD_DIR)/..)/$(notdir $(PREV_DIR)))
 
 # the code each stage runs
 PKG := $(ROOT)/pipeline
@@ -69,6 +74,7 @@ IMPORT_OUT := $(BUILD_DIR)/import/observations.parquet
 TRIANGULATE_OUT := $(BUILD_DIR)/triangulate/points.parquet
 CALIBRATE_OUT := $(BUILD_DIR)/calibrate/points.parquet
 FIT_OUT := $(BUILD_DIR)/fit/deviations.parquet
+COMPARE_OUT := $(BUILD_DIR)/compare/displacements.parquet
 RENDER_OUT := $(BUILD_DIR)/render/figures.json
 REPORT_OUT := $(BUILD_DIR)/report.pdf
 # every other file a stage writes: grouped with its target (&:), so that a deleted one is rebuilt
@@ -82,10 +88,11 @@ IMPORT_ALL := $(IMPORT_OUT) $(IMPORT_ALSO)
 TRIANGULATE_ALL := $(TRIANGULATE_OUT) $(call block_also,triangulate)
 CALIBRATE_ALL := $(CALIBRATE_OUT) $(call block_also,calibrate)
 FIT_ALL := $(FIT_OUT) $(FIT_ALSO)
+COMPARE_ALL := $(COMPARE_OUT) $(BUILD_DIR)/compare/summary.json
 RENDER_ALL := $(RENDER_OUT) $(RENDER_ALSO)
 REPORT_ALL := $(REPORT_OUT) $(REPORT_ALSO)
 
-.PHONY: help import triangulate calibrate fit render report reports test bench clean venv sysdeps
+.PHONY: help import triangulate calibrate fit compare previous-epoch render report reports test bench clean venv sysdeps
 .DEFAULT_GOAL := help
 
 help: ## list the targets and variables
@@ -103,6 +110,7 @@ import: $(IMPORT_ALL) ## validate the project's measurements (build/<project>/im
 triangulate: $(TRIANGULATE_ALL) ## DLT block triangulation, eq. 2.2-2.12 (PROIECT5)
 calibrate: $(CALIBRATE_ALL) ## self-calibrating block adjustment, eq. 3.1-3.12 (ETALON)
 fit: $(FIT_ALL) ## best-fitting hyperboloid and deviations, eq. 4.6-4.14 (CONFORM)
+compare: $(COMPARE_ALL) ## this epoch against [monitoring] previous: displacements, congruence tests
 render: $(RENDER_ALL) ## off-screen figures for the report
 report: $(REPORT_ALL) ## the PDF inspection report, build/<project>/report.pdf
 
@@ -128,6 +136,19 @@ $(CALIBRATE_ALL) &: $(TRIANGULATE_ALL) $(call settings,adjustment calibration ca
 $(FIT_ALL) &: $(CALIBRATE_ALL) $(call settings,design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
             $(PKG)/stages/fit.py $(wildcard $(PROJECT_DIR)/*.csv) | $(VENV_STAMP)
 	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
+
+# the earlier epoch is brought up to date first (its own make, in its own build folder); the comparison is
+# rerun when its fit or calibration is newer
+previous-epoch: | $(VENV_STAMP)
+	$(if $(PREVIOUS),,$(error project.toml has no [monitoring] previous: nothing to compare with))
+	@$(MAKE) --no-print-directory fit PROJECT_DIR=$(PREV_DIR) BUILD_DIR=$(PREV_BUILD)
+
+PREV_FILES := $(if $(PREVIOUS),$(PREV_BUILD)/fit/deviations.parquet $(PREV_BUILD)/calibrate/points.parquet)
+$(PREV_FILES): previous-epoch ; @:
+
+$(COMPARE_ALL) &: $(CALIBRATE_ALL) $(call settings,project monitoring) $(COMMON_CODE) $(PKG)/core/congruence.py \
+                $(PKG)/core/hyperboloid.py $(PKG)/stages/compare.py $(PREV_FILES) | previous-epoch
+	$(RUN) compare $(PROJECT_DIR) --build $(BUILD_DIR)
 
 $(RENDER_ALL) &: $(FIT_ALL) $(call settings,project design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
                $(RENDER_CODE) $(PKG)/stages/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)

@@ -21,6 +21,7 @@ STAGES = {
     "triangulate": "pipeline.stages.triangulate",
     "calibrate": "pipeline.stages.calibrate",
     "fit": "pipeline.stages.fit",
+    "compare": "pipeline.stages.compare",
     "render": "pipeline.stages.render",
     "report": "pipeline.stages.report",
 }

@@ -86,6 +86,9 @@ def stage_folder(name: str, stage: str, target: str, doc: str, **files: str) -> 
 FitFolder = stage_folder("FitFolder", "fit", "deviations.parquet",
                          "The best-fit hyperboloid and every target's deviation (CONTRACT.md).",
                          shape="shape.json", deviations="deviations.parquet")
+CompareFolder = stage_folder("CompareFolder", "compare", "displacements.parquet",
+                             "This epoch against the previous one: displacements and the tests (CONTRACT.md).",
+                             displacements="displacements.parquet", summary="summary.json")
 RenderFolder = stage_folder("RenderFolder", "render", "figures.json",
                             "The report's figures (PNG, listed in figures.json), its statistics, the gridded "
                             "deviations.", figures="figures.json", stats="stats.json",
@@ -105,6 +108,7 @@ class BuildPaths:
         self.triangulate = BlockFolder(self.root / "triangulate", "triangulate")
         self.calibrate = BlockFolder(self.root / "calibrate", "calibrate")
         self.fit = FitFolder(self.root / "fit")
+        self.compare = CompareFolder(self.root / "compare")
         self.render = RenderFolder(self.root / "render")
         self.report = ReportFolder(self.root)
         self.settings = self.root / "settings"

@@ -226,10 +226,23 @@ class FitSettings:
                            "(docs/fit.md)", low=2.0, high=100.0)
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Monitoring:
+    """``[monitoring]``: this survey repeats an earlier one of the same tower (compare stage)."""
+
+    previous: str | None = key(None, kind="str", doc="the earlier epoch's project folder, relative to this one")
+    alpha: float = key(0.001, kind="float", low=1e-9, high=0.1, doc="significance level of the global congruence "
+                       "test")
+    alpha0: float = key(0.001, kind="float", low=1e-9, high=0.1, doc="significance level of each target's test")
+    power: float = key(0.8, kind="float", low=0.5, high=0.99, doc="power of the minimal detectable displacement")
+    stable: tuple = key((), kind="list[str]", doc="targets known to be stable (the first datum of the comparison; "
+                        "default: all common targets)")
+
+
 # table name in project.toml -> its dataclass (``camera`` holds one Camera per name)
 TABLES: dict[str, type] = {"project": ProjectInfo, "camera": Camera, "stations": Stations,
                            "calibration": Calibration, "adjustment": Adjustment, "design": Design,
-                           "tolerance": Tolerance, "fit": FitSettings}
+                           "tolerance": Tolerance, "fit": FitSettings, "monitoring": Monitoring}
 REQUIRED_TABLES = ("project", "camera", "stations")
 
 
@@ -245,6 +258,7 @@ class Settings:
     design: Design
     tolerance: Tolerance
     fit: FitSettings
+    monitoring: Monitoring = dataclasses.field(default_factory=Monitoring)
 
     def camera_of_station(self, station: str) -> str | None:
         """The camera name of a station ([stations] camera_of, else camera)."""

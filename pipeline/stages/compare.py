@@ -1,0 +1,144 @@
+"""Stage compare: this survey against the previous epoch of the same tower (beyond the paper).
+
+Reads ``<build>/calibrate/`` of this epoch and ``calibrate/`` and ``fit/`` of the previous one (built
+beside this build folder, in the folder bearing the previous project folder's name: CONTRACT.md), and the
+``[monitoring]`` settings; the congruence test is :mod:`pipeline.core.congruence`.  Writes
+``<build>/compare/``: displacements.parquet (one row per target measured in both epochs) and
+summary.json (the tests).  Conventions: displacements are later minus earlier, in the earlier epoch's
+frame after the datum transformation, mm; the normal is the earlier epoch's best-fit shell's, outward.
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..core import congruence, hyperboloid as hb
+from ..errors import PipelineError
+from ..io.paths import BuildPaths
+from ..io.settings import load_settings
+from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
+
+log = logging.getLogger("pipeline.compare")
+
+STAGE = "compare"
+MIN_COMMON = 10  # fewer common targets cannot say whether the tower moved
+
+
+def previous_build(project_dir: Path, build_dir: Path, previous: str) -> tuple[Path, Path]:
+    """The previous epoch's project folder and its build folder (beside this one, by its folder's name)."""
+    folder = (Path(project_dir) / previous).resolve()
+    return folder, Path(build_dir).resolve().parent / folder.name
+
+
+def _epoch(points: pd.DataFrame, summary: dict) -> congruence.Epoch:
+    cov = np.empty((len(points), 3, 3))
+    for i, a in enumerate("XYZ"):
+        for j, b in enumerate("XYZ"):
+            col = f"cov_{a}{b}" if f"cov_{a}{b}" in points else f"cov_{b}{a}"
+            cov[:, i, j] = points[col].to_numpy()
+    return congruence.Epoch(points[["X", "Y", "Z"]].to_numpy(float), cov, float(summary["sigma0"]),
+                            float(summary["redundancy"]))
+
+
+def read_inputs(project_dir: Path, build_dir: Path) -> dict:
+    """Both epochs' calibrated targets and summaries, the previous fit, and the settings."""
+    settings = load_settings(Path(project_dir) / "project.toml")
+    previous = settings.monitoring.previous
+    if previous is None:
+        raise PipelineError("has no [monitoring] previous: nothing to compare with", file="project.toml",
+                            column="monitoring.previous")
+    prev_dir, prev_build = previous_build(project_dir, build_dir, previous)
+    if not (prev_dir / "project.toml").is_file():
+        raise PipelineError(f"names {prev_dir}, which is not a project folder", file="project.toml",
+                            column="monitoring.previous", value=previous)
+    here, there = BuildPaths(build_dir), BuildPaths(prev_build)
+    return {"settings": settings, "previous_settings": load_settings(prev_dir / "project.toml"),
+            "points": read_parquet(here.calibrate.require().points), "summary": read_json(here.calibrate.summary),
+            "previous_points": read_parquet(there.calibrate.require().points),
+            "previous_summary": read_json(there.calibrate.summary),
+            "previous_shape": read_json(there.fit.require().shape),
+            "previous_deviations": read_parquet(there.fit.deviations),
+            "inputs": read_provenance(here.calibrate.points)["inputs"]}
+
+
+def _years(epoch: str, previous: str) -> float:
+    days = (datetime.date.fromisoformat(epoch) - datetime.date.fromisoformat(previous)).days
+    return days / 365.25
+
+
+def run(inputs: dict) -> dict:
+    """Compare the epochs; returns ``{"displacements": DataFrame, "summary": dict}``."""
+    start = time.perf_counter()
+    mon = inputs["settings"].monitoring
+    late_pts = inputs["points"].set_index("point")
+    early_pts = inputs["previous_points"].set_index("point")
+    common = early_pts.index.intersection(late_pts.index)
+    if len(common) < MIN_COMMON:
+        raise PipelineError(f"only {len(common)} target(s) are in both epochs ({MIN_COMMON} needed): are the "
+                            "target identifiers the same?", file="observations.csv", column="point")
+    early = _epoch(early_pts.loc[common], inputs["previous_summary"])
+    late = _epoch(late_pts.loc[common], inputs["summary"])
+    stable = None
+    if mon.stable:
+        unknown = [p for p in mon.stable if p not in common]
+        if unknown:
+            raise PipelineError("is not a target of both epochs", file="project.toml", column="monitoring.stable",
+                                value=unknown[0])
+        stable = np.isin(common, list(mon.stable))
+    result = congruence.compare(early, late, alpha=mon.alpha, alpha0=mon.alpha0, stable=stable)
+    params = np.array([inputs["previous_shape"][k] for k in hb.PARAMETERS])
+    _, B, _ = hb.condition(early.X, params)
+    normals = B / np.linalg.norm(B, axis=1, keepdims=True)
+    dn, sigma_n, mdd = congruence.normal_components(result, normals, mon.alpha0, mon.power)
+    years = _years(inputs["settings"].project.epoch, inputs["previous_settings"].project.epoch)
+    where = inputs["previous_deviations"].set_index("point").reindex(common)
+    table = pd.DataFrame({
+        "point": np.asarray(common, dtype=object),
+        "dX_mm": result.d[:, 0] * 1e3, "dY_mm": result.d[:, 1] * 1e3, "dZ_mm": result.d[:, 2] * 1e3,
+        "displacement_normal_mm": dn * 1e3, "sigma_displacement_normal_mm": sigma_n * 1e3,
+        "test_statistic": result.statistic, "significant": result.significant, "mdd_mm": mdd * 1e3,
+        "azimuth_deg": where["azimuth_deg"].to_numpy(float), "height_m": where["height_m"].to_numpy(float),
+        "rate_normal_mm_per_year": dn * 1e3 / years if years > 0 else np.nan,
+        "datum": result.datum,
+    })
+    summary = {
+        "epoch": inputs["settings"].project.epoch, "previous_epoch": inputs["previous_settings"].project.epoch,
+        "years": years, "n_compared": int(len(common)), "n_significant": int(result.significant.sum()),
+        "datum_points": int(result.datum.sum()),
+        "global_test": {"statistic": result.first_statistic, "critical_value": result.first_critical,
+                        "alpha": mon.alpha, "congruent": result.congruent,
+                        "distribution": f"F({result.first_dof}, {result.dof})",
+                        "after_localisation": {"statistic": result.global_statistic,
+                                               "critical_value": result.global_critical}},
+        "datum": ("the given stable targets" if stable is not None else "the common targets found congruent") +
+                 " (S-transformation: shifts, rotations and scale, weighted by the displacements' cofactors)",
+        "moved_out_of_datum": [str(common[k]) for k in result.removed],
+        "sigma0_pooled": result.s0_pooled, "redundancy_pooled": result.dof,
+        "alpha0": mon.alpha0, "power": mon.power,
+        "correlations_between_targets": "not available in the blocks' outputs: taken as zero",
+        "time_s": time.perf_counter() - start,
+    }
+    return {"displacements": table, "summary": summary}
+
+
+def main(project_dir: Path, build_dir: Path) -> dict:
+    """Read, compare, write ``<build>/compare/`` (all or none)."""
+    inputs = read_inputs(project_dir, build_dir)
+    out = run(inputs)
+    record = provenance(STAGE, inputs["inputs"])
+    folder = BuildPaths(build_dir).compare
+    with StageOutputs(folder.folder, record, last=folder.displacements.name) as files:
+        files.json(folder.summary.name, out["summary"] | {"provenance": record})
+        files.parquet(folder.displacements.name, out["displacements"])
+    s = out["summary"]
+    log.info("compare: %d targets in both epochs (%s to %s, %.1f years); global test %.2f against %.2f: %s; "
+             "%d significant movements; datum %d targets", s["n_compared"], s["previous_epoch"], s["epoch"],
+             s["years"], s["global_test"]["statistic"], s["global_test"]["critical_value"],
+             "congruent" if s["global_test"]["congruent"] else "MOVED", s["n_significant"], s["datum_points"])
+    return out
