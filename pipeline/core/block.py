@@ -15,7 +15,10 @@ The rounds (data snooping, :mod:`pipeline.core.blunders`): adjust, test every
 image point; reject, per point, the worst observation above the critical value
 and above 1/25 of the round's largest statistic; drop points left without two
 intersecting rays; adjust again.  When nothing fails, observations rejected
-earlier that fit the final solution are re-admitted (twice at most).
+earlier that fit the final solution are re-admitted (twice at most).  Before round 1 a typing error of
+millimetres is left out, and the distances and the control are checked against the images before and in
+round 1 (:mod:`pipeline.core.consistency`, ``docs/refusals.md``); a numerical breakdown of a round is a
+diagnosis (:mod:`pipeline.core.diagnosis`).
 """
 
 from __future__ import annotations
