@@ -19,6 +19,7 @@ from conftest import survey_tables
 from pipeline import simulate
 from pipeline.core import hyperboloid as hb
 from pipeline.core import shell_fit, shell_zones
+from pipeline.io.tables import point_covariance_matrices
 from pipeline.stages import calibrate, fit, triangulate
 from test_fit import FIT_TOML, PROJECT_TOML, design_toml, inputs_from, settings_from, with_table
 
@@ -77,7 +78,7 @@ def pipeline_towers(tmp_path_factory):
         truth = survey.true_points.set_index("point").loc[cal["points"]["point"]]
         X = cal["points"][["X", "Y", "Z"]].to_numpy()
         towers.append((truth, inputs, reference_deviations(truth[["X", "Y", "Z"]].to_numpy(), X,
-                                                           fit.covariances(cal["points"]))))
+                                                           point_covariance_matrices(cal["points"]))))
     return towers
 
 

@@ -422,12 +422,10 @@ def _explain_lost_distances(block: Block, a_mm: np.ndarray, state: _RoundState, 
     rays, orientations held); else, when every distance is lost from a free network, one naming the targets
     whose rejections took the scale."""
     check_distances(block, a_mm, level, share=0.0)
-    n_left = sum(state.active[block.obs.point_index == i].any() and state.active[block.obs.point_index == j].any()
-                 for i, j in block.distance_ends)
-    if n_left or datum.kind != "free":
+    alive = np.bincount(block.obs.point_index[state.active], minlength=len(block.point_ids)) > 0
+    if alive[block.distance_ends].all(axis=1).any() or datum.kind != "free":
         return
-    lost = [str(block.point_ids[j]) for j in np.unique(block.distance_ends)
-            if not state.active[block.obs.point_index == j].any()]
+    lost = [str(block.point_ids[j]) for j in np.unique(block.distance_ends) if not alive[j]]
     raise PipelineError(f"every measured distance lost an end point to the blunder test ({', '.join(lost)}: all "
                         "their rays rejected), so the block has no scale; check those targets' image measurements "
                         "and the distances", file="distances.csv")

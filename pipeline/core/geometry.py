@@ -304,14 +304,18 @@ def target_spread(X: np.ndarray, station_index: np.ndarray, point_index: np.ndar
     line, plane : (m,) second and third singular value of the station's centred targets over the first
     (0 with fewer than three known targets); count : (m,) its known targets
     """
-    line, plane, count = np.zeros(n_stations), np.zeros(n_stations), np.zeros(n_stations, np.int64)
     known = np.all(np.isfinite(X[point_index]), axis=1)
-    for k in range(n_stations):  # one 3x3 SVD per photograph
-        P = X[point_index[known & (station_index == k)]]
-        count[k] = len(P)
-        if len(P) >= 3:
-            sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
-            line[k], plane[k] = sv[1] / max(sv[0], 1e-300), sv[2] / max(sv[0], 1e-300)
+    s_idx, P = station_index[known], X[point_index[known]]
+    count = np.bincount(s_idx, minlength=n_stations)
+    safe = np.maximum(count, 1)
+    mean = np.stack([np.bincount(s_idx, P[:, k], n_stations) for k in range(3)], axis=1) / safe[:, None]
+    D = P - mean[s_idx]
+    scatter = np.zeros((n_stations, 3, 3))
+    np.add.at(scatter, s_idx, D[:, :, None] * D[:, None, :])
+    ev = np.sqrt(np.maximum(np.linalg.eigvalsh(scatter), 0.0))[:, ::-1]  # singular values, largest first
+    first = np.maximum(ev[:, 0], 1e-300)
+    enough = count >= 3
+    line, plane = np.where(enough, ev[:, 1] / first, 0.0), np.where(enough, ev[:, 2] / first, 0.0)
     return line, plane, count
 
 

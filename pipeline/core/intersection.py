@@ -17,11 +17,20 @@ def station_centres(a_mm: np.ndarray) -> np.ndarray:
     return np.stack([geometry.physical_from_dlt(row)["centre"] for row in a_mm])
 
 
+def ray_equations(block, a: np.ndarray, rows: np.ndarray):
+    """The linear equations in X, Y, Z of the observations ``rows`` (eq. 2.2 multiplied out): each ray gives
+    ``(a1 - x a9) X + (a2 - x a10) Y + (a3 - x a11) Z = x - a4`` and the same in y.  Returns the (2k, 3)
+    coefficients (all x rows, then all y rows) and the (2k,) right-hand sides."""
+    A = a[block.obs.station_index[rows]]
+    x, y = block.obs.xy[rows, 0], block.obs.xy[rows, 1]
+    eq = np.concatenate([A[:, 0:3] - x[:, None] * A[:, 8:11], A[:, 4:7] - y[:, None] * A[:, 8:11]])
+    return eq, np.concatenate([x - A[:, 3], y - A[:, 7]])
+
+
 def intersect(block, a: np.ndarray, wanted: np.ndarray, max_condition: float = 1e8) -> np.ndarray:
     """Linear forward intersection (eq. 2.2 multiplied out) of the points ``wanted``; NaN where not possible.
 
-    Each ray gives ``(a1 - x a9) X + (a2 - x a10) Y + (a3 - x a11) Z = x - a4`` and the same in y;
-    the 3x3 normal equations of every point are summed and solved at once.  Rays meeting at less than
+    The 3x3 normal equations of every point's rays (:func:`ray_equations`) are summed and solved at once.  Rays meeting at less than
     :data:`pipeline.core.geometry.MIN_RAY_ANGLE` (one camera site) do not intersect.
 
     Parameters
@@ -35,10 +44,7 @@ def intersect(block, a: np.ndarray, wanted: np.ndarray, max_condition: float = 1
     n_points = len(block.point_ids)
     sel = np.isin(block.obs.point_index, wanted)
     s_idx, p_idx = block.obs.station_index[sel], block.obs.point_index[sel]
-    x, y = block.obs.xy[sel, 0], block.obs.xy[sel, 1]
-    A = a[s_idx]
-    rows = np.concatenate([A[:, 0:3] - x[:, None] * A[:, 8:11], A[:, 4:7] - y[:, None] * A[:, 8:11]])
-    rhs = np.concatenate([x - A[:, 3], y - A[:, 7]])
+    rows, rhs = ray_equations(block, a, np.flatnonzero(sel))
     pts = np.concatenate([p_idx, p_idx])
     N = np.zeros((n_points, 3, 3))
     b = np.zeros((n_points, 3))
@@ -73,9 +79,7 @@ def leave_one_out(block, a_mm: np.ndarray, rows: np.ndarray) -> tuple[int, float
     both in mm on the image.  Used for a few targets at a time (the gross errors before round 1)."""
     obs = block.obs
     A = a_mm[obs.station_index[rows]]
-    x, y = obs.xy[rows, 0], obs.xy[rows, 1]
-    eq = np.concatenate([A[:, 0:3] - x[:, None] * A[:, 8:11], A[:, 4:7] - y[:, None] * A[:, 8:11]])
-    rhs = np.concatenate([x - A[:, 3], y - A[:, 7]])
+    eq, rhs = ray_equations(block, a_mm, rows)
     ray = np.tile(np.arange(len(rows)), 2)
     best = (int(rows[0]), np.nan, np.inf)
     for k in range(len(rows)):

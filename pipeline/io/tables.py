@@ -25,6 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -223,3 +224,9 @@ def _json_default(value):
     if isinstance(value, (tuple, set)):
         return list(value)
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def point_covariance_matrices(points: pd.DataFrame) -> np.ndarray:
+    """(n, 3, 3) from the contract's cov_XX .. cov_ZZ columns of a points table (m^2)."""
+    c = points[["cov_XX", "cov_XY", "cov_XZ", "cov_YY", "cov_YZ", "cov_ZZ"]].to_numpy()
+    return np.stack([c[:, [0, 1, 2]], c[:, [1, 3, 4]], c[:, [2, 4, 5]]], axis=1)

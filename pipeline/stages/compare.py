@@ -22,7 +22,8 @@ from ..core import congruence, hyperboloid as hb
 from ..errors import PipelineError
 from ..io.paths import BuildPaths
 from ..io.settings import load_settings
-from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
+from ..io.tables import (StageOutputs, point_covariance_matrices, provenance, read_json, read_parquet,
+                         read_provenance)
 
 log = logging.getLogger("pipeline.compare")
 
@@ -37,13 +38,8 @@ def previous_build(project_dir: Path, build_dir: Path, previous: str) -> tuple[P
 
 
 def _epoch(points: pd.DataFrame, summary: dict) -> congruence.Epoch:
-    cov = np.empty((len(points), 3, 3))
-    for i, a in enumerate("XYZ"):
-        for j, b in enumerate("XYZ"):
-            col = f"cov_{a}{b}" if f"cov_{a}{b}" in points else f"cov_{b}{a}"
-            cov[:, i, j] = points[col].to_numpy()
-    return congruence.Epoch(points[["X", "Y", "Z"]].to_numpy(float), cov, float(summary["sigma0"]),
-                            float(summary["redundancy"]))
+    return congruence.Epoch(points[["X", "Y", "Z"]].to_numpy(float), point_covariance_matrices(points),
+                            float(summary["sigma0"]), float(summary["redundancy"]))
 
 
 def read_inputs(project_dir: Path, build_dir: Path) -> dict:

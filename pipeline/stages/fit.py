@@ -38,7 +38,8 @@ from ..errors import PipelineError
 from ..io.csvfiles import read_meridian_table
 from ..io.paths import BuildPaths
 from ..io.settings import load_settings
-from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
+from ..io.tables import (StageOutputs, point_covariance_matrices, provenance, read_json, read_parquet,
+                         read_provenance)
 
 log = logging.getLogger("pipeline.fit")
 
@@ -68,12 +69,6 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
             "datum_kind": summary.get("datum_kind", "free"),
             "settings": settings, "design_table": design_table,
             "inputs": read_provenance(calibrate.points)["inputs"]}
-
-
-def covariances(points: pd.DataFrame) -> np.ndarray:
-    """(n, 3, 3) from the contract's cov_XX .. cov_ZZ columns (m^2)."""
-    c = points[["cov_XX", "cov_XY", "cov_XZ", "cov_YY", "cov_YZ", "cov_ZZ"]].to_numpy()
-    return np.stack([c[:, [0, 1, 2]], c[:, [1, 3, 4]], c[:, [2, 4, 5]]], axis=1)
 
 
 def _nullable(values: np.ndarray | None, n: int):
@@ -207,7 +202,7 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     design, table = settings.design, inputs.get("design_table")
     meridian = (table["height_m"].to_numpy(), table["radius_m"].to_numpy()) if table is not None else (None, None)
     X = points[["X", "Y", "Z"]].to_numpy(float)
-    cov = covariances(points)
+    cov = point_covariance_matrices(points)
     k = settings.fit.outlier_k
     try:
         robust = shell_fit.robust_fit(X, cov, k, max_iterations=max_iterations)
