@@ -171,9 +171,9 @@ def station_tables(block: Block, result: BlockResult) -> tuple[pd.DataFrame, pd.
 
 
 def weak_stations(block: Block, result: BlockResult, stations: pd.DataFrame) -> list[str]:
-    """A warning per station whose targets lie nearly on a line or a plane
-    (:func:`pipeline.core.geometry.target_spread`) or whose projection centre's sigma is beyond
-    :data:`WEAK_CENTRE_FACTOR` times the stations' median: the photograph holds the block weakly there."""
+    """A warning per station whose targets lie nearly on a line (:func:`pipeline.core.geometry.target_spread`)
+    or whose projection centre's sigma is beyond :data:`WEAK_CENTRE_FACTOR` times the stations' median
+    (then also saying whether its targets lie nearly on a plane): the photograph holds the block weakly."""
     X = np.full((len(block.point_ids), 3), np.nan)
     X[result.used_points] = result.norm.points_from_normal(result.solution.X)
     active = result.active
@@ -184,7 +184,9 @@ def weak_stations(block: Block, result: BlockResult, stations: pd.DataFrame) -> 
     out = []
     for k, sid in enumerate(block.station_ids):
         shape = geometry.spread_text(line[k], plane[k])
-        if shape is None and not centre_sigma[k] > WEAK_CENTRE_FACTOR * median:
+        # a plane of targets is no weakness by itself (constraints 2.4 make the DLT a camera; a calibration
+        # field is planar): it is said when the centre's sigma stands out, or when the targets lie on a line
+        if not centre_sigma[k] > WEAK_CENTRE_FACTOR * median and not (shape and "line" in shape):
             continue
         out.append(f"station {sid}: its {count[k]} targets {shape or 'hold its orientation weakly'} (spread ratios "
                    f"{line[k]:.2g}, {plane[k]:.2g}): its projection centre is known to {centre_sigma[k]:.3g} m only "
@@ -321,7 +323,8 @@ def block_tables(stage: str, block: Block, obs: pd.DataFrame, result: BlockResul
     if result.rounds_exhausted:
         summary["warnings"].append(ROUNDS_EXHAUSTED)
     summary["warnings"] += weak_stations(block, result, stations)
-    if not SIGMA0_RANGE[0] <= summary["sigma0"] <= SIGMA0_RANGE[1]:
+    # where round 1 found a model misfit, its warning says why sigma0 is off: not the stated sigmas
+    if not SIGMA0_RANGE[0] <= summary["sigma0"] <= SIGMA0_RANGE[1] and result.misfit is None:
         summary["warnings"].append(
             f"{stage}: sigma0 {summary['sigma0']:.3g}: the residuals are {summary['sigma0']:.3g} times the stated image "
             "sigmas (camera sigma, or sigma_x / sigma_y): correct them; every precision given is scaled by sigma0")
