@@ -34,7 +34,8 @@ from ..progress import progress
 from . import blunders, diagnosis, dlt, normals
 from .consistency import check_control_fit, check_distances
 from .intersection import leave_one_out, station_centres
-from .datum import Datum, choose_minimal_datum, inner_constraint_datum
+from .datum import Datum, choose_minimal_datum, inner_constraint_datum, shape_covariance
+from .datum import shape_modes as datum_shape_modes
 from .localise import localise
 from .gauss_newton import Options, Solution, adjust, point_covariances, precision
 
@@ -334,7 +335,7 @@ def _drop_lost_targets(block, state, is_control, rnd, a, X):
 
 
 def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray, X_m: np.ndarray,
-                 extra: np.ndarray | None = None, quadratic_stop: bool = True) -> BlockResult:
+                 extra: np.ndarray | None = None, quadratic_stop: bool = True, shape_modes: int = 0) -> BlockResult:
     """Adjust the block with rounds of blunder rejection (module docstring).
 
     Parameters
@@ -344,6 +345,7 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
     a_mm : (m, 11) starting DLT parameters, mm / m; X_m : (n, 3) starting points, m (NaN: not intersected,
         left out)
     extra : (g,) starting global parameters (normalised); quadratic_stop : see :class:`Options`
+    shape_modes : how many modes of the shape covariance to find (:func:`pipeline.core.datum.shape_modes`)
 
     Returns
     -------
@@ -408,6 +410,8 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
     if len(block.distance) and len(round_model.distances[0]) < len(block.distance):
         _explain_lost_distances(block, norm.dlt_from_normal(sol.params), state, gross, datum)
     point_covariances(sol)
+    sol.shape_cov = shape_covariance(sol)
+    sol.shape_modes = datum_shape_modes(sol, shape_modes) if shape_modes else None
     if datum.kind == "free":
         sol = inner_constraint_datum(sol, round_model, X_ref[used_points], with_scale=datum.fix_scale)
     return BlockResult(solution=sol, norm=norm, model=round_model, datum=datum, active=state.active,

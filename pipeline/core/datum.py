@@ -79,6 +79,77 @@ def null_space_of_points(X: np.ndarray, with_scale: bool) -> np.ndarray:
     return np.stack(cols, axis=2)
 
 
+def shape_covariance(sol) -> np.ndarray:
+    """(n, 3, 3) point covariances of the block's *shape*: S-transformed to the datum of inner constraints
+    by shifts, rotations and the scale over all object points (scaled by sigma0^2, in the solution's frame).
+
+    What a similarity transformation of the block cannot change.  The comparison of two epochs removes
+    the epochs' datum and scale by a similarity fitted to the stable targets; the contract's covariances
+    keep those parts in every target's 3x3 block (with distances, the scale's uncertainty is most of a
+    radial sigma), and the covariances between targets that would cancel them are not written.  These
+    blocks have them removed (``S C S^T`` with ``S = I - E (E^T E)^-1 E^T``, E the 7 similarity motions of
+    the points, ``C E`` from the factorised normal equations), whatever the block's own datum.
+    Requires :func:`precision` or :func:`point_covariances` first.
+    """
+    topo = sol.topo
+    E_p = null_space_of_points(sol.X, with_scale=True)
+    d = E_p.shape[2]
+    _, F_p = normals.solve_more(topo, sol.reduced, np.zeros((topo.dim, d)), E_p)  # C [0; E_p], whitened
+    M = np.linalg.inv(np.einsum("nid,nie->de", E_p, E_p))
+    EtF = np.einsum("nid,nie->de", E_p, F_p)
+    EM = np.matmul(E_p, M)
+    inner = (sol.point_cov / sol.sigma0 ** 2 - np.matmul(EM, F_p.transpose(0, 2, 1))
+             - np.matmul(F_p, EM.transpose(0, 2, 1)) + np.matmul(np.matmul(EM, EtF), EM.transpose(0, 2, 1)))
+    return sol.sigma0 ** 2 * 0.5 * (inner + inner.transpose(0, 2, 1))
+
+
+SHAPE_MODES = 60  # the shape modes the calibrate stage writes (datum.shape_modes): enough on cet-iasi for zone tests at their level
+MODE_OVERSAMPLING = 8  # extra random directions of the subspace iteration
+MODE_POWER_STEPS = 3  # its power steps (the spectrum falls fast: the first mode carries about 30 %)
+RHS_ELEMENTS = 2e7  # right-hand sides are solved in groups of at most this many (observations x parameters)
+
+
+def shape_modes(sol, k: int = SHAPE_MODES, seed: int = 0) -> np.ndarray:
+    """(n, 3, k) the k largest modes of the block's shape covariance (sigma0^2 included, solution frame):
+    ``S C S^T ~ V V^T`` with ``V[:, :, i] = sqrt(lambda_i) u_i``, S as in :func:`shape_covariance`.
+
+    The errors of a block's targets are correlated over the whole shell: a few smooth patterns (a flare
+    of the meridians, a bending) carry much of each target's variance (on cet-iasi's calibration the
+    first carries 30 % of the trace, the first ten two thirds).  The comparison of two epochs needs them
+    (else its global test counts one such pattern as hundreds of independent target errors).  Found by
+    a randomised subspace iteration on ``S C S^T``, each product a solve with the factorised normal
+    equations; the Nystrom form of the result leaves ``S C S^T - V V^T`` positive semi-definite, so the
+    3x3 blocks that remain beside the modes are covariances.
+    """
+    topo = sol.topo
+    n = topo.n_points
+    E, _ = np.linalg.qr(null_space_of_points(sol.X, with_scale=True).reshape(3 * n, -1))
+    group = max(1, int(RHS_ELEMENTS // max(1, topo.n_obs * (topo.p + topo.g))))
+
+    def apply(Y):  # S C S^T Y, whitened
+        Y = Y - E @ (E.T @ Y)
+        out = np.empty_like(Y)
+        for j in range(0, Y.shape[1], group):
+            part = Y[:, j:j + group]
+            _, F = normals.solve_more(topo, sol.reduced, np.zeros((topo.dim, part.shape[1])),
+                                      part.reshape(n, 3, -1))
+            out[:, j:j + group] = F.reshape(3 * n, -1)
+        return out - E @ (E.T @ out)
+
+    m = min(k + MODE_OVERSAMPLING, 3 * n - E.shape[1])
+    Y = np.random.default_rng(seed).standard_normal((3 * n, m))
+    for _ in range(MODE_POWER_STEPS):
+        Y, _ = np.linalg.qr(apply(Y))
+    Z = apply(Y)
+    core = 0.5 * (Y.T @ Z + Z.T @ Y)
+    w, U = np.linalg.eigh(core)
+    keep = w > w.max() * 1e-12
+    B = Z @ (U[:, keep] / np.sqrt(w[keep]))  # Nystrom: S C S^T ~ B B^T
+    left, sv, _ = np.linalg.svd(B, full_matrices=False)
+    k = min(k, len(sv))
+    return (left[:, :k] * sv[:k] * sol.sigma0).reshape(n, 3, k)
+
+
 def inner_constraint_datum(sol, model, X_ref: np.ndarray, with_scale: bool):
     """Move a free-network solution to the datum of inner constraints over the object points.
 
@@ -106,5 +177,9 @@ def inner_constraint_datum(sol, model, X_ref: np.ndarray, with_scale: bool):
     sol.X = s * sol.X @ R.T + t
     sol.params = model.transform_params(sol.params, s, R, t)
     sol.point_cov = s2 * s * s * np.matmul(np.matmul(R, point_cov), R.T)
+    if sol.shape_cov is not None:
+        sol.shape_cov = s * s * np.matmul(np.matmul(R, sol.shape_cov), R.T)
+    if sol.shape_modes is not None:
+        sol.shape_modes = s * np.einsum("ij,njk->nik", R, sol.shape_modes)
     sol.C_reduced = model.transform_reduced_cov(C_red, s, R, t, sol.params, topo)
     return sol

@@ -91,6 +91,8 @@ class Solution:
     C_reduced: np.ndarray | None = None
     point_cov: np.ndarray | None = None  # (n_points, 3, 3), scaled by sigma0^2
     leverage: np.ndarray | None = None  # (n_obs, 2, 2) whitened
+    shape_cov: np.ndarray | None = None  # (n_points, 3, 3) freed of the similarity motions (datum.shape_covariance)
+    shape_modes: np.ndarray | None = None  # (n_points, 3, k) the largest modes of that covariance (datum.shape_modes)
 
 
 def _linearise(model, params, X, extra, topo, datum_N):

@@ -19,7 +19,7 @@ from ..core.distortion import TERMS
 from ..core.gauss_newton import CONVERGENCE_CRITERION
 from ..errors import PipelineError
 from .paths import BlockFolder, ImportFolder
-from .tables import StageOutputs, provenance, read_json, read_parquet, read_provenance
+from .tables import COV_INDEX, COV_NAMES, StageOutputs, provenance, read_json, read_parquet, read_provenance
 
 DLT_NAMES = [f"a{i + 1}" for i in range(11)]
 # a target whose observations all have redundancy above this in every direction is checked by the test: a
@@ -146,6 +146,10 @@ def points_table(block: Block, result: BlockResult) -> pd.DataFrame:
                            "n_rays": n_rays})
     for axis in "XYZ":
         points[f"sigma_{axis}"] = np.sqrt(points[f"cov_{axis}{axis}"])
+    if sol.shape_cov is not None:  # the covariance of the block's shape (datum.shape_covariance), for compare
+        shape = sol.shape_cov * norm.scale ** 2
+        for (i, k), name in zip(COV_INDEX, COV_NAMES):
+            points[f"shape_{name}"] = shape[:, i, k]
     # internal reliability: the smallest redundancy of any of the target's observations in any direction
     least = np.ones(len(block.point_ids))
     np.minimum.at(least, block.obs.point_index[result.active], result.test.redundancy_min)
@@ -333,8 +337,29 @@ def block_tables(stage: str, block: Block, obs: pd.DataFrame, result: BlockResul
         summary.setdefault(f"sigma_{k}", None)
     points = points_table(block, result)
     summary["points_not_checked"] = int((~points["checked"]).sum())
-    return {"points": points, "stations": stations, "station_covariance": station_cov,
-            "residuals": residuals, "summary": summary}
+    out = {"points": points, "stations": stations, "station_covariance": station_cov, "residuals": residuals,
+           "summary": summary}
+    if result.solution.shape_modes is not None:
+        out["shape_modes"] = shape_modes_table(block, result)
+    return out
+
+
+def shape_modes_table(block: Block, result: BlockResult) -> pd.DataFrame:
+    """One row per point (the rows of points.parquet): ``mode_01_X`` .. ``mode_kk_Z``, m, the largest modes
+    of the shape covariance (:func:`pipeline.core.datum.shape_modes`): ``sum_i v_i v_i^T`` is their part of it."""
+    sol, norm, used = result.solution, result.norm, result.used_points
+    V = sol.shape_modes * norm.scale
+    table = {"point": block.point_ids[used]}
+    for i in range(V.shape[2]):
+        for a, axis in enumerate("XYZ"):
+            table[f"mode_{i + 1:02d}_{axis}"] = V[:, a, i]
+    return pd.DataFrame(table)
+
+
+def shape_modes_matrix(modes: pd.DataFrame) -> np.ndarray:
+    """(n, 3, k) from :func:`shape_modes_table`'s columns."""
+    k = sum(1 for c in modes.columns if c.endswith("_X") and c.startswith("mode_"))
+    return np.stack([modes[[f"mode_{i + 1:02d}_{a}" for a in "XYZ"]].to_numpy(float) for i in range(k)], axis=2)
 
 
 def interior_spread(stations: pd.DataFrame) -> dict:
@@ -351,7 +376,7 @@ def write_block(folder: BlockFolder, out: dict, inputs: dict):
     """The tables of an adjusted block, published together (points.parquet, the Make target, last)."""
     record = provenance(folder.stage, inputs)
     with StageOutputs(folder.folder, record, last=folder.target) as files:
-        for name in BlockFolder.TABLES:
+        for name in BlockFolder.TABLES + (("shape_modes",) if "shape_modes" in out else ()):
             files.parquet(folder.table(name).name, out[name])
         files.json(folder.summary.name, out["summary"] | {"provenance": record})
 

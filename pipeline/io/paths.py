@@ -74,6 +74,7 @@ class BlockFolder(StageFolder):
     stations = folder_file("stations.parquet")
     station_covariance = folder_file("station_covariance.parquet")
     residuals = folder_file("residuals.parquet")
+    shape_modes = folder_file("shape_modes.parquet")  # calibrate only
 
 
 def stage_folder(name: str, stage: str, target: str, doc: str, **files: str) -> type:

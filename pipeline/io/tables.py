@@ -226,7 +226,12 @@ def _json_default(value):
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
-def point_covariance_matrices(points: pd.DataFrame) -> np.ndarray:
-    """(n, 3, 3) from the contract's cov_XX .. cov_ZZ columns of a points table (m^2)."""
-    c = points[["cov_XX", "cov_XY", "cov_XZ", "cov_YY", "cov_YZ", "cov_ZZ"]].to_numpy()
+COV_NAMES = ("cov_XX", "cov_XY", "cov_XZ", "cov_YY", "cov_YZ", "cov_ZZ")  # the contract's points columns
+COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def point_covariance_matrices(points: pd.DataFrame, prefix: str = "") -> np.ndarray:
+    """(n, 3, 3) from the contract's cov_XX .. cov_ZZ columns of a points table (m^2); with ``prefix``
+    "shape_", from the shape covariances the block stages write beside them."""
+    c = points[[prefix + name for name in COV_NAMES]].to_numpy()
     return np.stack([c[:, [0, 1, 2]], c[:, [1, 3, 4]], c[:, [2, 4, 5]]], axis=1)

@@ -29,6 +29,7 @@ import threadpoolctl
 
 from ..core import block as blocks
 from ..core import calibration, intersection
+from ..core.datum import SHAPE_MODES
 from ..core.distortion import TERMS
 from ..io import blocks as block_io
 from ..io.paths import BuildPaths
@@ -91,7 +92,8 @@ def run(tables: dict, triangulated: dict, settings: Settings) -> dict:
         setup = setup_of(settings, block.station_camera)
         norm = blocks.normalisation(block, X_m)
         result = blocks.adjust_block(block, norm, calibration.selfcal_model(block, norm, setup), a_mm, X_m,
-                                     calibration.start_globals(block, setup, a_mm), quadratic_stop=False)
+                                     calibration.start_globals(block, setup, a_mm), quadratic_stop=False,
+                                     shape_modes=SHAPE_MODES)
         cal = calibration.calibration_results(result, setup, block.nominal_c)
         out = block_io.block_tables("calibrate", block, obs, result, {})
         cal["warnings"] = out["summary"]["warnings"] + cal["warnings"]
