@@ -69,6 +69,16 @@ class Bulge:
 
 
 @dataclass(frozen=True)
+class Sector:
+    """A uniform normal displacement (mm, outward positive) of every target between two azimuths (deg,
+    clockwise from ``azimuth_from`` to ``azimuth_to``): a sector of the shell moved as a whole."""
+
+    azimuth_from: float
+    azimuth_to: float
+    amplitude_mm: float
+
+
+@dataclass(frozen=True)
 class Deformation:
     """Known departure of the built shell from the design."""
 
@@ -82,6 +92,7 @@ class Deformation:
         Bulge(300.0, 88.0, 25.0, 5.0),
         Bulge(115.0, 16.0, -50.0, 7.0),
     )
+    sectors: tuple = ()  # Sector displacements (none in the sample)
 
     def normal_displacement_mm(self, tower: Tower, azimuth_deg, height):
         """Displacement (mm) along the design normal, outward positive: bulges and ovalization."""
@@ -94,6 +105,9 @@ class Deformation:
             dtheta = np.radians((az - b.azimuth_deg + 180.0) % 360.0 - 180.0)
             s2 = (r * dtheta) ** 2 + (h - b.height) ** 2
             w = w + b.amplitude_mm * np.exp(-0.5 * s2 / b.radius ** 2)
+        for sector in self.sectors:
+            inside = (az - sector.azimuth_from) % 360.0 < (sector.azimuth_to - sector.azimuth_from) % 360.0
+            w = w + np.where(inside, sector.amplitude_mm, 0.0)
         return w
 
     def axis_offset(self, height):
@@ -480,11 +494,53 @@ def cet_iasi_spec() -> SurveySpec:
     return dataclasses.replace(base, noise_sigma=sigma, apriori_sigma=sigma)
 
 
+def cet_iasi_1985_spec() -> SurveySpec:
+    """A second, SIMULATED epoch of the cet-iasi tower six years on: the same targets and camera, a new
+    set-up of the camera sites (rotated 12.5 degrees, other exposure elevations, its own noise), and a
+    known change of the shell: the bulge at azimuth 45 deg, 30 m grows by 150 mm and spreads (6 to 8 m),
+    the dent at 200 deg, 60 m deepens by 120 mm, a new dent of 120 mm (6 m) at azimuth 250 deg, 50 m, and
+    the axis leans 0.05 mm/m further."""
+    base = cet_iasi_spec()
+    d = base.deformation
+    grown = dataclasses.replace(
+        d, lean_mm_per_m=d.lean_mm_per_m + 0.05,
+        bulges=(dataclasses.replace(d.bulges[0], amplitude_mm=d.bulges[0].amplitude_mm + 150.0, radius=8.0),
+                dataclasses.replace(d.bulges[1], amplitude_mm=d.bulges[1].amplitude_mm - 120.0))
+        + d.bulges[2:] + (Bulge(250.0, 50.0, -120.0, 6.0),))
+    network = dataclasses.replace(base.network, first_site_azimuth_deg=base.network.first_site_azimuth_deg - 12.5,
+                                  exposure_elevations_deg=(13.0, 29.0, 43.0))
+    return dataclasses.replace(base, name="CET Iasi cooling tower, second epoch (simulated)", deformation=grown,
+                               network=network, seed=1985)
+
+
+def true_displacements(earlier: Survey, later: Survey) -> pd.DataFrame:
+    """Per target of both surveys: the true displacement (mm, tower frame) and its component along the
+    design's outward normal, later minus earlier; and ``shape_change_normal_mm``, that component after
+    the similarity (shifts, rotations, scale) that best fits the displacements of the targets whose shell
+    did not change (moved by the lean alone) is taken off: what a comparison in a datum of the targets
+    themselves can see (a tilt of the whole tower it cannot)."""
+    a = earlier.true_points.set_index("point")
+    b = later.true_points.set_index("point")
+    common = a.index.intersection(b.index)
+    a, b = a.loc[common], b.loc[common]
+    dX = b[["X", "Y", "Z"]].to_numpy() - a[["X", "Y", "Z"]].to_numpy()
+    n = later.spec.tower.normal(np.radians(a["azimuth_deg"].to_numpy()), a["height_m"].to_numpy())
+    X1 = a[["X", "Y", "Z"]].to_numpy()
+    still = np.abs(b["normal_displacement_mm"].to_numpy() - a["normal_displacement_mm"].to_numpy()) < 1.0
+    s, R, t = geometry.similarity(X1[still] + dX[still], X1[still], with_scale=True)
+    shape = s * (X1 + dX) @ R.T + t - X1
+    return pd.DataFrame({"point": common, "azimuth_deg": a["azimuth_deg"].to_numpy(), "height_m": a["height_m"].to_numpy(),
+                         "dX_mm": dX[:, 0] * 1e3, "dY_mm": dX[:, 1] * 1e3, "dZ_mm": dX[:, 2] * 1e3,
+                         "normal_displacement_mm": np.einsum("ni,ni->n", dX, n) * 1e3,
+                         "shape_change_normal_mm": np.einsum("ni,ni->n", shape, n) * 1e3})
+
+
 def write_scenario(name: str, folder: Path):
-    """Write a named sample project (``cet-iasi``) into ``folder``."""
-    if name != "cet-iasi":
-        raise ValueError(f"unknown scenario {name!r}; known: cet-iasi")
-    survey = simulate(cet_iasi_spec())
+    """Write a named sample project (``cet-iasi``, ``cet-iasi-1985``) into ``folder``."""
+    if name not in ("cet-iasi", "cet-iasi-1985"):
+        raise ValueError(f"unknown scenario {name!r}; known: cet-iasi, cet-iasi-1985")
+    first = simulate(cet_iasi_spec())
+    survey = first if name == "cet-iasi" else simulate(cet_iasi_1985_spec())
     tower = survey.spec.tower
     project = {"name": "CET Iasi cooling tower (simulated survey)", "site": "CET Iasi, Romania",
                "tower": "natural-draught cooling tower", "epoch": "1979-06-14", "simulated": True,
@@ -492,6 +548,13 @@ def write_scenario(name: str, folder: Path):
                                "section 5: TELEMAR 130 x 180 mm plates, c = 400 mm refocused for 120 m, "
                                "eight camera sites on a circle about 120 m from the tower, six plates per "
                                "site, 932 targets. Known truth in truth/.")}
+    if name == "cet-iasi-1985":
+        project |= {"epoch": "1985-06-12", "description": (
+            "SIMULATED second epoch of the simulated cet-iasi survey: the same targets and camera, the camera "
+            "sites set up again (rotated 12.5 degrees, other elevations, new noise), and a known change of "
+            "the shell since 1979: a bulge grown by 150 mm, a dent deepened by 120 mm, a new 120 mm dent, 0.05 mm/m "
+            "more lean. Known "
+            "truth in truth/ (truth/displacements.csv: the true movement since 1979).")}
     extra = {
         # one TELEMAR, focused once for 120 m (section 5): one interior orientation for all 48 plates
         "calibration": {"interior": "per-camera", "distortion": ["K1", "K2", "K3", "P1", "P2"]},
@@ -503,4 +566,9 @@ def write_scenario(name: str, folder: Path):
                                 "Gould & Kraetzig, Cooling Tower Structures"},
         "fit": {"azimuth_reference_target": AZIMUTH_REFERENCE, "azimuth_sense": "clockwise"},
     }
+    if name == "cet-iasi-1985":
+        extra["monitoring"] = {"previous": "../cet-iasi"}
     write_project(survey, folder, project, extra)
+    if name == "cet-iasi-1985":
+        true_displacements(first, survey).to_csv(Path(folder) / "truth" / "displacements.csv", index=False,
+                                                 float_format="%.6g")

@@ -1,6 +1,11 @@
-"""The compare stage on two simulated epochs of one tower with known truth: the later survey (new camera
-set-up and noise) has one bulge grown by 200 mm.  The movement is found where it exceeds the minimal
-detectable displacement, nothing is found elsewhere, and the outputs have the contract's names."""
+"""The compare stage on simulated epoch pairs of one tower with known truth: each later survey has its own
+camera set-up and noise (its own seed) and a known added deformation.  The movement is found where it
+exceeds what the survey can detect, nothing is found where the shell stayed, the displacements' sigmas
+agree with their actual errors, and the outputs have the contract's names.
+
+Each pair costs two blocks (about 10 s); the error statistics pool several pairs, because one pair's
+errors are dominated by a few shape modes of each block (the largest carries about 30 % of the point
+variance: docs/compare.md), so a single pair's RMS error over RMS sigma scatters by some 15 %."""
 
 from __future__ import annotations
 
@@ -11,70 +16,137 @@ import logging
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.stats
 
 from pipeline import simulate
 from pipeline.__main__ import main as cli
 
-GROWTH_MM = 200.0
 CONTRACT_COLUMNS = ["point", "dX_mm", "dY_mm", "dZ_mm", "displacement_normal_mm", "sigma_displacement_normal_mm",
                     "test_statistic", "significant", "mdd_mm", "azimuth_deg", "height_m"]
+BASE = dataclasses.replace(simulate.cet_iasi_spec(), n_missing=0)
+ALPHA = 0.001  # [monitoring] alpha, the default
+SEEDS = (1, 2, 3, 4)  # the later epochs' seeds; each pair's earlier epoch has seed + 100
 
 
-@pytest.fixture(scope="module")
-def compared(tmp_path_factory):
-    root = tmp_path_factory.mktemp("epochs")
-    base = dataclasses.replace(simulate.cet_iasi_spec(), n_missing=0)
-    d = base.deformation
-    grown = dataclasses.replace(d, bulges=(dataclasses.replace(d.bulges[0], amplitude_mm=d.bulges[0].amplitude_mm
-                                                               + GROWTH_MM),) + d.bulges[1:])
-    t = base.tower
+def grown(deformation: simulate.Deformation) -> simulate.Deformation:
+    """The known change, a few centimetres over a few metres: the first bulge (6 m wide) grows by 80 mm,
+    a new dent of 60 mm (4 m wide)."""
+    b = deformation.bulges[0]
+    return dataclasses.replace(deformation, bulges=(dataclasses.replace(b, amplitude_mm=b.amplitude_mm + 80.0),)
+                               + deformation.bulges[1:] + (simulate.Bulge(250.0, 45.0, -60.0, 4.0),))
+
+
+def quarter_moved(deformation: simulate.Deformation) -> simulate.Deformation:
+    """A quarter of the shell (azimuth 90 to 180 degrees) moved outward by 50 mm as a whole."""
+    return dataclasses.replace(deformation, sectors=(simulate.Sector(90.0, 180.0, 50.0),))
+
+
+def build_pair(root, seed: int, change=None) -> tuple[pd.DataFrame, dict, np.ndarray]:
+    """Two simulated epochs (earlier seed + 100, later ``seed`` with ``change`` applied to the deformation)
+    through import .. calibrate (and the earlier's fit), then compare; the displacements table, the summary
+    and the true normal displacements (mm, rows of the table)."""
+    t = BASE.tower
     extra = {"design": {"shape": "hyperboloid", "throat_radius": t.throat_radius, "c": t.c,
                         "throat_height": t.throat_height, "bottom_height": t.bottom_height,
                         "top_height": t.top_height, "wall_thickness": t.wall_thickness}}
-    simulate.write_project(simulate.simulate(base), root / "tower-1979", {"name": "t", "epoch": "1979-06-14"}, extra)
-    simulate.write_project(simulate.simulate(dataclasses.replace(base, deformation=grown, seed=1985)),
-                           root / "tower-1985", {"name": "t", "epoch": "1985-06-14"},
-                           extra | {"monitoring": {"previous": "../tower-1979"}})
+    later = dataclasses.replace(BASE, seed=seed, deformation=change(BASE.deformation) if change else BASE.deformation)
+    early, late = root / "early", root / "late"
+    simulate.write_project(simulate.simulate(dataclasses.replace(BASE, seed=seed + 100)), early,
+                           {"name": "t", "epoch": "1979-06-14"}, extra)
+    simulate.write_project(simulate.simulate(later), late, {"name": "t", "epoch": "1985-06-14"},
+                           extra | {"monitoring": {"previous": "../early"}})
     logging.getLogger("pipeline").setLevel(logging.ERROR)
     try:
         for stage in ("import", "triangulate", "calibrate", "fit"):
-            assert cli([stage, str(root / "tower-1979"), "--build", str(root / "build" / "tower-1979")]) == 0
+            assert cli([stage, str(early), "--build", str(root / "build" / "early")]) == 0
         for stage in ("import", "triangulate", "calibrate", "compare"):
-            assert cli([stage, str(root / "tower-1985"), "--build", str(root / "build" / "tower-1985")]) == 0
+            assert cli([stage, str(late), "--build", str(root / "build" / "late")]) == 0
     finally:
         logging.getLogger("pipeline").setLevel(logging.NOTSET)
-    out = root / "build" / "tower-1985" / "compare"
+    out = root / "build" / "late" / "compare"
     table = pd.read_parquet(out / "displacements.parquet")
-    truths = [pd.read_csv(root / e / "truth" / "points.csv").set_index("point") for e in ("tower-1979", "tower-1985")]
+    truths = [pd.read_csv(e / "truth" / "points.csv").set_index("point") for e in (early, late)]
     true = (truths[1]["normal_displacement_mm"] - truths[0]["normal_displacement_mm"]).reindex(table["point"])
     return table, json.loads((out / "summary.json").read_text()), true.to_numpy()
 
 
-def test_outputs_follow_the_contract(compared):
-    table, summary, _ = compared
+@pytest.fixture(scope="module")
+def changed(tmp_path_factory):
+    return [build_pair(tmp_path_factory.mktemp(f"grown{seed}"), seed, grown) for seed in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def unchanged(tmp_path_factory):
+    return [build_pair(tmp_path_factory.mktemp(f"same{seed}"), seed) for seed in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def sector(tmp_path_factory):
+    return build_pair(tmp_path_factory.mktemp("sector"), 7, quarter_moved)
+
+
+def test_outputs_follow_the_contract(changed):
+    table, summary, _ = changed[0]
     assert list(table.columns[:len(CONTRACT_COLUMNS)]) == CONTRACT_COLUMNS
     for key in ("epoch", "previous_epoch", "years", "n_compared", "n_significant", "datum_points", "global_test"):
         assert key in summary
     assert set(summary["global_test"]) >= {"statistic", "critical_value", "alpha", "congruent"}
     assert summary["n_compared"] == len(table) >= 930 and abs(summary["years"] - 6.0) < 0.01
     assert summary["n_significant"] == int(table["significant"].sum())
+    assert summary["covariances"].startswith("shape")
 
 
-def test_the_grown_bulge_is_found_and_nothing_else(compared):
-    table, summary, true = compared
-    significant = table["significant"].to_numpy()
-    assert significant[np.abs(true) > 1.2 * table["mdd_mm"].to_numpy()].all()
-    assert not significant[np.abs(true) < 10.0].any()  # no false alarm on the 900-odd targets that stayed
-    assert summary["datum_points"] >= len(table) - 20
-    found = table[significant]
-    z = (found["displacement_normal_mm"] - true[significant]) / found["sigma_displacement_normal_mm"]
-    assert (np.abs(z) < 3).all()
+def test_moved_targets_are_found_and_unmoved_ones_are_not(changed):
+    """At most 2 % of the targets that did not move are flagged; at least 90 % of those that moved by
+    more than four times their displacement sigma are (pooled over the pairs)."""
+    still = moved = still_flagged = moved_found = 0
+    for table, _, true in changed:
+        significant = table["significant"].to_numpy()
+        sigma = table["sigma_displacement_normal_mm"].to_numpy()
+        stayed, far = np.abs(true) < 1.0, np.abs(true) > 4 * sigma
+        still, moved = still + stayed.sum(), moved + far.sum()
+        still_flagged += significant[stayed].sum()
+        moved_found += significant[far].sum()
+    assert moved >= 12 and still >= 3000
+    assert still_flagged <= 0.02 * still, (still_flagged, still)
+    assert moved_found >= 0.9 * moved, (moved_found, moved)
 
 
-def test_the_sigmas_are_on_the_safe_side(compared):
-    """Without the covariances between targets (not in the blocks' outputs) each displacement's sigma
-    keeps its epochs' datum and scale parts: the actual errors come out smaller, not larger (measured
-    std 0.68; docs/compare.md)."""
-    table, _, true = compared
-    z = (table["displacement_normal_mm"] - true) / table["sigma_displacement_normal_mm"]
-    assert abs(np.mean(z)) < 0.15 and 0.5 < np.std(z) <= 1.05
+def test_displacement_sigmas_match_the_actual_errors(changed):
+    """RMS of (displacement - truth) over RMS of its sigma within [0.8, 1.25], pooled over the pairs."""
+    err2, var = [], []
+    for table, _, true in changed:
+        err2.append((table["displacement_normal_mm"].to_numpy() - true) ** 2)
+        var.append(table["sigma_displacement_normal_mm"].to_numpy() ** 2)
+    ratio = np.sqrt(np.mean(np.concatenate(err2)) / np.mean(np.concatenate(var)))
+    assert 0.8 <= ratio <= 1.25, ratio
+
+
+def test_no_change_passes_the_global_test(unchanged):
+    """Pairs of the same shell: the global test is congruent at alpha (the chance that one of four
+    fails is 0.4 %), and nothing is significant beyond what alpha0 allows."""
+    for table, summary, _ in unchanged:
+        g = summary["global_test"]
+        assert g["congruent"] and g["statistic"] < g["critical_value"], g
+        assert table["significant"].sum() <= 2
+    # the statistics scatter around one as F(h, f) says, not around 0.7 as with the datum left in
+    stats = np.array([s["global_test"]["statistic"] for _, s, _ in unchanged])
+    assert 0.85 < stats.mean() < 1.15, stats
+
+
+def test_a_moved_quarter_does_not_drag_the_rest(sector):
+    """A quarter of the shell moved outward by 50 mm as a whole (about two sigma per target in the full
+    3x3 covariances): the global test finds the change and the unmoved targets stay within their sigmas
+    of zero (no share of the 50 mm passed to them through the datum).
+
+    What this pair does not show: the quarter found.  Here the comparison puts its median movement at
+    13 mm; the epochs' shape modes, fitted to a datum that still holds part of the quarter, take up the
+    rest (docs/compare.md, "A part of the shell moving as a whole")."""
+    table, summary, true = sector
+    z = table["displacement_normal_mm"].to_numpy() / table["sigma_displacement_normal_mm"].to_numpy()
+    stayed = np.abs(true) < 1.0
+    assert stayed.sum() > 600 and not summary["global_test"]["congruent"]
+    assert np.sqrt(np.mean(z[stayed] ** 2)) < 1.25
+    assert abs(np.mean(z[stayed])) < 0.25
+    assert table["significant"].to_numpy()[stayed].sum() <= 0.02 * stayed.sum()
+    assert np.mean(table["displacement_normal_mm"].to_numpy()[~stayed]) > 0.0

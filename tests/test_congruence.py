@@ -84,3 +84,48 @@ def test_given_stable_targets_are_the_first_datum():
     result = congruence.compare(early, late, stable=stable)
     assert result.congruent and (result.datum == stable).all()
     assert result.significant[100:140].mean() > 0.9
+
+
+def smooth_modes(X, k, amplitude, rng):
+    """(n, 3, k) smooth error patterns of a block (quadratic in the position: no similarity can take them
+    up; random mixtures), each of RMS ``amplitude`` per coordinate: what a network's weak shape modes
+    look like."""
+    x = (X - X.mean(0)) / np.abs(X - X.mean(0)).max(0)
+    basis = np.column_stack([x ** 2, x[:, [0]] * x[:, [2]], x[:, [1]] * x[:, [2]], x[:, [0]] * x[:, [1]]])
+    V = np.einsum("nb,bdk->ndk", basis, rng.normal(size=(basis.shape[1], 3, k)))
+    return V * amplitude / np.sqrt(np.mean(V ** 2, axis=(0, 1)))
+
+
+def epochs_with_modes(rng, k=6, amplitude=0.03):
+    """Two epochs whose errors are per-target noise plus a few shared smooth modes (known to the test)."""
+    X, _ = hyperboloid_targets(rng)
+    D1, D2 = random_covariances(rng, len(X), (0.004, 0.008)), random_covariances(rng, len(X), (0.004, 0.008))
+    V1, V2 = smooth_modes(X, k, amplitude, rng), smooth_modes(X, k, amplitude, rng)
+    X1, _ = observe(rng, X + np.einsum("nik,k->ni", V1, rng.normal(size=k)), D1)
+    X2, _ = observe(rng, X + np.einsum("nik,k->ni", V2, rng.normal(size=k)), D2)
+    full = [D + np.einsum("nik,njk->nij", V, V) for D, V in ((D1, V1), (D2, V2))]
+    return X1, X2, full, (V1, V2)
+
+
+def test_shared_modes_keep_the_global_test_at_its_level():
+    """Errors shared by all targets of an epoch (a block's shape modes): with the modes given, T scatters as
+    F(h, f) says and the false-alarm rate is alpha; with each target's 3x3 covariance alone (the modes' part
+    in it, the correlations left out), a mode counts as hundreds of independent errors: T scatters several
+    times wider and the test fails more often than alpha."""
+    rng = np.random.default_rng(11)
+    alpha, trials = 0.05, 150
+    T = {"with": [], "without": []}
+    alarms = {"with": 0, "without": 0}
+    for _ in range(trials):
+        X1, X2, (C1, C2), (V1, V2) = epochs_with_modes(rng)
+        for key, modes in (("with", (V1, V2)), ("without", (None, None))):
+            r = congruence.compare(congruence.Epoch(X1, C1, 1.0, 4000.0, modes[0]),
+                                   congruence.Epoch(X2, C2, 1.0, 4000.0, modes[1]), alpha=alpha)
+            T[key].append(r.first_statistic)
+            alarms[key] += not r.congruent
+    h = r.first_dof
+    expected = np.sqrt(2.0 / h + 2.0 / 8000.0)  # the standard deviation of F(h, f) near 1
+    low, high = scipy.stats.binom.ppf([0.001, 0.999], trials, alpha)
+    assert low <= alarms["with"] <= high, alarms
+    assert 0.75 < np.std(T["with"]) / expected < 1.3
+    assert np.std(T["without"]) > 2.5 * expected and alarms["without"] > high, (np.std(T["without"]), alarms)

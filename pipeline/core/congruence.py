@@ -1,32 +1,41 @@
 """Has the tower moved between two surveys?  The congruence test of two epochs (the Hannover / Pelzer
 approach of geodetic deformation analysis), for the compare stage.
 
-Each epoch is an adjusted block with its own datum (inner constraints, or control) and its points'
-a-posteriori 3x3 covariances.  The comparison:
+Each epoch is an adjusted block with its own datum (inner constraints, or control): its targets, their
+*shape* covariances (3x3 per target, the block's datum and scale removed: ``datum.shape_covariance``) and
+the largest modes of that covariance, ``V`` (n, 3, k): the few smooth patterns (a flare of the meridians,
+a bending) in which a block's targets err together.  Per epoch ``C = D + V V'`` over all targets, D
+block-diagonal (what the modes leave per target).  The comparison:
 
 1. **Datum by the stable targets.**  The displacements ``d_i = X2_i - X1_i`` (the later epoch first
-   moved onto the earlier by the similarity of the common targets) are freed of a small similarity ``t``
-   (three shifts, three rotations about the common targets' centroid, the scale) fitted to the datum
-   targets in the weights of their displacements' cofactors: the S-transformation onto the datum targets.
-   The scale is part of it: each epoch's scale comes from two or three distances whose end points are
-   intersected to about 1e-3 of their length, so a scale difference of that order is survey noise, not a
-   uniform growth of the shell (a growth below about 0.3 % cannot be told from it).
-2. **Global test.**  ``Omega = sum over the datum targets of (d_i - G_i t)' Q_i^-1 (d_i - G_i t)``, the
-   quadratic form of the displacements in their (pseudo-)inverse cofactors, with ``h = 3 n_D - 7``
-   degrees of freedom; ``T = Omega / (h s0^2)`` against F(h, f) at alpha, ``s0^2`` the epochs' pooled
-   variance factor ``(r1 s1^2 + r2 s2^2) / (r1 + r2)`` and ``f = r1 + r2``.
-3. **Localisation.**  While the datum targets are not congruent, or the target whose leaving the datum
-   lowers Omega most lowers it by more than a single target's test allows (chi-square(3) at alpha0: the
-   global test alone misses the last few of a local movement), that target is taken out of the datum
-   (it moved); the test is repeated on the rest.
-4. **Per target.**  Every target's displacement after the final datum, with its covariance (its own plus
-   the datum's, or minus it for a datum target), tested alone: ``T_i = d_i' C_i^-1 d_i / 3`` against
-   F(3, f) at alpha0; the displacement along the outward shell normal with its sigma; the minimal
-   detectable displacement along the normal (Baarda: the non-centrality of the 3-dof test at alpha0 and
-   the power, ``delta0 = sqrt(lambda0 / (n' C_i^-1 n))``).
+   moved onto the earlier by the similarity of the common targets) are fitted, over the datum targets,
+   by a small similarity ``t`` (three shifts, three rotations about the common targets' centroid, the
+   scale) and the amplitudes ``a`` of both epochs' modes, the amplitudes with a unit prior (random
+   effects), in the weights ``D^-1``: the S-transformation onto the datum targets, in the full
+   covariance ``D + V V'`` (Woodbury).  The scale is part of it: each epoch's scale comes from two or three
+   distances whose end points are intersected to about 1e-3 of their length, so a scale difference of
+   that order is survey noise, not a uniform growth of the shell.
+2. **Global test.**  ``Omega = e' D^-1 e + a' a`` of the datum targets' residuals e (the quadratic form
+   of the displacements in their full covariance), ``h = 3 n_D - 7`` degrees of freedom;
+   ``T = Omega / (h s0^2)`` against F(h, f) at alpha, ``s0^2`` the epochs' pooled variance factor
+   ``(r1 s1^2 + r2 s2^2) / (r1 + r2)`` and ``f = r1 + r2``.  Without the modes T scattered from 0.75
+   to 1.5 over pairs of the same shell (one mode counted as hundreds of independent target errors).
+3. **Localisation.**  Zones first, once the first global test has found a change (parts of the
+   shell, given by the caller): while the zone that the similarity alone ranks first (its share of
+   Omega, in each target's whole covariance, over chi-square(3 k) at alpha0) lowers that Omega by more
+   than chi-square(3 k) allows, it leaves the datum.  Then targets: while the datum is not congruent or
+   the first-ranked target's share of Omega (modes included) exceeds chi-square(3) at alpha0, it leaves.
+   The ranking leaves the modes out because they would absorb a part of the shell that moved as a whole
+   while it is still in the datum; the decisions keep them, so that the tests are at their level.
+4. **Per target.**  Every target's displacement after the final datum (``d - G t - V a``), with its
+   covariance (its own D plus the datum's and the modes' estimation error ``[G V] N^-1 [G V]'``, or minus
+   it for a datum target), tested alone: ``T_i = d_i' C_i^-1 d_i / 3`` against F(3, f) at alpha0; the
+   displacement along the outward shell normal with its sigma; the minimal detectable displacement along
+   the normal (Baarda: the non-centrality of the 3-dof test at alpha0 and the power,
+   ``delta0 = sqrt(lambda0 / (n' C_i^-1 n))``).
 
-The covariances between targets are not part of the blocks' outputs (3x3 per target): they are taken as
-zero.  What they mostly carry, the datum and scale of each epoch, the S-transformation removes.
+The correlations the modes leave out are taken as zero (with 60 modes per epoch on cet-iasi, the zones'
+shares of Omega are at their chi-square level: docs/compare.md).
 """
 
 from __future__ import annotations
@@ -45,12 +54,14 @@ MIN_DATUM_SHARE = 0.25  # the datum needs at least this share of the common targ
 
 @dataclass
 class Epoch:
-    """One survey's adjusted targets: X (n, 3) m, cov (n, 3, 3) m^2 a posteriori, sigma0, redundancy."""
+    """One survey's adjusted targets: X (n, 3) m, cov (n, 3, 3) m^2 a posteriori, sigma0, redundancy, and
+    optionally the largest modes of the block's covariance, modes (n, 3, k) m (``cov`` includes their part)."""
 
     X: np.ndarray
     cov: np.ndarray
     sigma0: float
     redundancy: float
+    modes: np.ndarray | None = None
 
 
 @dataclass
@@ -89,34 +100,141 @@ def helmert_columns(X: np.ndarray) -> np.ndarray:
     return G
 
 
-def _fit(d, W, G, use):
-    """The similarity t (7,) fitted to the displacements of ``use`` in weights W; its normal matrix."""
-    N = np.einsum("nji,njk,nkl->il", G[use], W[use], G[use])
-    b = np.einsum("nji,njk,nk->i", G[use], W[use], d[use])
+def _fit(d, W, G, use, prior):
+    """The similarity and the mode amplitudes t (7 + m,) fitted to the displacements of ``use`` in weights W,
+    the amplitudes with their prior (unit variance: ``prior`` is 0 for the similarity, 1 for a mode);
+    its normal matrix."""
+    A = G[use]
+    WA = np.matmul(W[use], A)
+    p = A.shape[2]
+    N = A.reshape(-1, p).T @ WA.reshape(-1, p) + np.diag(prior)
+    b = WA.reshape(-1, p).T @ d[use].reshape(-1)
     return np.linalg.solve(N, b), N
 
 
-def _omega(d, W, G, use):
-    t, N = _fit(d, W, G, use)
+def _omega(d, W, G, use, prior):
+    """The quadratic form of the datum targets' displacements after the fit (the mode amplitudes' prior
+    included: with them it is the form in the full covariance, by the Woodbury identity)."""
+    t, N = _fit(d, W, G, use, prior)
     e = d[use] - np.einsum("nij,j->ni", G[use], t)
-    return float(np.einsum("ni,nij,nj->", e, W[use], e)), t, N
+    return float(np.einsum("ni,nij,nj->", e, W[use], e) + np.sum(prior * t * t)), t, N
 
 
-def _leave_one_out_omegas(d, W, G, use):
-    """Omega of the datum without each of its targets, for all of them at once (downdated normals)."""
+def _leave_group_out_omegas(d, W, G, use, groups, prior):
+    """Omega of the datum without each group of its targets (``groups``: a label per target), for all groups
+    at once (downdated normals); the labels present, their Omegas and their targets' counts."""
     idx = np.flatnonzero(use)
-    GtW = np.einsum("nji,njk->nik", G[idx], W[idx])  # (m, 6, 3)
-    Nj = np.einsum("nik,nkl->nil", GtW, G[idx])
-    bj = np.einsum("nik,nk->ni", GtW, d[idx])
-    dd = np.einsum("ni,nij,nj->n", d[idx], W[idx], d[idx])
-    N, b, total = Nj.sum(0), bj.sum(0), dd.sum()
+    labels, g = np.unique(groups[idx], return_inverse=True)
+    GtW = np.einsum("nji,njk->nik", G[idx], W[idx])  # (m, 7 + modes, 3)
+    p = G.shape[2]
+    Nj = np.zeros((len(labels), p, p))
+    bj = np.zeros((len(labels), p))
+    dd = np.zeros(len(labels))
+    np.add.at(Nj, g, np.einsum("nik,nkl->nil", GtW, G[idx]))
+    np.add.at(bj, g, np.einsum("nik,nk->ni", GtW, d[idx]))
+    np.add.at(dd, g, np.einsum("ni,nij,nj->n", d[idx], W[idx], d[idx]))
+    N, b, total = Nj.sum(0) + np.diag(prior), bj.sum(0), dd.sum()
     Nm, bm = N[None] - Nj, b[None] - bj
     tm = np.linalg.solve(Nm, bm[:, :, None])[:, :, 0]
-    return idx, total - dd - np.einsum("ni,ni->n", bm, tm)
+    return labels, total - dd - np.einsum("ni,ni->n", bm, tm), np.bincount(g)
+
+
+def _localise(rank, moved, use, groups, min_datum):
+    """Take groups of targets out of the datum (``use``, in place): the group that ``rank(use, groups)``
+    puts first (labels, scores, counts), while ``moved(use, members)`` says it moved; the labels taken out."""
+    removed = []
+    while use.sum() > min_datum:
+        labels, score, counts = rank(use, groups)
+        k = int(np.argmax(score))
+        members = groups == labels[k]
+        if use.sum() - counts[k] < min_datum or not moved(use, members):
+            break
+        use[members] = False
+        removed.append(labels[k])
+    return removed
+
+
+@dataclass
+class _Pair:
+    """The displacements of two epochs in the earlier one's frame and what the tests weigh them with (cofactor
+    units): d (n, 3); Q (n, 3, 3) what the modes leave per target and W its inverse; V (n, 3, m) both epochs'
+    modes; G (n, 3, 7 + m) the similarity's and the modes' columns; prior (7 + m,) 0 for the similarity, 1 for
+    a mode; s0sq the pooled variance factor, f its degrees of freedom."""
+
+    d: np.ndarray
+    Q: np.ndarray
+    W: np.ndarray
+    V: np.ndarray
+    G: np.ndarray
+    prior: np.ndarray
+    s0sq: float
+    f: float
+
+
+def _pair(early: Epoch, late: Epoch) -> _Pair:
+    n = len(early.X)
+    scale, R, t0 = similarity(late.X, early.X, with_scale=True)  # a first similarity of all common targets
+    X2 = scale * late.X @ R.T + t0
+    C2 = scale ** 2 * np.einsum("ij,njk,lk->nil", R, late.cov, R)
+    f = float(early.redundancy + late.redundancy)
+    s0sq = (early.redundancy * early.sigma0 ** 2 + late.redundancy * late.sigma0 ** 2) / f
+    modes = [np.zeros((n, 3, 0)) if e.modes is None else e.modes / e.sigma0 for e in (early, late)]
+    modes[1] = scale * np.einsum("ij,njk->nik", R, modes[1])
+    V = np.concatenate(modes, axis=2)
+    Q = early.cov / early.sigma0 ** 2 + C2 / late.sigma0 ** 2 - np.einsum("nik,njk->nij", V, V)
+    return _Pair(d=X2 - early.X, Q=Q, W=np.linalg.inv(Q), V=V,
+                 G=np.concatenate([helmert_columns(early.X), V], axis=2),
+                 prior=np.r_[np.zeros(HELMERT), np.ones(V.shape[2])], s0sq=s0sq, f=f)
+
+
+def _global_test(p: _Pair, mask: np.ndarray, alpha: float) -> tuple[float, float]:
+    """T of the datum ``mask`` and its critical value."""
+    h = 3 * int(mask.sum()) - HELMERT
+    omega, _, _ = _omega(p.d, p.W, p.G, mask, p.prior)
+    return omega / (h * p.s0sq), float(scipy.stats.f.isf(alpha, h, p.f))
+
+
+def _estimate(p: _Pair, mask: np.ndarray):
+    """Displacements after the datum ``mask`` (similarity and modes taken off), their covariances (a datum
+    target's residual, any other's prediction) and the per-target statistics."""
+    _, t, N = _omega(p.d, p.W, p.G, mask, p.prior)
+    d_s = p.d - np.einsum("nij,j->ni", p.G, t)
+    datum_part = np.einsum("nij,jk,nlk->nil", p.G, np.linalg.inv(N), p.G)
+    cov = (p.Q + np.where(mask[:, None, None], -1.0, 1.0) * datum_part) * p.s0sq
+    return d_s, cov, np.einsum("ni,nij,nj->n", d_s, np.linalg.inv(cov), d_s) / 3.0
+
+
+def _localisation(p: _Pair, use: np.ndarray, zones, alpha: float, alpha0: float, min_datum: int):
+    """Take the moved zones (``zones`` None: none), then the moved targets, out of the datum ``use`` (in
+    place; module docstring, step 3).  Ranked by the similarity alone, in each target's whole cofactors (the modes, fitted to a
+    datum that still holds a moving part of the shell, would take up part of its movement); decided with
+    the modes, so that the tests are at their level."""
+    n = len(p.d)
+    W_rank = np.linalg.inv(p.Q + np.einsum("nik,njk->nij", p.V, p.V))
+    G_rank, no_prior = p.G[:, :, :HELMERT], np.zeros(HELMERT)
+
+    def rank(mask, groups):
+        labels, without, counts = _leave_group_out_omegas(p.d, W_rank, G_rank, mask, groups, no_prior)
+        omega, _, _ = _omega(p.d, W_rank, G_rank, mask, no_prior)
+        return labels, (omega - without) / scipy.stats.chi2.isf(alpha0, 3 * counts), counts
+
+    def zone_moved(mask, members):  # the zone's share of Omega (similarity alone) tested alone at alpha0
+        share = (_omega(p.d, W_rank, G_rank, mask, no_prior)[0]
+                 - _omega(p.d, W_rank, G_rank, mask & ~members, no_prior)[0])
+        return share > scipy.stats.chi2.isf(alpha0, 3 * int((mask & members).sum())) * p.s0sq
+
+    def target_moved(mask, members):  # the datum is not congruent, or the target's share alone says so
+        statistic, critical = _global_test(p, mask, alpha)
+        share = _omega(p.d, p.W, p.G, mask, p.prior)[0] - _omega(p.d, p.W, p.G, mask & ~members, p.prior)[0]
+        return statistic > critical or share > scipy.stats.chi2.isf(alpha0, 3) * p.s0sq
+
+    if zones is not None:
+        _localise(rank, zone_moved, use, np.asarray(zones), min_datum)
+    _localise(rank, target_moved, use, np.arange(n), min_datum)
 
 
 def compare(early: Epoch, late: Epoch, alpha: float = 0.001, alpha0: float = 0.001,
-            stable: np.ndarray | None = None) -> Comparison:
+            stable: np.ndarray | None = None, zones: np.ndarray | None = None) -> Comparison:
     """Compare two epochs of the same targets (rows correspond).
 
     Parameters
@@ -124,50 +242,24 @@ def compare(early: Epoch, late: Epoch, alpha: float = 0.001, alpha0: float = 0.0
     early, late : the epochs
     alpha : the global test's level; alpha0 : the per-target test's level
     stable : (n,) bool, the targets known to be stable (the first datum; default all)
+    zones : (n,) labels of neighbouring targets (parts of the shell), for the zone step of the localisation
     """
-    n = len(early.X)
-    scale, R, t0 = similarity(late.X, early.X, with_scale=True)  # a first similarity of all common targets
-    X2 = scale * late.X @ R.T + t0
-    C2 = scale ** 2 * np.einsum("ij,njk,lk->nil", R, late.cov, R)
-    f = float(early.redundancy + late.redundancy)
-    s0sq = (early.redundancy * early.sigma0 ** 2 + late.redundancy * late.sigma0 ** 2) / f
-    Q = early.cov / early.sigma0 ** 2 + C2 / late.sigma0 ** 2  # cofactors of the displacements
-    W = np.linalg.inv(Q)
-    d = X2 - early.X
-    G = helmert_columns(early.X)
-    use = np.ones(n, bool) if stable is None else np.asarray(stable, bool).copy()
-
-    def global_test(mask):
-        h = 3 * int(mask.sum()) - HELMERT
-        omega, _, _ = _omega(d, W, G, mask)
-        return omega / (h * s0sq), float(scipy.stats.f.isf(alpha, h, f))
-
-    first_use = use.copy()
-    first, first_critical = global_test(use)
-    statistic, critical, removed = first, first_critical, []
-    min_datum = max(3, int(np.ceil(MIN_DATUM_SHARE * n)))
-    single = float(scipy.stats.chi2.isf(alpha0, 3)) * s0sq  # one target's share of Omega, tested alone
-    while use.sum() > min_datum:
-        idx, without = _leave_one_out_omegas(d, W, G, use)
-        omega, _, _ = _omega(d, W, G, use)
-        share = omega - without
-        k = int(np.argmax(share))
-        if statistic <= critical and share[k] <= single:
-            break
-        use[idx[k]] = False
-        removed.append(int(idx[k]))
-        statistic, critical = global_test(use)
-    _, t, N = _omega(d, W, G, use)
-    d_s = d - np.einsum("nij,j->ni", G, t)
-    Ninv = np.linalg.inv(N)
-    datum_part = np.einsum("nij,jk,nlk->nil", G, Ninv, G)
-    cov = (Q + np.where(use[:, None, None], -1.0, 1.0) * datum_part) * s0sq
-    Cinv = np.linalg.inv(cov)
-    stat = np.einsum("ni,nij,nj->n", d_s, Cinv, d_s) / 3.0
-    significant = stat > scipy.stats.f.isf(alpha0, 3, f)
+    p = _pair(early, late)
+    n = len(p.d)
+    first_use = np.ones(n, bool) if stable is None else np.asarray(stable, bool).copy()
+    use = first_use.copy()
+    first, first_critical = _global_test(p, use, alpha)
+    zones = zones if first > first_critical else None  # zones only once the global test found a change
+    _localisation(p, use, zones, alpha, alpha0, max(3, int(np.ceil(MIN_DATUM_SHARE * n))))
+    statistic, critical = _global_test(p, use, alpha)
+    d_s, cov, stat = _estimate(p, use)
+    removed = sorted((int(i) for i in np.flatnonzero(first_use & ~use)), key=lambda i: -stat[i])
+    significant = stat > scipy.stats.f.isf(alpha0, 3, p.f)
     return Comparison(d=d_s, cov=cov, datum=use, statistic=stat, significant=significant,
                       global_statistic=float(statistic), global_critical=float(critical), first_statistic=float(first),
-                      first_critical=float(first_critical), first_dof=3 * int(first_use.sum()) - HELMERT, congruent=bool(first <= first_critical), removed=removed, s0_pooled=float(np.sqrt(s0sq)), dof=int(round(f)), alpha=alpha, alpha0=alpha0)
+                      first_critical=float(first_critical), first_dof=3 * int(first_use.sum()) - HELMERT,
+                      congruent=bool(first <= first_critical), removed=removed, s0_pooled=float(np.sqrt(p.s0sq)),
+                      dof=int(round(p.f)), alpha=alpha, alpha0=alpha0)
 
 
 def noncentrality(alpha0: float, power: float, dof: int) -> float:

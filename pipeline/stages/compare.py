@@ -22,6 +22,7 @@ from ..core import congruence, hyperboloid as hb
 from ..errors import PipelineError
 from ..io.paths import BuildPaths
 from ..io.settings import load_settings
+from ..io.blocks import shape_modes_matrix
 from ..io.tables import (StageOutputs, point_covariance_matrices, provenance, read_json, read_parquet,
                          read_provenance)
 
@@ -29,6 +30,8 @@ log = logging.getLogger("pipeline.compare")
 
 STAGE = "compare"
 MIN_COMMON = 10  # fewer common targets cannot say whether the tower moved
+ZONE_SECTOR_DEG = 45.0  # the zones of the localisation: sectors of this width (from azimuth 0) ...
+ZONE_BANDS = 3  # ... times this many height bands of equal target counts
 
 
 def previous_build(project_dir: Path, build_dir: Path, previous: str) -> tuple[Path, Path]:
@@ -37,9 +40,22 @@ def previous_build(project_dir: Path, build_dir: Path, previous: str) -> tuple[P
     return folder, Path(build_dir).resolve().parent / folder.name
 
 
-def _epoch(points: pd.DataFrame, summary: dict) -> congruence.Epoch:
-    return congruence.Epoch(points[["X", "Y", "Z"]].to_numpy(float), point_covariance_matrices(points),
-                            float(summary["sigma0"]), float(summary["redundancy"]))
+def _epoch(points: pd.DataFrame, summary: dict, prefix: str, modes: pd.DataFrame | None) -> congruence.Epoch:
+    V = None if modes is None or not prefix else shape_modes_matrix(modes.loc[points.index])
+    return congruence.Epoch(points[["X", "Y", "Z"]].to_numpy(float), point_covariance_matrices(points, prefix),
+                            float(summary["sigma0"]), float(summary["redundancy"]), V)
+
+
+def _modes(folder) -> pd.DataFrame | None:
+    """The block's shape modes by point, where the calibrate stage wrote them."""
+    path = folder.shape_modes
+    return read_parquet(path).set_index("point") if path.is_file() else None
+
+
+def covariance_prefix(*points: pd.DataFrame) -> str:
+    """"shape_": both blocks wrote their shape covariances (datum and scale removed); else "" (the full
+    3x3 covariances, which keep each epoch's datum and scale: sigmas on the safe side)."""
+    return "shape_" if all("shape_cov_XX" in p.columns for p in points) else ""
 
 
 def read_inputs(project_dir: Path, build_dir: Path) -> dict:
@@ -56,11 +72,25 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
     here, there = BuildPaths(build_dir), BuildPaths(prev_build)
     return {"settings": settings, "previous_settings": load_settings(prev_dir / "project.toml"),
             "points": read_parquet(here.calibrate.require().points), "summary": read_json(here.calibrate.summary),
+            "modes": _modes(here.calibrate), "previous_modes": _modes(there.calibrate),
             "previous_points": read_parquet(there.calibrate.require().points),
             "previous_summary": read_json(there.calibrate.summary),
             "previous_shape": read_json(there.fit.require().shape),
             "previous_deviations": read_parquet(there.fit.deviations),
             "inputs": read_provenance(here.calibrate.points)["inputs"]}
+
+
+def zones_of(azimuth_deg: np.ndarray, height_m: np.ndarray) -> np.ndarray:
+    """A zone label per target for the localisation (sectors of :data:`ZONE_SECTOR_DEG` times
+    :data:`ZONE_BANDS` height bands): neighbouring targets that a movement of part of the shell moves together.
+    A target without a place (not in the earlier fit) is a zone of its own."""
+    sector = np.floor(np.nan_to_num(azimuth_deg) % 360.0 / ZONE_SECTOR_DEG).astype(int)
+    edges = np.nanquantile(height_m, np.linspace(0, 1, ZONE_BANDS + 1)[1:-1])
+    band = np.searchsorted(edges, np.nan_to_num(height_m))
+    label = sector * ZONE_BANDS + band
+    lost = np.isnan(azimuth_deg) | np.isnan(height_m)
+    label[lost] = 1000 + np.flatnonzero(lost)
+    return label
 
 
 def _years(epoch: str, previous: str) -> float:
@@ -78,8 +108,9 @@ def run(inputs: dict) -> dict:
     if len(common) < MIN_COMMON:
         raise PipelineError(f"only {len(common)} target(s) are in both epochs ({MIN_COMMON} needed): are the "
                             "target identifiers the same?", file="observations.csv", column="point")
-    early = _epoch(early_pts.loc[common], inputs["previous_summary"])
-    late = _epoch(late_pts.loc[common], inputs["summary"])
+    prefix = covariance_prefix(early_pts, late_pts)
+    early = _epoch(early_pts.loc[common], inputs["previous_summary"], prefix, inputs["previous_modes"])
+    late = _epoch(late_pts.loc[common], inputs["summary"], prefix, inputs["modes"])
     stable = None
     if mon.stable:
         unknown = [p for p in mon.stable if p not in common]
@@ -87,20 +118,24 @@ def run(inputs: dict) -> dict:
             raise PipelineError("is not a target of both epochs", file="project.toml", column="monitoring.stable",
                                 value=unknown[0])
         stable = np.isin(common, list(mon.stable))
-    result = congruence.compare(early, late, alpha=mon.alpha, alpha0=mon.alpha0, stable=stable)
+    where = inputs["previous_deviations"].set_index("point").reindex(common)
+    azimuth, height = where["azimuth_deg"].to_numpy(float), where["height_m"].to_numpy(float)
     params = np.array([inputs["previous_shape"][k] for k in hb.PARAMETERS])
     _, B, _ = hb.condition(early.X, params)
     normals = B / np.linalg.norm(B, axis=1, keepdims=True)
+    result = congruence.compare(early, late, alpha=mon.alpha, alpha0=mon.alpha0, stable=stable,
+                                zones=zones_of(azimuth, height))
     dn, sigma_n, mdd = congruence.normal_components(result, normals, mon.alpha0, mon.power)
     years = _years(inputs["settings"].project.epoch, inputs["previous_settings"].project.epoch)
-    where = inputs["previous_deviations"].set_index("point").reindex(common)
     table = pd.DataFrame({
         "point": np.asarray(common, dtype=object),
         "dX_mm": result.d[:, 0] * 1e3, "dY_mm": result.d[:, 1] * 1e3, "dZ_mm": result.d[:, 2] * 1e3,
         "displacement_normal_mm": dn * 1e3, "sigma_displacement_normal_mm": sigma_n * 1e3,
         "test_statistic": result.statistic, "significant": result.significant, "mdd_mm": mdd * 1e3,
-        "azimuth_deg": where["azimuth_deg"].to_numpy(float), "height_m": where["height_m"].to_numpy(float),
+        "azimuth_deg": azimuth, "height_m": height,
         "rate_normal_mm_per_year": dn * 1e3 / years if years > 0 else np.nan,
+        "height_above_base_m": (where["height_above_base_m"].to_numpy(float) if "height_above_base_m" in where
+                                else np.full(len(common), np.nan)),
         "datum": result.datum,
     })
     summary = {
@@ -117,7 +152,12 @@ def run(inputs: dict) -> dict:
         "moved_out_of_datum": [str(common[k]) for k in result.removed],
         "sigma0_pooled": result.s0_pooled, "redundancy_pooled": result.dof,
         "alpha0": mon.alpha0, "power": mon.power,
-        "correlations_between_targets": "not available in the blocks' outputs: taken as zero",
+        "covariances": (f"shape covariances of both blocks (their datum and scale removed), with their "
+                        f"{early.modes.shape[2] if early.modes is not None else 0} and "
+                        f"{late.modes.shape[2] if late.modes is not None else 0} largest modes (the correlations "
+                        "between targets they carry; the rest taken as zero)" if prefix else
+                        "full 3x3 covariances (a block without shape covariances: each epoch's datum and scale "
+                        "stay in every sigma, which is then on the safe side)"),
         "time_s": time.perf_counter() - start,
     }
     return {"displacements": table, "summary": summary}
