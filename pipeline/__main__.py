@@ -41,7 +41,7 @@ def _parser() -> argparse.ArgumentParser:
     split.add_argument("project_dir", type=Path, help="project folder")
     split.add_argument("--out", type=Path, required=True, help="folder for <table>.json")
     sim = sub.add_parser("simulate", help="write a simulated sample project")
-    sim.add_argument("scenario", help="scenario name (cet-iasi)")
+    sim.add_argument("scenario", help="scenario name (cet-iasi, cet-iasi-1985)")
     sim.add_argument("out", type=Path, help="project folder to write")
     return parser
 

@@ -26,6 +26,14 @@ def test_committed_sample_is_what_the_seeded_simulator_writes(tmp_path):
         assert filecmp.cmp(CET / name, tmp_path / "cet" / name, shallow=False), name
 
 
+def test_committed_second_epoch_is_what_the_seeded_simulator_writes(tmp_path):
+    simulate.write_scenario("cet-iasi-1985", tmp_path / "cet85")
+    for name in ("project.toml", "observations.csv", "distances.csv", "truth/points.csv", "truth/stations.csv",
+                 "truth/displacements.csv"):
+        assert filecmp.cmp(REPO / "sample_projects" / "cet-iasi-1985" / name, tmp_path / "cet85" / name,
+                           shallow=False), name
+
+
 def test_cet_iasi_matches_the_paper_configuration():
     result = import_survey.run(CET)
     s = result["summary"]
