@@ -35,6 +35,7 @@ class Results:
     residuals : DataFrame, ``calibrate/residuals.parquet``, keyed by ``station``, ``point``
     import_summary : dict, ``import/summary.json``
     inputs : dict, file name -> SHA-256 of the project's input files (the fit's provenance)
+    comparison : :class:`Comparison` with the previous epoch, or None (no ``[monitoring] previous``)
     """
 
     deviations: pd.DataFrame
@@ -46,12 +47,27 @@ class Results:
     residuals: pd.DataFrame
     import_summary: dict
     inputs: dict
+    comparison: "Comparison | None" = None
 
 
-def read_results(paths: BuildPaths) -> Results:
-    """The fit's, calibrate's, triangulate's and import's outputs (a PipelineError when the fit has not run)."""
+@dataclass(frozen=True)
+class Comparison:
+    """The compare stage's outputs: ``displacements`` (one row per target of both epochs, CONTRACT.md) and
+    ``summary`` (the tests)."""
+
+    displacements: pd.DataFrame
+    summary: dict
+
+
+def read_results(paths: BuildPaths, with_comparison: bool = False) -> Results:
+    """The fit's, calibrate's, triangulate's and import's outputs (a PipelineError when the fit has not run);
+    with ``with_comparison`` the compare stage's too (a PipelineError when it has not run)."""
     fit = paths.fit.require()
     cal = paths.calibrate
+    comparison = None
+    if with_comparison:
+        folder = paths.compare.require()
+        comparison = Comparison(read_parquet(folder.displacements), read_json(folder.summary))
     return Results(
         deviations=read_parquet(fit.deviations),
         shape=read_json(fit.shape),
@@ -62,6 +78,7 @@ def read_results(paths: BuildPaths) -> Results:
         residuals=read_parquet(cal.residuals),
         import_summary=read_json(paths.import_.summary),
         inputs=read_provenance(fit.deviations)["inputs"],
+        comparison=comparison,
     )
 
 

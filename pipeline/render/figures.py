@@ -17,10 +17,10 @@ import numpy as np
 import pandas as pd
 
 from ..io.results import Results
-from . import histograms, maps, network, sections
+from . import changes, histograms, maps, network, sections
 from .grid import grid_table, used_grid
 from .plotting import CONTOUR_MM
-from .stats import summary_stats
+from .stats import change_stats, summary_stats
 
 
 class FigureList:
@@ -73,7 +73,11 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
              "seen horizontally from four azimuths; grey where no targets are.",
              maps.shell_views, dev["deviation_mm"].to_numpy(), results.shape, grid)
     _sections(figs, dev, results.shape, sections.design_radius_of(design, design_table))
-    stats = summary_stats(dev, results.shape, results.calibrate) | {"time_s": time.perf_counter() - start}
+    stats = summary_stats(dev, results.shape, results.calibrate)
+    if results.comparison is not None:
+        _changes(figs, results.comparison, results.shape)
+        stats["changes"] = change_stats(results.comparison.displacements, results.comparison.summary)
+    stats["time_s"] = time.perf_counter() - start
     return {"figures": figs.records, "stats": stats, "grid": grid_table(grid)}
 
 
@@ -122,3 +126,21 @@ def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of):
              f"{factor:g} times (red). Plan view, azimuth 0 along +x, increasing {shape['azimuth_sense']}.",
              sections.ring_sections, dev, shape, sections.section_heights(dev["height_m"].to_numpy()), radius_of,
              factor)
+
+
+def _changes(figs: FigureList, comparison, shape: dict):
+    disp, summary = comparison.displacements, comparison.summary
+    level = changes.significance_level(summary)
+    figs.add("map_changes.png", f"Displacements since {summary['previous_epoch']}",
+             f"Displacement along the outward normal of the {summary['previous_epoch']} shell (later minus earlier, "
+             f"outward positive) after the datum of the {summary['datum_points']} targets the comparison found "
+             f"stable, developed as Figure 1; coloured where it exceeds {level:.2f} times its sigma (the normal "
+             f"component's share of the per-target test at alpha0 = {summary['alpha0']:g}), grey where it does not; "
+             f"magenta: the targets whose movement is significant (3-D test). Azimuth 0 = "
+             f"{shape['azimuth_reference']}, increasing {shape['azimuth_sense']}.",
+             changes.displacement_map, disp, shape["azimuth_reference"], shape["azimuth_sense"], level)
+    figs.add("histogram_changes.png", "Displacements over their sigmas",
+             "Displacement along the normal divided by its sigma: blue, the targets of the datum (stable by the "
+             "test), which should follow the standard normal curve (black) if the sigmas are right; orange, "
+             "the targets outside the datum.",
+             changes.normalised_histogram, disp)

@@ -12,6 +12,8 @@ from PIL import Image
 
 WIDTH = 1600  # px, figure width
 CONTOUR_MM = 10.0  # contour interval of the maps, and the step of their colour limits
+CHART_LABEL_PX = 30  # font sizes of the charts' titles and axis labels (px of WIDTH) ...
+CHART_TICK_PX = 26  # ... and of their tick labels and legends: 7 pt is about 24 px at 170 mm
 
 
 def theme() -> pv.themes.Theme:
@@ -54,5 +56,9 @@ def chart(p: pv.Plotter, row: int, col: int, title: str, xlabel: str, ylabel: st
     p.subplot(row, col)
     ch = pv.Chart2D(x_label=xlabel, y_label=ylabel)
     ch.title = title
+    for axis in (ch.x_axis, ch.y_axis):  # at least 7 pt when the figure is printed 170 mm wide
+        axis.label_size, axis.tick_label_size = CHART_LABEL_PX, CHART_TICK_PX
+    ch.GetTitleProperties().SetFontSize(CHART_LABEL_PX)
+    ch.GetLegend().GetLabelProperties().SetFontSize(CHART_TICK_PX)
     p.add_chart(ch)
     return ch

@@ -96,3 +96,51 @@ def by_sector(dev: pd.DataFrame) -> list[dict]:
                         "max_mm": float(dk.max()),
                         "beyond_tolerance": int(dev["exceeds_tolerance"].to_numpy()[m].sum())})
     return out
+
+
+SIGNIFICANT_LISTED = 40  # significant movements listed in the report (all are in compare/displacements.parquet)
+
+
+def change_stats(displacements: pd.DataFrame, summary: dict) -> dict:
+    """What the report prints about the comparison with the previous epoch (compare/summary.json and
+    compare/displacements.parquet): the verdict line, the tests, the largest movements."""
+    d = displacements
+    sig = d[d["significant"]].assign(size=lambda t: t["displacement_normal_mm"].abs())
+    sig = sig.sort_values("size", ascending=False)
+    g = summary["global_test"]
+    above_base = "height_above_base_m" in d and bool(d["height_above_base_m"].notna().any())
+    rows = [{"point": str(r.point), "displacement_mm": float(r.displacement_normal_mm),
+             "sigma_mm": float(r.sigma_displacement_normal_mm), "azimuth_deg": float(r.azimuth_deg),
+             "height_m": float(r.height_m), "rate_mm_per_year": float(r.rate_normal_mm_per_year),
+             "height_label_m": float(r.height_above_base_m if above_base else r.height_m),
+             "statistic": float(r.test_statistic), "mdd_mm": float(r.mdd_mm),
+             "dX_mm": float(r.dX_mm), "dY_mm": float(r.dY_mm), "dZ_mm": float(r.dZ_mm)}
+            for r in sig.head(SIGNIFICANT_LISTED).itertuples()]
+    z = (d["displacement_normal_mm"] / d["sigma_displacement_normal_mm"]).to_numpy(float)
+    return {
+        "previous_epoch": summary["previous_epoch"], "epoch": summary["epoch"], "years": summary["years"],
+        "n_compared": summary["n_compared"], "n_significant": summary["n_significant"],
+        "datum_points": summary["datum_points"], "global_test": g,
+        "verdict": _change_verdict(summary, rows, above_base),
+        "largest": rows[0] if rows else None, "significant": rows, "listed": len(rows),
+        "heights_above_base": above_base,
+        "sigma_median_mm": float(d["sigma_displacement_normal_mm"].median()),
+        "mdd_median_mm": float(d["mdd_mm"].median()),
+        "normalised_rms": float(np.sqrt(np.mean(z[d["datum"].to_numpy(bool)] ** 2))) if "datum" in d else None,
+        "alpha0": summary["alpha0"], "power": summary["power"], "covariances": summary.get("covariances", ""),
+    }
+
+
+def _change_verdict(summary: dict, rows: list[dict], above_base: bool) -> str:
+    """One line: no significant change, or significant movement at N targets with the largest."""
+    g = summary["global_test"]
+    since = f"since {summary['previous_epoch']}"
+    test = f"global test {g['statistic']:.2f} against {g['critical_value']:.2f} at alpha {g['alpha']:g}"
+    if not rows:
+        return (f"no significant change {since} ({test}; no target moved significantly)" if g["congruent"] else
+                f"a change {since} is significant as a whole ({test}) but at no single target")
+    top = rows[0]
+    return (f"significant movement {since} at {summary['n_significant']} of {summary['n_compared']} targets; "
+            f"largest {top['displacement_mm']:+.0f} ± {top['sigma_mm']:.0f} mm along the normal at {top['point']} "
+            f"(azimuth {top['azimuth_deg']:.0f} deg, {top['height_label_m']:.1f} m "
+            f"{'above the base' if above_base else 'from the throat'}); {test}")

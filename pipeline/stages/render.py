@@ -1,8 +1,8 @@
 """Stage 5, render: the report's figures, off screen (PyVista/VTK through EGL; no X server, no display),
 and the statistics the report prints.
 
-Reads the fit, calibrate and import outputs (:mod:`pipeline.io.results`) and the design of
-``project.toml``; writes ``<build>/render/``: one PNG per figure, ``figures.json`` (number, file,
+Reads the fit, calibrate and import outputs (:mod:`pipeline.io.results`), with ``[monitoring] previous``
+the compare stage's, and the design of ``project.toml``; writes ``<build>/render/``: one PNG per figure, ``figures.json`` (number, file,
 title, caption, the data range each shows), ``stats.json`` (every number of the report) and
 ``deviation_grid.csv`` (the gridded deviation field).  The figures themselves are drawn by
 :mod:`pipeline.render.figures`.
@@ -36,9 +36,9 @@ def run(results: Results, observations: pd.DataFrame, settings: Settings, design
 
 def main(project_dir: Path, build_dir: Path) -> dict:
     paths = BuildPaths(build_dir)
-    results = read_results(paths)
-    observations = read_observations(paths)
     settings = load_settings(Path(project_dir) / "project.toml")
+    results = read_results(paths, with_comparison=settings.monitoring.previous is not None)
+    observations = read_observations(paths)
     design = settings.design
     table = (read_meridian_table(Path(project_dir) / str(design.meridian_table))
              if design.shape == "meridian-table" else None)

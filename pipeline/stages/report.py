@@ -48,8 +48,9 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     start = time.perf_counter()
     paths = BuildPaths(build_dir)
     figures, stats = read_render_outputs(paths)
-    out = run(read_results(paths), load_settings(Path(project_dir) / "project.toml"), figures, stats,
-              paths.render.folder)
+    settings = load_settings(Path(project_dir) / "project.toml")
+    results = read_results(paths, with_comparison=settings.monitoring.previous is not None)
+    out = run(results, settings, figures, stats, paths.render.folder)
     files = paths.report
     write_all_atomically({files.targets_csv: out["targets.csv"],
                           files.deviation_grid_csv: paths.render.deviation_grid.read_bytes(),
