@@ -35,8 +35,6 @@ VENV_STAMP := $(VENV)/.requirements-stamp
 SYSDEPS_STAMP := $(VENV)/.sysdeps-stamp
 RUN := PYTHONPATH=$(ROOT) $(PY) -m pipeline
 
-SAMPLE_PROJECTS := $(notdir $(patsubst %/,%,$(dir $(wildcard $(ROOT)/sample_projects/*/project.toml))))
-
 INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
           $(wildcard $(PROJECT_DIR)/distances.csv $(PROJECT_DIR)/control.csv)
 
@@ -45,7 +43,7 @@ INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
 # The split runs while this Makefile is read, so that Make compares the files' times as they are now;
 # an invalid project.toml stops here with the pipeline's one-line message.
 SETTINGS_DIR := $(BUILD_DIR)/settings
-STAGE_GOALS := import triangulate calibrate fit compare render report
+STAGE_GOALS := import triangulate calibrate fit compare epoch render report
 ifneq ($(filter $(STAGE_GOALS) $(BUILD_DIR)/%,$(MAKECMDGOALS)),)
 ifneq ($(wildcard $(VENV_STAMP)),)
 SETTINGS_ERROR := $(shell PYTHONPATH=$(ROOT) $(PY) -m pipeline settings $(PROJECT_DIR) --out $(SETTINGS_DIR) 2>&1 >/dev/null | tail -1)
@@ -64,7 +62,7 @@ PREV_BUILD := $(if $(PREVIOUS),$(abspath $(BUILD_DIR)/..)/$(notdir $(PREV_DIR)))
 
 # the code each stage runs
 PKG := $(ROOT)/pipeline
-COMMON_CODE := $(wildcard $(PKG)/*.py $(PKG)/io/*.py) $(addprefix $(PKG)/core/,convergence.py covariance.py distortion.py geometry.py)
+COMMON_CODE := $(filter-out $(PKG)/fleet.py,$(wildcard $(PKG)/*.py $(PKG)/io/*.py)) $(addprefix $(PKG)/core/,convergence.py covariance.py distortion.py geometry.py)
 BLOCK_CODE := $(addprefix $(PKG)/core/,block.py blunders.py consistency.py covariance.py datum.py diagnosis.py dlt.py \
               gauss_newton.py initial.py intersection.py localise.py normals.py) $(wildcard $(PKG)/core/orientation/*.py)
 SHAPE_CODE := $(PKG)/core/design.py $(PKG)/core/covariance.py $(wildcard $(PKG)/core/hyperboloid*.py $(PKG)/core/shell*.py)
@@ -86,13 +84,13 @@ RENDER_ALSO := $(addprefix $(BUILD_DIR)/render/,stats.json deviation_grid.csv)
 REPORT_ALSO := $(addprefix $(BUILD_DIR)/,targets.csv deviation_grid.csv)
 IMPORT_ALL := $(IMPORT_OUT) $(IMPORT_ALSO)
 TRIANGULATE_ALL := $(TRIANGULATE_OUT) $(call block_also,triangulate)
-CALIBRATE_ALL := $(CALIBRATE_OUT) $(call block_also,calibrate)
+CALIBRATE_ALL := $(CALIBRATE_OUT) $(call block_also,calibrate) $(BUILD_DIR)/calibrate/shape_modes.parquet
 FIT_ALL := $(FIT_OUT) $(FIT_ALSO)
-COMPARE_ALL := $(COMPARE_OUT) $(BUILD_DIR)/compare/summary.json
+COMPARE_ALL := $(COMPARE_OUT) $(addprefix $(BUILD_DIR)/compare/,summary.json history.parquet)
 RENDER_ALL := $(RENDER_OUT) $(RENDER_ALSO)
 REPORT_ALL := $(REPORT_OUT) $(REPORT_ALSO)
 
-.PHONY: help import triangulate calibrate fit compare previous-epoch render report reports test bench clean venv sysdeps
+.PHONY: help import triangulate calibrate fit compare epoch previous-epoch render report reports test bench clean venv sysdeps
 .DEFAULT_GOAL := help
 
 help: ## list the targets and variables
@@ -111,11 +109,16 @@ triangulate: $(TRIANGULATE_ALL) ## DLT block triangulation, eq. 2.2-2.12 (PROIEC
 calibrate: $(CALIBRATE_ALL) ## self-calibrating block adjustment, eq. 3.1-3.12 (ETALON)
 fit: $(FIT_ALL) ## best-fitting hyperboloid and deviations, eq. 4.6-4.14 (CONFORM)
 compare: $(COMPARE_ALL) ## this epoch against [monitoring] previous: displacements, congruence tests
+epoch: $(FIT_ALL) $(if $(PREVIOUS),$(COMPARE_ALL)) ## the fit and, with [monitoring] previous, the comparison (what a later epoch reads)
 render: $(RENDER_ALL) ## off-screen figures for the report
 report: $(REPORT_ALL) ## the PDF inspection report, build/<project>/report.pdf
 
-reports: ## the report of every sample project
-	@set -e; for p in $(SAMPLE_PROJECTS); do $(MAKE) --no-print-directory report PROJECT=$$p; done
+# every project folder under SURVEYS, built into BUILD_ROOT/<its path under SURVEYS>/, one Make job each
+# (fleet.mk, pipeline/fleet.py, docs/operations.md)
+SURVEYS ?= $(ROOT)/sample_projects
+BUILD_ROOT ?= $(ROOT)/build
+reports: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## every project under SURVEYS (default sample_projects/) into BUILD_ROOT, index.csv
+	+@$(MAKE) --no-print-directory -f $(ROOT)/fleet.mk reports SURVEYS='$(SURVEYS)' BUILD_ROOT='$(BUILD_ROOT)'
 
 $(ALL_SETTINGS): | $(VENV_STAMP)
 	$(RUN) settings $(PROJECT_DIR) --out $(SETTINGS_DIR)
@@ -141,20 +144,24 @@ $(FIT_ALL) &: $(CALIBRATE_ALL) $(call settings,design tolerance fit) $(COMMON_CO
 # rerun when its fit or calibration is newer
 previous-epoch: | $(VENV_STAMP)
 	$(if $(PREVIOUS),,$(error project.toml has no [monitoring] previous: nothing to compare with))
-	@$(MAKE) --no-print-directory fit PROJECT_DIR=$(PREV_DIR) BUILD_DIR=$(PREV_BUILD)
+	@$(MAKE) --no-print-directory epoch PROJECT_DIR=$(PREV_DIR) BUILD_DIR=$(PREV_BUILD)
 
-PREV_FILES := $(if $(PREVIOUS),$(PREV_BUILD)/fit/deviations.parquet $(PREV_BUILD)/calibrate/points.parquet)
+# the earlier epoch's history (its own comparison), where it has one, carries on into this one's
+PREV_FILES := $(if $(PREVIOUS),$(PREV_BUILD)/fit/deviations.parquet $(PREV_BUILD)/calibrate/points.parquet \
+              $(wildcard $(PREV_BUILD)/compare/history.parquet))
 $(PREV_FILES): previous-epoch ; @:
 
 $(COMPARE_ALL) &: $(CALIBRATE_ALL) $(call settings,project monitoring) $(COMMON_CODE) $(PKG)/core/congruence.py \
                 $(PKG)/core/hyperboloid.py $(PKG)/stages/compare.py $(PREV_FILES) | previous-epoch
 	$(RUN) compare $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(RENDER_ALL) &: $(FIT_ALL) $(call settings,project design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
+# with [monitoring] previous, the report has the comparison (its figures and its section)
+COMPARE_IF := $(if $(PREVIOUS),$(COMPARE_ALL))
+$(RENDER_ALL) &: $(FIT_ALL) $(COMPARE_IF) $(call settings,project design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
                $(RENDER_CODE) $(PKG)/stages/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(REPORT_ALL) &: $(RENDER_ALL) $(ALL_SETTINGS) $(COMMON_CODE) $(RENDER_CODE) $(PKG)/stages/report.py \
+$(REPORT_ALL) &: $(RENDER_ALL) $(COMPARE_IF) $(ALL_SETTINGS) $(COMMON_CODE) $(RENDER_CODE) $(PKG)/stages/report.py \
                $(wildcard $(ROOT)/templates/*) | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
 

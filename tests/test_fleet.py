@@ -1,0 +1,298 @@
+"""make reports: every survey under SURVEYS built by its own make job, an index, locks (docs/operations.md).
+
+The fleet: three simulated towers (a small digital-camera network, 180 targets, about 20 s per survey),
+two epochs each, at depth 2 (``tower-a/1979``) and depth 1 (``tower-c-2001``); ``tower-b/1990`` has a bad
+value in its observations and ``tower-c-2010`` a malformed project.toml.  A second run over ``tower-a`` alone,
+into the same build folders, overlaps the first: each survey is built once.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import fcntl
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline import fleet, simulate
+
+REPO = Path(__file__).resolve().parents[1]
+
+# project -> (simulation seed, [monitoring] previous); the seeds are networks the block orients
+EPOCHS = {"tower-a/1979": (1, None), "tower-a/1985": (3, "../1979"), "tower-b/1980": (4, None),
+          "tower-b/1990": (5, "../1980"), "tower-c-2001": (6, None)}
+BROKEN_VALUE = "tower-b/1990"
+BROKEN_TOML = "tower-c-2010"  # the later epoch of tower-c
+ALL = sorted([*EPOCHS, BROKEN_TOML])
+OK = sorted(set(EPOCHS) - {BROKEN_VALUE})
+
+
+def small_spec(seed: int) -> simulate.SurveySpec:
+    """A small survey: 18 meridians x 10 rings, 48 digital photographs."""
+    return dataclasses.replace(simulate.SurveySpec(), n_meridians=18, n_rings=10, seed=seed,
+                               camera=simulate.digital_24mm(), apriori_sigma=0.5)
+
+
+def write_fleet(root: Path):
+    """The fleet's project folders, the broken ones, and folders that are not surveys."""
+    t = simulate.Tower()
+    design = {"shape": "hyperboloid", "throat_radius": t.throat_radius, "c": t.c, "throat_height": t.throat_height,
+              "bottom_height": t.bottom_height, "top_height": t.top_height, "wall_thickness": t.wall_thickness}
+    for project, (seed, previous) in EPOCHS.items():
+        extra = {"design": design} | ({"monitoring": {"previous": previous}} if previous else {})
+        tower = project.split("/")[0] if "/" in project else project.rsplit("-", 1)[0]
+        simulate.write_project(simulate.simulate(small_spec(seed)), root / project,
+                               {"name": tower, "epoch": f"{project[-4:]}-06-14"}, extra)
+    obs = root / BROKEN_VALUE / "observations.csv"
+    lines = obs.read_text().splitlines()
+    fields = lines[5].split(",")
+    fields[2] = "abc"
+    lines[5] = ",".join(fields)
+    obs.write_text("\n".join(lines) + "\n")
+    (root / BROKEN_TOML).mkdir()
+    (root / BROKEN_TOML / "project.toml").write_text('[project\nname = "tower-c"\n\n[monitoring]\n'
+                                                     'previous = "../tower-c-2001"\n')
+    (root / BROKEN_TOML / "observations.csv").write_text("station,point,x,y\n")
+    for skipped in (".old/tower-z", "tower-a/1979/truth/copy"):  # hidden and truth folders are no surveys
+        (root / skipped).mkdir(parents=True)
+        (root / skipped / "project.toml").write_text((root / "tower-a/1979/project.toml").read_text())
+
+
+def make_reports(surveys: Path, build_root: Path, *extra, wait=True):
+    """``make reports`` as a scheduled run calls it (no MAKEFLAGS of a calling make)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
+    command = ["make", "--no-print-directory", "-C", str(REPO), "reports", f"SURVEYS={surveys}",
+               f"BUILD_ROOT={build_root}", "-j2", *extra]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    return proc.communicate() + (proc.returncode,) if wait else proc
+
+
+def ran_stages(log: Path) -> list[str]:
+    """The pipeline stages a survey's make ran, from its log (Make echoes each stage's command)."""
+    return [ln.split(" -m pipeline ")[1].split()[0] for ln in log.read_text().splitlines() if " -m pipeline " in ln]
+
+
+def mtimes(build_root: Path) -> dict:
+    """Every file's mtime under the build root, but the logs and the lock files (their holder's pid)."""
+    return {p: p.stat().st_mtime_ns for p in build_root.rglob("*")
+            if p.is_file() and "logs" not in p.relative_to(build_root).parts and not p.name.endswith(".lock")}
+
+
+@pytest.fixture(scope="module")
+def fleet_run(tmp_path_factory):
+    """The first run of the whole fleet and, overlapping it, a run over tower-a alone into the same folders."""
+    root = tmp_path_factory.mktemp("fleet")
+    surveys, build = root / "surveys", root / "build"
+    write_fleet(surveys)
+    start = time.monotonic()
+    whole = make_reports(surveys, build, wait=False)
+    time.sleep(0.5)
+    part = make_reports(surveys / "tower-a", build / "tower-a", wait=False)
+    results = {"whole": whole.communicate() + (whole.returncode,), "part": part.communicate() + (part.returncode,)}
+    return {"surveys": surveys, "build": build, "results": results, "seconds": time.monotonic() - start}
+
+
+def read_index(build: Path) -> list[dict]:
+    with open(build / "index.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_a_failed_survey_is_named_and_the_run_exits_non_zero(fleet_run):
+    _, err, code = fleet_run["results"]["whole"]
+    assert code != 0
+    failed = [ln for ln in err.splitlines() if ln.startswith("failed: ")]
+    assert len(failed) == 2, err
+    build = fleet_run["build"]
+    assert failed[0] == (f"failed: {BROKEN_VALUE}: observations.csv, line 6, column x: value 'abc': not a number "
+                         f"(log: {build / 'logs' / BROKEN_VALUE}.log)")
+    assert failed[1].startswith(f"failed: {BROKEN_TOML}: project.toml: malformed TOML: ")
+    assert "error: 2 of 6 surveys failed" in err and "Traceback" not in err
+    assert "error: observations.csv, line 6" in (build / "logs" / f"{BROKEN_VALUE}.log").read_text()
+
+
+def test_every_other_survey_has_its_report(fleet_run):
+    build = fleet_run["build"]
+    for project in OK:
+        assert (build / project / "report.pdf").is_file(), project
+    assert not (build / BROKEN_VALUE / "report.pdf").exists()
+    assert fleet_run["results"]["part"][2] == 0, fleet_run["results"]["part"][1]  # tower-a alone: all ok
+
+
+def test_the_index_lists_every_survey_at_depth_one_and_two(fleet_run):
+    build = fleet_run["build"]
+    rows = read_index(build)
+    assert list(rows[0])[:7] == fleet.CONTRACT_COLUMNS
+    assert [r["project"] for r in rows] == ALL  # truth/ and hidden folders skipped; sorted by project
+    by = {r["project"]: r for r in rows}
+    for project in OK:
+        r = by[project]
+        stats = json.loads((build / project / "render" / "stats.json").read_text())
+        assert r["status"] == "ok" and r["error"] == "" and r["verdict"] == stats["verdict"]
+        assert r["report"] == f"{project}/report.pdf" and r["epoch"] == f"{project[-4:]}-06-14"
+        assert r["beyond_tolerance"] == str(stats["beyond_tolerance"]) and r["targets"] == "180"
+        largest = max(stats["largest_outward"], stats["largest_inward"], key=lambda t: abs(t["deviation_mm"]))
+        assert r["largest_deviation_target"] == largest["point"]
+        assert abs(float(r["largest_deviation_mm"]) - largest["deviation_mm"]) <= 0.05
+    assert by["tower-a/1985"]["previous"] == "tower-a/1979" and by["tower-a/1985"]["previous_epoch"] == "1979-06-14"
+    assert by["tower-b/1990"]["previous"] == "tower-b/1980" and by["tower-a/1979"]["previous"] == ""
+    assert by[BROKEN_VALUE]["status"] == "failed" and by[BROKEN_VALUE]["report"] == ""
+    assert by[BROKEN_VALUE]["error"] == "observations.csv, line 6, column x: value 'abc': not a number"
+    assert by[BROKEN_TOML]["status"] == "failed" and by[BROKEN_TOML]["error"].startswith("project.toml: malformed")
+    page = (build / "index.html").read_text()
+    for project in OK:
+        assert f'<a href="{project}/report.pdf">' in page
+    assert "not a number" in page and page.count('<tr class="failed">') == 2
+
+
+def test_an_overlapping_run_builds_each_survey_once(fleet_run):
+    """The run over tower-a alone shares two build folders with the whole fleet's: whichever run took a
+    folder's lock first built it; the other waited and found it up to date."""
+    build = fleet_run["build"]
+    for epoch in ("1979", "1985"):
+        logs = [build / "logs" / "tower-a" / f"{epoch}.log", build / "tower-a" / "logs" / f"{epoch}.log"]
+        stages = [ran_stages(log) for log in logs]
+        assert sorted(map(bool, stages)) == [False, True], (epoch, stages)
+        assert "import" in max(stages, key=len) and "report" in max(stages, key=len)
+
+
+def test_a_second_run_does_nothing(fleet_run):
+    build = fleet_run["build"]
+    before = mtimes(build)
+    index = (build / "index.csv").read_bytes()
+    out, err, code = make_reports(fleet_run["surveys"], build)
+    assert code != 0 and err.count("failed: ") == 2
+    assert mtimes(build) == before  # no stage output, no index file rewritten
+    assert (build / "index.csv").read_bytes() == index
+    for project in OK:
+        assert ran_stages(build / "logs" / f"{project}.log") == [], project
+    assert ran_stages(build / "logs" / f"{BROKEN_VALUE}.log") == ["import"]  # a failed stage is tried again
+
+
+def hold_lock(path: Path):
+    fh = open(path, "a+")
+    fcntl.flock(fh, fcntl.LOCK_EX)
+    return fh
+
+
+def test_a_run_waits_for_a_lock_another_run_holds(fleet_run):
+    build = fleet_run["build"] / "tower-a"
+    before = mtimes(fleet_run["build"])
+    log = build / "logs" / "1979.log"
+    log_time = log.stat().st_mtime_ns
+    lock = hold_lock(build / "1979" / ".lock")
+    try:
+        proc = make_reports(fleet_run["surveys"] / "tower-a", build, wait=False)
+        time.sleep(4.0)
+        assert proc.poll() is None  # waiting
+        assert log.stat().st_mtime_ns == log_time  # the held survey untouched
+    finally:
+        lock.close()
+    _, err = proc.communicate()
+    assert proc.returncode == 0, err
+    assert "waited" in log.read_text() and ran_stages(log) == []
+    assert mtimes(fleet_run["build"]) == before
+
+
+def test_a_lock_held_too_long_fails_the_survey_cleanly(fleet_run):
+    build = fleet_run["build"] / "tower-a"
+    before = {epoch: mtimes(build / epoch) for epoch in ("1979", "1985")}
+    lock = hold_lock(build / "1979" / ".lock")
+    try:
+        _, err, code = make_reports(fleet_run["surveys"] / "tower-a", build, "LOCK_WAIT=1")
+    finally:
+        lock.close()
+    assert code != 0 and "Traceback" not in err
+    line = next(ln for ln in err.splitlines() if ln.startswith("failed: 1979: "))
+    assert "has held" in line and str(build / "1979" / ".lock") in line
+    assert {epoch: mtimes(build / epoch) for epoch in ("1979", "1985")} == before  # nothing built
+
+
+# ---------------------------------------------------------------------------------------------
+# the pieces, without make
+
+
+TOML = """[project]
+name = "{name}"
+epoch = "{epoch}"
+
+[camera.main]
+units = "mm"
+principal_distance = 100.0
+format = [60.0, 40.0]
+sigma = 0.003
+"""
+
+
+def write_toml(folder: Path, name="t", epoch="2020-01-01", previous=None, text=None):
+    folder.mkdir(parents=True)
+    body = TOML.format(name=name, epoch=epoch) + (f'\n[monitoring]\nprevious = "{previous}"\n' if previous else "")
+    (folder / "project.toml").write_text(text if text is not None else body)
+
+
+def test_discovery_at_any_depth_skips_truth_hidden_and_the_build_root(tmp_path):
+    for rel in ("a", "b/1979", "b/1985", "c/site/2001", "a/truth/x", ".git/x", "b/.old", "out/x"):
+        write_toml(tmp_path / rel)
+    (tmp_path / "project.toml").write_text("")  # SURVEYS itself: not a survey
+    assert fleet.discover(tmp_path, tmp_path / "out") == ["a", "b/1979", "b/1985", "c/site/2001"]
+    with pytest.raises(fleet.PipelineError, match="does not exist"):
+        fleet.discover(tmp_path / "none")
+
+
+def test_the_plan_orders_epochs_locks_both_folders_and_lists_a_broken_toml(tmp_path):
+    s = tmp_path / "s"
+    write_toml(s / "t/1979", epoch="1979-06-14")
+    write_toml(s / "t/1985", epoch="1985-06-14", previous="../1979")
+    write_toml(s / "u/1", previous="../2")
+    write_toml(s / "u/2", previous="../1")  # a cycle: one of its edges is dropped
+    write_toml(s / "v", text="[project]\nname = 'v'\nepoch = 2000-01-01\n")  # valid TOML, no camera
+    write_toml(s / "w/2000", previous="../../t/1979")  # not beside: its make builds t/1979 again in b/w/1979
+    surveys, warnings = fleet.plan_surveys(s, tmp_path / "b")
+    by = {x["project"]: x for x in surveys}
+    assert by["w/2000"]["after"] == ["survey/t/1979"] and "w/2000: [monitoring] previous" in warnings[0]
+    assert by["w/2000"]["locks"] == [str(tmp_path / "b/w/1979/.lock"), str(tmp_path / "b/w/2000/.lock")]
+    assert by["t/1985"]["after"] == ["survey/t/1979"] and by["t/1985"]["previous_project"] == "t/1979"
+    assert by["t/1985"]["locks"] == [str(tmp_path / "b/t/1979/.lock"), str(tmp_path / "b/t/1985/.lock")]
+    assert by["t/1979"]["after"] == [] and by["t/1979"]["locks"] == [str(tmp_path / "b/t/1979/.lock")]
+    assert len(by["u/1"]["after"]) + len(by["u/2"]["after"]) == 1 and "cycle" in " ".join(warnings)
+    assert by["v"]["settings_error"] == "project.toml, column [camera]: required table is missing"
+    assert by["v"]["tower"] == "v" and by["v"]["epoch"] == "2000-01-01"
+    text = fleet.makefile_text(surveys)
+    assert "survey/t/1985: survey/t/1979\n" in text and text.count("survey/v") == 1
+
+
+def test_the_error_line_of_a_log():
+    assert fleet.error_line("x\nerror: observations.csv, line 3: bad\nmake: *** [a] Error 2\n", 2) == \
+        "observations.csv, line 3: bad"
+    assert fleet.error_line("Makefile:53: *** error: project.toml: malformed TOML: x (at line 1).  Stop.\n", 2) == \
+        "project.toml: malformed TOML: x (at line 1)"
+    assert fleet.error_line("make: *** No rule to make target 'y'.  Stop.\n", 2) == "No rule to make target 'y'.  Stop."
+    assert fleet.error_line("", 137) == "make exited with status 137"
+
+
+def test_a_row_takes_the_numbers_from_stats_and_compare(tmp_path):
+    build = tmp_path / "b" / "t" / "1985"
+    (build / "render").mkdir(parents=True)
+    (build / "compare").mkdir()
+    target = {"sigma_mm": 5.0, "azimuth_deg": 90.0, "height_m": -10.0}
+    (build / "render" / "stats.json").write_text(json.dumps({
+        "verdict": "2 of 180 targets beyond", "beyond_tolerance": 2, "targets": 180, "tolerance_mm": 70.0,
+        "largest_outward": {"point": "P1", "deviation_mm": 40.0} | target,
+        "largest_inward": {"point": "P2", "deviation_mm": -81.26} | target}))
+    (build / "compare" / "summary.json").write_text(json.dumps({
+        "previous_epoch": "1979-06-14", "n_significant": 9, "global_test": {"congruent": False}}))
+    survey = {"project": "t/1985", "tower": "T", "site": "", "epoch": "1985-06-14", "previous": "../1979",
+              "previous_project": "t/1979", "build": str(build), "log": str(tmp_path / "b/logs/t/1985.log")}
+    row = fleet.index_row(survey, {"status": "ok", "error": ""}, tmp_path / "b", {"t/1979": "1979-06-14"})
+    assert row["largest_deviation_mm"] == "-81.3" and row["largest_deviation_target"] == "P2"
+    assert (row["significant_movements"], row["congruent"], row["previous_epoch"]) == ("9", "false", "1979-06-14")
+    assert row["report"] == "t/1985/report.pdf" and row["log"] == "logs/t/1985.log"
+    (build / "compare" / "summary.json").unlink()
+    row = fleet.index_row(survey, {"status": "ok", "error": ""}, tmp_path / "b", {"t/1979": "1979-06-14"})
+    assert row["significant_movements"] == row["congruent"] == "" and row["previous_epoch"] == "1979-06-14"
+    row = fleet.index_row(survey, None, tmp_path / "b", {})
+    assert row["status"] == "failed" and row["report"] == row["verdict"] == "" and "did not finish" in row["error"]
