@@ -89,7 +89,8 @@ FitFolder = stage_folder("FitFolder", "fit", "deviations.parquet",
                          shape="shape.json", deviations="deviations.parquet")
 CompareFolder = stage_folder("CompareFolder", "compare", "displacements.parquet",
                              "This epoch against the previous one: displacements and the tests (CONTRACT.md).",
-                             displacements="displacements.parquet", summary="summary.json")
+                             displacements="displacements.parquet", summary="summary.json",
+                             history="history.parquet")
 RenderFolder = stage_folder("RenderFolder", "render", "figures.json",
                             "The report's figures (PNG, listed in figures.json), its statistics, the gridded "
                             "deviations.", figures="figures.json", stats="stats.json",

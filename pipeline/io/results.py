@@ -52,11 +52,12 @@ class Results:
 
 @dataclass(frozen=True)
 class Comparison:
-    """The compare stage's outputs: ``displacements`` (one row per target of both epochs, CONTRACT.md) and
-    ``summary`` (the tests)."""
+    """The compare stage's outputs: ``displacements`` (one row per target of both epochs, CONTRACT.md),
+    ``summary`` (the tests) and ``history`` (every target's movement since the first epoch of the chain)."""
 
     displacements: pd.DataFrame
     summary: dict
+    history: pd.DataFrame
 
 
 def read_results(paths: BuildPaths, with_comparison: bool = False) -> Results:
@@ -67,7 +68,8 @@ def read_results(paths: BuildPaths, with_comparison: bool = False) -> Results:
     comparison = None
     if with_comparison:
         folder = paths.compare.require()
-        comparison = Comparison(read_parquet(folder.displacements), read_json(folder.summary))
+        comparison = Comparison(read_parquet(folder.displacements), read_json(folder.summary),
+                                read_parquet(folder.history))
     return Results(
         deviations=read_parquet(fit.deviations),
         shape=read_json(fit.shape),

@@ -98,3 +98,36 @@ def normalised_histogram(path, disp: pd.DataFrame):
     ch.line(t, datum.sum() * width * scipy.stats.norm.pdf(t), color="black", width=2, label="N(0, 1)")
     img = save(p, path)
     return img, {"ratio": [float(np.nanmin(z)), float(np.nanmax(z))], "datum_rms": float(np.sqrt(np.mean(z[datum] ** 2)))}
+
+
+HISTORY_TARGETS = 6  # the largest movers drawn in the history
+
+
+def largest_movers(history: pd.DataFrame, k: int = HISTORY_TARGETS) -> list[str]:
+    """The ``k`` targets that moved most (in size) since the first epoch, at the last epoch."""
+    last = history[history["years"] == history["years"].max()]
+    return last.assign(size=last["displacement_normal_mm"].abs()).nlargest(k, "size")["point"].astype(str).tolist()
+
+
+def history_chart(path, history: pd.DataFrame, points: list[str]):
+    """Movement along the normal since the first epoch against the years, with one-sigma bars, for
+    ``points``.
+
+    Returns
+    -------
+    img : (h, w, 3) uint8 ndarray; range : dict
+    """
+    colours = ["tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown"]
+    p = plotter(size=(WIDTH, 640))
+    ch = chart(p, 0, 0, "movement along the normal since the first epoch", "years since the first epoch",
+               "displacement (mm)")
+    for point, colour in zip(points, colours):
+        rows = history[history["point"].astype(str) == point].sort_values("years")
+        t, d, s = (rows[c].to_numpy(float) for c in ("years", "displacement_normal_mm", "sigma_mm"))
+        ch.line(t, d, color=colour, width=3, label=point)
+        ch.scatter(t, d, color=colour, size=12, style="o")
+        for ti, di, si in zip(t, d, s):
+            if si > 0:
+                ch.line([ti, ti], [di - si, di + si], color=colour, width=2)
+    img = save(p, path)
+    return img, {"targets": points, "years": [float(history["years"].min()), float(history["years"].max())]}

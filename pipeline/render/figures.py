@@ -76,7 +76,8 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
     stats = summary_stats(dev, results.shape, results.calibrate)
     if results.comparison is not None:
         _changes(figs, results.comparison, results.shape)
-        stats["changes"] = change_stats(results.comparison.displacements, results.comparison.summary)
+        stats["changes"] = change_stats(results.comparison.displacements, results.comparison.summary,
+                                        results.comparison.history)
     stats["time_s"] = time.perf_counter() - start
     return {"figures": figs.records, "stats": stats, "grid": grid_table(grid)}
 
@@ -144,3 +145,11 @@ def _changes(figs: FigureList, comparison, shape: dict):
              "test), which should follow the standard normal curve (black) if the sigmas are right; orange, "
              "the targets outside the datum.",
              changes.normalised_histogram, disp)
+    history = comparison.history
+    if history["epoch"].nunique() >= 3:
+        epochs = ", ".join(sorted(history["epoch"].unique()))
+        figs.add("history.png", "History of the largest movements",
+                 f"Movement along the normal since the first epoch ({epochs}) of the "
+                 f"{changes.HISTORY_TARGETS} targets that moved most, with one-sigma bars: each comparison's "
+                 "normal displacement added to the last (their variances added).",
+                 changes.history_chart, history, changes.largest_movers(history))

@@ -101,9 +101,11 @@ def by_sector(dev: pd.DataFrame) -> list[dict]:
 SIGNIFICANT_LISTED = 40  # significant movements listed in the report (all are in compare/displacements.parquet)
 
 
-def change_stats(displacements: pd.DataFrame, summary: dict) -> dict:
+def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFrame | None = None) -> dict:
     """What the report prints about the comparison with the previous epoch (compare/summary.json and
-    compare/displacements.parquet): the verdict line, the tests, the largest movements."""
+    compare/displacements.parquet): the verdict line, the tests, the largest movements; with a history of
+    three or more epochs (compare/history.parquet), the largest movers' movement at every epoch and their
+    mean rate."""
     d = displacements
     sig = d[d["significant"]].assign(size=lambda t: t["displacement_normal_mm"].abs())
     sig = sig.sort_values("size", ascending=False)
@@ -128,7 +130,25 @@ def change_stats(displacements: pd.DataFrame, summary: dict) -> dict:
         "mdd_median_mm": float(d["mdd_mm"].median()),
         "normalised_rms": float(np.sqrt(np.mean(z[d["datum"].to_numpy(bool)] ** 2))) if "datum" in d else None,
         "alpha0": summary["alpha0"], "power": summary["power"], "covariances": summary.get("covariances", ""),
+        "history": _history_rows(history) if history is not None and history["epoch"].nunique() >= 3 else None,
     }
+
+
+HISTORY_LISTED = 6  # the largest movers of the history table (as drawn: render.changes.HISTORY_TARGETS)
+
+
+def _history_rows(history: pd.DataFrame) -> dict:
+    """The epochs, and per largest mover its movement (mm, sigma) at each epoch and its mean rate (mm/year)."""
+    epochs = sorted(history["epoch"].unique())
+    last = history[history["epoch"] == epochs[-1]]
+    top = last.assign(size=last["displacement_normal_mm"].abs()).nlargest(HISTORY_LISTED, "size")
+    rows = []
+    for r in top.itertuples():
+        mine = history[history["point"] == r.point].set_index("epoch")
+        rows.append({"point": str(r.point), "movement": [
+            None if e not in mine.index else [float(mine.loc[e, "displacement_normal_mm"]), float(mine.loc[e, "sigma_mm"])]
+            for e in epochs], "rate_mm_per_year": float(r.displacement_normal_mm / r.years) if r.years > 0 else None})
+    return {"epochs": epochs, "rows": rows}
 
 
 def _change_verdict(summary: dict, rows: list[dict], above_base: bool) -> str:

@@ -3,8 +3,9 @@
 Reads ``<build>/calibrate/`` of this epoch and ``calibrate/`` and ``fit/`` of the previous one (built
 beside this build folder, in the folder bearing the previous project folder's name: CONTRACT.md), and the
 ``[monitoring]`` settings; the congruence test is :mod:`pipeline.core.congruence`.  Writes
-``<build>/compare/``: displacements.parquet (one row per target measured in both epochs) and
-summary.json (the tests).  Conventions: displacements are later minus earlier, in the earlier epoch's
+``<build>/compare/``: displacements.parquet (one row per target measured in both epochs), summary.json
+(the tests) and history.parquet (every target's movement since the first epoch of the chain of
+previous epochs, carried on from the earlier epoch's own comparison).  Conventions: displacements are later minus earlier, in the earlier epoch's
 frame after the datum transformation, mm; the normal is the earlier epoch's best-fit shell's, outward.
 """
 
@@ -77,6 +78,7 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
             "previous_summary": read_json(there.calibrate.summary),
             "previous_shape": read_json(there.fit.require().shape),
             "previous_deviations": read_parquet(there.fit.deviations),
+            "previous_history": read_parquet(there.compare.history) if there.compare.history.is_file() else None,
             "inputs": read_provenance(here.calibrate.points)["inputs"]}
 
 
@@ -91,6 +93,30 @@ def zones_of(azimuth_deg: np.ndarray, height_m: np.ndarray) -> np.ndarray:
     lost = np.isnan(azimuth_deg) | np.isnan(height_m)
     label[lost] = 1000 + np.flatnonzero(lost)
     return label
+
+
+def history(previous: pd.DataFrame | None, table: pd.DataFrame, epochs: tuple[str, str], years: float) -> pd.DataFrame:
+    """The movement of every target since the first epoch of the chain, one row per target and epoch:
+    ``point``, ``epoch``, ``years`` (since the first epoch), ``displacement_normal_mm`` and its ``sigma_mm``.
+
+    The earlier epoch's history (its own comparison with its previous epoch) is carried on; this
+    comparison's normal displacement is added to each target's last value, the variances added (the
+    comparisons are taken as independent: they share an epoch, so this is on the safe side).  Without
+    an earlier history the chain starts at the earlier epoch, at zero.
+    """
+    earlier, later = epochs
+    if previous is None or previous.empty:
+        previous = pd.DataFrame({"point": table["point"], "epoch": earlier, "years": 0.0,
+                                 "displacement_normal_mm": 0.0, "sigma_mm": 0.0})
+    last = previous[previous["epoch"] == earlier].set_index("point")
+    start = float(last["years"].max()) if len(last) else 0.0
+    here = table.set_index("point")
+    base = last.reindex(here.index)
+    known = base["displacement_normal_mm"].notna().to_numpy()
+    rows = pd.DataFrame({"point": here.index[known], "epoch": later, "years": start + years,
+                         "displacement_normal_mm": (base["displacement_normal_mm"] + here["displacement_normal_mm"])[known],
+                         "sigma_mm": np.hypot(base["sigma_mm"], here["sigma_displacement_normal_mm"])[known]})
+    return pd.concat([previous, rows.reset_index(drop=True)], ignore_index=True)
 
 
 def _years(epoch: str, previous: str) -> float:
@@ -160,7 +186,9 @@ def run(inputs: dict) -> dict:
                         "stay in every sigma, which is then on the safe side)"),
         "time_s": time.perf_counter() - start,
     }
-    return {"displacements": table, "summary": summary}
+    chain = history(inputs["previous_history"], table, (summary["previous_epoch"], summary["epoch"]), years)
+    summary["history_epochs"] = sorted(chain["epoch"].unique().tolist())
+    return {"displacements": table, "summary": summary, "history": chain}
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:
@@ -171,6 +199,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     folder = BuildPaths(build_dir).compare
     with StageOutputs(folder.folder, record, last=folder.displacements.name) as files:
         files.json(folder.summary.name, out["summary"] | {"provenance": record})
+        files.parquet(folder.history.name, out["history"])
         files.parquet(folder.displacements.name, out["displacements"])
     s = out["summary"]
     log.info("compare: %d targets in both epochs (%s to %s, %.1f years); global test %.2f against %.2f: %s; "
