@@ -10,6 +10,7 @@ import pyvista as pv
 import scipy.stats
 
 from .grid import deviation_grid
+from .maps import unrolled_frame
 from .plotting import CONTOUR_MM, WIDTH, chart, plotter, save, symmetric_limit
 
 
@@ -63,14 +64,7 @@ def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level
     if sig.any():
         p.add_mesh(pv.PolyData(np.column_stack([az[sig], h[sig] * yscale, np.full(sig.sum(), 0.3)])),
                    color="magenta", point_size=10, render_points_as_spheres=True)
-    p.show_bounds(bounds=[0, 360, gh.min() * yscale, gh.max() * yscale, 0, 0],
-                  axes_ranges=[0, 360, gh.min(), gh.max(), 0, 0], xtitle="azimuth (deg)",
-                  ytitle="height from the throat (m)", n_xlabels=13, n_ylabels=6, fmt="%.0f",
-                  font_size=22, location="outer", use_2d=True, grid=False)
-    p.add_text(f"azimuth 0 = {reference}, increasing {sense} -->", position="lower_left", font_size=16)
-    p.view_xy()
-    p.enable_parallel_projection()
-    p.camera.zoom(1.55)
+    unrolled_frame(p, gh, yscale, reference, sense)
     img = save(p, path)
     return img, {"values_mm": [float(np.nanmin(values)), float(np.nanmax(values))], "colour_limit_mm": float(limit),
                  "significance_level": level, "significant_targets": int(sig.sum())}

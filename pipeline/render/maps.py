@@ -50,18 +50,24 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
         o = pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[over], dev["height_m"].to_numpy()[over] * yscale,
                                          np.full(over.sum(), 0.3)]))
         p.add_mesh(o, color="yellow", point_size=14, render_points_as_spheres=True)
-    p.show_bounds(bounds=[0, 360, gh.min() * yscale, gh.max() * yscale, 0, 0],
-                  axes_ranges=[0, 360, gh.min(), gh.max(), 0, 0], xtitle="azimuth (deg)",
+    unrolled_frame(p, gh, yscale, reference, sense)
+    img = save(p, path)
+    return img, {"x": [0.0, 360.0], "y_m": [float(gh.min()), float(gh.max())],
+                 "values_mm": [float(np.nanmin(values[ok])), float(np.nanmax(values[ok]))],
+                 "colour_limit_mm": float(limit), "height_scale": float(yscale)}
+
+
+def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference: str, sense: str):
+    """The axes of an unrolled map (azimuth 0-360 deg across, ``heights`` (m) up, drawn ``yscale`` times),
+    the azimuth convention printed, the camera set on the map."""
+    p.show_bounds(bounds=[0, 360, heights.min() * yscale, heights.max() * yscale, 0, 0],
+                  axes_ranges=[0, 360, heights.min(), heights.max(), 0, 0], xtitle="azimuth (deg)",
                   ytitle="height from the throat (m)", n_xlabels=13, n_ylabels=6, fmt="%.0f",
                   font_size=22, location="outer", use_2d=True, grid=False)
     p.add_text(f"azimuth 0 = {reference}, increasing {sense} -->", position="lower_left", font_size=16)
     p.view_xy()
     p.enable_parallel_projection()
     p.camera.zoom(1.55)
-    img = save(p, path)
-    return img, {"x": [0.0, 360.0], "y_m": [float(gh.min()), float(gh.max())],
-                 "values_mm": [float(np.nanmin(values[ok])), float(np.nanmax(values[ok]))],
-                 "colour_limit_mm": float(limit), "height_scale": float(yscale)}
 
 
 def _contours(p: pv.Plotter, mesh, levels: np.ndarray):
