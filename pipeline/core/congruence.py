@@ -206,9 +206,9 @@ def _estimate(p: _Pair, mask: np.ndarray):
 
 def _localisation(p: _Pair, use: np.ndarray, zones, alpha: float, alpha0: float, min_datum: int):
     """Take the moved zones (``zones`` None: none), then the moved targets, out of the datum ``use`` (in
-    place; module docstring, step 3).  Ranked by the similarity alone, in each target's whole cofactors (the modes, fitted to a
-    datum that still holds a moving part of the shell, would take up part of its movement); decided with
-    the modes, so that the tests are at their level."""
+    place; module docstring, step 3).  Ranked by the similarity alone, in each target's whole cofactors
+    (the modes, fitted to a datum that still holds a moving part of the shell, would take up part of its
+    movement); decided with the modes, so that the tests are at their level."""
     n = len(p.d)
     W_rank = np.linalg.inv(p.Q + np.einsum("nik,njk->nij", p.V, p.V))
     G_rank, no_prior = p.G[:, :, :HELMERT], np.zeros(HELMERT)

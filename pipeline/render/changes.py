@@ -91,7 +91,8 @@ def normalised_histogram(path, disp: pd.DataFrame):
     t = np.linspace(-lim, lim, 300)
     ch.line(t, datum.sum() * width * scipy.stats.norm.pdf(t), color="black", width=2, label="N(0, 1)")
     img = save(p, path)
-    return img, {"ratio": [float(np.nanmin(z)), float(np.nanmax(z))], "datum_rms": float(np.sqrt(np.mean(z[datum] ** 2)))}
+    return img, {"ratio": [float(np.nanmin(z)), float(np.nanmax(z))],
+                 "datum_rms": float(np.sqrt(np.mean(z[datum] ** 2)))}
 
 
 HISTORY_TARGETS = 6  # the largest movers drawn in the history

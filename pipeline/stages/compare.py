@@ -5,8 +5,9 @@ beside this build folder, in the folder bearing the previous project folder's na
 ``[monitoring]`` settings; the congruence test is :mod:`pipeline.core.congruence`.  Writes
 ``<build>/compare/``: displacements.parquet (one row per target measured in both epochs), summary.json
 (the tests) and history.parquet (every target's movement since the first epoch of the chain of
-previous epochs, carried on from the earlier epoch's own comparison).  Conventions: displacements are later minus earlier, in the earlier epoch's
-frame after the datum transformation, mm; the normal is the earlier epoch's best-fit shell's, outward.
+previous epochs, carried on from the earlier epoch's own comparison).  Conventions: displacements are
+later minus earlier, in the earlier epoch's frame after the datum transformation, mm; the normal is the
+earlier epoch's best-fit shell's, outward.
 """
 
 from __future__ import annotations
@@ -114,7 +115,8 @@ def history(previous: pd.DataFrame | None, table: pd.DataFrame, epochs: tuple[st
     base = last.reindex(here.index)
     known = base["displacement_normal_mm"].notna().to_numpy()
     rows = pd.DataFrame({"point": here.index[known], "epoch": later, "years": start + years,
-                         "displacement_normal_mm": (base["displacement_normal_mm"] + here["displacement_normal_mm"])[known],
+                         "displacement_normal_mm": (base["displacement_normal_mm"]
+                                                    + here["displacement_normal_mm"])[known],
                          "sigma_mm": np.hypot(base["sigma_mm"], here["sigma_displacement_normal_mm"])[known]})
     return pd.concat([previous, rows.reset_index(drop=True)], ignore_index=True)
 

@@ -2,8 +2,9 @@
 and the statistics the report prints.
 
 Reads the fit, calibrate and import outputs (:mod:`pipeline.io.results`), with ``[monitoring] previous``
-the compare stage's, and the design of ``project.toml``; writes ``<build>/render/``: one PNG per figure, ``figures.json`` (number, file,
-title, caption, the data range each shows), ``stats.json`` (every number of the report) and
+the compare stage's, and the design of ``project.toml``; writes ``<build>/render/``: one PNG per figure,
+``figures.json`` (number, file, title, caption, the data range each shows), ``stats.json`` (every number
+of the report) and
 ``deviation_grid.csv`` (the gridded deviation field).  The figures themselves are drawn by
 :mod:`pipeline.render.figures`.
 """
