@@ -25,8 +25,8 @@ block-diagonal (what the modes leave per target).  The comparison:
    Omega, in each target's whole covariance, over chi-square(3 k) at alpha0) lowers that Omega by more
    than chi-square(3 k) allows, it leaves the datum.  Then targets: while the datum is not congruent or
    the first-ranked target's share of Omega (modes included) exceeds chi-square(3) at alpha0, it leaves.
-   The ranking leaves the modes out because they would absorb a part of the shell that moved as a whole
-   while it is still in the datum; the decisions keep them, so that the tests are at their level.
+   The ranking and the zones' decisions leave the modes out because they would absorb a part of the
+   shell that moved as a whole while it is still in the datum; the targets' decisions keep them.
 4. **Per target.**  Every target's displacement after the final datum (``d - G t - V a``), with its
    covariance (its own D plus the datum's and the modes' estimation error ``[G V] N^-1 [G V]'``, or minus
    it for a datum target), tested alone: ``T_i = d_i' C_i^-1 d_i / 3`` against F(3, f) at alpha0; the
@@ -208,7 +208,10 @@ def _localisation(p: _Pair, use: np.ndarray, zones, alpha: float, alpha0: float,
     """Take the moved zones (``zones`` None: none), then the moved targets, out of the datum ``use`` (in
     place; module docstring, step 3).  Ranked by the similarity alone, in each target's whole cofactors
     (the modes, fitted to a datum that still holds a moving part of the shell, would take up part of its
-    movement); decided with the modes, so that the tests are at their level."""
+    movement).  A target's decision keeps the modes, so that it is at its level; a zone's is made by the
+    similarity alone too (with the modes, the neighbours of a zone that moved with it explain it away), so
+    that once a change is found an unchanged zone may leave the datum more often than alpha0 says: the
+    datum is then smaller, no target is called moved for it."""
     n = len(p.d)
     W_rank = np.linalg.inv(p.Q + np.einsum("nik,njk->nij", p.V, p.V))
     G_rank, no_prior = p.G[:, :, :HELMERT], np.zeros(HELMERT)

@@ -136,6 +136,11 @@ def shape_modes(sol, k: int = SHAPE_MODES, seed: int = 0) -> np.ndarray:
             out[:, j:j + group] = F.reshape(3 * n, -1)
         return out - E @ (E.T @ out)
 
+    # a small block keeps most of its shape beside the modes: at most a quarter of its dimensions are modes
+    # (all of them would leave nothing per target, and the comparison's weights would be singular)
+    k = min(k, max(0, (3 * n - E.shape[1]) // 4))
+    if k == 0:
+        return np.zeros((n, 3, 0))
     m = min(k + MODE_OVERSAMPLING, 3 * n - E.shape[1])
     Y = np.random.default_rng(seed).standard_normal((3 * n, m))
     for _ in range(MODE_POWER_STEPS):

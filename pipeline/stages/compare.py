@@ -48,6 +48,12 @@ def _epoch(points: pd.DataFrame, summary: dict, prefix: str, modes: pd.DataFrame
                             float(summary["sigma0"]), float(summary["redundancy"]), V)
 
 
+def _history_of(build: BuildPaths, settings) -> pd.DataFrame | None:
+    """The earlier epoch's history, where it has a previous epoch itself (not a history left from one)."""
+    path = build.compare.history
+    return read_parquet(path) if settings.monitoring.previous is not None and path.is_file() else None
+
+
 def _modes(folder) -> pd.DataFrame | None:
     """The block's shape modes by point, where the calibrate stage wrote them."""
     path = folder.shape_modes
@@ -79,7 +85,7 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
             "previous_summary": read_json(there.calibrate.summary),
             "previous_shape": read_json(there.fit.require().shape),
             "previous_deviations": read_parquet(there.fit.deviations),
-            "previous_history": read_parquet(there.compare.history) if there.compare.history.is_file() else None,
+            "previous_history": _history_of(there, load_settings(prev_dir / "project.toml")),
             "inputs": read_provenance(here.calibrate.points)["inputs"]}
 
 
@@ -97,8 +103,9 @@ def zones_of(azimuth_deg: np.ndarray, height_m: np.ndarray) -> np.ndarray:
 
 
 def history(previous: pd.DataFrame | None, table: pd.DataFrame, epochs: tuple[str, str], years: float) -> pd.DataFrame:
-    """The movement of every target since the first epoch of the chain, one row per target and epoch:
-    ``point``, ``epoch``, ``years`` (since the first epoch), ``displacement_normal_mm`` and its ``sigma_mm``.
+    """The movement of every target measured in every epoch of the chain since the first, one row per target
+    and epoch: ``point``, ``epoch``, ``years`` (since the first epoch), ``displacement_normal_mm`` and its
+    ``sigma_mm`` (a target missing from an epoch has no movement since the first and is left out after it).
 
     The earlier epoch's history (its own comparison with its previous epoch) is carried on; this
     comparison's normal displacement is added to each target's last value, the variances added (the
@@ -175,8 +182,9 @@ def run(inputs: dict) -> dict:
                         "distribution": f"F({result.first_dof}, {result.dof})",
                         "after_localisation": {"statistic": result.global_statistic,
                                                "critical_value": result.global_critical}},
-        "datum": ("the given stable targets" if stable is not None else "the common targets found congruent") +
-                 " (S-transformation: shifts, rotations and scale, weighted by the displacements' cofactors)",
+        "datum": ("the given stable targets ([monitoring] stable)" if stable is not None else
+                  "the targets found stable by the test itself") +
+                 " (S-transformation: shifts, rotations and scale, with both epochs' shape modes)",
         "moved_out_of_datum": [str(common[k]) for k in result.removed],
         "sigma0_pooled": result.s0_pooled, "redundancy_pooled": result.dof,
         "alpha0": mon.alpha0, "power": mon.power,
