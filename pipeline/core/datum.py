@@ -106,7 +106,7 @@ def shape_covariance(sol) -> np.ndarray:
 SHAPE_MODES = 60  # the shape modes the calibrate stage writes: on cet-iasi enough for zone tests at their level
 MODE_OVERSAMPLING = 8  # extra random directions of the subspace iteration
 MODE_POWER_STEPS = 3  # its power steps (the spectrum falls fast: the first mode carries about 30 %)
-RHS_ELEMENTS = 2e7  # right-hand sides are solved in groups of at most this many (observations x parameters)
+RHS_ELEMENTS = 2e7  # right-hand sides are solved in groups of at most this many (observations x 3 x columns)
 
 
 def shape_modes(sol, k: int = SHAPE_MODES, seed: int = 0) -> np.ndarray:
@@ -124,7 +124,7 @@ def shape_modes(sol, k: int = SHAPE_MODES, seed: int = 0) -> np.ndarray:
     topo = sol.topo
     n = topo.n_points
     E, _ = np.linalg.qr(null_space_of_points(sol.X, with_scale=True).reshape(3 * n, -1))
-    group = max(1, int(RHS_ELEMENTS // max(1, topo.n_obs * (topo.p + topo.g))))
+    group = max(1, int(RHS_ELEMENTS // max(1, 3 * topo.n_obs)))
 
     def apply(Y):  # S C S^T Y, whitened
         Y = Y - E @ (E.T @ Y)

@@ -419,6 +419,9 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
 def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarray):
     """Solve the factorised system again for other right-hand sides (columns).
 
+    The sums over observations are one matrix product per station (its eliminated observations are
+    contiguous): nothing of size observations x parameters x right-hand sides is formed.
+
     Parameters
     ----------
     b_reduced : (dim, r) right-hand sides of the reduced parameters (before reduction)
@@ -433,18 +436,28 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     for j in topo.reduced_points:
         b[topo.point_cols(j)] += bp[j]
     y = np.matmul(red.Linv, bp)  # (n_points, 3, r)
-    u = np.matmul(red.Z.transpose(0, 2, 1), y[topo.point[e]])  # (n_elim, q, r)
     r = b.shape[1]
-    sums = (topo.station_sum @ u.reshape(len(e), -1)).reshape(m, q, r)
+    point_of = topo.point[e]
+    starts = topo.elim_station_start
+    sums = np.zeros((m, q, r))
+    for s in range(m):  # sum over the station's observations of Z_o' y_j(o)
+        lo, hi = starts[s], starts[s + 1]
+        if hi > lo:
+            sums[s] = red.Z[lo:hi].reshape(-1, q).T @ y[point_of[lo:hi]].reshape(-1, r)
     b[:p * m] -= sums[:, :p].reshape(p * m, r)
     if g:
         b[p * m:p * m + g] -= sums[:, p:].sum(axis=0)
     x_red = scipy.linalg.cho_solve(red.cho, b * red.scale[:, None], check_finite=False) * red.scale[:, None]
-    xr = np.empty((len(e), q, r))
-    xr[:, :p] = x_red[:p * m].reshape(m, p, r)[topo.station[e]]
+    Kx = np.empty((len(e), 3, r))
+    xs = np.empty((q, r))
     if g:
-        xr[:, p:] = x_red[p * m:p * m + g][None]
-    Kx = np.matmul(red.Jp.transpose(0, 2, 1), np.matmul(red.Jr, xr))  # (n_elim, 3, r)
+        xs[p:] = x_red[p * m:p * m + g]
+    for s in range(m):  # K_o x = Jp_o' (Jr_o x_s)
+        lo, hi = starts[s], starts[s + 1]
+        if hi > lo:
+            xs[:p] = x_red[p * s:p * s + p]
+            JrX = (red.Jr[lo:hi].reshape(-1, q) @ xs).reshape(hi - lo, 2, r)
+            Kx[lo:hi] = np.matmul(red.Jp[lo:hi].transpose(0, 2, 1), JrX)
     rhs = bp - (topo.point_sum @ Kx.reshape(len(e), -1)).reshape(-1, 3, r)
     Ninv = np.matmul(red.Linv.transpose(0, 2, 1), red.Linv)
     x_pts = np.matmul(Ninv, rhs)
