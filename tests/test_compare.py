@@ -150,3 +150,25 @@ def test_a_moved_quarter_does_not_drag_the_rest(sector):
     assert abs(np.mean(z[stayed])) < 0.25
     assert table["significant"].to_numpy()[stayed].sum() <= 0.02 * stayed.sum()
     assert np.mean(table["displacement_normal_mm"].to_numpy()[~stayed]) > 0.0
+
+
+def test_a_small_block_keeps_most_of_its_shape_beside_the_modes(tmp_path, monkeypatch):
+    """Asked for more modes than a block has room for, at most a quarter of its shape's dimensions are
+    given (a small block's 60 modes would leave nothing per target), and what is left per target is still
+    a covariance."""
+    from pipeline.core import block, datum
+    from pipeline.stages import calibrate, import_, triangulate
+
+    solutions = []
+    monkeypatch.setattr(block, "datum_shape_modes", lambda sol, k: solutions.append(sol) or datum.shape_modes(sol, k))
+    spec = dataclasses.replace(simulate.SurveySpec(), n_meridians=18, n_rings=10, seed=3,
+                               camera=simulate.digital_24mm(), apriori_sigma=0.5)
+    simulate.write_project(simulate.simulate(spec), tmp_path / "p", {"name": "t", "epoch": "2026-01-01"})
+    tables = import_.run(tmp_path / "p")
+    calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])
+    sol = solutions[-1]
+    n = sol.topo.n_points
+    V = datum.shape_modes(sol, k=1000)
+    assert V.shape == (n, 3, (3 * n - 7) // 4)
+    D = sol.shape_cov - np.einsum("nik,njk->nij", V, V)
+    assert np.linalg.eigvalsh(D).min() > 0

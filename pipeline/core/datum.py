@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 
 from . import normals
 from .geometry import similarity
@@ -105,8 +106,18 @@ def shape_covariance(sol) -> np.ndarray:
 
 SHAPE_MODES = 60  # the shape modes the calibrate stage writes: on cet-iasi enough for zone tests at their level
 MODE_OVERSAMPLING = 8  # extra random directions of the subspace iteration
-MODE_POWER_STEPS = 3  # its power steps (the spectrum falls fast: the first mode carries about 30 %)
+MODE_POWER_STEPS = 2  # its power steps (the spectrum falls fast: the first mode carries about 30 %)
 RHS_ELEMENTS = 2e7  # right-hand sides are solved in groups of at most this many (observations x 3 x columns)
+
+
+def _orthonormal(Y: np.ndarray) -> np.ndarray:
+    """An orthonormal basis of the columns of a tall Y: Cholesky QR twice (two products with the small Y'Y
+    instead of a Householder QR of the tall matrix; the second pass restores the orthogonality the first
+    loses when Y is ill-conditioned)."""
+    for _ in range(2):
+        R = scipy.linalg.cholesky(Y.T @ Y, lower=False, check_finite=False)
+        Y = scipy.linalg.solve_triangular(R, Y.T, trans="T", lower=False, check_finite=False).T
+    return Y
 
 
 def shape_modes(sol, k: int = SHAPE_MODES, seed: int = 0) -> np.ndarray:
@@ -126,15 +137,16 @@ def shape_modes(sol, k: int = SHAPE_MODES, seed: int = 0) -> np.ndarray:
     E, _ = np.linalg.qr(null_space_of_points(sol.X, with_scale=True).reshape(3 * n, -1))
     group = max(1, int(RHS_ELEMENTS // max(1, 3 * topo.n_obs)))
 
-    def apply(Y):  # S C S^T Y, whitened
-        Y = Y - E @ (E.T @ Y)
-        out = np.empty_like(Y)
+    def apply(Y, out):  # out = S C S^T Y, whitened, a group of columns at a time (no full-size temporaries)
         for j in range(0, Y.shape[1], group):
-            part = Y[:, j:j + group]
+            part = np.ascontiguousarray(Y[:, j:j + group])
+            part -= E @ (E.T @ part)
             _, F = normals.solve_more(topo, sol.reduced, np.zeros((topo.dim, part.shape[1])),
                                       part.reshape(n, 3, -1))
-            out[:, j:j + group] = F.reshape(3 * n, -1)
-        return out - E @ (E.T @ out)
+            F = F.reshape(3 * n, -1)
+            F -= E @ (E.T @ F)
+            out[:, j:j + group] = F
+        return out
 
     # a small block keeps most of its shape beside the modes: at most a quarter of its dimensions are modes
     # (all of them would leave nothing per target, and the comparison's weights would be singular)
@@ -143,16 +155,18 @@ def shape_modes(sol, k: int = SHAPE_MODES, seed: int = 0) -> np.ndarray:
         return np.zeros((n, 3, 0))
     m = min(k + MODE_OVERSAMPLING, 3 * n - E.shape[1])
     Y = np.random.default_rng(seed).standard_normal((3 * n, m))
+    Z = np.empty_like(Y)
     for _ in range(MODE_POWER_STEPS):
-        Y, _ = np.linalg.qr(apply(Y))
-    Z = apply(Y)
+        Y = _orthonormal(apply(Y, Z))
+    Z = apply(Y, Z)
     core = 0.5 * (Y.T @ Z + Z.T @ Y)
     w, U = np.linalg.eigh(core)
     keep = w > w.max() * 1e-12
     B = Z @ (U[:, keep] / np.sqrt(w[keep]))  # Nystrom: S C S^T ~ B B^T
-    left, sv, _ = np.linalg.svd(B, full_matrices=False)
-    k = min(k, len(sv))
-    return (left[:, :k] * sv[:k] * sol.sigma0).reshape(n, 3, k)
+    # B B^T's largest eigenvectors from the small B^T B = V s^2 V^T: B V = U s (cheaper than an SVD of B)
+    s2, Vb = np.linalg.eigh(B.T @ B)
+    order = np.argsort(s2)[::-1][:min(k, len(s2))]
+    return (B @ Vb[:, order] * sol.sigma0).reshape(n, 3, len(order))
 
 
 def inner_constraint_datum(sol, model, X_ref: np.ndarray, with_scale: bool):

@@ -420,7 +420,8 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     """Solve the factorised system again for other right-hand sides (columns).
 
     The sums over observations are one matrix product per station (its eliminated observations are
-    contiguous): nothing of size observations x parameters x right-hand sides is formed.
+    contiguous, and a station sees a point once): nothing of the size of the observations times the
+    right-hand sides is formed.
 
     Parameters
     ----------
@@ -448,17 +449,16 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     if g:
         b[p * m:p * m + g] -= sums[:, p:].sum(axis=0)
     x_red = scipy.linalg.cho_solve(red.cho, b * red.scale[:, None], check_finite=False) * red.scale[:, None]
-    Kx = np.empty((len(e), 3, r))
+    rhs = np.array(bp, dtype=float)
     xs = np.empty((q, r))
     if g:
         xs[p:] = x_red[p * m:p * m + g]
-    for s in range(m):  # K_o x = Jp_o' (Jr_o x_s)
+    for s in range(m):  # minus K_o x = Jp_o' (Jr_o x_s), per station: a station sees a point once
         lo, hi = starts[s], starts[s + 1]
         if hi > lo:
             xs[:p] = x_red[p * s:p * s + p]
             JrX = (red.Jr[lo:hi].reshape(-1, q) @ xs).reshape(hi - lo, 2, r)
-            Kx[lo:hi] = np.matmul(red.Jp[lo:hi].transpose(0, 2, 1), JrX)
-    rhs = bp - (topo.point_sum @ Kx.reshape(len(e), -1)).reshape(-1, 3, r)
+            rhs[point_of[lo:hi]] -= np.matmul(red.Jp[lo:hi].transpose(0, 2, 1), JrX)
     Ninv = np.matmul(red.Linv.transpose(0, 2, 1), red.Linv)
     x_pts = np.matmul(Ninv, rhs)
     x_pts[topo.reduced_points] = x_red[p * m + g:].reshape(-1, 3, r)
