@@ -104,7 +104,7 @@ def shape_covariance(sol) -> np.ndarray:
     return sol.sigma0 ** 2 * 0.5 * (inner + inner.transpose(0, 2, 1))
 
 
-SHAPE_MODES = 60  # the shape modes the calibrate stage writes: on cet-iasi enough for zone tests at their level
+SHAPE_MODES = 60  # the shape modes calibrate writes: on cet-iasi, zones' shares of Omega then at their chi-square level
 MODE_OVERSAMPLING = 8  # extra random directions of the subspace iteration
 MODE_POWER_STEPS = 2  # its power steps (the spectrum falls fast: the first mode carries about 30 %)
 RHS_ELEMENTS = 2e7  # right-hand sides are solved in groups of at most this many (observations x 3 x columns)
