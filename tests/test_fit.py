@@ -328,3 +328,19 @@ def test_points_that_are_no_tower_are_a_one_line_error(survey, settings):
                             with_table(settings, "fit", azimuth_reference_target="P0"), seed=12)
     with pytest.raises(PipelineError, match="no hyperboloid of revolution fits the 100 calibrated points"):
         fit.run(inputs)
+
+
+def test_exceedance_with_its_uncertainty():
+    """Beyond tolerance only where the tolerance is exceeded at the confidence (one-sided, k = 1.645 at 95 %),
+    possibly beyond where the tolerance lies within the deviation's interval."""
+    from pipeline.core.shell_fit import exceedance
+
+    tol = 70.0
+    d = np.array([65.0, -110.0, 71.0, 20.0, -71.0])  # 5 below (sigma 15); 40 above (sigma 5); ...
+    s = np.array([15.0, 5.0, 0.5, 5.0, 20.0])
+    beyond, possibly, k = exceedance(d, s, tol, 0.95)
+    assert k == pytest.approx(1.6449, abs=1e-4)
+    assert list(beyond) == [False, True, True, False, False]
+    assert list(possibly) == [True, False, False, False, True]
+    beyond99, possibly99, _ = exceedance(d, s, tol, 0.9999)
+    assert list(beyond99) == [False, True, False, False, False] and possibly99[2]

@@ -61,8 +61,17 @@ def test_summary_figures_equal_the_stage_outputs(built):
     assert f"{cal['sigma0']:.3f}" in text and f"{cal['rms_residual_um']:.1f} µm" in text
     assert f"{cal['K1']:.3e}" in text and f"{cal['sigma_K1']:.1e}" in text
     assert f"{cal['redundancy']}" in text
-    verdict = "within tolerance" if beyond == 0 else "beyond the"
+    possibly = int(dev["possibly_beyond_tolerance"].sum())
+    verdict = "beyond the" if beyond else ("possibly beyond" if possibly else "within tolerance")
     assert verdict in text
+    # beyond and possibly beyond with the deviation's uncertainty: the summary, shape.json and targets.csv agree
+    assert f"{possibly} possibly beyond" in text and "at 95 % confidence" in text
+    assert shape["points_beyond_tolerance"] == beyond and shape["points_possibly_beyond_tolerance"] == possibly
+    table = pd.read_csv(build / "targets.csv")
+    assert int(table["beyond_tolerance"].sum()) == beyond and int(table["possibly_beyond_tolerance"].sum()) == possibly
+    sig = dev["sigma_deviation_mm"] * shape["tolerance_k"]
+    against = dev["design_deviation_mm"].astype(float).abs()
+    assert (dev["exceeds_tolerance"] == (against - sig > shape["tolerance_mm"])).all()
     assert "SIMULATED SURVEY" in text  # the sample is labelled as simulated
     stats = json.loads((build / "render" / "stats.json").read_text())
     assert sum(z["targets"] for z in stats["by_sector"]) == len(used)

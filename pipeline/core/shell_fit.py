@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.stats
 
 from ..errors import PipelineError
 from . import hyperboloid as hb
@@ -194,6 +195,25 @@ def edge_radii(params: np.ndarray, design, table_heights=None, table_radii=None)
             if R_design is not None:
                 out[f"design_{name}_radius_m"] = float(R_design[0])
     return out
+
+
+def exceedance(deviation_mm: np.ndarray, sigma_mm: np.ndarray, tolerance_mm: float, confidence: float):
+    """Beyond and possibly beyond the tolerance, with the deviation's uncertainty.
+
+    ``k`` is the one-sided normal quantile of ``confidence`` (1.645 at 95 %).  A target is *beyond* where
+    ``|d| - k sigma > tol`` (the tolerance is exceeded at that confidence), *possibly beyond* where the
+    tolerance lies within ``|d| -+ k sigma``; else within.
+
+    Returns
+    -------
+    beyond, possibly : (n,) bool arrays; k : float
+    """
+    k = float(scipy.stats.norm.ppf(confidence))
+    size = np.abs(np.asarray(deviation_mm, float))
+    sigma = np.asarray(sigma_mm, float)
+    beyond = size - k * sigma > tolerance_mm
+    possibly = ~beyond & (size + k * sigma > tolerance_mm)
+    return beyond, possibly, k
 
 
 def tolerance(tolerance_settings, design) -> tuple[float, str]:

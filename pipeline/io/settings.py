@@ -207,6 +207,9 @@ class Tolerance:
     deviation_mm: float | None = key(None, kind="float", unit="mm", doc="allowed deviation from design; default: "
                                      "the smaller of half the wall thickness and 100 mm", **POSITIVE)
     source: str = key("", kind="str", doc="where the tolerance comes from (printed on the report)")
+    confidence: float = key(0.95, kind="float", doc="a target is beyond tolerance where its deviation exceeds "
+                            "the tolerance at this one-sided confidence (by more than k sigma), possibly beyond "
+                            "where the tolerance lies within its interval", low=0.5, high=0.9999)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

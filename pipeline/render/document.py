@@ -44,6 +44,8 @@ def targets_table(results: Results) -> pd.DataFrame:
         "radial_deviation_mm": dev["radial_deviation_mm"].to_numpy(),
         "design_deviation_mm": dev["design_deviation_mm"].astype(float).to_numpy(),
         "excluded_from_fit": dev["excluded"].to_numpy(), "beyond_tolerance": dev["exceeds_tolerance"].to_numpy(),
+        "possibly_beyond_tolerance": (dev["possibly_beyond_tolerance"].to_numpy() if "possibly_beyond_tolerance" in dev
+                                      else np.zeros(len(dev), bool)),
         "checked": pts["checked"].to_numpy() if "checked" in pts else np.ones(len(dev), bool),
     })
 

@@ -89,7 +89,9 @@ def _best_fit_map(figs: FigureList, dev: pd.DataFrame, shape: dict, grid):
              f"cylindrically: azimuth against height along the axis from the throat. Linear interpolation on the "
              f"Delaunay triangulation of the targets (periodic in azimuth), nothing painted beyond the targets; "
              f"contours every {CONTOUR_MM:.0f} mm; black dots: targets; yellow: beyond the "
-             f"{float(shape['tolerance_mm']):.0f} mm tolerance. Azimuth 0 = {reference}, increasing {sense}.",
+             f"{float(shape['tolerance_mm']):.0f} mm tolerance at {100 * shape.get('tolerance_confidence', 0.95):.0f} % "
+             f"confidence, orange: possibly beyond (the tolerance within the deviation's uncertainty). "
+             f"Azimuth 0 = {reference}, increasing {sense}.",
              maps.unrolled_map, dev, "deviation_mm", reference, sense, grid)
 
 

@@ -45,6 +45,12 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
     _contours(p, mesh, np.arange(-limit, limit + 1e-9, CONTOUR_MM))
     targets = pv.PolyData(np.column_stack([az, h * yscale, np.full(len(az), 0.2)]))
     p.add_mesh(targets, color="black", point_size=4, render_points_as_spheres=True)
+    if "possibly_beyond_tolerance" in dev:
+        maybe = ok & dev["possibly_beyond_tolerance"].to_numpy(bool)
+        if maybe.any():
+            m = pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[maybe],
+                                             dev["height_m"].to_numpy()[maybe] * yscale, np.full(maybe.sum(), 0.3)]))
+            p.add_mesh(m, color="orange", point_size=10, render_points_as_spheres=True)
     over = ok & dev["exceeds_tolerance"].to_numpy()
     if over.any():
         o = pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[over], dev["height_m"].to_numpy()[over] * yscale,

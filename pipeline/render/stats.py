@@ -25,6 +25,7 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
     design = dev["design_deviation_mm"].astype(float)
     has_design = bool(design.notna().any())
     beyond = int(dev["exceeds_tolerance"].sum())
+    possibly = int(dev["possibly_beyond_tolerance"].sum()) if "possibly_beyond_tolerance" in dev else 0
     tol = float(shape["tolerance_mm"])
     sigma_rms = float(np.sqrt(np.mean(used["sigma_deviation_mm"] ** 2)))
     accuracy_goal = 0.2 * tol
@@ -36,8 +37,11 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
         "design_rms_mm": float(np.sqrt(np.nanmean(design ** 2))) if has_design else None,
         "design_max_mm": float(design.abs().max()) if has_design else None,
         "targets": int(len(dev)), "targets_used": int(len(used)), "beyond_tolerance": beyond,
-        "beyond_tolerance_share": beyond / len(dev), "tolerance_mm": tol, "tolerance_source": shape["tolerance_source"],
-        "tolerance_against": shape["tolerance_against"], "verdict": _verdict(beyond, len(dev), tol, has_design),
+        "beyond_tolerance_share": beyond / len(dev), "possibly_beyond_tolerance": possibly,
+        "tolerance_confidence": shape.get("tolerance_confidence"), "tolerance_k": shape.get("tolerance_k"),
+        "tolerance_mm": tol, "tolerance_source": shape["tolerance_source"],
+        "tolerance_against": shape["tolerance_against"],
+        "verdict": _verdict(beyond, possibly, len(dev), tol, has_design, shape.get("tolerance_confidence")),
         "accuracy_goal_mm": accuracy_goal, "accuracy_met": sigma_rms <= accuracy_goal,
         "sigma0": cal["sigma0"], "iterations": cal["iterations"], "rms_residual_um": cal["rms_residual_um"],
         "redundancy": cal["redundancy"], "observations": cal["observations"],
@@ -57,13 +61,18 @@ def _target(row: pd.Series) -> dict:
             "height_above_base_m": None if pd.isna(row["height_above_base_m"]) else float(row["height_above_base_m"])}
 
 
-def _verdict(beyond: int, targets: int, tol: float, has_design: bool) -> str:
-    """The summary's one-line verdict against the tolerance ``tol`` (mm)."""
+def _verdict(beyond: int, possibly: int, targets: int, tol: float, has_design: bool, confidence) -> str:
+    """The summary's one-line verdict against the tolerance ``tol`` (mm), beyond at the ``confidence``."""
+    against = "design" if has_design else "best-fit surface"
+    at = f" at {100 * confidence:.0f} % confidence" if confidence else ""
+    maybe = f"; {possibly} possibly beyond (the tolerance within their uncertainty)" if possibly else ""
+    if beyond == 0 and possibly == 0:
+        return f"within tolerance: every target is within {tol:.0f} mm of the {against}{at}"
     if beyond == 0:
-        return "within tolerance: every target is within {:.0f} mm of the {}".format(
-            tol, "design" if has_design else "best-fit surface")
-    return "{} of {} targets ({:.1f} %) are beyond the {:.0f} mm tolerance: see the maps".format(
-        beyond, targets, 100.0 * beyond / targets, tol)
+        return (f"no target shown beyond the {tol:.0f} mm tolerance{at}, but {possibly} of {targets} possibly "
+                f"beyond (the tolerance within their uncertainty): see the maps")
+    return (f"{beyond} of {targets} targets ({100.0 * beyond / targets:.1f} %) are beyond the {tol:.0f} mm "
+            f"tolerance{at}{maybe}: see the maps")
 
 
 def by_zone(z: np.ndarray, d: np.ndarray) -> dict:

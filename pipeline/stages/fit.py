@@ -77,10 +77,12 @@ def _nullable(values: np.ndarray | None, n: int):
 
 def _deviation_table(points: pd.DataFrame, X: np.ndarray, robust: shell_fit.RobustFit,
                      dev: shell_fit.PointDeviations, az: np.ndarray, design_radial, design_dev, tol: float,
+                     confidence: float,
                      throat_height, zone: np.ndarray) -> pd.DataFrame:
     """fit/deviations.parquet: one row per point (../shared/CONTRACT.md and docs/fit.md)."""
     n, z, v = len(X), robust.z, dev.v
     against = design_dev if design_dev is not None else robust.d
+    beyond, possibly, _ = shell_fit.exceedance(against * 1e3, robust.sigma * 1e3, tol, confidence)
     return pd.DataFrame({
         "point": points["point"].to_numpy(),
         "azimuth_deg": az,
@@ -98,7 +100,8 @@ def _deviation_table(points: pd.DataFrame, X: np.ndarray, robust: shell_fit.Robu
         "excluded_reason": pd.array(shell_zones.exclusion_reasons(robust.test, robust.excluded), dtype="string"),
         "exclusion_statistic": robust.test.statistic,
         "zone": zone,
-        "exceeds_tolerance": np.abs(against * 1e3) > tol,
+        "exceeds_tolerance": beyond,
+        "possibly_beyond_tolerance": possibly,
         "X": X[:, 0], "Y": X[:, 1], "Z": X[:, 2],
     })
 
@@ -219,13 +222,18 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     design_radial, design_dev = shell_fit.design_deviations(design, robust.rho, robust.z, *meridian)
     tol = shell_fit.tolerance(settings.tolerance, design)
     zone, zones = _zones(robust, az, points["point"].to_numpy(), design.throat_height)
-    deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, tol[0], design.throat_height,
-                                  zone)
+    confidence = settings.tolerance.confidence
+    deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, tol[0], confidence,
+                                  design.throat_height, zone)
     shape = _shape_record(points, robust, dev, k, {"u": u, "text": text, "clockwise": clockwise}, tol,
                           design_dev is not None)
     keep = ~robust.excluded
     shape |= {
         "points_beyond_tolerance": int(deviations["exceeds_tolerance"].sum()),
+        "points_possibly_beyond_tolerance": int(deviations["possibly_beyond_tolerance"].sum()),
+        "tolerance_confidence": confidence, "tolerance_k": shell_fit.exceedance([], [], 0.0, confidence)[2],
+        "tolerance_rule": ("beyond: |deviation| - k sigma > tolerance (exceeded at the one-sided confidence); "
+                           "possibly beyond: the tolerance within |deviation| -+ k sigma"),
         "axis_tilt": (shell_frame.axis_tilt(centre, axis, design, robust.z[keep], u, clockwise)
                       if inputs.get("datum_kind") == "control" else dict(FREE_NETWORK)),
         "rings": shell_frame.ring_fits(az, robust.z, dev.radial * 1e3, keep, RING_BANDS),
