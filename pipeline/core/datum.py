@@ -80,6 +80,22 @@ def null_space_of_points(X: np.ndarray, with_scale: bool) -> np.ndarray:
     return np.stack(cols, axis=2)
 
 
+def _s_transformed_points(sol, with_scale: bool):
+    """The point covariances S-transformed to the inner constraints of the points' similarity motions
+    (``S C S^T``, ``S = I - E (E_p^T E_p)^-1 [0 E_p^T]``, whitened units), and what the reduced parameters'
+    transformation needs: ``C [0; E_p]`` (its reduced part), ``(E_p^T E_p)^-1`` and ``E_p^T C E_p``."""
+    topo = sol.topo
+    E_p = null_space_of_points(sol.X, with_scale)
+    d = E_p.shape[2]
+    F_r, F_p = normals.solve_more(topo, sol.reduced, np.zeros((topo.dim, d)), E_p)  # C [0; E_p], whitened
+    M = np.linalg.inv(np.einsum("nid,nie->de", E_p, E_p))
+    EtF = np.einsum("nid,nie->de", E_p, F_p)
+    EM = np.matmul(E_p, M)
+    point_cov = (sol.point_cov / sol.sigma0 ** 2 - np.matmul(EM, F_p.transpose(0, 2, 1))
+                 - np.matmul(F_p, EM.transpose(0, 2, 1)) + np.matmul(np.matmul(EM, EtF), EM.transpose(0, 2, 1)))
+    return point_cov, F_r, M, EtF
+
+
 def shape_covariance(sol) -> np.ndarray:
     """(n, 3, 3) point covariances of the block's *shape*: S-transformed to the datum of inner constraints
     by shifts, rotations and the scale over all object points (scaled by sigma0^2, in the solution's frame).
@@ -92,15 +108,7 @@ def shape_covariance(sol) -> np.ndarray:
     the points, ``C E`` from the factorised normal equations), whatever the block's own datum.
     Requires :func:`precision` or :func:`point_covariances` first.
     """
-    topo = sol.topo
-    E_p = null_space_of_points(sol.X, with_scale=True)
-    d = E_p.shape[2]
-    _, F_p = normals.solve_more(topo, sol.reduced, np.zeros((topo.dim, d)), E_p)  # C [0; E_p], whitened
-    M = np.linalg.inv(np.einsum("nid,nie->de", E_p, E_p))
-    EtF = np.einsum("nid,nie->de", E_p, F_p)
-    EM = np.matmul(E_p, M)
-    inner = (sol.point_cov / sol.sigma0 ** 2 - np.matmul(EM, F_p.transpose(0, 2, 1))
-             - np.matmul(F_p, EM.transpose(0, 2, 1)) + np.matmul(np.matmul(EM, EtF), EM.transpose(0, 2, 1)))
+    inner, _, _, _ = _s_transformed_points(sol, with_scale=True)
     return sol.sigma0 ** 2 * 0.5 * (inner + inner.transpose(0, 2, 1))
 
 
@@ -179,17 +187,9 @@ def inner_constraint_datum(sol, model, X_ref: np.ndarray, with_scale: bool):
     Requires :func:`precision` first.
     """
     topo = sol.topo
-    E_p = null_space_of_points(sol.X, with_scale)
-    d = E_p.shape[2]
     E_r = model.null_space_of_reduced(sol.params, sol.X, sol.extra, topo, with_scale)  # (dim, d)
-    x_red, F_p = normals.solve_more(topo, sol.reduced, np.zeros((topo.dim, d)), E_p)
-    F_r = x_red  # C [0; E_p], reduced part (whitened units)
-    M = np.linalg.inv(np.einsum("nid,nie->de", E_p, E_p))
-    EtF = np.einsum("nid,nie->de", E_p, F_p)
+    point_cov, F_r, M, EtF = _s_transformed_points(sol, with_scale)
     s2 = sol.sigma0 ** 2
-    EM = np.matmul(E_p, M)
-    point_cov = (sol.point_cov / s2 - np.matmul(EM, F_p.transpose(0, 2, 1)) - np.matmul(F_p, EM.transpose(0, 2, 1))
-                 + np.matmul(np.matmul(EM, EtF), EM.transpose(0, 2, 1)))
     ErM = E_r @ M
     C_red = sol.C_reduced - ErM @ F_r.T - F_r @ ErM.T + ErM @ EtF @ ErM.T
     s, R, t = similarity(sol.X, X_ref, with_scale)

@@ -78,14 +78,15 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
         raise PipelineError(f"names {prev_dir}, which is not a project folder", file="project.toml",
                             column="monitoring.previous", value=previous)
     here, there = BuildPaths(build_dir), BuildPaths(prev_build)
-    return {"settings": settings, "previous_settings": load_settings(prev_dir / "project.toml"),
+    previous_settings = load_settings(prev_dir / "project.toml")
+    return {"settings": settings, "previous_settings": previous_settings,
             "points": read_parquet(here.calibrate.require().points), "summary": read_json(here.calibrate.summary),
             "modes": _modes(here.calibrate), "previous_modes": _modes(there.calibrate),
             "previous_points": read_parquet(there.calibrate.require().points),
             "previous_summary": read_json(there.calibrate.summary),
             "previous_shape": read_json(there.fit.require().shape),
             "previous_deviations": read_parquet(there.fit.deviations),
-            "previous_history": _history_of(there, load_settings(prev_dir / "project.toml")),
+            "previous_history": _history_of(there, previous_settings),
             "inputs": read_provenance(here.calibrate.points)["inputs"]}
 
 
