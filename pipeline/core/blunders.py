@@ -47,7 +47,9 @@ MISFIT_EDGE_RATIO = 2.0  # median q/dof at the image edge over its median near t
 MISFIT_SHARE_FACTOR = 10.0  # round 1: a share of failing observations this many times alpha ...
 MISFIT_GROSS_SHARE = 0.5  # ... of which fewer than this part is gross (beyond the largest expected in the block)
 EDGE_BANDS = (0.4, 0.75)  # fractions of each camera's largest image radius: inner below, edge above
+CORNER_BAND = 0.9  # ... and the corners above this: a lens's distortion grows with r^3 and shows there first
 MIN_BAND = 30  # observations in each band for the edge ratio to be assessed
+MIN_CORNER_BAND = 300  # observations in the corners (the median of 300 chi-square(2) values: 10 % sd)
 
 
 @dataclass(frozen=True)
@@ -183,8 +185,8 @@ def misfit(ts: TestStatistics, radius: np.ndarray, camera: np.ndarray, alpha: fl
 
     Returns
     -------
-    None, or a dict with ``edge_ratio`` (median q/dof/s^2 near the image edge over near the centre, None
-    where not assessed), ``share`` (share of observations beyond the critical value), ``gross_share``
+    None, or a dict with ``edge_ratio`` (median q/dof/s^2 near the image edge, or in its corners where
+    they hold enough observations, whichever is larger, over near the centre; None where not assessed), ``share`` (share of observations beyond the critical value), ``gross_share``
     (the part of those beyond :func:`gross_level`) and ``reason``.  Blunders are few and gross; a share
     of failures far above alpha of which most are not gross is a misfit (or residuals that are not
     normal at the stated sigmas), and so are residuals growing towards the image edge.
@@ -201,9 +203,13 @@ def misfit(ts: TestStatistics, radius: np.ndarray, camera: np.ndarray, alpha: fl
     frac = radius / np.maximum(largest, 1e-300)
     norm_q = np.where(ok, ts.q / np.maximum(ts.dof, 1) / ts.scale, np.nan)
     inner, edge = ok & (frac < EDGE_BANDS[0]), ok & (frac > EDGE_BANDS[1])
+    corner = ok & (frac > CORNER_BAND)
     ratio = None
     if inner.sum() >= MIN_BAND and edge.sum() >= MIN_BAND:
-        ratio = float(np.median(norm_q[edge]) / max(np.median(norm_q[inner]), 1e-300))
+        centre = max(np.median(norm_q[inner]), 1e-300)
+        ratio = float(np.median(norm_q[edge]) / centre)
+        if corner.sum() >= MIN_CORNER_BAND:
+            ratio = max(ratio, float(np.median(norm_q[corner]) / centre))
     reasons = []
     if ratio is not None and ratio > MISFIT_EDGE_RATIO:
         reasons.append(f"residuals near the image edge {ratio:.1f} times those near the centre")
