@@ -375,6 +375,8 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
                                                                          extra, options, norm, rnd)
         a, extra = sol.params, sol.extra
         X[used_points] = sol.X
+        # the next round starts a step away and converges at this round's rate (gauss_newton.Options)
+        options = dataclasses.replace(options, linear_rate=max(options.linear_rate, sol.linear_rate))
         ts = blunders.statistics(sol, block.obs.station_index[state.active], len(block.station_ids))
         rounds.append(_round_record(rnd, state, sol, ts))
         if not settings.reject_blunders or rnd >= last:

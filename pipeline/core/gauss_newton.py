@@ -11,7 +11,9 @@ linearises the observation equations and the per-station constraints;
   correction is below ``tol`` (normalised units: object coordinates over their
   RMS spread) and the sum of squares changes by less than 1e-10 relative, or when
   a full step was below ``sqrt(tol)`` (the next, quadratically smaller one would
-  be of the order of ``tol``).  Reaching ``max_iterations`` first is *not*
+  be of the order of ``tol``).  Where convergence is linear (the self-calibration), also
+  when the corrections still to come, bounded from the ratio of successive full steps
+  (``dx rho / (1 - rho)``), are below ``tol``.  Reaching ``max_iterations`` first is *not*
   converged, and the solution says so.
 * **Precision.** sigma0 from the weighted residuals and the redundancy
   (eq. 3.9), 3x3 covariances of all points, the covariance of the reduced
@@ -35,8 +37,9 @@ from .datum import Datum, datum_terms
 log = logging.getLogger("pipeline.adjust")
 
 CONVERGENCE_CRITERION = ("largest point correction below 1e-8 of the object's RMS spread (or a full step below "
-                         "1e-4, after which the next is of the order of 1e-8) and the weighted sum of squares "
-                         "steady to 1e-10")
+                         "1e-4, after which the next is of the order of 1e-8; or, converging linearly, the "
+                         "corrections still to come below 1e-8 by the ratio of successive steps) and the "
+                         "weighted sum of squares steady to 1e-10")
 
 
 # a factorisation formed a full step shorter than this (normalised units) from the solution serves its precision
@@ -48,8 +51,12 @@ class Options:
     """Settings of one adjustment.
 
     ``quadratic_stop``: stop after a full step below ``sqrt(tol)``, trusting quadratic
-    convergence for the next (the DLT block); False: always take steps until one is below
-    ``tol`` (the self-calibration converges more slowly).
+    convergence for the next (the DLT block); False: take steps until one is below ``tol``, or
+    until the steps still to come are, by the ratio of successive full steps (the
+    self-calibration converges linearly). ``linear_rate``: that ratio as measured in an earlier
+    adjustment of the same block (the previous round): the first steps of a round can fall
+    faster than its tail (measured on a digital block: 3e-4, 2e-7, then 1e-8, 6e-10), so the
+    larger of the two ratios is taken.
     """
 
     max_iterations: int = 30
@@ -57,6 +64,7 @@ class Options:
     alpha: float = 0.001  # significance level of the blunder test, per image point
     max_rounds: int = 12
     quadratic_stop: bool = True
+    linear_rate: float = 0.0  # a ratio of successive steps seen before on this block (0: none)
 
 
 @dataclass(frozen=True)
@@ -93,6 +101,7 @@ class Solution:
     leverage: np.ndarray | None = None  # (n_obs, 2, 2) whitened
     shape_cov: np.ndarray | None = None  # (n_points, 3, 3) freed of the similarity motions (datum.shape_covariance)
     shape_modes: np.ndarray | None = None  # (n_points, 3, k) the largest modes of that covariance (datum.shape_modes)
+    linear_rate: float = 0.0  # the ratio of the last two full steps (0: fewer than two)
 
 
 def _linearise(model, params, X, extra, topo, datum_N):
@@ -138,6 +147,7 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
     ss = model.sum_squares(t)
     red = None
     converged = False
+    previous_dx, rate = np.inf, 0.0
     for it in range(1, options.max_iterations + 1):
         red = normals.reduce_and_solve(topo, t)
         delta = model.split(red.x_reduced, red.x_points, topo)
@@ -157,6 +167,14 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
             # of the order of tol; no need to take it
             converged = True
             break
+        if step == 1.0 and np.isfinite(previous_dx):
+            rate = max_dx / max(previous_dx, 1e-300)
+            bound_rate = max(rate, options.linear_rate)
+            if bound_rate < 1.0 and max_dx * bound_rate / (1.0 - bound_rate) < options.tol and change < 1e-10:
+                # linear convergence: the steps to come sum to at most dx rho / (1 - rho)
+                converged = True
+                break
+        previous_dx = max_dx if step == 1.0 else np.inf
     if not (max_dx < PRECISION_REUSE_STEP and step == 1.0):
         red = normals.reduce_and_solve(topo, t)  # factorisation at the solution, for the precision
     # (else the last factorisation was formed a negligible step away: its precision is the solution's to
@@ -166,7 +184,8 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
     convergence = Convergence(converged=converged, iterations=len(iterations), max_iterations=options.max_iterations,
                               last_step=max_dx, criterion=CONVERGENCE_CRITERION)
     return Solution(params=params, X=X, extra=extra, sigma0=sigma0, redundancy=redundancy, sum_squares=ss,
-                    iterations=iterations, convergence=convergence, topo=topo, terms=t, reduced=red)
+                    iterations=iterations, convergence=convergence, topo=topo, terms=t, reduced=red,
+                    linear_rate=rate)
 
 
 def precision(sol: Solution, points: bool = True) -> Solution:

@@ -252,9 +252,16 @@ def _point_blocks(topo: Topology, t: Terms):
     active[topo.point[e]] = True
     N[~active] = np.eye(3)  # reduced or unobserved points: placeholders, never used
     Linv = inv_lower3(cholesky3(N))
-    # G_o = L_j^-1 Jp_o^T (3, 2); Z_o = G_o Jr_o = L_j^-1 K_o, with K_o = Jp_o^T Jr_o never formed
-    G = np.matmul(Linv[topo.point[e]], Jp.transpose(0, 2, 1))
-    Z = G[:, :, 0:1] * Jr[:, 0:1, :] + G[:, :, 1:2] * Jr[:, 1:2, :]
+    # G_o = L_j^-1 Jp_o^T (3, 2); Z_o = G_o Jr_o = L_j^-1 K_o, with K_o = Jp_o^T Jr_o never formed;
+    # both written out (L^-1 is lower triangular; batched matmuls of 3x3 and 2-row blocks are slow loops)
+    Lo = Linv[topo.point[e]]
+    G = np.empty((len(e), 3, 2))
+    for i in range(3):
+        G[:, i] = Lo[:, i, 0:1] * Jp[:, :, 0]
+        for k in range(1, i + 1):
+            G[:, i] += Lo[:, i, k:k + 1] * Jp[:, :, k]
+    Z = np.multiply(G[:, :, 0:1], Jr[:, 0:1, :])
+    Z += G[:, :, 1:2] * Jr[:, 1:2, :]
     return Jp, Jr, bp, active, Linv, G, Z
 
 
