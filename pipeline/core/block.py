@@ -371,6 +371,7 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
     radius, camera = _image_radius(block), np.unique(block.station_camera, return_inverse=True)[1]
     rounds, exhausted, misfit, last = [], False, None, options.max_rounds + 1
     for rnd in progress(range(1, options.max_rounds + 2), "blunder rounds"):
+        sol = None  # the previous round's terms and factorisation (400 MB at 500,000 observations) go first
         sol, round_model, datum, used_points, point_map = _guarded_round(block, model, datum, state.active, a, X,
                                                                          extra, options, norm, rnd)
         a, extra = sol.params, sol.extra

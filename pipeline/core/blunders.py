@@ -36,7 +36,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.special
-import scipy.stats
 
 from . import dlt, geometry
 
@@ -113,14 +112,23 @@ def equivalent_chi2_2(q: np.ndarray, dof: np.ndarray) -> np.ndarray:
     return out
 
 
+def _chi2_trim_levels(alpha: float) -> tuple[dict, dict]:
+    """The chi-square(1) and (2) quantiles ``c_d`` of upper tail ``alpha`` and ``F_{d+2}(c_d) / F_d(c_d)``
+    (scipy.special's chi-square functions: scipy.stats costs half a second to import in every stage)."""
+    c = {d: float(scipy.special.chdtri(d, alpha)) for d in (1, 2)}
+    return c, {d: float(scipy.special.chdtr(d + 2, c[d]) / scipy.special.chdtr(d, c[d])) for d in (1, 2)}
+
+
+_TRIM_LEVELS = _chi2_trim_levels(TRIM_ALPHA)
+
+
 def _trimmed_factor(q: np.ndarray, dof: np.ndarray, s2: float, iterations: int = 8) -> float:
     """Robust Helmert variance factor of one group: trimmed at the 1 - TRIM_ALPHA quantile, corrected.
 
     For chi-square(d) truncated at c, ``E[q 1{q < c}] = d F_{d+2}(c)``: the kept sum over the kept
     ``d F_{d+2}(c) / F_d(c)`` estimates the factor without bias when the observations are normal.
     """
-    c = {d: scipy.stats.chi2.isf(TRIM_ALPHA, d) for d in (1, 2)}
-    corr = {d: scipy.stats.chi2.cdf(c[d], d + 2) / scipy.stats.chi2.cdf(c[d], d) for d in (1, 2)}
+    c, corr = _TRIM_LEVELS
     limit = np.where(dof == 1, c[1], c[2])
     weight = np.where(dof == 1, corr[1], corr[2]) * dof
     for _ in range(iterations):

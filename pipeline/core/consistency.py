@@ -17,7 +17,7 @@ stages judge the adjusted distances and control points in their sigmas at the en
 from __future__ import annotations
 
 import numpy as np
-import scipy.stats
+import scipy.special
 
 from ..errors import PipelineError
 from . import geometry
@@ -127,7 +127,7 @@ def check_control_fit(block, X_adjusted: np.ndarray, X_initial: np.ndarray, alph
     v = X_adjusted[ci] - block.control_X
     stat = np.sum((v / block.control_sigma) ** 2, axis=1)
     ok = np.isfinite(stat)
-    if not np.any(stat[ok] > scipy.stats.chi2.isf(alpha / len(ci), 3)):
+    if not np.any(stat[ok] > scipy.special.chdtri(3, alpha / len(ci))):
         return
     names = [str(block.point_ids[j]) for j in ci]
     off = np.linalg.norm(v, axis=1)

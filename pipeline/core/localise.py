@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.stats
+import scipy.special
 
 from . import dlt
 
@@ -151,7 +151,7 @@ def localise(block, sol, model, norm, active, point_map, candidates, stat, facto
                                   member_problem, X0)
     chi2 = np.bincount(member_problem, weights=np.sum(r * r, axis=1), minlength=len(left))
     n_rest = np.bincount(member_problem, minlength=len(left))
-    p_rest = scipy.stats.chi2.sf(chi2, 2 * n_rest - 3)
+    p_rest = scipy.special.chdtrc(2 * n_rest - 3, chi2)
     c_left = _corrected_image(block, sol, model, norm, left, X)
     proj, _ = dlt.project(sol.params[obs.station_index[left]], X)
     w_left = np.sqrt(np.sum(np.einsum("nij,nj->ni", _whitening(block, norm, left), c_left - proj) ** 2, axis=1)

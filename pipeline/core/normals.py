@@ -252,14 +252,10 @@ def _point_blocks(topo: Topology, t: Terms):
     active[topo.point[e]] = True
     N[~active] = np.eye(3)  # reduced or unobserved points: placeholders, never used
     Linv = inv_lower3(cholesky3(N))
-    # G_o = L_j^-1 Jp_o^T (3, 2); Z_o = G_o Jr_o = L_j^-1 K_o, with K_o = Jp_o^T Jr_o never formed;
-    # both written out (L^-1 is lower triangular; batched matmuls of 3x3 and 2-row blocks are slow loops)
-    Lo = Linv[topo.point[e]]
-    G = np.empty((len(e), 3, 2))
-    for i in range(3):
-        G[:, i] = Lo[:, i, 0:1] * Jp[:, :, 0]
-        for k in range(1, i + 1):
-            G[:, i] += Lo[:, i, k:k + 1] * Jp[:, :, k]
+    # G_o = L_j^-1 Jp_o^T (3, 2); Z_o = G_o Jr_o = L_j^-1 K_o, with K_o = Jp_o^T Jr_o never formed.
+    # G stays a batched matmul: written out it is 0.1 s faster on 527,000 observations but rounds
+    # differently (1e-16), and the initial orientation of the DBAT camcal block then fails (docs/benchmarks.md)
+    G = np.matmul(Linv[topo.point[e]], Jp.transpose(0, 2, 1))
     Z = np.multiply(G[:, :, 0:1], Jr[:, 0:1, :])
     Z += G[:, :, 1:2] * Jr[:, 1:2, :]
     return Jp, Jr, bp, active, Linv, G, Z
@@ -362,18 +358,26 @@ def reduced_inverse(red: Reduced) -> np.ndarray:
 
 def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np.ndarray, points: bool = True,
                                    leverage: bool = True):
-    """3x3 covariance blocks of all points and the 2x2 leverage ``h_o = A_o C A_o^T`` of every observation
+    """3x3 covariance blocks of all points and the 2x2 leverage ``h_o = A_o Q A_o^T`` of every observation
     (each only where asked for: ``points``, ``leverage``; the other is returned as zeros).
 
     ``C`` is :func:`reduced_inverse`.  Both are in whitened units (multiply the
     covariances by sigma0^2).  Points are taken in groups that share the same
     stations, so each group gathers its block of ``C`` once.
 
+    With ``Z`` the point's stacked ``Z_o`` (3, dim) over the group's columns, ``ZC = Z C`` (one GEMM
+    per group) and ``inner = I + ZC Z^T``, the point's covariance is ``L^-T inner L^-1``; for an
+    observation o of station s (``G_o = Jp_o L^-T``, 2x3; ``cols`` its station's and the global columns)
+    the leverage of the full inverse ``Q`` expands to
+    ``h_o = Jr_o C[cols, cols] Jr_o^T - G_o ZC[:, cols] Jr_o^T - (...)^T + G_o inner G_o^T``:
+    nothing of the size (observations x dim) is formed (measured on 527,000 observations: a quarter
+    of the operations of forming the rows ``Jr_o - G_o Z`` and their products with C).
+
     Returns
     -------
     cov : (n_points, 3, 3); h : (n_obs, 2, 2)
     """
-    p, g, m = topo.p, topo.g, topo.n_stations
+    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
     e = topo.elim
     cov = np.zeros((topo.n_points, 3, 3))
     h = np.zeros((topo.n_obs, 2, 2))
@@ -388,31 +392,37 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
         dim = len(cols)
         j = point_of[obs[:, 0]]
         Zexp = np.zeros((n_pts, 3, dim))
-        E = np.zeros((n_pts, k, 2, dim))
         for i in range(k):
             oi = obs[:, i]
             Zexp[:, :, i * p:(i + 1) * p] = red.Z[oi, :, :p]
-            E[:, i, :, i * p:(i + 1) * p] = t.Jr[e[oi], :, :p]
             if g:
                 Zexp[:, :, k * p:] += red.Z[oi, :, p:]
-                E[:, i, :, k * p:] = t.Jr[e[oi], :, p:]
         Lj = Linv[j]
+        ZC = (Zexp.reshape(-1, dim) @ Csub).reshape(n_pts, 3, dim)  # one GEMM for the group
+        inner = np.einsum("nid,njd->nij", ZC, Zexp)
+        inner[:, [0, 1, 2], [0, 1, 2]] += 1.0
         if points:
-            ZC = (Zexp.reshape(-1, dim) @ Csub).reshape(n_pts, 3, dim)  # one GEMM for the group
-            inner = np.eye(3) + np.einsum("nid,njd->nij", ZC, Zexp)
             cov[j] = np.matmul(np.matmul(Lj.transpose(0, 2, 1), inner), Lj)
         if not leverage:
             continue
-        # leverage: Jt = E - G Zexp with G = Jp L^-T; h = Jt C Jt^T + G G^T
-        Jp = t.Jp[e[obs]]  # (n_pts, k, 2, 3)
-        G = np.matmul(Jp, Lj.transpose(0, 2, 1)[:, None])
-        Jt = E - np.matmul(G, Zexp[:, None])
-        JtC = (Jt.reshape(-1, dim) @ Csub).reshape(Jt.shape)  # one GEMM for the group
-        hb = np.empty(Jt.shape[:2] + (2, 2))
-        hb[..., 0, 0] = np.sum(JtC[..., 0, :] * Jt[..., 0, :], axis=-1)
-        hb[..., 1, 1] = np.sum(JtC[..., 1, :] * Jt[..., 1, :], axis=-1)
-        hb[..., 0, 1] = hb[..., 1, 0] = np.sum(JtC[..., 0, :] * Jt[..., 1, :], axis=-1)
-        h[e[obs]] = hb + np.matmul(G, G.transpose(0, 1, 3, 2))
+        for i in range(k):
+            oi = e[obs[:, i]]
+            own = np.r_[i * p:(i + 1) * p, k * p:k * p + g]  # the station's and the global columns
+            Jr = t.Jr[oi]  # (n_pts, 2, q)
+            G = np.matmul(t.Jp[oi], Lj.transpose(0, 2, 1))  # (n_pts, 2, 3)
+            JC = (Jr.reshape(-1, q) @ Csub[np.ix_(own, own)]).reshape(n_pts, 2, q)
+            ZCo = ZC[:, :, own]
+            # D = JC / 2 - G ZC[:, own]: the first three terms are D Jr^T + Jr D^T
+            D = 0.5 * JC
+            for a in range(3):
+                D -= G[:, :, a:a + 1] * ZCo[:, a:a + 1]
+            hb = np.matmul(np.matmul(G, inner), G.transpose(0, 2, 1))
+            hb[:, 0, 0] += 2.0 * np.sum(D[:, 0] * Jr[:, 0], axis=1)
+            hb[:, 1, 1] += 2.0 * np.sum(D[:, 1] * Jr[:, 1], axis=1)
+            off = np.sum(D[:, 0] * Jr[:, 1] + Jr[:, 0] * D[:, 1], axis=1)
+            hb[:, 0, 1] += off
+            hb[:, 1, 0] += off
+            h[oi] = hb
     for j in topo.reduced_points:
         cp = topo.point_cols(j)
         cov[j] = C[np.ix_(cp, cp)]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-import scipy.stats
+import scipy.special
 
 from ..core import dlt, geometry
 from ..core.block import Block, BlockResult, ImageObservations
@@ -237,7 +237,7 @@ def distance_check(block: Block, result: BlockResult, alpha: float) -> list[dict
     X = norm.points_from_normal(sol.X)
     # a sigma0 above one says the images were weighted too high (the stated sigmas too small): the distances
     # are judged in the images' precision as it is, not as it was stated
-    limit = float(scipy.stats.norm.isf(alpha / 2)) * max(1.0, float(sol.sigma0))
+    limit = float(np.sqrt(2.0) * scipy.special.erfcinv(alpha)) * max(1.0, float(sol.sigma0))
     out = []
     for (ia, ib), d, s in zip(block.distance_ends, block.distance, block.distance_sigma):
         a, b = point_map[ia], point_map[ib]
