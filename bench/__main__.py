@@ -8,9 +8,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import bench_calibrate, bench_fit, bench_import, bench_report, bench_triangulate
+from . import bench_calibrate, bench_digital, bench_fit, bench_import, bench_report, bench_selfcal, bench_triangulate
 
 BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run, "calibrate": bench_calibrate.run,
+              "digital": bench_digital.run, "selfcal": bench_selfcal.run,
               "fit": bench_fit.run, "report": bench_report.run}
 
 

@@ -22,8 +22,9 @@ def ring_network(n_points: int, seed: int = 11) -> simulate.SurveySpec:
 
 
 def digital_camera() -> simulate.Camera:
-    """A modern survey camera: 35 mm lens on 6000 x 4000 pixels of 3.9 um, about 100 px of distortion
-    at the corners (K1 8e-5 mm^-2, P1 and P2 of 1e-5)."""
+    """A modern survey camera: 35 mm lens on 6000 x 4000 pixels of 3.9 um, K1 8e-5 mm^-2 and P1, P2 of
+    1e-5 mm^-1 as in issue 13, K2 -1e-7 mm^-4: 43 px of correction at the corners (K1 alone 57 px; the
+    issue's "about 100 px" is not what these coefficients give at r = 14.1 mm)."""
     return dataclasses.replace(simulate.digital_24mm(), principal_distance=35.4, principal_point=(0.031, -0.018),
                                nominal_principal_distance=35.0,
                                distortion={"K1": 8.0e-5, "K2": -1.0e-7, "K3": 0.0, "P1": 1.0e-5, "P2": -1.0e-5})
