@@ -10,6 +10,8 @@ image files a figure function is given a path for.
 - :mod:`.maps`, :mod:`.sections`, :mod:`.network`, :mod:`.histograms`: one function per figure
 - :mod:`.figures`: every figure of the report in order, with its caption; :mod:`.stats`: its numbers
 - :mod:`.document`: what the template prints; :mod:`.pdf`: Jinja2 HTML printed by WeasyPrint
+- :mod:`.large`: the large-survey threshold (the targets that matter, fields instead of marks) and the
+  caps of the PDF's lists
 
 VTK renders off screen through EGL: no X server and no ``DISPLAY``.  The variable must be set
 before VTK is first imported, so it is set here, when the package is imported (the figure

@@ -29,9 +29,11 @@ def displacement_grids(disp: pd.DataFrame):
     return deviation_grid(az[ok], h[ok], d), deviation_grid(az[ok], h[ok], z)
 
 
-def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level: float):
+def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level: float, dense: bool = False):
     """Azimuth against height, the interpolated displacement along the normal where it is significant
     (|d| / sigma above ``level``), grey elsewhere; targets as dots, the significant ones ringed.
+
+    ``dense`` (a large survey): the targets are not drawn one by one, only the significant ones.
 
     Returns
     -------
@@ -58,8 +60,9 @@ def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level
         p.add_mesh(moved, scalars="displacement", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
     az, h = disp["azimuth_deg"].to_numpy(float), disp["height_m"].to_numpy(float)
     ok = np.isfinite(az) & np.isfinite(h)
-    p.add_mesh(pv.PolyData(np.column_stack([az[ok], h[ok] * yscale, np.full(ok.sum(), 0.2)])), color="black",
-               point_size=4, render_points_as_spheres=True)
+    if not dense:
+        p.add_mesh(pv.PolyData(np.column_stack([az[ok], h[ok] * yscale, np.full(ok.sum(), 0.2)])), color="black",
+                   point_size=4, render_points_as_spheres=True)
     sig = ok & disp["significant"].to_numpy(bool)
     if sig.any():
         p.add_mesh(pv.PolyData(np.column_stack([az[sig], h[sig] * yscale, np.full(sig.sum(), 0.3)])),

@@ -17,9 +17,9 @@ import pandas as pd
 
 from .. import __version__
 from ..io.results import Results
+from . import large
 
 PACKAGES = ("numpy", "scipy", "pandas", "pyarrow", "pyvista", "vtk", "jinja2", "weasyprint")
-REJECTED_LISTED = 40  # rejected observations listed with their test values
 
 
 def targets_table(results: Results) -> pd.DataFrame:
@@ -100,12 +100,45 @@ def convergence(results: Results) -> dict[str, list[str]]:
 
 
 def excluded_targets(dev: pd.DataFrame) -> list[dict]:
-    """The targets excluded from the fit, with their deviation, statistic and reason (fit/deviations.parquet)."""
+    """The targets excluded from the fit, with their deviation, statistic and reason (fit/deviations.parquet),
+    the largest statistic first."""
     if "excluded_reason" not in dev:
         return []
-    rows = dev[dev["excluded"]]
+    rows = dev[dev["excluded"]].sort_values("exclusion_statistic", ascending=False, kind="stable")
     return rows[["point", "deviation_mm", "sigma_deviation_mm", "exclusion_statistic", "excluded_reason"]
                 ].to_dict("records")
+
+
+def listed_targets(results: Results, table: pd.DataFrame) -> dict:
+    """The targets the report's Appendix A lists.
+
+    Up to :data:`pipeline.render.large.LARGE_SURVEY_TARGETS` targets: every one, in the fit's order.  Above:
+    the targets that matter (:func:`pipeline.render.large.targets_that_matter`), most important first, at most
+    :data:`pipeline.render.large.TARGETS_LISTED`; the full table is ``targets.csv``.
+
+    Returns
+    -------
+    dict with ``large`` (bool), ``rows`` (records of ``table``, with ``moved`` and ``reason`` when large),
+    ``total`` (targets that matter, or all), ``more`` (not listed), ``threshold``, ``limit``, ``counts``
+    (one phrase per reason: "178 beyond tolerance") and ``moved_listed`` (whether there is a comparison)
+    """
+    if not large.is_large(len(table)):
+        return {"large": False, "rows": table.to_dict("records"), "total": len(table), "more": 0,
+                "threshold": large.LARGE_SURVEY_TARGETS, "limit": len(table), "counts": [], "moved_listed": False}
+    dev = results.deviations
+    if "exclusion_statistic" in dev:
+        table = table.assign(exclusion_statistic=dev["exclusion_statistic"].to_numpy(float))
+    moved = None
+    if results.comparison is not None:
+        disp = results.comparison.displacements
+        moved = disp[disp["significant"].to_numpy(bool)]
+    matter = large.targets_that_matter(table, moved)
+    cap = large.capped(range(len(matter)), large.TARGETS_LISTED)
+    counts = [f"{int(table[flag].to_numpy(bool).sum()) if flag in table else int(matter['moved'].sum())} {reason}"
+              for flag, reason in large.REASONS.items() if flag in table or moved is not None]
+    return {"large": True, "rows": matter.head(len(cap["rows"])).to_dict("records"), "total": cap["total"],
+            "more": cap["more"], "threshold": large.LARGE_SURVEY_TARGETS, "limit": large.TARGETS_LISTED,
+            "counts": counts, "moved_listed": moved is not None}
 
 
 def variance_components(calibrate: dict) -> dict:
@@ -143,18 +176,27 @@ def context(results: Results, cfg: dict, figures: list[dict], stats: dict, rende
     res = results.residuals
     rejected = res[res["outlier"] & (res["rejected_in_round"] > 0)].sort_values("w", ascending=False)
     targets = targets_table(results)
+    listed = listed_targets(results, targets)
+    rejected_listed = large.capped(range(len(rejected)))
+    excluded_list = large.capped(excluded_targets(results.deviations))
     return {
         "project": cfg["project"], "cameras": cfg["camera"], "config": cfg, "calibration": cal,
         "shape": results.shape, "stats": stats, "import_summary": results.import_summary,
         "figures": {f["file"].rsplit(".", 1)[0]: f for f in figures}, "figure_list": figures,
         "render_dir": Path(render_dir).as_uri(),
-        "rejected": rejected.head(REJECTED_LISTED).to_dict("records"), "rejected_total": int(len(rejected)),
+        "rejected": rejected.head(len(rejected_listed["rows"])).to_dict("records"),
+        "rejected_total": int(len(rejected)), "rejected_more": rejected_listed["more"],
         "not_intersected": int((res["outlier"] & (res["rejected_in_round"] == 0)).sum()),
-        "targets": targets.to_dict("records"), "stations": results.stations.to_dict("records"),
+        "targets": listed["rows"], "listed": listed, "stations": results.stations.to_dict("records"),
         "processed": processed_at().strftime("%Y-%m-%d %H:%M UTC"),
         "versions": versions(), "inputs": cal.get("provenance", {}).get("inputs", {}),
         "config_lines": config_lines(cfg), "convergence": convergence(results),
         "variance": variance_components(cal),
-        "excluded": excluded_targets(results.deviations),
+        "excluded": excluded_list["rows"], "excluded_more": excluded_list["more"],
+        "excluded_names": large.capped(results.shape.get("points_excluded", []), large.NAMES_LISTED),
+        "not_determinable": large.capped(cal.get("points_not_determinable", [])),
+        "zones": large.capped(results.shape.get("deformation_zones", [])),
+        "significant_more": (max(int(stats["changes"]["n_significant"]) - int(stats["changes"]["listed"]), 0)
+                             if "changes" in stats else 0),
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
     }

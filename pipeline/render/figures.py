@@ -5,7 +5,10 @@
 statistics of ``render/stats.json`` and the gridded field of ``render/deviation_grid.csv``.
 
 The deviation maps are *unrolled* (cylindrical development: azimuth against height); the field
-between targets is :func:`pipeline.render.grid.deviation_grid`.
+between targets is :func:`pipeline.render.grid.deviation_grid`.  Above
+:data:`pipeline.render.large.LARGE_SURVEY_TARGETS` targets no figure draws one mark per target: the maps
+show the field greyed across gaps, the network plan a gridded mean of rays, the residuals a mean vector per
+plate cell, the sections binned medians; the targets that matter stay marked one by one.
 """
 
 from __future__ import annotations
@@ -17,8 +20,8 @@ import numpy as np
 import pandas as pd
 
 from ..io.results import Results
-from . import changes, histograms, maps, network, sections
-from .grid import grid_table, used_grid
+from . import changes, histograms, large, maps, network, sections
+from .grid import SMOOTH_M, coverage, grid_table, smoothed, used_grid
 from .plotting import CONTOUR_MM
 from .stats import change_stats, summary_stats
 
@@ -57,81 +60,124 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
     """
     start = time.perf_counter()
     dev = results.deviations
+    dense = large.is_large(len(dev))
     figs = FigureList(folder)
     grid = used_grid(dev, "deviation_mm")
-    _best_fit_map(figs, dev, results.shape, grid)
-    _network_and_residuals(figs, results, observations)
+    cover = coverage(dev, grid, results.shape) if dense else None
+    drawn = grid if not dense else smoothed(grid, results.shape)  # the field the maps show
+    _best_fit_map(figs, dev, results.shape, drawn, cover)
+    _network_and_residuals(figs, results, observations, dense)
     figs.add("histograms.png", "Distributions",
              "Left: normalised residuals of the accepted image points (sqrt of the test statistic over sigma0) with "
              "the expected chi distribution with 2 degrees of freedom (red). Right: deviations from the best fit with "
              "the normal curve of their RMS sigma (black): wider means real deformation beyond the noise.",
              histograms.histograms, results.residuals, dev)
     if dev["design_deviation_mm"].astype(float).notna().any():
-        _design_map(figs, dev, results.shape, design)
+        _design_map(figs, dev, results.shape, design, dense)
     figs.add("shell_views.png", "The shell coloured by its deviation",
              "The fitted surface coloured by the interpolated deviation from the best fit (the field of Figure 1), "
              "seen horizontally from four azimuths; grey where no targets are.",
-             maps.shell_views, dev["deviation_mm"].to_numpy(), results.shape, grid)
-    _sections(figs, dev, results.shape, sections.design_radius_of(design, design_table))
+             maps.shell_views, dev["deviation_mm"].to_numpy(), results.shape, drawn)
+    _sections(figs, dev, results.shape, sections.design_radius_of(design, design_table), dense)
     stats = summary_stats(dev, results.shape, results.calibrate)
+    stats["large_survey"] = {"large": dense, "threshold": large.LARGE_SURVEY_TARGETS}
     if results.comparison is not None:
-        _changes(figs, results.comparison, results.shape)
+        _changes(figs, results.comparison, results.shape, dense)
         stats["changes"] = change_stats(results.comparison.displacements, results.comparison.summary,
                                         results.comparison.history)
     stats["time_s"] = time.perf_counter() - start
     return {"figures": figs.records, "stats": stats, "grid": grid_table(grid)}
 
 
-def _best_fit_map(figs: FigureList, dev: pd.DataFrame, shape: dict, grid):
+def _best_fit_map(figs: FigureList, dev: pd.DataFrame, shape: dict, grid, cover: dict | None):
     reference, sense = shape["azimuth_reference"], shape["azimuth_sense"]
+    targets = "black dots: targets" if cover is None else _dense_targets(len(dev), cover)
+    excluded = "" if cover is None else "; black: excluded from the fit"
+    smooth = "" if cover is None else f", smoothed by a Gaussian of sigma {SMOOTH_M:g} m on the shell"
     figs.add("map_best_fit.png", "Unrolled deviation map, best-fit hyperboloid",
              f"Signed normal deviation from the best-fitting hyperboloid (outward positive), developed "
              f"cylindrically: azimuth against height along the axis from the throat. Linear interpolation on the "
-             f"Delaunay triangulation of the targets (periodic in azimuth), nothing painted beyond the targets; "
-             f"contours every {CONTOUR_MM:.0f} mm; black dots: targets; yellow: beyond the "
+             f"Delaunay triangulation of the targets (periodic in azimuth){smooth}, nothing painted beyond the "
+             f"targets; contours every {CONTOUR_MM:.0f} mm; {targets}; yellow: beyond the "
              f"{float(shape['tolerance_mm']):.0f} mm tolerance at {100 * shape.get('tolerance_confidence', 0.95):.0f} % "
-             f"confidence, orange: possibly beyond (the tolerance within the deviation's uncertainty). "
+             f"confidence, orange: possibly beyond (the tolerance within the deviation's uncertainty){excluded}. "
              f"Azimuth 0 = {reference}, increasing {sense}.",
-             maps.unrolled_map, dev, "deviation_mm", reference, sense, grid)
+             maps.unrolled_map, dev, "deviation_mm", reference, sense, grid, None if cover is None else cover["gaps"])
 
 
-def _network_and_residuals(figs: FigureList, results: Results, observations: pd.DataFrame):
+def _dense_targets(n: int, cover: dict) -> str:
+    """How a large survey's map shows its targets (for the caption)."""
+    return (f"the {_count(n)} targets are not drawn one by one (one per {cover['area_per_target_m2']:.2g} m² of "
+            f"shell, {cover['spacing_m']:.2g} m apart); grey: more than {cover['gap_m']:.2g} m from the nearest "
+            f"target, the field interpolated across a gap")
+
+
+def _count(n: int) -> str:
+    """A count with its thousands apart: 98 035."""
+    return f"{int(n):,}".replace(",", " ")
+
+
+def _network_and_residuals(figs: FigureList, results: Results, observations: pd.DataFrame, dense: bool):
+    targets = ("targets" if not dense else
+               f"the {_count(len(results.deviations))} targets in cells of the plan ({network.PLAN_CELLS} across), "
+               f"each cell")
+    mean = "" if not dense else " (the mean over the cell's targets)"
     figs.add("network.png", "The photogrammetric network",
-             "Plan view in the tower frame: camera sites (red) with the viewing direction of every plate, targets "
-             "coloured by the number of photographs that measure them.",
-             network.network_plan, results.stations, results.points, results.deviations, results.shape)
-    factor = network.residual_magnification(observations, results.residuals)
+             f"Plan view in the tower frame: camera sites (red) with the viewing direction of every plate, {targets} "
+             f"coloured by the number of photographs that measure them{mean}.",
+             network.network_plan, results.stations, results.points, results.deviations, results.shape, dense)
+    on_plates = network.residuals_on_plates(results.residuals, observations)
+    busiest = int(on_plates[~on_plates["outlier"]].groupby("station").size().max())
+    if not dense or busiest < network.RESIDUAL_CELL_OBS:
+        factor = network.residual_magnification(observations, results.residuals)
+        figs.add("residuals.png", "Image residuals",
+                 f"Residual vectors on the plates of the 12 stations with the most points, magnified {factor:g} "
+                 f"times; red: observations rejected by the blunder test.",
+                 network.residual_vectors, on_plates, factor)
+        return
+    cells = network.residual_cells(on_plates)
+    factor = network.cell_magnification(cells)
+    nx, ny = network.RESIDUAL_CELLS
     figs.add("residuals.png", "Image residuals",
-             f"Residual vectors on the plates of the 12 stations with the most points, magnified {factor:g} times; "
-             f"red: observations rejected by the blunder test.",
-             network.residual_vectors, network.residuals_on_plates(results.residuals, observations), factor)
+             f"Mean residual vector of the accepted observations in each of {nx} x {ny} cells of the plates of the "
+             f"12 stations with the most points (grey dots: the centres of the cells with {network.RESIDUAL_CELL_MIN} "
+             f"observations or more), magnified {factor:g} times: a "
+             f"pattern is a systematic error the model leaves; red: observations rejected by the blunder test.",
+             network.residual_vectors, on_plates, factor, cells)
 
 
-def _design_map(figs: FigureList, dev: pd.DataFrame, shape: dict, design):
+def _design_map(figs: FigureList, dev: pd.DataFrame, shape: dict, design, dense: bool):
+    grid = used_grid(dev, "design_deviation_mm")
     figs.add("map_design.png", "Unrolled deviation map, design shape",
              f"Deviation from the design shape ({design.shape}, throat on the fitted throat centre, axis "
              f"on the fitted axis), along the design normal, outward positive; otherwise as Figure 1.",
              maps.unrolled_map, dev, "design_deviation_mm", shape["azimuth_reference"], shape["azimuth_sense"],
-             used_grid(dev, "design_deviation_mm"))
+             smoothed(grid, shape) if dense else grid, coverage(dev, grid, shape)["gaps"] if dense else None)
 
 
-def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of):
+def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of, dense: bool):
     factor = sections.magnification(dev["radial_deviation_mm"])
+    marks = ("" if not dense else
+             "; marked one by one: targets beyond tolerance (black diamonds), possibly beyond (orange circles) and "
+             "excluded from the fit (purple crosses)")
+    within = ("the targets within 5 deg of the azimuth" if not dense else
+              f"the median of the targets within 5 deg of the azimuth in {sections.MERIDIAN_BIN_M:g} m of height")
     figs.add("meridians.png", "Meridian sections",
-             f"Radius against height at 8 azimuths: best fit (grey), design (green, dashed), and the targets within "
-             f"5 deg of the azimuth at the best-fit radius plus their radial deviation magnified {factor:g} times "
-             f"(red).",
-             sections.meridian_sections, dev, shape, radius_of, factor)
+             f"Radius against height at 8 azimuths: best fit (grey), design (green, dashed), and {within} at the "
+             f"best-fit radius plus their radial deviation magnified {factor:g} times (red){marks}.",
+             sections.meridian_sections, dev, shape, radius_of, factor, dense)
+    within = ("targets within 2 m of the height" if not dense else
+              f"the median of the targets within 2 m of the height in {sections.RING_BIN_DEG:g} deg of azimuth")
     figs.add("rings.png", "Ring sections",
              f"Horizontal sections at the base, the quarter heights, the throat and the top (heights from the "
              f"throat): best-fit circle (grey), design (green, dashed), "
-             f"targets within 2 m of the height at the best-fit radius plus their radial deviation magnified "
-             f"{factor:g} times (red). Plan view, azimuth 0 along +x, increasing {shape['azimuth_sense']}.",
+             f"{within} at the best-fit radius plus their radial deviation magnified "
+             f"{factor:g} times (red){marks}. Plan view, azimuth 0 along +x, increasing {shape['azimuth_sense']}.",
              sections.ring_sections, dev, shape, sections.section_heights(dev["height_m"].to_numpy()), radius_of,
-             factor)
+             factor, dense)
 
 
-def _changes(figs: FigureList, comparison, shape: dict):
+def _changes(figs: FigureList, comparison, shape: dict, dense: bool):
     disp, summary = comparison.displacements, comparison.summary
     level = changes.significance_level(summary)
     figs.add("map_changes.png", f"Displacements since {summary['previous_epoch']}",
@@ -139,9 +185,10 @@ def _changes(figs: FigureList, comparison, shape: dict):
              f"outward positive) after the datum of the {summary['datum_points']} targets the comparison found "
              f"stable, developed as Figure 1; coloured where it exceeds {level:.2f} times its sigma (the normal "
              f"component's share of the per-target test at alpha0 = {summary['alpha0']:g}), grey where it does not; "
+             f"{'the targets are not drawn one by one; ' if dense else ''}"
              f"magenta: the targets whose movement is significant (3-D test). Azimuth 0 = "
              f"{shape['azimuth_reference']}, increasing {shape['azimuth_sense']}.",
-             changes.displacement_map, disp, shape["azimuth_reference"], shape["azimuth_sense"], level)
+             changes.displacement_map, disp, shape["azimuth_reference"], shape["azimuth_sense"], level, dense)
     figs.add("histogram_changes.png", "Displacements over their sigmas",
              "Displacement along the normal divided by its sigma: blue, the targets of the datum (stable by the "
              "test), which should follow the standard normal curve (black) if the sigmas are right; orange, "

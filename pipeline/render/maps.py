@@ -9,9 +9,15 @@ import pyvista as pv
 from .frame import sense_sign
 from .plotting import CONTOUR_MM, WIDTH, plotter, save, symmetric_limit
 
+DENSE_MARKS = 0.6  # a large survey's marks of the targets that matter, relative to a small survey's
 
-def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: str, grid):
+
+def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: str, grid, gaps=None):
     """Azimuth against height, the interpolated deviation, labelled contours, targets, exceedances.
+
+    With ``gaps`` (a large survey, :mod:`pipeline.render.large`) the targets are not drawn one by one:
+    the field is greyed where it is interpolated across a gap, and only the targets beyond or possibly
+    beyond tolerance and those excluded from the fit are marked.
 
     Parameters
     ----------
@@ -21,6 +27,8 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
     column : the deviation shown (``deviation_mm`` or ``design_deviation_mm``)
     reference, sense : what azimuth 0 is and which way it increases (printed on the map)
     grid : (azimuths (na,) deg, heights (nh,) m, field (nh, na) mm), :func:`pipeline.render.grid.deviation_grid`
+    gaps : (nh, na) bool ndarray, the nodes of ``grid`` in a gap (:func:`pipeline.render.grid.coverage`), or
+        None: every target drawn as a dot
 
     Returns
     -------
@@ -43,24 +51,45 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
                label_font_size=22)
     p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
     _contours(p, mesh, np.arange(-limit, limit + 1e-9, CONTOUR_MM))
-    targets = pv.PolyData(np.column_stack([az, h * yscale, np.full(len(az), 0.2)]))
-    p.add_mesh(targets, color="black", point_size=4, render_points_as_spheres=True)
+    if gaps is None:
+        targets = pv.PolyData(np.column_stack([az, h * yscale, np.full(len(az), 0.2)]))
+        p.add_mesh(targets, color="black", point_size=4, render_points_as_spheres=True)
+    else:
+        _gaps(p, A, H * yscale, gaps)
+        out = np.isfinite(values) & dev["excluded"].to_numpy()
+        if out.any():
+            p.add_mesh(pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[out],
+                                                    dev["height_m"].to_numpy()[out] * yscale,
+                                                    np.full(out.sum(), 0.5)])),
+                       color="black", point_size=9, render_points_as_spheres=True)
+    size = 1.0 if gaps is None else DENSE_MARKS  # a large survey's marks are smaller: thousands may be marked
     if "possibly_beyond_tolerance" in dev:
         maybe = ok & dev["possibly_beyond_tolerance"].to_numpy(bool)
         if maybe.any():
             m = pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[maybe],
                                              dev["height_m"].to_numpy()[maybe] * yscale, np.full(maybe.sum(), 0.3)]))
-            p.add_mesh(m, color="orange", point_size=10, render_points_as_spheres=True)
+            p.add_mesh(m, color="orange", point_size=10 * size, render_points_as_spheres=True)
     over = ok & dev["exceeds_tolerance"].to_numpy()
     if over.any():
         o = pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[over], dev["height_m"].to_numpy()[over] * yscale,
-                                         np.full(over.sum(), 0.3)]))
-        p.add_mesh(o, color="yellow", point_size=14, render_points_as_spheres=True)
+                                         np.full(over.sum(), 0.4 if gaps is not None else 0.3)]))
+        p.add_mesh(o, color="yellow", point_size=14 * size, render_points_as_spheres=True)
     unrolled_frame(p, gh, yscale, reference, sense)
     img = save(p, path)
     return img, {"x": [0.0, 360.0], "y_m": [float(gh.min()), float(gh.max())],
                  "values_mm": [float(np.nanmin(values[ok])), float(np.nanmax(values[ok]))],
                  "colour_limit_mm": float(limit), "height_scale": float(yscale)}
+
+
+def _gaps(p: pv.Plotter, x: np.ndarray, y: np.ndarray, gaps: np.ndarray):
+    """Grey over the cells of the map whose corners are all in a gap (``x``, ``y``, ``gaps``: (nh, na))."""
+    if not gaps.any():
+        return
+    mesh = pv.StructuredGrid(x, y, np.full_like(x, 0.1))
+    mesh.point_data["gap"] = gaps.astype(float).ravel(order="F")
+    cells = mesh.threshold(value=(0.5, 1.5), scalars="gap", all_scalars=True)
+    if cells.n_cells:
+        p.add_mesh(cells, color="#b0b0b0", show_scalar_bar=False)
 
 
 def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference: str, sense: str):

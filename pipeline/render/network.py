@@ -10,8 +10,15 @@ from .frame import azimuth_zero, clockwise, sense_sign
 from .plotting import WIDTH, plotter, save
 
 
-def network_plan(path, stations: pd.DataFrame, points: pd.DataFrame, dev: pd.DataFrame, shape: dict):
+PLAN_CELLS = 100  # a large survey's plan: cells across the targets' extent
+
+
+def network_plan(path, stations: pd.DataFrame, points: pd.DataFrame, dev: pd.DataFrame, shape: dict,
+                 dense: bool = False):
     """Top view in the tower frame: targets coloured by their rays, stations and viewing directions.
+
+    ``dense`` (a large survey): the targets are not drawn one by one; cells of the plan (:data:`PLAN_CELLS`
+    across the targets' extent) are coloured by the mean number of rays of the targets in them.
 
     Parameters
     ----------
@@ -24,7 +31,7 @@ def network_plan(path, stations: pd.DataFrame, points: pd.DataFrame, dev: pd.Dat
 
     Returns
     -------
-    img : (h, w, 3) uint8 ndarray; range : dict
+    img : (h, w, 3) uint8 ndarray; range : dict (with ``dense``: ``cell_m``, the cells' side)
     """
     X0 = np.array([shape["X0"], shape["Y0"], shape["Z0"]])
     n = np.array(shape["axis_direction"])
@@ -38,11 +45,16 @@ def network_plan(path, stations: pd.DataFrame, points: pd.DataFrame, dev: pd.Dat
 
     p = plotter(size=(1200, 1200))
     rays = points.set_index("point").loc[dev["point"], "n_rays"].to_numpy()
-    tp = pv.PolyData(plan(dev[["X", "Y", "Z"]].to_numpy()))
-    tp.point_data["rays"] = rays
-    p.add_mesh(tp, scalars="rays", cmap="viridis", point_size=6, render_points_as_spheres=True,
-               scalar_bar_args=dict(title="rays per target", fmt="%.0f", title_font_size=24, label_font_size=22,
-                                    position_x=0.25, position_y=0.03, width=0.5, height=0.05))
+    bar = dict(title="rays per target", fmt="%.0f", title_font_size=24, label_font_size=22,
+               position_x=0.25, position_y=0.03, width=0.5, height=0.05)
+    extra = {}
+    if dense:
+        extra["cell_m"] = _rays_in_cells(p, plan(dev[["X", "Y", "Z"]].to_numpy()), rays, bar)
+    else:
+        tp = pv.PolyData(plan(dev[["X", "Y", "Z"]].to_numpy()))
+        tp.point_data["rays"] = rays
+        p.add_mesh(tp, scalars="rays", cmap="viridis", point_size=6, render_points_as_spheres=True,
+                   scalar_bar_args=bar)
     C = plan(stations[["Xc", "Yc", "Zc"]].to_numpy())
     view = -stations[["r31", "r32", "r33"]].to_numpy()  # T's third row is minus the viewing direction
     V = plan(view + X0)
@@ -63,7 +75,25 @@ def network_plan(path, stations: pd.DataFrame, points: pd.DataFrame, dev: pd.Dat
     p.view_xy()
     p.enable_parallel_projection()
     img = save(p, path)
-    return img, {"stations": int(len(stations)), "rays": [int(rays.min()), int(rays.max())]}
+    return img, {"stations": int(len(stations)), "rays": [int(rays.min()), int(rays.max())]} | extra
+
+
+def _rays_in_cells(p: pv.Plotter, xy: np.ndarray, rays: np.ndarray, bar: dict) -> float:
+    """The plan's cells coloured by the mean rays of their targets (``xy`` (n, 3) m in the plan); the cell side (m)."""
+    lo, hi = xy[:, :2].min(axis=0), xy[:, :2].max(axis=0)
+    cell = float(max(np.max(hi - lo), 1e-6) / PLAN_CELLS)
+    n = np.maximum(np.ceil((hi - lo) / cell).astype(int), 1)
+    edges = [lo[k] + cell * np.arange(n[k] + 1) for k in (0, 1)]
+    count, _, _ = np.histogram2d(xy[:, 0], xy[:, 1], bins=edges)
+    total, _, _ = np.histogram2d(xy[:, 0], xy[:, 1], bins=edges, weights=rays.astype(float))
+    image = pv.ImageData(dimensions=(n[0] + 1, n[1] + 1, 1), spacing=(cell, cell, 1.0), origin=(lo[0], lo[1], 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        image.cell_data["rays"] = np.where(count > 0, total / count, np.nan).ravel(order="F")
+    cells = image.threshold(value=(0.0, 1e9), scalars="rays")  # only the cells with targets
+    bar = bar | {"title": f"mean rays per target ({cell:.1f} m cells)"}
+    p.add_mesh(cells, scalars="rays", cmap="viridis", clim=(float(rays.min()), float(rays.max())),
+               scalar_bar_args=bar)
+    return cell
 
 
 def residuals_on_plates(residuals: pd.DataFrame, observations: pd.DataFrame) -> pd.DataFrame:
@@ -81,8 +111,55 @@ def residual_magnification(observations: pd.DataFrame, residuals: pd.DataFrame) 
     return float(np.round(0.12 * scale / max(vmax, 1e-9), -1) or 100.0)
 
 
-def residual_vectors(path, res: pd.DataFrame, factor: float):
+RESIDUAL_CELLS = (16, 12)  # a large survey's plates: cells across and up the format, for the mean residuals
+RESIDUAL_CELL_MIN = 10  # ... drawn where a cell has at least this many accepted observations
+RESIDUAL_CELL_OBS = 2000  # ... when the busiest plate has at least this many (fewer: one vector each, readable)
+
+
+def residual_cells(res: pd.DataFrame, cells: tuple[int, int] = RESIDUAL_CELLS) -> pd.DataFrame:
+    """The mean residual vector of the accepted observations in each cell of each station's plate.
+
+    The plate (the extent of every measured coordinate, 4:3) is cut into ``cells`` (across, up) cells.
+
+    Parameters
+    ----------
+    res : DataFrame, one row per observation (:func:`residuals_on_plates`): ``station``, ``x``, ``y``,
+        ``vx``, ``vy`` (plate units), ``outlier``
+
+    Returns
+    -------
+    DataFrame, one row per station and cell with :data:`RESIDUAL_CELL_MIN` observations or more:
+    ``station``, ``x``, ``y`` (the cell's centre), ``vx``, ``vy`` (the mean residual), ``n``
+    (observations); ``attrs["cell_width"]``, the cells' width (plate units)
+    """
+    extent = float(np.nanmax(np.abs(res[["x", "y"]].to_numpy())))
+    ok = res[~res["outlier"] & np.isfinite(res["vx"]) & np.isfinite(res["x"])]
+    nx, ny = cells
+    wx, wy = 2 * extent / nx, 1.5 * extent / ny
+    i = np.clip(np.floor((ok["x"].to_numpy() + extent) / wx), 0, nx - 1).astype(int)
+    j = np.clip(np.floor((ok["y"].to_numpy() + 0.75 * extent) / wy), 0, ny - 1).astype(int)
+    g = ok.assign(i=i, j=j).groupby(["station", "i", "j"], sort=True)
+    out = g[["vx", "vy"]].mean().join(g.size().rename("n")).reset_index()
+    out = out[out["n"] >= RESIDUAL_CELL_MIN]
+    out["x"] = -extent + (out["i"] + 0.5) * wx
+    out["y"] = -0.75 * extent + (out["j"] + 0.5) * wy
+    out = out[["station", "x", "y", "vx", "vy", "n"]]
+    out.attrs["cell_width"] = wx
+    return out
+
+
+def cell_magnification(cells: pd.DataFrame) -> float:
+    """The factor the mean residual vectors of :func:`residual_cells` are drawn magnified by: the 99th
+    percentile draws as 80 % of a cell's width (rounded to tens)."""
+    vmax = float(np.nanpercentile(np.hypot(cells["vx"], cells["vy"]), 99)) if len(cells) else 0.0
+    return float(np.round(0.8 * cells.attrs["cell_width"] / max(vmax, 1e-9), -1) or 100.0)
+
+
+def residual_vectors(path, res: pd.DataFrame, factor: float, cells: pd.DataFrame | None = None):
     """Image-plane residual vectors (magnified ``factor`` times) of up to 12 stations, on their plate formats.
+
+    With ``cells`` (a large survey, :func:`residual_cells`) the mean residual vector of each cell is drawn
+    from the cell's centre instead of one vector per observation; rejected observations stay marked.
 
     Parameters
     ----------
@@ -90,6 +167,7 @@ def residual_vectors(path, res: pd.DataFrame, factor: float):
     res : DataFrame, one row per observation (:func:`residuals_on_plates`): ``station``, ``x``, ``y``
         (measured, plate units), ``vx``, ``vy`` (residuals, plate units), ``outlier``
     factor : magnification of the vectors
+    cells : DataFrame (:func:`residual_cells`), or None: one vector per observation
 
     Returns
     -------
@@ -104,9 +182,11 @@ def residual_vectors(path, res: pd.DataFrame, factor: float):
     for k, st in enumerate(chosen):
         p.subplot(k // cols, k % cols)
         r = res[(res["station"] == st) & ~res["outlier"]]
-        pts = np.column_stack([r["x"], r["y"], np.zeros(len(r))])
-        vec = np.column_stack([r["vx"], r["vy"], np.zeros(len(r))]) * factor
-        p.add_mesh(pv.PolyData(pts), color="black", point_size=4)
+        drawn = r if cells is None else cells[cells["station"] == st]
+        pts = np.column_stack([drawn["x"], drawn["y"], np.zeros(len(drawn))])
+        vec = np.column_stack([drawn["vx"], drawn["vy"], np.zeros(len(drawn))]) * factor
+        if len(pts):
+            p.add_mesh(pv.PolyData(pts), color="black" if cells is None else "gray", point_size=4)
         if len(pts):
             segments = np.empty((2 * len(pts), 3))
             segments[0::2], segments[1::2] = pts, pts + vec

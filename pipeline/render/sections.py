@@ -63,8 +63,41 @@ def _fitted_radius(shape: dict, z):
     return shape["r"] * np.sqrt(1 + (z / shape["c"]) ** 2)
 
 
-def meridian_sections(path, dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None, factor: float):
+MERIDIAN_BIN_M = 1.0  # a large survey's meridian sections: the median of the targets in bins of this height
+RING_BIN_DEG = 2.0  # ... and its ring sections: in bins of this azimuth
+# the targets that matter, marked one by one on a large survey's sections: flag, colour, marker, label
+# (drawn in this order: the most important last, on top)
+MARKS = (("excluded", "purple", "x", "excluded from the fit"),
+         ("possibly_beyond_tolerance", "darkorange", "o", "possibly beyond"),
+         ("exceeds_tolerance", "black", "d", "beyond tolerance"))
+
+
+def _binned_median(key: np.ndarray, values: np.ndarray, step: float, lo: float, hi: float):
+    """The median of ``values`` in bins of ``key`` of width ``step`` from ``lo`` to ``hi``: (centres, medians) of
+    the bins with targets."""
+    edges = np.arange(lo, hi + step, step)
+    k = np.clip(np.searchsorted(edges, key, side="right") - 1, 0, len(edges) - 2)
+    frame = pd.DataFrame({"k": k, "v": values}).groupby("k")["v"].median()
+    centres = 0.5 * (edges[frame.index.to_numpy()] + edges[frame.index.to_numpy() + 1])
+    return centres, frame.to_numpy()
+
+
+def _marks(ch, dev: pd.DataFrame, near: np.ndarray, x: np.ndarray, y: np.ndarray, legend: bool):
+    """The targets that matter among ``near`` marked at (``x``, ``y``) (arrays over ``near``'s targets)."""
+    for flag, colour, style, label in MARKS:
+        if flag not in dev:
+            continue
+        m = dev[flag].to_numpy(bool)[near]
+        if m.any():
+            ch.scatter(x[m], y[m], color=colour, size=9, style=style, label=label if legend else "")
+
+
+def meridian_sections(path, dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None, factor: float,
+                      dense: bool = False):
     """Radius against height at 8 azimuths: best fit, design, measured (radial deviation x ``factor``).
+
+    ``dense`` (a large survey): the median of the targets within 5 deg in bins of :data:`MERIDIAN_BIN_M`
+    of height instead of every target, and the targets that matter (:data:`MARKS`) marked.
 
     Parameters
     ----------
@@ -85,11 +118,20 @@ def meridian_sections(path, dev: pd.DataFrame, shape: dict, radius_of: RadiusOf 
     ranges = []
     for k, az0 in enumerate(range(0, 360, 45)):
         ch = chart(p, k // 4, k % 4, f"azimuth {az0} deg", "radius (m)", "height from the throat (m)")
-        ch.line(fitted, z, color="gray", width=2.0, label="best fit")
+        labelled = k == 0 or not dense  # a large survey's sections: one legend, on the first panel
+        ch.line(fitted, z, color="gray", width=2.0, label="best fit" if labelled else "")
         if radius_of is not None:
-            ch.line(radius_of(z), z, color="green", width=1.5, style="--", label="design")
+            ch.line(radius_of(z), z, color="green", width=1.5, style="--", label="design" if labelled else "")
         near = np.abs(((dev["azimuth_deg"].to_numpy() - az0 + 180) % 360) - 180) < 5.0
-        if near.any():
+        if near.any() and dense:
+            zz = z_all[near]
+            rr = _fitted_radius(shape, zz) + factor * dev["radial_deviation_mm"].to_numpy()[near] / 1e3
+            zb, db = _binned_median(zz, dev["radial_deviation_mm"].to_numpy()[near], MERIDIAN_BIN_M, z[0], z[-1])
+            ch.line(_fitted_radius(shape, zb) + factor * db / 1e3, zb, color="red", width=2.0,
+                    label=f"median, x {factor:g}" if k == 0 else "")
+            _marks(ch, dev, near, rr, zz, legend=k == 0)
+            ranges.append([float(rr.min()), float(rr.max())])
+        elif near.any():
             zz = z_all[near]
             order = np.argsort(zz)
             rr = _fitted_radius(shape, zz) + factor * dev["radial_deviation_mm"].to_numpy()[near] / 1e3
@@ -99,13 +141,18 @@ def meridian_sections(path, dev: pd.DataFrame, shape: dict, radius_of: RadiusOf 
         ch.x_range = [shape["r"] - 2, float(fitted.max()) + 4]
         if k == 0:
             ch.legend_visible = True
+        elif dense:
+            ch.legend_visible = False
     img = save(p, path)
     return img, {"radius_m": [float(min(r[0] for r in ranges)), float(max(r[1] for r in ranges))] if ranges else None}
 
 
 def ring_sections(path, dev: pd.DataFrame, shape: dict, heights: dict[str, float], radius_of: RadiusOf | None,
-                  factor: float):
+                  factor: float, dense: bool = False):
     """Plan views at ``heights``: best-fit circle, design circle, measured (radial deviation x ``factor``).
+
+    ``dense`` (a large survey): the median of the targets within 2 m in bins of :data:`RING_BIN_DEG` of
+    azimuth instead of every target, and the targets that matter (:data:`MARKS`) marked.
 
     Parameters
     ----------
@@ -132,7 +179,18 @@ def ring_sections(path, dev: pd.DataFrame, shape: dict, heights: dict[str, float
             Rd = float(radius_of(np.array([z0]))[0])
             ch.line(Rd * np.cos(t), s * Rd * np.sin(t), color="green", width=1.5, style="--")
         near = np.abs(dev["height_m"].to_numpy() - z0) < 2.0
-        if near.any():
+        if near.any() and dense:
+            a = np.radians(dev["azimuth_deg"].to_numpy()[near])
+            ab, db = _binned_median(np.degrees(a) % 360.0, dev["radial_deviation_mm"].to_numpy()[near], RING_BIN_DEG,
+                                    0.0, 360.0)
+            ab = np.radians(ab)
+            rb = R + factor * db / 1e3
+            ch.line(np.r_[rb, rb[:1]] * np.cos(np.r_[ab, ab[:1]]), s * np.r_[rb, rb[:1]] * np.sin(np.r_[ab, ab[:1]]),
+                    color="red", width=2.0)
+            rr = R + factor * dev["radial_deviation_mm"].to_numpy()[near] / 1e3
+            _marks(ch, dev, near, rr * np.cos(a), s * rr * np.sin(a), legend=False)
+            out[name] = int(near.sum())
+        elif near.any():
             a = np.radians(dev["azimuth_deg"].to_numpy()[near])
             order = np.argsort(a)
             rr = R + factor * dev["radial_deviation_mm"].to_numpy()[near][order] / 1e3

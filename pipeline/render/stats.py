@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from . import large
+
 THROAT_ZONE_M = 10.0  # the throat zone of the statistics: within this height of the throat
 SECTOR_DEG = 45.0  # the sectors of the statistics, centred on azimuth 0, 45, ...
 
@@ -107,7 +109,6 @@ def by_sector(dev: pd.DataFrame) -> list[dict]:
     return out
 
 
-SIGNIFICANT_LISTED = 40  # significant movements listed in the report (all are in compare/displacements.parquet)
 
 
 def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFrame | None = None) -> dict:
@@ -126,7 +127,7 @@ def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFra
              "height_label_m": float(r.height_above_base_m if above_base else r.height_m),
              "statistic": float(r.test_statistic), "mdd_mm": float(r.mdd_mm),
              "dX_mm": float(r.dX_mm), "dY_mm": float(r.dY_mm), "dZ_mm": float(r.dZ_mm)}
-            for r in sig.head(SIGNIFICANT_LISTED).itertuples()]
+            for r in sig.head(large.ITEMS_LISTED).itertuples()]  # all in compare/displacements.parquet
     z = (d["displacement_normal_mm"] / d["sigma_displacement_normal_mm"]).to_numpy(float)
     return {
         "previous_epoch": summary["previous_epoch"], "epoch": summary["epoch"], "years": summary["years"],

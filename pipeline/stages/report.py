@@ -55,6 +55,8 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     write_all_atomically({files.targets_csv: out["targets.csv"],
                           files.deviation_grid_csv: paths.render.deviation_grid.read_bytes(),
                           files.pdf: out["report.pdf"]})  # the Make target, last
-    log.info("report: %s (%d figures, %d targets) in %.1f s", files.pdf, len(figures), len(out["context"]["targets"]),
+    listed = out["context"]["listed"]
+    log.info("report: %s (%d figures, %d targets, %s) in %.1f s", files.pdf, len(figures), len(results.deviations),
+             f"{len(listed['rows'])} that matter listed" if listed["large"] else "all listed",
              time.perf_counter() - start)
     return out
