@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pipeline.runtime import no_huge_pages
+
 from . import bench_calibrate, bench_digital, bench_fit, bench_import, bench_report, bench_selfcal, bench_triangulate
 
 BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run, "calibrate": bench_calibrate.run,
@@ -19,6 +21,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
     parser.add_argument("names", nargs="*", help=f"benchmarks to run (default all: {', '.join(BENCHMARKS)})")
     args = parser.parse_args(argv)
+    no_huge_pages()  # as the pipeline's own processes run (pipeline.runtime)
     failed = []
     for name in args.names or BENCHMARKS:
         print(f"== {name}", flush=True)

@@ -10,11 +10,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import os
 import sys
 from pathlib import Path
 
 from .errors import PipelineError
+from .runtime import no_huge_pages
 
 # stage name -> module implementing main(project_dir, build_dir)
 STAGES = {
@@ -47,23 +47,9 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _no_huge_pages():
-    """Ask numpy not to back its large arrays with transparent huge pages (``madvise``).
-
-    The adjustments allocate and free arrays of 100-200 MB every iteration. On the development machine
-    (a 2-core virtual machine, ``docs/benchmarks.md``) the kernel's work to find and zero huge pages for
-    them made one linearisation of the 98,000-target block take 0.6 to 5.4 s (system time up to 90 %),
-    and the calibrate stage 105 s; with ordinary pages 0.75-0.8 s every time, and 65 s. The same as
-    ``NUMPY_MADVISE_HUGEPAGE=0``; an explicit setting in the environment is respected.
-    """
-    if "NUMPY_MADVISE_HUGEPAGE" not in os.environ:
-        import numpy as np
-        np._core.multiarray._set_madvise_hugepage(False)
-
-
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    _no_huge_pages()
+    no_huge_pages()
     logging.basicConfig(level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     try:
