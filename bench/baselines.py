@@ -150,6 +150,54 @@ def _pose_from_colmap(R, t):
     return T, -R.T @ t
 
 
+def add_tracks(rec, station_index, point_index, n, image_id, point2D_idx, X0) -> np.ndarray:
+    """Add every point to the pycolmap reconstruction ``rec`` with its track (the images that see it).
+
+    ``image_id`` (m,) the image of each station, ``point2D_idx`` (n_obs,) each observation's keypoint in its
+    image, ``X0`` (n, 3) the start; returns the (n,) point3D ids.
+    """
+    import pycolmap
+
+    porder = np.argsort(point_index, kind="stable")
+    pstarts = np.searchsorted(point_index[porder], np.arange(n + 1))
+    point_ids = np.empty(n, np.int64)
+    image_ids = image_id[station_index].tolist()
+    p2d = point2D_idx.tolist()
+    for p in range(n):
+        rows = porder[pstarts[p]:pstarts[p + 1]].tolist()
+        track = pycolmap.Track([pycolmap.TrackElement(image_ids[r], p2d[r]) for r in rows])
+        point_ids[p] = rec.add_point3D(X0[p], track)
+    return point_ids
+
+
+def set_solver(options, linear_solver: str, num_threads: int, max_iterations: int, tolerances, progress: bool):
+    """Ceres' solver settings of pycolmap bundle-adjustment ``options``: the linear solver by name, threads,
+    iterations, (function, gradient, parameter) tolerances, and the per-iteration log when ``progress``."""
+    import pycolmap.pyceres as pyceres
+
+    options.ceres.auto_select_solver_type = False
+    so = options.ceres.solver_options
+    so.linear_solver_type = getattr(pyceres.LinearSolverType, linear_solver)
+    so.num_threads = num_threads
+    so.max_num_iterations = max_iterations
+    so.function_tolerance, so.gradient_tolerance, so.parameter_tolerance = tolerances
+    so.minimizer_progress_to_stdout = bool(progress)
+    if progress:
+        so.logging_type = pyceres.LoggingType.PER_MINIMIZER_ITERATION
+
+
+def poses_and_points(rec, image_id, point_ids):
+    """The adjusted stations (centres (m, 3), rotations (m, 3, 3) of eq. 2.1) and points (n, 3) of ``rec``."""
+    m = len(image_id)
+    C = np.empty((m, 3))
+    T = np.empty((m, 3, 3))
+    for j in range(m):
+        pose = rec.image(int(image_id[j])).cam_from_world()
+        T[j], C[j] = _pose_from_colmap(pose.rotation.matrix(), np.asarray(pose.translation))
+    X = np.array([rec.point3D(int(pid)).xyz for pid in point_ids])
+    return C, T, X
+
+
 def ceres_bundle(xy, sigma, station_index, point_index, c, xp, yp, C0, T0, X0, max_iterations=100,
                  linear_solver="DENSE_SCHUR", num_threads=1, function_tolerance=1e-10,
                  gradient_tolerance=1e-10, parameter_tolerance=1e-10, verbose=False) -> dict:
@@ -186,7 +234,6 @@ def ceres_bundle(xy, sigma, station_index, point_index, c, xp, yp, C0, T0, X0, m
     ``linear_solver`` (used), ``num_threads`` (used), ``pycolmap_version``, ``ceres_version``.
     """
     import pycolmap
-    import pycolmap.pyceres as pyceres
 
     C0 = np.asarray(C0, float)
     T0 = np.asarray(T0, float)
@@ -250,15 +297,7 @@ def ceres_bundle(xy, sigma, station_index, point_index, c, xp, yp, C0, T0, X0, m
         R, t = _pose_to_colmap(T0[j], C0[j])
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
 
-    porder = np.argsort(pi, kind="stable")
-    pstarts = np.searchsorted(pi[porder], np.arange(n + 1))
-    point_ids = np.empty(n, np.int64)
-    image_ids = image_id[si].tolist()
-    p2d = point2D_idx.tolist()
-    for p in range(n):
-        rows = porder[pstarts[p]:pstarts[p + 1]].tolist()
-        track = pycolmap.Track([pycolmap.TrackElement(image_ids[r], p2d[r]) for r in rows])
-        point_ids[p] = rec.add_point3D(X0[p], track)
+    point_ids = add_tracks(rec, si, pi, n, image_id, point2D_idx, X0)
 
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
@@ -268,17 +307,8 @@ def ceres_bundle(xy, sigma, station_index, point_index, c, xp, yp, C0, T0, X0, m
     options.refine_rig_from_world = True
     options.refine_points3D = True
     options.print_summary = verbose
-    options.ceres.auto_select_solver_type = False
-    so = options.ceres.solver_options
-    so.linear_solver_type = getattr(pyceres.LinearSolverType, linear_solver)
-    so.num_threads = num_threads
-    so.max_num_iterations = max_iterations
-    so.function_tolerance = function_tolerance
-    so.gradient_tolerance = gradient_tolerance
-    so.parameter_tolerance = parameter_tolerance
-    so.minimizer_progress_to_stdout = verbose
-    if verbose:
-        so.logging_type = pyceres.LoggingType.PER_MINIMIZER_ITERATION
+    set_solver(options, linear_solver, num_threads, max_iterations,
+               (function_tolerance, gradient_tolerance, parameter_tolerance), verbose)
     config = pycolmap.BundleAdjustmentConfig()
     for j in station_order:
         config.add_image(int(image_id[j]))
@@ -293,12 +323,7 @@ def ceres_bundle(xy, sigma, station_index, point_index, c, xp, yp, C0, T0, X0, m
     end = time.perf_counter()
     cs = summary.ceres_summary
 
-    C = np.empty((m, 3))
-    T = np.empty((m, 3, 3))
-    for j in range(m):
-        pose = rec.image(int(image_id[j])).cam_from_world()
-        T[j], C[j] = _pose_from_colmap(pose.rotation.matrix(), np.asarray(pose.translation))
-    X = np.array([rec.point3D(int(pid)).xyz for pid in point_ids])
+    C, T, X = poses_and_points(rec, image_id, point_ids)
     return {
         "time_s": end - start, "solve_time_s": end - start_solve, "ceres_time_s": cs.total_time_in_seconds,
         "iterations": int(cs.num_successful_steps + cs.num_unsuccessful_steps),

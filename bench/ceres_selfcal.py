@@ -70,7 +70,7 @@ import scipy.optimize
 
 from pipeline.core import distortion
 
-from .baselines import PIXELS_PER_MM, _check_indices, _pose_from_colmap, _pose_to_colmap
+from .baselines import PIXELS_PER_MM, _check_indices, _pose_to_colmap, add_tracks, poses_and_points, set_solver
 
 OPENCV_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
 
@@ -238,7 +238,6 @@ def ceres_selfcal(xy, sigma, station_index, point_index, C0, T0, X0, c0, xp0, yp
     seconds since ``solve()`` began) when asked, versions.
     """
     import pycolmap
-    import pycolmap.pyceres as pyceres
 
     C0, T0, X0 = (np.asarray(v, float) for v in (C0, T0, X0))
     m, n = len(C0), len(X0)
@@ -273,15 +272,7 @@ def ceres_selfcal(xy, sigma, station_index, point_index, C0, T0, X0, c0, xp0, yp
         image = pycolmap.Image(name=f"station{j}", keypoints=uv, camera_id=1, image_id=int(image_id[j]))
         R, t = _pose_to_colmap(T0[j], C0[j])
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
-    porder = np.argsort(pi, kind="stable")
-    pstarts = np.searchsorted(pi[porder], np.arange(n + 1))
-    point_ids = np.empty(n, np.int64)
-    image_ids = image_id[si].tolist()
-    p2d = point2D_idx.tolist()
-    for p in range(n):
-        rows = porder[pstarts[p]:pstarts[p + 1]].tolist()
-        track = pycolmap.Track([pycolmap.TrackElement(image_ids[r], p2d[r]) for r in rows])
-        point_ids[p] = rec.add_point3D(X0[p], track)
+    point_ids = add_tracks(rec, si, pi, n, image_id, point2D_idx, X0)
 
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = True
@@ -292,17 +283,8 @@ def ceres_selfcal(xy, sigma, station_index, point_index, C0, T0, X0, c0, xp0, yp
     options.refine_points3D = True
     options.min_track_length = 0
     options.print_summary = verbose
-    options.ceres.auto_select_solver_type = False
-    so = options.ceres.solver_options
-    so.linear_solver_type = getattr(pyceres.LinearSolverType, linear_solver)
-    so.num_threads = num_threads
-    so.max_num_iterations = max_iterations
-    so.function_tolerance = function_tolerance
-    so.gradient_tolerance = gradient_tolerance
-    so.parameter_tolerance = parameter_tolerance
-    so.minimizer_progress_to_stdout = bool(trace or verbose)
-    if trace or verbose:
-        so.logging_type = pyceres.LoggingType.PER_MINIMIZER_ITERATION
+    set_solver(options, linear_solver, num_threads, max_iterations,
+               (function_tolerance, gradient_tolerance, parameter_tolerance), trace or verbose)
     config = pycolmap.BundleAdjustmentConfig()
     for j in station_order:
         config.add_image(int(image_id[j]))
@@ -318,12 +300,7 @@ def ceres_selfcal(xy, sigma, station_index, point_index, C0, T0, X0, c0, xp0, yp
         end = time.perf_counter()
     cs = summary.ceres_summary
 
-    C = np.empty((m, 3))
-    T = np.empty((m, 3, 3))
-    for j in range(m):
-        pose = rec.image(int(image_id[j])).cam_from_world()
-        T[j], C[j] = _pose_from_colmap(pose.rotation.matrix(), np.asarray(pose.translation))
-    X = np.array([rec.point3D(int(pid)).xyz for pid in point_ids])
+    C, T, X = poses_and_points(rec, image_id, point_ids)
     params = np.array(rec.camera(1).params, float)
     out = {
         "time_s": end - start, "solve_time_s": end - start_solve, "build_time_s": start_solve - start,

@@ -16,7 +16,6 @@ import logging
 import numpy as np
 import pandas as pd
 import pytest
-import scipy.stats
 
 from pipeline import simulate
 from pipeline.__main__ import main as cli
