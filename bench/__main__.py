@@ -10,10 +10,11 @@ import sys
 
 from pipeline.runtime import no_huge_pages
 
-from . import bench_calibrate, bench_digital, bench_fit, bench_import, bench_report, bench_selfcal, bench_triangulate
+from . import bench_calibrate, bench_digital, bench_fit, bench_growth, bench_import, bench_report, bench_selfcal, bench_triangulate
 
 BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run, "calibrate": bench_calibrate.run,
-              "digital": bench_digital.run, "selfcal": bench_selfcal.run,
+              "digital": bench_digital.run, "growth": bench_growth.run,
+              "selfcal": bench_selfcal.run,
               "fit": bench_fit.run, "report": bench_report.run}
 
 

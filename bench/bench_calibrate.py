@@ -24,7 +24,9 @@ REPO = Path(__file__).resolve().parent.parent
 N_POINTS = 100_000
 
 
-def _stage(name: str, folder: Path, build: Path) -> tuple[float, float, str]:
+def run_stage(name: str, folder: Path, build: Path) -> tuple[float, float, str]:
+    """One pipeline stage in a fresh process: wall seconds, the peak memory (MB) of the largest child
+    process so far, and the stage's last log line."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     start = time.perf_counter()
@@ -44,9 +46,9 @@ def run() -> bool:
     with tempfile.TemporaryDirectory() as tmp:
         folder, build = Path(tmp) / "bench", Path(tmp) / "build"
         simulate.write_project(survey, folder, {"name": "benchmark", "epoch": "2026-01-01"})
-        _stage("import", folder, build)
-        t_tri, _, _ = _stage("triangulate", folder, build)
-        t_cal, peak, last = _stage("calibrate", folder, build)
+        run_stage("import", folder, build)
+        t_tri, _, _ = run_stage("triangulate", folder, build)
+        t_cal, peak, last = run_stage("calibrate", folder, build)
     print(f"network (as simulated, before the import drops single-ray points): 64 stations, "
           f"{len(survey.true_points):,} targets, {len(survey.observations):,} observations; distortion "
           f"{survey.spec.camera.distortion}")

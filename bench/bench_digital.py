@@ -22,7 +22,7 @@ import pandas as pd
 
 from pipeline import simulate
 
-from .bench_calibrate import _stage
+from .bench_calibrate import run_stage
 from .scenes import digital_survey
 
 N_POINTS = 98_000
@@ -62,9 +62,9 @@ def run(n_points: int = N_POINTS) -> bool:
     with tempfile.TemporaryDirectory() as tmp:
         folder, build = Path(tmp) / "digital", Path(tmp) / "build"
         simulate.write_project(survey, folder, {"name": "digital benchmark", "epoch": "2026-01-01"})
-        t_imp, _, _ = _stage("import", folder, build)
-        t_tri, peak_tri, _ = _stage("triangulate", folder, build)
-        t_cal, peak_cal, last = _stage("calibrate", folder, build)
+        t_imp, _, _ = run_stage("import", folder, build)
+        t_tri, peak_tri, _ = run_stage("triangulate", folder, build)
+        t_cal, peak_cal, last = run_stage("calibrate", folder, build)
         acc = accuracy(survey, build)
     total, peak = t_tri + t_cal, max(peak_tri, peak_cal)
     print(f"block: 64 photographs, {len(survey.true_points):,} targets, {len(survey.observations):,} image "
