@@ -61,3 +61,11 @@ def test_px_mm_round_trip():
     col, row = geometry.mm_to_px(*geometry.px_to_mm([0.0, 123.25], [4000.0, 17.5], 0.0039, (6000, 4000)),
                                  0.0039, (6000, 4000))
     assert np.allclose(col, [0.0, 123.25]) and np.allclose(row, [4000.0, 17.5])
+
+
+def test_intersection_of_no_rays_is_empty_not_a_crash():
+    """A block grown from a wrong pair can lose every usable ray: nothing intersected, no exception."""
+    from pipeline.core.orientation.resection import triangulate_rays
+
+    X, ok = triangulate_rays(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), 4)
+    assert X.shape == (4, 3) and np.isnan(X).all() and not ok.any()

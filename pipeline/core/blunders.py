@@ -194,10 +194,11 @@ def misfit(ts: TestStatistics, radius: np.ndarray, camera: np.ndarray, alpha: fl
     Returns
     -------
     None, or a dict with ``edge_ratio`` (median q/dof/s^2 near the image edge, or in its corners where
-    they hold enough observations, whichever is larger, over near the centre; None where not assessed), ``share`` (share of observations beyond the critical value), ``gross_share``
-    (the part of those beyond :func:`gross_level`) and ``reason``.  Blunders are few and gross; a share
-    of failures far above alpha of which most are not gross is a misfit (or residuals that are not
-    normal at the stated sigmas), and so are residuals growing towards the image edge.
+    they hold enough observations, whichever is larger, over near the centre; None where not assessed),
+    ``share`` (share of observations beyond the critical value), ``gross_share`` (the part of those
+    beyond :func:`gross_level`) and ``reason``.  Blunders are few and gross; a share of failures far
+    above alpha of which most are not gross is a misfit (or residuals that are not normal at the stated
+    sigmas), and so are residuals growing towards the image edge.
     """
     ok = ts.dof > 0
     fail = ts.stat[ok] > critical_value(alpha)

@@ -22,6 +22,9 @@ log = logging.getLogger("pipeline.orientation")
 # median whitened image error of a consistently oriented block: about 1.2 with the a-priori sigma right;
 # a wrong relative orientation gives tens to hundreds; unmodelled lens distortion a few
 MAX_BLOCK_ERROR = 5.0
+# the best-ranked station pairs to grow the block from before giving up: with 3, whether the DBAT camcal block
+# was oriented depended on the rounding of the normal equations (a reordered sum: 4 of 6 seeds; with 6 pairs 5 of 6)
+INITIAL_PAIRS = 6
 
 
 @dataclass
@@ -115,7 +118,7 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
 
     sigma_n = threshold_px / 5
     attempts = []
-    for pair in _ranked_pairs(by_station, p_idx, rays, threshold_px, rng, m)[:3]:
+    for pair in _ranked_pairs(by_station, p_idx, rays, threshold_px, rng, m)[:INITIAL_PAIRS]:
         s1, s2 = pair
         common = np.intersect1d(p_idx[by_station[s1]], p_idx[by_station[s2]])
         a = rays[[ray_of[s1][j] for j in common]]

@@ -14,9 +14,10 @@ MIN_RESECTION_POINTS = 6
 
 
 def _segment_sum(index, values, n):
-    """Row sums of ``values`` (k, c) grouped by ``index`` into (n, c)."""
+    """Row sums of ``values`` (k, c) grouped by ``index`` into (n, c), float (numpy's bincount of no rows is
+    integer, whatever the weights)."""
     return np.stack([np.bincount(index, weights=values[:, j], minlength=n) for j in range(values.shape[1])],
-                    axis=1)
+                    axis=1).astype(float, copy=False)
 
 
 def triangulate_rays(C_obs, d_obs, point, n_points):
@@ -25,6 +26,8 @@ def triangulate_rays(C_obs, d_obs, point, n_points):
     Minimises the sum of squared perpendicular distances; returns X (n, 3),
     the largest angle between any ray and the mean ray direction, and a usable flag.
     """
+    if not len(point):  # no usable ray (a block grown from a wrong pair can lose them all)
+        return np.full((n_points, 3), np.nan), np.zeros(n_points, bool)
     proj = np.eye(3)[None] - np.einsum("ni,nj->nij", d_obs, d_obs)
     A = _segment_sum(point, proj.reshape(-1, 9), n_points).reshape(-1, 3, 3)
     b = _segment_sum(point, np.einsum("nij,nj->ni", proj, C_obs), n_points)
