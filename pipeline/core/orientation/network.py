@@ -22,9 +22,10 @@ log = logging.getLogger("pipeline.orientation")
 # median whitened image error of a consistently oriented block: about 1.2 with the a-priori sigma right;
 # a wrong relative orientation gives tens to hundreds; unmodelled lens distortion a few
 MAX_BLOCK_ERROR = 5.0
-# the best-ranked station pairs to grow the block from before giving up: with 3, whether the DBAT camcal block
-# was oriented depended on the rounding of the normal equations (a reordered sum: 4 of 6 seeds; with 6 pairs 5 of 6)
-INITIAL_PAIRS = 6
+# the best-ranked station pairs to grow the block from before giving up at a tolerance (docs/benchmarks.md: the
+# DBAT camcal block is oriented or not by the rounding of the normal equations; 6 pairs help it, but every failing
+# attempt grows the whole block, 22 s each at 152 photographs)
+INITIAL_PAIRS = 3
 
 
 @dataclass
