@@ -198,22 +198,6 @@ def whitening(sigma_x, sigma_y, rho):
     return L
 
 
-def whiten_rows(L: np.ndarray, J: np.ndarray) -> np.ndarray:
-    """``L @ J`` in place for every observation: ``L`` (n, 2, 2) lower triangular (:func:`whitening`),
-    ``J`` (n, 2) or (n, 2, k). Returns ``J``.
-
-    Written out instead of a batched ``matmul``, which for 2x2 blocks is a loop of tiny products
-    (measured on 527,000 observations x 16 columns: 0.25 s against 0.04 s).
-    """
-    l00, l10, l11 = L[:, 0, 0], L[:, 1, 0], L[:, 1, 1]
-    if J.ndim == 3:
-        l00, l10, l11 = l00[:, None], l10[:, None], l11[:, None]
-    J[:, 1] *= l11
-    J[:, 1] += l10 * J[:, 0]
-    J[:, 0] *= l00
-    return J
-
-
 class DLTModel:
     """Observation equations 2.6 and constraints 2.7 of the DLT block, in normalised units.
 
@@ -279,7 +263,8 @@ class DLTModel:
         """Whitened residuals (observed - computed) and Jacobians of every image observation."""
         xy, J_a, J_X = jacobians(a[topo.station], X[topo.point])
         L = self.whiten
-        return whiten_rows(L, self.xy - xy), whiten_rows(L, J_a), whiten_rows(L, J_X)
+        r = np.einsum("nij,nj->ni", L, self.xy - xy)
+        return r, np.matmul(L, J_a), np.matmul(L, J_X)
 
     def image_residuals(self, a, extra, station, X_obs, xy_obs):
         """Residuals (observed - computed, normalised, not whitened) of any observations."""

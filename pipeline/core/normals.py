@@ -253,8 +253,8 @@ def _point_blocks(topo: Topology, t: Terms):
     N[~active] = np.eye(3)  # reduced or unobserved points: placeholders, never used
     Linv = inv_lower3(cholesky3(N))
     # G_o = L_j^-1 Jp_o^T (3, 2); Z_o = G_o Jr_o = L_j^-1 K_o, with K_o = Jp_o^T Jr_o never formed.
-    # G stays a batched matmul: written out it is 0.1 s faster on 527,000 observations but rounds
-    # differently (1e-16), and the initial orientation of the DBAT camcal block then fails (docs/benchmarks.md)
+    # G stays a batched matmul: written out it rounds differently (1e-16), and the initial orientation of the
+    # DBAT camcal block then fails (docs/benchmarks.md)
     G = np.matmul(Linv[topo.point[e]], Jp.transpose(0, 2, 1))
     Z = np.multiply(G[:, :, 0:1], Jr[:, 0:1, :])
     Z += G[:, :, 1:2] * Jr[:, 1:2, :]

@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from .distortion import correction_and_derivatives
-from .dlt import DLTModel, constraints, jacobians, project, q_values, whiten_rows
+from .dlt import DLTModel, constraints, jacobians, project, q_values
 
 INTERIOR = ("c", "xp", "yp")
 
@@ -141,10 +141,8 @@ class SelfCalibrationModel(DLTModel):
         n = len(st)
         J = np.zeros((n, 2, self.p + self.g))
         J[:, :, :self.p] = J_a  # the computed side is (m/n) - correction
-        if J_pp is not None:  # minus d_pp @ J_pp of the station, written out (d_pp is 2x2)
-            J_pp_obs = J_pp[st]
-            for i in range(2):
-                J[:, i, :self.p] -= d_pp[:, i, 0:1] * J_pp_obs[:, 0] + d_pp[:, i, 1:2] * J_pp_obs[:, 1]
+        if J_pp is not None:
+            J[:, :, :self.p] -= np.matmul(d_pp, J_pp[st])
         k = len(self.terms)
         if self.n_cameras == 1:  # one camera: plain slices
             J[:, :, self.p:self.p + k] = -d_coef[:, :, list(self.terms)]
@@ -159,7 +157,8 @@ class SelfCalibrationModel(DLTModel):
                 J[rows, :, base + k + 1] = -d_pp[:, :, 0]
                 J[rows, :, base + k + 2] = -d_pp[:, :, 1]
         L = self.whiten
-        return whiten_rows(L, self.xy + d - xy_p), whiten_rows(L, J), whiten_rows(L, J_X)
+        r = np.einsum("nij,nj->ni", L, self.xy + d - xy_p)
+        return r, np.matmul(L, J), np.matmul(L, J_X)
 
     def image_residuals(self, a, extra, station, X_obs, xy_obs):
         xy, _ = project(a[station], X_obs)
