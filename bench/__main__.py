@@ -16,15 +16,19 @@ BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run, 
               "digital": bench_digital.run, "growth": bench_growth.run,
               "selfcal": bench_selfcal.run,
               "fit": bench_fit.run, "report": bench_report.run}
+# run only when named: its triangulate stage takes minutes per size until the initial orientation is
+# fixed (docs/benchmarks.md, "A modern digital survey")
+ON_REQUEST = ("growth",)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
-    parser.add_argument("names", nargs="*", help=f"benchmarks to run (default all: {', '.join(BENCHMARKS)})")
+    parser.add_argument("names", nargs="*", help=f"benchmarks to run (default all but {', '.join(ON_REQUEST)}: "
+                        f"{', '.join(n for n in BENCHMARKS if n not in ON_REQUEST)})")
     args = parser.parse_args(argv)
     no_huge_pages()  # as the pipeline's own processes run (pipeline.runtime)
     failed = []
-    for name in args.names or BENCHMARKS:
+    for name in args.names or [n for n in BENCHMARKS if n not in ON_REQUEST]:
         print(f"== {name}", flush=True)
         if not BENCHMARKS[name]():
             failed.append(name)
