@@ -136,9 +136,7 @@ class Topology:
         pts = self.point[e][order]
         obs = np.arange(len(e))[order]  # positions within the eliminated list
         first, second = [], []
-        for d in range(1, 64):
-            if d >= len(obs):
-                break
+        for d in range(1, len(obs)):  # d-th neighbour in the point-sorted list: up to the most rays a point has
             same = pts[:-d] == pts[d:]
             if not same.any():
                 break
@@ -261,21 +259,36 @@ def _point_blocks(topo: Topology, t: Terms):
     return Jp, Jr, bp, active, Linv, G, Z
 
 
+def _subtract_pair(R, p, g, s, u, M):
+    """``R[cols(s), cols(u)] -= M`` and its transpose, ``cols`` a station's and the global columns (slices: an
+    index array per block cost more than the products at 150 photographs)."""
+    m_p = R.shape[0] - g
+    sc, uc, gc = slice(p * s, p * s + p), slice(p * u, p * u + p), slice(m_p, m_p + g)
+    R[sc, uc] -= M[:p, :p]
+    if s != u:
+        R[uc, sc] -= M[:p, :p].T
+    if g:
+        R[sc, gc] -= M[:p, p:]
+        R[gc, uc] -= M[p:, :p]
+        R[gc, gc] -= M[p:, p:]
+        if s != u:
+            R[uc, gc] -= M[p:, :p].T
+            R[gc, sc] -= M[:p, p:].T
+            R[gc, gc] -= M[p:, p:].T
+
+
 def _schur(topo: Topology, Jr, bp, Linv, G, Z, R: np.ndarray, b: np.ndarray):
     """Subtract the eliminated points' terms: diagonal station blocks, every station pair, right-hand side."""
     p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
     e = topo.elim
+    Rs = R[:p * m + g, :p * m + g]  # stations and globals (a view)
     for s in range(m):
         lo, hi = topo.elim_station_start[s], topo.elim_station_start[s + 1]
         if hi > lo:
             Zs = Z[lo:hi].reshape(-1, q)
-            cols = topo.station_cols(s)
-            _add_block(R, cols, cols, -(Zs.T @ Zs))
+            _subtract_pair(Rs, p, g, s, s, Zs.T @ Zs)
     for s, u, ia, ib in topo.pair_groups:
-        M = Z[ia].reshape(-1, q).T @ Z[ib].reshape(-1, q)
-        cs, cu = topo.station_cols(s), topo.station_cols(u)
-        _add_block(R, cs, cu, -M)
-        _add_block(R, cu, cs, -M.T)
+        _subtract_pair(Rs, p, g, s, u, Z[ia].reshape(-1, q).T @ Z[ib].reshape(-1, q))
     y = np.einsum("nij,nj->ni", Linv, bp)  # L^-1 b_p per point
     w = np.einsum("nia,ni->na", G, y[topo.point[e]])  # G_o^T y_j (2,) per observation
     u = Jr[:, 0] * w[:, 0:1] + Jr[:, 1] * w[:, 1:2]  # Z_o^T y_j = Jr_o^T G_o^T y_j
@@ -356,22 +369,62 @@ def reduced_inverse(red: Reduced) -> np.ndarray:
     return inv * red.scale[:, None] * red.scale[None, :]
 
 
+def _point_cross_products(topo: Topology, red: Reduced, C: np.ndarray):
+    """``V_o = Z_j C[:, station cols of o]`` (n_elim, 3, p) and ``U_j = Z_j C[:, global cols]`` (n_points, 3, g),
+    with ``Z_j`` the point's whole row block of ``L_j^-1 K`` (its stations' ``Z_o`` side by side, their
+    global parts summed): one product per station and two per pair of stations over their common points."""
+    p, g, m = topo.p, topo.g, topo.n_stations
+    n_elim = len(topo.elim)
+    Zs = red.Z[:, :, :p]
+    point_of = topo.point[topo.elim]
+    starts = topo.elim_station_start
+    V = np.zeros((n_elim, 3, p))
+    gc = slice(p * m, p * m + g)
+    U = np.zeros((topo.n_points, 3, g))
+    if g:
+        Zg = (topo.point_sum @ red.Z[:, :, p:].reshape(n_elim, 3 * g)).reshape(-1, 3, g)
+        U = np.matmul(Zg, C[gc, gc])
+        to_global = np.empty((n_elim, 3, g))
+    for s in range(m):
+        lo, hi = starts[s], starts[s + 1]
+        if hi == lo:
+            continue
+        sc = slice(p * s, p * s + p)
+        Zsub = Zs[lo:hi].reshape(-1, p)
+        V[lo:hi] = (Zsub @ C[sc, sc]).reshape(-1, 3, p)
+        if g:
+            V[lo:hi] += np.matmul(Zg[point_of[lo:hi]], C[gc, sc])
+            to_global[lo:hi] = (Zsub @ C[sc, gc]).reshape(-1, 3, g)
+    for s, u, ia, ib in topo.pair_groups:  # a station pair's common points: each once in ia and in ib
+        sc, uc = slice(p * s, p * s + p), slice(p * u, p * u + p)
+        V[ib] += (Zs[ia].reshape(-1, p) @ C[sc, uc]).reshape(-1, 3, p)
+        V[ia] += (Zs[ib].reshape(-1, p) @ C[uc, sc]).reshape(-1, 3, p)
+    if g:
+        U += (topo.point_sum @ to_global.reshape(n_elim, 3 * g)).reshape(-1, 3, g)
+        Zg_of = Zg
+    else:
+        Zg_of = np.zeros((topo.n_points, 3, 0))
+    # inner_j = I + Z_j C Z_j^T = I + sum_o V_o Zs_o^T + U_j Zg_j^T
+    VZ = np.einsum("nia,nja->nij", V, Zs).reshape(n_elim, 9)
+    inner = (topo.point_sum @ VZ).reshape(-1, 3, 3) + np.matmul(U, Zg_of.transpose(0, 2, 1))
+    inner[:, [0, 1, 2], [0, 1, 2]] += 1.0
+    return V, U, inner
+
+
 def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np.ndarray, points: bool = True,
                                    leverage: bool = True):
     """3x3 covariance blocks of all points and the 2x2 leverage ``h_o = A_o Q A_o^T`` of every observation
     (each only where asked for: ``points``, ``leverage``; the other is returned as zeros).
 
-    ``C`` is :func:`reduced_inverse`.  Both are in whitened units (multiply the
-    covariances by sigma0^2).  Points are taken in groups that share the same
-    stations, so each group gathers its block of ``C`` once.
+    ``C`` is :func:`reduced_inverse`.  Both are in whitened units (multiply the covariances by sigma0^2).
 
-    With ``Z`` the point's stacked ``Z_o`` (3, dim) over the group's columns, ``ZC = Z C`` (one GEMM
-    per group) and ``inner = I + ZC Z^T``, the point's covariance is ``L^-T inner L^-1``; for an
-    observation o of station s (``G_o = Jp_o L^-T``, 2x3; ``cols`` its station's and the global columns)
-    the leverage of the full inverse ``Q`` expands to
-    ``h_o = Jr_o C[cols, cols] Jr_o^T - G_o ZC[:, cols] Jr_o^T - (...)^T + G_o inner G_o^T``:
-    nothing of the size (observations x dim) is formed (measured on 527,000 observations: a quarter
-    of the operations of forming the rows ``Jr_o - G_o Z`` and their products with C).
+    With ``Z_j`` the point's row block of ``L_j^-1 K`` (3, dim) and ``inner = I + Z_j C Z_j^T``, the
+    point's covariance is ``L^-T inner L^-1``; for an observation o of station s (``G_o = Jp_o L^-T``,
+    2x3; ``own`` its station's and the global columns) the leverage of the full inverse ``Q`` expands to
+    ``h_o = Jr_o C[own, own] Jr_o^T - G_o (Z_j C)[:, own] Jr_o^T - (...)^T + G_o inner G_o^T``.
+    ``(Z_j C)[:, own]`` is :func:`_point_cross_products`' ``V_o`` and ``U_j``: built from one product per
+    station and two per station pair, nothing of the size (observations x dim) is formed, and no loop
+    runs over points or over the sets of stations that see them.
 
     Returns
     -------
@@ -381,48 +434,29 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     e = topo.elim
     cov = np.zeros((topo.n_points, 3, 3))
     h = np.zeros((topo.n_obs, 2, 2))
-    gcols = p * m + np.arange(g)
+    V, U, inner = _point_cross_products(topo, red, C)
     Linv = red.Linv
     point_of = topo.point[e]
-    for stations, obs in topo.patterns:
-        k = len(stations)
-        cols = np.concatenate([np.arange(p * s, p * s + p) for s in stations] + [gcols])
-        Csub = C[np.ix_(cols, cols)]
-        n_pts = len(obs)
-        dim = len(cols)
-        j = point_of[obs[:, 0]]
-        Zexp = np.zeros((n_pts, 3, dim))
-        for i in range(k):
-            oi = obs[:, i]
-            Zexp[:, :, i * p:(i + 1) * p] = red.Z[oi, :, :p]
-            if g:
-                Zexp[:, :, k * p:] += red.Z[oi, :, p:]
-        Lj = Linv[j]
-        ZC = (Zexp.reshape(-1, dim) @ Csub).reshape(n_pts, 3, dim)  # one GEMM for the group
-        inner = np.einsum("nid,njd->nij", ZC, Zexp)
-        inner[:, [0, 1, 2], [0, 1, 2]] += 1.0
-        if points:
-            cov[j] = np.matmul(np.matmul(Lj.transpose(0, 2, 1), inner), Lj)
-        if not leverage:
+    active = np.zeros(topo.n_points, bool)
+    active[point_of] = True
+    if points:
+        cov[active] = np.matmul(np.matmul(Linv[active].transpose(0, 2, 1), inner[active]), Linv[active])
+    starts = topo.elim_station_start
+    for s in range(m if leverage else 0):
+        lo, hi = starts[s], starts[s + 1]
+        if hi == lo:
             continue
-        for i in range(k):
-            oi = e[obs[:, i]]
-            own = np.r_[i * p:(i + 1) * p, k * p:k * p + g]  # the station's and the global columns
-            Jr = t.Jr[oi]  # (n_pts, 2, q)
-            G = np.matmul(t.Jp[oi], Lj.transpose(0, 2, 1))  # (n_pts, 2, 3)
-            JC = (Jr.reshape(-1, q) @ Csub[np.ix_(own, own)]).reshape(n_pts, 2, q)
-            ZCo = ZC[:, :, own]
-            # D = JC / 2 - G ZC[:, own]: the first three terms are D Jr^T + Jr D^T
-            D = 0.5 * JC
-            for a in range(3):
-                D -= G[:, :, a:a + 1] * ZCo[:, a:a + 1]
-            hb = np.matmul(np.matmul(G, inner), G.transpose(0, 2, 1))
-            hb[:, 0, 0] += 2.0 * np.sum(D[:, 0] * Jr[:, 0], axis=1)
-            hb[:, 1, 1] += 2.0 * np.sum(D[:, 1] * Jr[:, 1], axis=1)
-            off = np.sum(D[:, 0] * Jr[:, 1] + Jr[:, 0] * D[:, 1], axis=1)
-            hb[:, 0, 1] += off
-            hb[:, 1, 0] += off
-            h[oi] = hb
+        own = topo.station_cols(s)
+        j = point_of[lo:hi]
+        Jr = red.Jr[lo:hi]  # (n, 2, q)
+        G = np.matmul(red.Jp[lo:hi], Linv[j].transpose(0, 2, 1))  # (n, 2, 3)
+        JC = (Jr.reshape(-1, q) @ C[np.ix_(own, own)]).reshape(-1, 2, q)
+        ZC = np.concatenate([V[lo:hi], U[j]], axis=2)  # (n, 3, q)
+        D = 0.5 * JC - np.matmul(G, ZC)  # the first three terms are D Jr^T + Jr D^T
+        hb = np.matmul(np.matmul(G, inner[j]), G.transpose(0, 2, 1))
+        DJ = np.matmul(D, Jr.transpose(0, 2, 1))
+        hb += DJ + DJ.transpose(0, 2, 1)
+        h[e[lo:hi]] = hb
     for j in topo.reduced_points:
         cp = topo.point_cols(j)
         cov[j] = C[np.ix_(cp, cp)]
