@@ -16,8 +16,8 @@ coordinates as observations with their 3x3 covariance, the seven parameters unkn
 iteration the condition is linearised at the current corrected points ``Xbar = X + v`` (so that
 the iterations converge to the least-squares solution, not only its first approximation); the
 normal equations are summed point by point (eq. 4.13) in chunks of :data:`CHUNK` points
-(:func:`_linearised_chunks`), so memory does not grow with the number of points beyond the
-points themselves.
+(:func:`_linearised_chunks`); one iteration keeps its linearisation (12 numbers per point) for the
+corrections, so that each iteration evaluates the condition once.
 
 To be free of the singularity of (alpha, omega) at an axis along X, the adjustment runs in an
 internal frame whose z is the approximate axis (alpha, omega near 0 there); parameters and their
@@ -200,33 +200,37 @@ def _chunks(n: int):
 def _linearised_chunks(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray):
     """Eq. 4.8-4.9 linearised at the corrected points ``Xbar``, chunk by chunk (eq. 4.13).
 
-    Yields, per chunk, ``(sl, w, B, A, G)``: the chunk's slice, the misclosure
-    ``w = e(Xbar) + B (X - Xbar)`` (n,), B (n, 3), A (n, 7) and ``G = B Sigma B'`` (n,).
-    A caller may update ``Xbar[sl]`` before asking for the next chunk.
+    Yields, per chunk, ``(sl, w, SB, A, G)``: the chunk's slice, the misclosure
+    ``w = e(Xbar) + B (X - Xbar)`` (n,), ``SB = Sigma B'`` (n, 3), A (n, 7) and ``G = B Sigma B'`` (n,).
     """
     for sl in _chunks(len(X)):
         e, B, A = condition(Xbar[sl], p)
         w = e + np.einsum("ij,ij->i", B, X[sl] - Xbar[sl])
-        G = np.einsum("ni,nij,nj->n", B, cov[sl], B)
-        yield sl, w, B, A, G
+        S = cov[sl]
+        SB = S[:, :, 0] * B[:, 0:1]
+        SB += S[:, :, 1] * B[:, 1:2]
+        SB += S[:, :, 2] * B[:, 2:3]
+        yield sl, w, SB, A, np.einsum("ij,ij->i", B, SB)
 
 
-def _normal_sums(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray):
-    """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13."""
+def _normal_sums(chunks):
+    """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13 over linearised chunks."""
     N = np.zeros((7, 7))
     C = np.zeros(7)
-    for _, w, _, A, G in _linearised_chunks(X, Xbar, cov, p):
-        N += (A / G[:, None]).T @ A
-        C += (A / G[:, None]).T @ w
+    for _, w, _, A, G in chunks:
+        AG = A / G[:, None]
+        N += AG.T @ A
+        C += AG.T @ w
     return N, C
 
 
-def _correct(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p_old: np.ndarray, delta: np.ndarray) -> float:
-    """Eq. 4.12 for lambda and eq. 4.10 for v: updates ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
+def _correct(X: np.ndarray, Xbar: np.ndarray, chunks, delta: np.ndarray) -> float:
+    """Eq. 4.12 for lambda and eq. 4.10 for v at the linearisation ``chunks`` (the normal sums'): updates
+    ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
     ss = 0.0
-    for sl, w, B, A, G in _linearised_chunks(X, Xbar, cov, p_old):
+    for sl, w, SB, A, G in chunks:
         lam = -(w + A @ delta) / G
-        Xbar[sl] = X[sl] + np.einsum("nij,nj->ni", cov[sl], B) * lam[:, None]
+        Xbar[sl] = X[sl] + SB * lam[:, None]
         ss += float(np.sum(lam * lam * G))
     return ss
 
@@ -262,16 +266,18 @@ def gauss_helmert(X: np.ndarray, cov: np.ndarray, start: np.ndarray, max_iterati
     Xbar = X.copy()
     converged = False
     for it in range(1, max_iterations + 1):
-        N, C = _normal_sums(X, Xbar, cov, p)
+        chunks = list(_linearised_chunks(X, Xbar, cov, p))  # kept for the corrections: one linearisation
+        N, C = _normal_sums(chunks)
         delta = -np.linalg.solve(N, C)
         p = p + delta
-        ss = _correct(X, Xbar, cov, p - delta, delta)
+        ss = _correct(X, Xbar, chunks, delta)
+        del chunks
         scale = np.array([p[3], p[3], p[3], p[3], p[3], 1.0, 1.0])  # lengths relative to the throat radius
         step = np.abs(delta) / np.abs(scale)
         if np.all(np.abs(delta) < tol * scale):
             converged = True
             break
-    N, _ = _normal_sums(X, Xbar, cov, p)
+    N, _ = _normal_sums(_linearised_chunks(X, Xbar, cov, p))
     convergence = Convergence(converged, it, max_iterations, float(step.max()),
                               f"every parameter change below {tol:g} ({STEP_UNIT})")
     return p, N, Xbar - X, ss, convergence
@@ -340,7 +346,8 @@ def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: 
     """The correction vectors v of eq. 4.10 for fixed parameters.
 
     The smallest ``v' W v`` that puts ``X + v`` on the surface (``v = Sigma B' lambda``, iterated
-    at the corrected point, chunk by chunk).
+    at the corrected point, chunk by chunk, each point until it moves less than
+    :data:`CORRECTION_TOLERANCE`).
 
     Parameters
     ----------
@@ -360,18 +367,20 @@ def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: 
     converged, used, last = True, 0, 0.0
     for sl in _chunks(len(X)):
         Xbar = X[sl].copy()
-        done = False
+        todo = np.arange(len(Xbar))  # the points still moving (a few far off the surface converge slowest)
         for it in range(1, iterations + 1):
-            e, B, _ = condition(Xbar, params)
-            w = e + np.einsum("ij,ij->i", B, X[sl] - Xbar)
-            SB = np.einsum("nij,nj->ni", cov[sl], B)
-            new = X[sl] - SB * (w / np.einsum("ni,ni->n", B, SB))[:, None]
-            step = np.abs(new - Xbar).max()
-            Xbar = new
-            if step < CORRECTION_TOLERANCE:
-                done = True
+            Xo, So = X[sl][todo], cov[sl][todo]
+            e, B, _ = condition(Xbar[todo], params)
+            w = e + np.einsum("ij,ij->i", B, Xo - Xbar[todo])
+            SB = np.einsum("nij,nj->ni", So, B)
+            new = Xo - SB * (w / np.einsum("ni,ni->n", B, SB))[:, None]
+            moved = np.abs(new - Xbar[todo]).max(axis=1)
+            Xbar[todo] = new
+            step = float(moved.max(initial=0.0))
+            todo = todo[moved >= CORRECTION_TOLERANCE]
+            if len(todo) == 0:
                 break
-        converged, used, last = converged and done, max(used, it), max(last, float(step))
+        converged, used, last = converged and len(todo) == 0, max(used, it), max(last, step)
         v[sl] = Xbar - X[sl]
     criterion = f"largest change of a corrected point below {CORRECTION_TOLERANCE:g} m"
     return v, Convergence(converged, used, iterations, last, criterion)

@@ -47,8 +47,8 @@ def shell_neighbours(X: np.ndarray, params: np.ndarray, k: int = NEIGHBOURS) -> 
 
     The targets are moved along the horizontal radius onto the surface (``rho = r sqrt(1 + z^2 /
     c^2)`` at their height ``z``), and the neighbours found among these foot points with a k-d tree
-    queried in its own leaf order (points close in space are queried together: about 2 s for
-    1,000,000 targets).
+    queried in its own leaf order (points close in space are queried together) on every core: about
+    2 s for 1,000,000 targets on one core.
 
     Parameters
     ----------
@@ -74,7 +74,7 @@ def shell_neighbours(X: np.ndarray, params: np.ndarray, k: int = NEIGHBOURS) -> 
     neighbours = np.empty((len(foot), m), np.int32 if len(foot) < 2 ** 31 else np.int64)
     for lo in range(0, len(foot), QUERY_CHUNK):  # small result buffers, reused
         rows = order[lo:lo + QUERY_CHUNK]
-        neighbours[rows] = tree.query(foot[rows], k=m)[1].reshape(len(rows), m)
+        neighbours[rows] = tree.query(foot[rows], k=m, workers=-1)[1].reshape(len(rows), m)
     return neighbours
 
 
