@@ -24,20 +24,22 @@ ORIENTATION_TOLERANCES = (1.0, 30.0)
 
 
 def _orient(block: Block) -> orientation.InitialValues:
-    """Orientation at the tight tolerance, or at the wide one when that fails."""
+    """Orientation at the tight tolerance, or at the wide one when that fails: going on from the stations
+    oriented when it failed at the block's last ones, else from the start."""
     sigma_n = float(np.median(block.obs.sigma[:, 0] / block.interior[block.obs.station_index, 0]))
     for widen in ORIENTATION_TOLERANCES:
         # a camera whose nominal interior orientation and (zero) distortion are far from the truth puts
         # the edge of the image tens of sigmas off: orientation then needs a wider tolerance (the
         # adjustment, not the approximations, decides what fits)
+        last = widen == ORIENTATION_TOLERANCES[-1]
+        wider = None if last else ORIENTATION_TOLERANCES[ORIENTATION_TOLERANCES.index(widen) + 1]
         try:
             return orientation.initial_values(block.obs, block.station_ids, block.point_ids, block.interior,
                                               threshold_px=max(5 * sigma_n * widen, 1e-6),
-                                              wider_next=widen != ORIENTATION_TOLERANCES[-1])
+                                              wider_px=None if last else max(5 * sigma_n * wider, 1e-6))
         except PipelineError as exc:
-            if widen == ORIENTATION_TOLERANCES[-1]:
+            if last:
                 raise
-            wider = ORIENTATION_TOLERANCES[ORIENTATION_TOLERANCES.index(widen) + 1]
             log.warning("orientation with a tolerance of %g sigma failed (%s); trying %g sigma (lens not "
                         "calibrated?)", 5 * widen, exc, 5 * wider)
 

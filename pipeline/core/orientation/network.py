@@ -8,6 +8,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from ...errors import PipelineError
 from .. import dlt, geometry, normals
@@ -22,6 +23,10 @@ log = logging.getLogger("pipeline.orientation")
 # median whitened image error of a consistently oriented block: about 1.2 with the a-priori sigma right;
 # a wrong relative orientation gives tens to hundreds; unmodelled lens distortion a few
 MAX_BLOCK_ERROR = 5.0
+# a block refined at the tight tolerance with a median error beyond this (whitened) after eight stations has
+# errors the tolerance does not allow for (a lens not calibrated): with a wider tolerance to follow, the growth
+# goes on at that one from there (at 152 photographs, growing on at the tight one cost 13 s before it failed)
+UNMODELLED_ERROR = 3.0
 # the best-ranked station pairs to grow the block from before giving up at a tolerance (docs/benchmarks.md: the
 # DBAT camcal block is oriented or not by the rounding of the normal equations; 6 pairs help it, but every failing
 # attempt grows the whole block, 22 s each at 152 photographs); a start that oriented most of the block and
@@ -49,25 +54,26 @@ FAR_FROM_MEDIAN = 30.0  # before a refinement, a ray this many times the median 
 
 
 def initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold_px: float,
-                   seed: int = 0, wider_next: bool = False) -> InitialValues:
+                   seed: int = 0, wider_px: float | None = None) -> InitialValues:
     """Orient every station and intersect every point from image coordinates alone.
 
     Large blocks are oriented on a random subset of points (a few hundred per
     station are plenty for initial values); every point is then intersected
-    with all of its rays from the oriented stations.  ``wider_next``: the caller
-    tries a wider tolerance after a failure, so a start that fails at the block's
-    last stations is not followed by other starts at this one.
+    with all of its rays from the oriented stations.  ``wider_px``: a wider
+    tolerance to go on with when a start orients most of the block and fails at
+    its last stations (unmodelled lens distortion, not the start): the growth
+    continues from the stations oriented so far, without trying other starts.
     """
     n = len(point_ids)
     if n <= MAX_ORIENTATION_POINTS:
-        return _initial_values(obs, station_ids, point_ids, interior, threshold_px, seed, wider_next)
+        return _initial_values(obs, station_ids, point_ids, interior, threshold_px, seed, wider_px)
     subset = _orientation_subset(obs, n, MAX_ORIENTATION_POINTS, np.random.default_rng(seed))
     sub_obs = obs.select(subset[obs.point_index])
     kept = np.flatnonzero(subset)
     remap = np.full(n, -1)
     remap[kept] = np.arange(len(kept))
     sub_obs = dataclasses.replace(sub_obs, point_index=remap[sub_obs.point_index])
-    init = _initial_values(sub_obs, station_ids, point_ids[kept], interior, threshold_px, seed, wider_next)
+    init = _initial_values(sub_obs, station_ids, point_ids[kept], interior, threshold_px, seed, wider_px)
     s_idx = obs.station_index
     p_idx = obs.point_index
     dirs = _unit_rays(obs, interior)
@@ -99,7 +105,7 @@ def _unit_rays(obs, interior):
 
 
 def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold_px: float,
-                    seed: int = 0, wider_next: bool = False) -> InitialValues:
+                    seed: int = 0, wider_px: float | None = None) -> InitialValues:
     """Orient every station and triangulate every point from image coordinates alone.
 
     Parameters
@@ -107,6 +113,7 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
     obs : :class:`pipeline.core.block.ImageObservations` (station_index, point_index, xy plate mm)
     interior : (m, 3) ndarray, c, xp, yp (mm) per station, the nominal values
     threshold_px : RANSAC inlier threshold in normalised image units
+    wider_px : the threshold to go on with after a failure at the block's last stations, or None
     """
     rng = np.random.default_rng(seed)
     m, n = len(station_ids), len(point_ids)
@@ -131,19 +138,24 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
             log.info("initial pair %s / %s: %d common points, %d inliers", station_ids[s1], station_ids[s2],
                      len(common), int(inl.sum()))
             grown = _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n, sigma_n,
-                          threshold_px, rng, station_ids)
+                          threshold_px, rng, station_ids, widen_early=wider_px is not None)
             attempts.append(grown)
             if grown["error"] is None and grown["median_error"] < MAX_BLOCK_ERROR:
                 break
-            if wider_next and grown.get("closure"):
+            if wider_px is not None and grown.get("closure"):
+                log.warning("orientation with a tolerance of %.3g sigma stopped (%s); going on at %.3g sigma "
+                            "from the %d stations oriented (lens not calibrated?)",
+                            threshold_px / sigma_n, grown["error"], wider_px / sigma_n, len(grown["order"]))
+                resumed = _grow(pair, None, None, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n,
+                                wider_px / 5, wider_px, rng, station_ids, resume=grown)
+                if resumed["error"] is None and resumed["median_error"] < MAX_BLOCK_ERROR:
+                    attempts.append(resumed)  # (its median error in the wider sigma: not ranked with others)
                 break
             log.info("orientation from this pair failed (%s); trying another",
                      grown["error"] or f"median error {grown['median_error']:.1f} sigma")
         if attempts[-1]["error"] is None and attempts[-1]["median_error"] < MAX_BLOCK_ERROR:
             break
-        if wider_next and attempts[-1].get("closure"):  # another start would end the same way: the caller widens
-            log.info("orientation failed at the last stations (%s): not trying other pairs at this tolerance",
-                     attempts[-1]["error"])
+        if wider_px is not None and attempts[-1].get("closure"):  # another start would end the same way
             break
     complete = [g for g in attempts if g["error"] is None]
     if not complete:
@@ -167,18 +179,30 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
 
 
 def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n, sigma_n, threshold_px, rng,
-          station_ids):
-    """Orient the block outwards from a relatively oriented pair; checked after eight stations."""
-    s1, s2 = pair
-    R = np.full((m, 3, 3), np.nan)
-    C = np.full((m, 3), np.nan)
-    R[s1], C[s1] = np.eye(3), np.zeros(3)
-    R[s2], C[s2] = R2, -R2.T @ t2
-    oriented = [s1, s2]
+          station_ids, resume=None, widen_early=False):
+    """Orient the block outwards from a relatively oriented pair; checked after eight stations.
+
+    ``resume``: a result of this function that stopped at the block's last stations; the growth goes on
+    from its oriented stations (refined again at this ``sigma_n``, every ray back in) instead of the pair.
+    ``widen_early``: a wider tolerance follows, so a block beyond :data:`UNMODELLED_ERROR` stops here.
+    """
     bad = np.zeros(len(s_idx), bool)  # rays found far off by a block refinement: kept out of intersections
+    common = _common_points(s_idx, p_idx, m, n)
+    if resume is None:
+        s1, s2 = pair
+        R = np.full((m, 3, 3), np.nan)
+        C = np.full((m, 3), np.nan)
+        R[s1], C[s1] = np.eye(3), np.zeros(3)
+        R[s2], C[s2] = R2, -R2.T @ t2
+        oriented = [s1, s2]
+        next_refinement = 4
+    else:
+        R, C, oriented = resume["R"].copy(), resume["C"].copy(), list(resume["order"])
+        next_refinement = 2 * len(oriented)
     X, known = _triangulate_all(oriented, R, C, dirs, s_idx, p_idx, n)
     R, C, X, median_error = refine_block(oriented, R, C, X, known, obs, interior, sigma_n, bad)
-    next_refinement = 4
+    if resume is not None:
+        X, known = _keep_refined(X, known, oriented, R, C, dirs, s_idx, p_idx, n, bad)
     result = {"pair": pair, "error": None}
     postponed = {}  # station -> number of known points at its failed resection
     while len(oriented) < m:
@@ -203,7 +227,7 @@ def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, 
             break
         o = by_station[s]
         sel = known[p_idx[o]]
-        shared = [(len(np.intersect1d(p_idx[o], p_idx[by_station[t]])), t) for t in oriented]
+        shared = [(common[s, t], t) for t in oriented]
         guesses = [(R[t], C[t]) for _, t in sorted(shared, reverse=True)[:3]]
         Rs, Cs, inliers, cond = resection(rays[o][sel], X[p_idx[o][sel]], 3 * threshold_px, rng,
                                           guesses=guesses)
@@ -223,8 +247,20 @@ def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, 
             next_refinement = 2 * len(oriented)
             if len(oriented) >= min(8, m) and median_error > MAX_BLOCK_ERROR:
                 break  # this start does not lead to a consistent block
+            if widen_early and len(oriented) >= min(8, m) and median_error > UNMODELLED_ERROR:
+                result["closure"] = True  # the tolerance, not the start: go on at the wider one
+                result["error"] = PipelineError(f"median image error {median_error:.1f} sigma after "
+                                                f"{len(oriented)} stations", file="observations.csv")
+                break
     result |= {"R": R, "C": C, "X": X, "known": known, "order": oriented, "median_error": median_error}
     return result
+
+
+def _common_points(s_idx, p_idx, m, n):
+    """(m, m) int ndarray: how many points every two stations share."""
+    seen = sp.csr_matrix((np.ones(len(s_idx)), (s_idx, p_idx)), shape=(m, n))
+    seen.data[:] = 1.0  # a point twice on a station counts once
+    return np.rint((seen @ seen.T).toarray()).astype(np.int64)
 
 
 def _keep_refined(X, known, oriented, R, C, dirs, s_idx, p_idx, n, bad):
