@@ -95,3 +95,16 @@ def test_reduction_equals_the_dense_normal_equations(g, n_reduced):
     only_cov, zeros = normals.point_covariances_and_leverage(topo, t, red, C, leverage=False)
     np.testing.assert_array_equal(only_cov, cov)
     assert not zeros.any()
+
+    # more right-hand sides through the same factorisation (the shape modes' products)
+    rng = np.random.default_rng(1)
+    b_red, b_pts = rng.normal(size=(p * m + g + 3 * n_reduced, 4)), rng.normal(size=(topo.n_points, 3, 4))
+    x_red, x_pts = normals.solve_more(topo, red, b_red, b_pts)
+    full = np.zeros((len(b), 4))
+    full[:p * m + g] = b_red[:p * m + g]
+    full[off:] = b_pts.reshape(-1, 4)
+    for k, j in enumerate(topo.reduced_points):  # a reduced point's right-hand side: either input
+        full[off + 3 * j:off + 3 * j + 3] += b_red[p * m + g + 3 * k:p * m + g + 3 * k + 3]
+    x_dense = Q @ full
+    np.testing.assert_allclose(x_red[:p * m + g], x_dense[:p * m + g], rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(x_pts.reshape(-1, 4), x_dense[off:], rtol=1e-9, atol=1e-11)

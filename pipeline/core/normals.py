@@ -117,7 +117,6 @@ class Topology:
         self.station_sum = sp.csr_matrix((np.ones(n_elim), (self.station[self.elim], np.arange(n_elim))),
                                          shape=(self.n_stations, n_elim))
         self._pairs()
-        self._patterns()
 
     def station_cols(self, s):
         """Reduced-system columns of station s followed by the global ones."""
@@ -152,26 +151,6 @@ class Topology:
         bounds = np.concatenate([[0], cuts, [len(key)]])
         self.pair_groups = [(int(key[i] // self.n_stations), int(key[i] % self.n_stations), a[i:j], b[i:j])
                             for i, j in zip(bounds[:-1], bounds[1:]) if j > i]
-
-    def _patterns(self):
-        """Eliminated points grouped by the set of stations that see them."""
-        e = self.elim
-        order = np.lexsort((self.station[e], self.point[e]))
-        pts = self.point[e][order]
-        starts = np.flatnonzero(np.r_[True, pts[1:] != pts[:-1]])
-        counts = np.diff(np.r_[starts, len(pts)])
-        self.patterns = []
-        for k in np.unique(counts):
-            sel = starts[counts == k]
-            obs = order[sel[:, None] + np.arange(k)]  # (n_k, k) positions in elim, by station
-            stations = self.station[e][obs]
-            uniq, inverse = np.unique(stations, axis=0, return_inverse=True)
-            inverse = inverse.ravel()
-            grouping = np.argsort(inverse, kind="stable")
-            bounds = np.searchsorted(inverse[grouping], np.arange(len(uniq) + 1))
-            for u in range(len(uniq)):
-                rows = grouping[bounds[u]:bounds[u + 1]]
-                self.patterns.append((uniq[u], obs[rows]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -211,7 +190,8 @@ class Reduced:
     Linv: np.ndarray  # (n_points, 3, 3) inverse Cholesky factors of the point blocks
     Jp: np.ndarray  # (n_elim, 2, 3) point Jacobians of the eliminated observations
     Jr: np.ndarray  # (n_elim, 2, q) their reduced-parameter Jacobians
-    Z: np.ndarray  # (n_elim, 3, q)
+    Zs: np.ndarray  # (n_elim, 3, p) the station columns of Z_o (contiguous: the pair products gather its rows)
+    Zg: np.ndarray  # (n_elim, 3, g) the global columns
     bp: np.ndarray  # (n_points, 3) point right-hand sides
     x_reduced: np.ndarray
     x_points: np.ndarray
@@ -254,41 +234,50 @@ def _point_blocks(topo: Topology, t: Terms):
     # G stays a batched matmul: written out it rounds differently (1e-16), and the initial orientation of the
     # DBAT camcal block then fails (docs/benchmarks.md)
     G = np.matmul(Linv[topo.point[e]], Jp.transpose(0, 2, 1))
-    Z = np.multiply(G[:, :, 0:1], Jr[:, 0:1, :])
-    Z += G[:, :, 1:2] * Jr[:, 1:2, :]
-    return Jp, Jr, bp, active, Linv, G, Z
+    p = topo.p
+    Zs = np.multiply(G[:, :, 0:1], Jr[:, 0:1, :p])
+    Zs += G[:, :, 1:2] * Jr[:, 1:2, :p]
+    Zg = np.multiply(G[:, :, 0:1], Jr[:, 0:1, p:])
+    Zg += G[:, :, 1:2] * Jr[:, 1:2, p:]
+    return Jp, Jr, bp, active, Linv, G, Zs, Zg
 
 
-def _subtract_pair(R, p, g, s, u, M):
-    """``R[cols(s), cols(u)] -= M`` and its transpose, ``cols`` a station's and the global columns (slices: an
-    index array per block cost more than the products at 150 photographs)."""
-    m_p = R.shape[0] - g
-    sc, uc, gc = slice(p * s, p * s + p), slice(p * u, p * u + p), slice(m_p, m_p + g)
-    R[sc, uc] -= M[:p, :p]
+def _subtract_pair(R, p, s, u, M):
+    """``R[station s, station u] -= M`` and its transpose (slices: an index array per block cost more than the
+    products at 150 photographs)."""
+    sc, uc = slice(p * s, p * s + p), slice(p * u, p * u + p)
+    R[sc, uc] -= M
     if s != u:
-        R[uc, sc] -= M[:p, :p].T
-    if g:
-        R[sc, gc] -= M[:p, p:]
-        R[gc, uc] -= M[p:, :p]
-        R[gc, gc] -= M[p:, p:]
-        if s != u:
-            R[uc, gc] -= M[p:, :p].T
-            R[gc, sc] -= M[:p, p:].T
-            R[gc, gc] -= M[p:, p:].T
+        R[uc, sc] -= M.T
 
 
-def _schur(topo: Topology, Jr, bp, Linv, G, Z, R: np.ndarray, b: np.ndarray):
-    """Subtract the eliminated points' terms: diagonal station blocks, every station pair, right-hand side."""
+def _schur(topo: Topology, Jr, bp, Linv, G, Zs, Zg, R: np.ndarray, b: np.ndarray):
+    """Subtract the eliminated points' terms: diagonal station blocks, every station pair, right-hand side.
+
+    A point's row block of ``Z`` is its stations' ``Zs_o`` side by side and, for the globals, the sum
+    ``Zg_j`` of its observations' global parts; the pair products run over the station columns only
+    (p x p per pair of a point's observations, not (p + g) squared), the globals' blocks are one product
+    per station (``Zs^T Zg_j``) and one over the points (``Zg^T Zg``).
+    """
     p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
     e = topo.elim
-    Rs = R[:p * m + g, :p * m + g]  # stations and globals (a view)
+    starts = topo.elim_station_start
+    point_of = topo.point[e]
+    gc = slice(p * m, p * m + g)
+    if g:
+        Zg = (topo.point_sum @ Zg.reshape(len(e), 3 * g)).reshape(-1, 3, g)  # per point
+        R[gc, gc] -= Zg.reshape(-1, g).T @ Zg.reshape(-1, g)
     for s in range(m):
-        lo, hi = topo.elim_station_start[s], topo.elim_station_start[s + 1]
+        lo, hi = starts[s], starts[s + 1]
         if hi > lo:
-            Zs = Z[lo:hi].reshape(-1, q)
-            _subtract_pair(Rs, p, g, s, s, Zs.T @ Zs)
+            Zsub = Zs[lo:hi].reshape(-1, p)
+            _subtract_pair(R, p, s, s, Zsub.T @ Zsub)
+            if g:
+                M = Zsub.T @ Zg[point_of[lo:hi]].reshape(-1, g)
+                R[p * s:p * s + p, gc] -= M
+                R[gc, p * s:p * s + p] -= M.T
     for s, u, ia, ib in topo.pair_groups:
-        _subtract_pair(Rs, p, g, s, u, Z[ia].reshape(-1, q).T @ Z[ib].reshape(-1, q))
+        _subtract_pair(R, p, s, u, np.take(Zs, ia, axis=0).reshape(-1, p).T @ np.take(Zs, ib, axis=0).reshape(-1, p))
     y = np.einsum("nij,nj->ni", Linv, bp)  # L^-1 b_p per point
     w = np.einsum("nia,ni->na", G, y[topo.point[e]])  # G_o^T y_j (2,) per observation
     u = Jr[:, 0] * w[:, 0:1] + Jr[:, 1] * w[:, 1:2]  # Z_o^T y_j = Jr_o^T G_o^T y_j
@@ -325,8 +314,8 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     R = np.zeros((topo.dim, topo.dim))
     b = np.zeros(topo.dim)
     _direct_terms(topo, t, R, b)
-    Jp, Jr, bp, active, Linv, G, Z = _point_blocks(topo, t)
-    _schur(topo, Jr, bp, Linv, G, Z, R, b)
+    Jp, Jr, bp, active, Linv, G, Zs, Zg = _point_blocks(topo, t)
+    _schur(topo, Jr, bp, Linv, G, Zs, Zg, R, b)
     _reduced_point_terms(topo, t, R, b)
 
     # Jacobi-scaled Cholesky of the reduced system
@@ -349,7 +338,7 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     Ninv = np.matmul(Linv.transpose(0, 2, 1), Linv)
     solved = np.einsum("nij,nj->ni", Ninv, rhs)
     x_pts[active] = solved[active]
-    return Reduced(cho=cho, scale=scale, Linv=Linv, Jp=Jp, Jr=Jr, Z=Z, bp=bp, x_reduced=x_red, x_points=x_pts)
+    return Reduced(cho=cho, scale=scale, Linv=Linv, Jp=Jp, Jr=Jr, Zs=Zs, Zg=Zg, bp=bp, x_reduced=x_red, x_points=x_pts)
 
 
 def _gram2(J):
@@ -375,14 +364,14 @@ def _point_cross_products(topo: Topology, red: Reduced, C: np.ndarray):
     global parts summed): one product per station and two per pair of stations over their common points."""
     p, g, m = topo.p, topo.g, topo.n_stations
     n_elim = len(topo.elim)
-    Zs = red.Z[:, :, :p]
+    Zs = red.Zs
     point_of = topo.point[topo.elim]
     starts = topo.elim_station_start
     V = np.zeros((n_elim, 3, p))
     gc = slice(p * m, p * m + g)
     U = np.zeros((topo.n_points, 3, g))
     if g:
-        Zg = (topo.point_sum @ red.Z[:, :, p:].reshape(n_elim, 3 * g)).reshape(-1, 3, g)
+        Zg = (topo.point_sum @ red.Zg.reshape(n_elim, 3 * g)).reshape(-1, 3, g)
         U = np.matmul(Zg, C[gc, gc])
         to_global = np.empty((n_elim, 3, g))
     for s in range(m):
@@ -397,15 +386,15 @@ def _point_cross_products(topo: Topology, red: Reduced, C: np.ndarray):
             to_global[lo:hi] = (Zsub @ C[sc, gc]).reshape(-1, 3, g)
     for s, u, ia, ib in topo.pair_groups:  # a station pair's common points: each once in ia and in ib
         sc, uc = slice(p * s, p * s + p), slice(p * u, p * u + p)
-        V[ib] += (Zs[ia].reshape(-1, p) @ C[sc, uc]).reshape(-1, 3, p)
-        V[ia] += (Zs[ib].reshape(-1, p) @ C[uc, sc]).reshape(-1, 3, p)
+        V[ib] += (np.take(Zs, ia, axis=0).reshape(-1, p) @ C[sc, uc]).reshape(-1, 3, p)
+        V[ia] += (np.take(Zs, ib, axis=0).reshape(-1, p) @ C[uc, sc]).reshape(-1, 3, p)
     if g:
         U += (topo.point_sum @ to_global.reshape(n_elim, 3 * g)).reshape(-1, 3, g)
         Zg_of = Zg
     else:
         Zg_of = np.zeros((topo.n_points, 3, 0))
     # inner_j = I + Z_j C Z_j^T = I + sum_o V_o Zs_o^T + U_j Zg_j^T
-    VZ = np.einsum("nia,nja->nij", V, Zs).reshape(n_elim, 9)
+    VZ = np.matmul(V, Zs.transpose(0, 2, 1)).reshape(n_elim, 9)
     inner = (topo.point_sum @ VZ).reshape(-1, 3, 3) + np.matmul(U, Zg_of.transpose(0, 2, 1))
     inner[:, [0, 1, 2], [0, 1, 2]] += 1.0
     return V, U, inner
@@ -495,7 +484,10 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     for s in range(m):  # sum over the station's observations of Z_o' y_j(o)
         lo, hi = starts[s], starts[s + 1]
         if hi > lo:
-            sums[s] = red.Z[lo:hi].reshape(-1, q).T @ y[point_of[lo:hi]].reshape(-1, r)
+            yo = y[point_of[lo:hi]].reshape(-1, r)
+            sums[s, :p] = red.Zs[lo:hi].reshape(-1, p).T @ yo
+            if g:
+                sums[s, p:] = red.Zg[lo:hi].reshape(-1, g).T @ yo
     b[:p * m] -= sums[:, :p].reshape(p * m, r)
     if g:
         b[p * m:p * m + g] -= sums[:, p:].sum(axis=0)

@@ -23,9 +23,10 @@ log = logging.getLogger("pipeline.orientation")
 # median whitened image error of a consistently oriented block: about 1.2 with the a-priori sigma right;
 # a wrong relative orientation gives tens to hundreds; unmodelled lens distortion a few
 MAX_BLOCK_ERROR = 5.0
-# a block refined at the tight tolerance with a median error beyond this (whitened) after eight stations has
-# errors the tolerance does not allow for (a lens not calibrated): with a wider tolerance to follow, the growth
-# goes on at that one from there (at 152 photographs, growing on at the tight one cost 13 s before it failed)
+# a block refined at the tight tolerance with a median error beyond this (whitened) has errors the tolerance
+# does not allow for (a lens not calibrated): with a wider tolerance to follow, the growth stops after eight
+# stations and goes on at that one from there (at 152 photographs, growing on at the tight one cost 13 s before
+# it failed), as does a block of such errors that fails at its last stations
 UNMODELLED_ERROR = 3.0
 # the best-ranked station pairs to grow the block from before giving up at a tolerance (docs/benchmarks.md: the
 # DBAT camcal block is oriented or not by the rounding of the normal equations; 6 pairs help it, but every failing
@@ -143,13 +144,16 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
             if grown["error"] is None and grown["median_error"] < MAX_BLOCK_ERROR:
                 break
             if wider_px is not None and grown.get("closure"):
-                log.warning("orientation with a tolerance of %.3g sigma stopped (%s); going on at %.3g sigma "
-                            "from the %d stations oriented (lens not calibrated?)",
-                            threshold_px / sigma_n, grown["error"], wider_px / sigma_n, len(grown["order"]))
-                resumed = _grow(pair, None, None, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n,
-                                wider_px / 5, wider_px, rng, station_ids, resume=grown)
-                if resumed["error"] is None and resumed["median_error"] < MAX_BLOCK_ERROR:
-                    attempts.append(resumed)  # (its median error in the wider sigma: not ranked with others)
+                # the block's own errors beyond a calibrated camera's: the lens, not the start or a weak
+                # station (whose pose a wide tolerance would let in wrong: then the caller starts again)
+                if grown["median_error"] > UNMODELLED_ERROR:
+                    log.warning("orientation with a tolerance of %.3g sigma stopped (%s); going on at %.3g sigma "
+                                "from the %d stations oriented (lens not calibrated?)",
+                                threshold_px / sigma_n, grown["error"], wider_px / sigma_n, len(grown["order"]))
+                    resumed = _grow(pair, None, None, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n,
+                                    wider_px / 5, wider_px, rng, station_ids, resume=grown)
+                    if resumed["error"] is None and resumed["median_error"] < MAX_BLOCK_ERROR:
+                        attempts.append(resumed)  # (its median error in the wider sigma: not ranked with others)
                 break
             log.info("orientation from this pair failed (%s); trying another",
                      grown["error"] or f"median error {grown['median_error']:.1f} sigma")
