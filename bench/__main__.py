@@ -16,8 +16,7 @@ BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run, 
               "digital": bench_digital.run, "growth": bench_growth.run,
               "selfcal": bench_selfcal.run,
               "fit": bench_fit.run, "report": bench_report.run}
-# run only when named: its triangulate stage takes minutes per size until the initial orientation is
-# fixed (docs/benchmarks.md, "A modern digital survey")
+# run only when named: its three sizes take some five minutes with their simulations (docs/benchmarks.md)
 ON_REQUEST = ("growth",)
 
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -24,19 +23,41 @@ REPO = Path(__file__).resolve().parent.parent
 N_POINTS = 100_000
 
 
+# the child's own peak: VmHWM of its process image, read at its exit. ``wait4``'s ``ru_maxrss`` is not: Linux
+# carries the forking parent's peak into the child at exec (a child that exits at once showed the 100 MB of
+# the Python that started it, and the benchmark's parent holds the simulated survey)
+_PEAK_AT_EXIT = """import atexit, os, runpy, sys
+def _peak():
+    with open("/proc/self/status") as status:
+        kb = next(int(line.split()[1]) for line in status if line.startswith("VmHWM:"))
+    with open(os.environ["BENCH_PEAK_FILE"], "w") as out:
+        out.write(str(kb))
+atexit.register(_peak)
+sys.argv = sys.argv[1:]
+runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)
+"""
+
+
+def run_child(module: str, args: list, env: dict) -> tuple[float, float, str, int]:
+    """``python -m module args`` in a fresh process: wall seconds, its peak memory (MB, its own), its
+    standard error and its exit code."""
+    with tempfile.TemporaryDirectory() as tmp:
+        peak_file = Path(tmp) / "peak"
+        start = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-c", _PEAK_AT_EXIT, module, *args],
+                              env=dict(env, BENCH_PEAK_FILE=str(peak_file)), capture_output=True, text=True)
+        wall = time.perf_counter() - start
+        peak_mb = int(peak_file.read_text()) / 1024 if peak_file.exists() else float("nan")
+    return wall, peak_mb, proc.stderr, proc.returncode
+
+
 def run_stage(name: str, folder: Path, build: Path) -> tuple[float, float, str]:
-    """One pipeline stage in a fresh process: wall seconds, the peak memory (MB) of the largest child
-    process so far, and the stage's last log line."""
+    """One pipeline stage in a fresh process: wall seconds, its peak memory (MB) and its last log line."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pipeline", name, str(folder), "--build", str(build)], env=env,
-                          capture_output=True, text=True)
-    wall = time.perf_counter() - start
-    if proc.returncode:
-        raise RuntimeError(proc.stderr)
-    peak_mb = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before) / 1024
-    return wall, peak_mb, proc.stderr.strip().splitlines()[-1]
+    wall, peak_mb, stderr, code = run_child("pipeline", [name, str(folder), "--build", str(build)], env)
+    if code:
+        raise RuntimeError(stderr)
+    return wall, peak_mb, stderr.strip().splitlines()[-1]
 
 
 def run() -> bool:

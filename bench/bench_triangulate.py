@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -32,6 +31,7 @@ from pipeline.core.initial import approximate
 from pipeline.io.blocks import load_block
 from pipeline.stages import import_ as import_survey
 
+from .bench_calibrate import run_child
 from .scenes import ring_network
 
 REPO = Path(__file__).resolve().parent.parent
@@ -76,13 +76,9 @@ def whole_stage(folder: Path, build: Path):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     subprocess.run([sys.executable, "-m", "pipeline", "import", str(folder), "--build", str(build)], check=True,
                    env=env, capture_output=True)
-    start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pipeline", "triangulate", str(folder), "--build", str(build)],
-                          env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - start
-    if proc.returncode:
-        raise RuntimeError(proc.stderr)
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    wall, peak_mb, stderr, code = run_child("pipeline", ["triangulate", str(folder), "--build", str(build)], env)
+    if code:
+        raise RuntimeError(stderr)
     return wall, peak_mb
 
 

@@ -492,17 +492,15 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     if g:
         b[p * m:p * m + g] -= sums[:, p:].sum(axis=0)
     x_red = scipy.linalg.cho_solve(red.cho, b * red.scale[:, None], check_finite=False) * red.scale[:, None]
-    rhs = np.array(bp, dtype=float)
-    xs = np.empty((q, r))
-    if g:
-        xs[p:] = x_red[p * m:p * m + g]
-    for s in range(m):  # minus K_o x = Jp_o' (Jr_o x_s), per station: a station sees a point once
+    # back-substitution: x_j = N_j^-1 (b_j - sum_o K_o x) = L_j^-T (y_j - sum_o Z_o x), one product per station
+    w = np.zeros_like(y)
+    for s in range(m):  # a station sees a point once
         lo, hi = starts[s], starts[s + 1]
         if hi > lo:
-            xs[:p] = x_red[p * s:p * s + p]
-            JrX = (red.Jr[lo:hi].reshape(-1, q) @ xs).reshape(hi - lo, 2, r)
-            rhs[point_of[lo:hi]] -= np.matmul(red.Jp[lo:hi].transpose(0, 2, 1), JrX)
-    Ninv = np.matmul(red.Linv.transpose(0, 2, 1), red.Linv)
-    x_pts = np.matmul(Ninv, rhs)
+            w[point_of[lo:hi]] += (red.Zs[lo:hi].reshape(-1, p) @ x_red[p * s:p * s + p]).reshape(-1, 3, r)
+    if g:
+        Zg = (topo.point_sum @ red.Zg.reshape(len(e), 3 * g)).reshape(-1, 3, g)
+        w += np.matmul(Zg, x_red[p * m:p * m + g])
+    x_pts = np.matmul(red.Linv.transpose(0, 2, 1), y - w)
     x_pts[topo.reduced_points] = x_red[p * m + g:].reshape(-1, 3, r)
     return x_red, x_pts
