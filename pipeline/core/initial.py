@@ -24,8 +24,9 @@ ORIENTATION_TOLERANCES = (1.0, 30.0)
 
 
 def _orient(block: Block) -> orientation.InitialValues:
-    """Orientation at the tight tolerance, or at the wide one when that fails: going on from the stations
-    oriented when it failed at the block's last ones, else from the start."""
+    """Orientation at the tight tolerance, or at the wide one when that fails: from the stations already
+    oriented when the block's errors say the lens is not calibrated (:mod:`pipeline.core.orientation.network`,
+    ``UNMODELLED_ERROR``), else from the start."""
     sigma_n = float(np.median(block.obs.sigma[:, 0] / block.interior[block.obs.station_index, 0]))
     for widen in ORIENTATION_TOLERANCES:
         # a camera whose nominal interior orientation and (zero) distortion are far from the truth puts

@@ -61,9 +61,10 @@ def initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold_
     Large blocks are oriented on a random subset of points (a few hundred per
     station are plenty for initial values); every point is then intersected
     with all of its rays from the oriented stations.  ``wider_px``: a wider
-    tolerance to go on with when a start orients most of the block and fails at
-    its last stations (unmodelled lens distortion, not the start): the growth
-    continues from the stations oriented so far, without trying other starts.
+    tolerance to go on with when the block's median error exceeds
+    :data:`UNMODELLED_ERROR` (after eight stations, or when it fails at its last
+    stations): unmodelled lens distortion, not the start, so the growth continues
+    from the stations oriented so far, without trying other starts.
     """
     n = len(point_ids)
     if n <= MAX_ORIENTATION_POINTS:
@@ -114,7 +115,7 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
     obs : :class:`pipeline.core.block.ImageObservations` (station_index, point_index, xy plate mm)
     interior : (m, 3) ndarray, c, xp, yp (mm) per station, the nominal values
     threshold_px : RANSAC inlier threshold in normalised image units
-    wider_px : the threshold to go on with after a failure at the block's last stations, or None
+    wider_px : the threshold to go on with when the block's errors exceed :data:`UNMODELLED_ERROR`, or None
     """
     rng = np.random.default_rng(seed)
     m, n = len(station_ids), len(point_ids)
@@ -186,8 +187,9 @@ def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, 
           station_ids, resume=None, widen_early=False):
     """Orient the block outwards from a relatively oriented pair; checked after eight stations.
 
-    ``resume``: a result of this function that stopped at the block's last stations; the growth goes on
-    from its oriented stations (refined again at this ``sigma_n``, every ray back in) instead of the pair.
+    ``resume``: a result of this function that stopped with errors beyond :data:`UNMODELLED_ERROR`; the
+    growth goes on from its oriented stations (refined again at this ``sigma_n``, every ray back in)
+    instead of the pair.
     ``widen_early``: a wider tolerance follows, so a block beyond :data:`UNMODELLED_ERROR` stops here.
     """
     bad = np.zeros(len(s_idx), bool)  # rays found far off by a block refinement: kept out of intersections
