@@ -29,6 +29,32 @@ camera = "main"
 """
 
 
+FILM_PROJECT = """\
+[project]
+name = "test tower"
+epoch = "1979-06-14"
+
+[camera.main]
+units = "mm"
+principal_distance = 400.0
+format = [180.0, 130.0]
+sigma = 0.02
+
+[stations]
+camera = "main"
+"""
+
+
+def design_toml(tower=None) -> str:
+    """The ``[design]`` table of a simulated tower (default: cet-iasi's)."""
+    from pipeline import simulate
+
+    tower = tower or simulate.Tower()
+    return (f'[design]\nshape = "hyperboloid"\nthroat_radius = {tower.throat_radius!r}\nc = {tower.c!r}\n'
+            f"throat_height = {tower.throat_height!r}\nbottom_height = {tower.bottom_height!r}\n"
+            f"top_height = {tower.top_height!r}\nwall_thickness = {tower.wall_thickness!r}\n")
+
+
 def observation_rows(n_stations=2, n_points=8, skip=()):
     """Rows 'station,point,x,y' of a tiny well-formed survey (every point on every station)."""
     rows = []

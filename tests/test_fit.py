@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import FILM_PROJECT, design_toml
 from pipeline import simulate
 from pipeline.core import hyperboloid as hb
 from pipeline.core import shell_frame
@@ -22,29 +23,6 @@ from pipeline.io.tables import StageOutputs, provenance
 from pipeline.stages import fit
 
 SIGMA = 0.005  # m per coordinate
-
-PROJECT_TOML = """\
-[project]
-name = "test tower"
-epoch = "1979-06-14"
-
-[camera.main]
-units = "mm"
-principal_distance = 400.0
-format = [180.0, 130.0]
-sigma = 0.02
-
-[stations]
-camera = "main"
-"""
-
-
-def design_toml(tower=None) -> str:
-    tower = tower or simulate.Tower()
-    return (f'[design]\nshape = "hyperboloid"\nthroat_radius = {tower.throat_radius!r}\nc = {tower.c!r}\n'
-            f"throat_height = {tower.throat_height!r}\nbottom_height = {tower.bottom_height!r}\n"
-            f"top_height = {tower.top_height!r}\nwall_thickness = {tower.wall_thickness!r}\n")
-
 
 def settings_from(folder, text: str):
     """Settings as the stage reads them: ``text`` written to ``folder/project.toml`` and loaded."""
@@ -58,7 +36,7 @@ FIT_TOML = '[fit]\nazimuth_reference_target = "M01R13"\n'
 
 @pytest.fixture(scope="module")
 def settings(tmp_path_factory):
-    return settings_from(tmp_path_factory.mktemp("project"), PROJECT_TOML + design_toml() + FIT_TOML)
+    return settings_from(tmp_path_factory.mktemp("project"), FILM_PROJECT + design_toml() + FIT_TOML)
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +190,7 @@ def write_calibrate(build, inputs):
 def test_main_reads_project_toml_and_writes_convergence_and_azimuth_keys(survey, tmp_path):
     P, names = true_xyz(survey)
     settings = settings_from(tmp_path / "project",
-                             PROJECT_TOML + design_toml() + '[fit]\nazimuth_reference_station = "S1"\n')
+                             FILM_PROJECT + design_toml() + '[fit]\nazimuth_reference_station = "S1"\n')
     inputs, _ = inputs_from(P, names, settings, seed=15)
     write_calibrate(tmp_path / "build", inputs)
     fit.main(tmp_path / "project", tmp_path / "build")
@@ -297,7 +275,7 @@ def test_meridian_table_and_two_hyperbolas_agree_with_the_hyperboloid(survey, se
 
 def test_without_design_and_in_a_free_network(survey, tmp_path):
     P, names = true_xyz(survey)
-    bare = settings_from(tmp_path, PROJECT_TOML + FIT_TOML)
+    bare = settings_from(tmp_path, FILM_PROJECT + FIT_TOML)
     inputs, _ = inputs_from(P, names, bare, seed=9, datum="free")
     out = fit.run(inputs)
     assert out["deviations"]["design_deviation_mm"].isna().all()
@@ -312,7 +290,7 @@ def test_bad_settings_are_one_line_errors(survey, settings, tmp_path):
     with pytest.raises(PipelineError, match="fit.azimuth_reference_target.*NOPE"):
         fit.run(inputs)
     with pytest.raises(PipelineError, match="design.c"):  # at load: the shape's keys (settings.py)
-        settings_from(tmp_path / "no-c", PROJECT_TOML + design_toml().replace("c = 56.04\n", ""))
+        settings_from(tmp_path / "no-c", FILM_PROJECT + design_toml().replace("c = 56.04\n", ""))
     bad = tmp_path / "m.csv"
     bad.write_text("height_m,radius_m\n0,40\n10,abc\n")
     with pytest.raises(PipelineError, match="line 3, column radius_m: value 'abc'"):

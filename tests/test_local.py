@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from conftest import FILM_PROJECT, design_toml
 from pipeline import simulate
 from pipeline.core import shell_local as sl
 from pipeline.errors import PipelineError
@@ -27,32 +28,7 @@ TOWER = simulate.Tower()
 R, C, T = TOWER.throat_radius, TOWER.c, TOWER.wall_thickness
 GAUGE_M, GAUGE_R = sl.default_gauges(R, T, 94.0)  # 7.48 m, 25 m (cet-iasi)
 
-PROJECT_TOML = """\
-[project]
-name = "local test"
-epoch = "1979-06-14"
-
-[camera.main]
-units = "mm"
-principal_distance = 400.0
-format = [180.0, 130.0]
-sigma = 0.02
-
-[stations]
-camera = "main"
-
-[design]
-shape = "hyperboloid"
-throat_radius = 25.0
-c = 56.04
-throat_height = 78.0
-bottom_height = 8.0
-top_height = 100.0
-wall_thickness = 0.14
-
-[fit]
-azimuth_reference_target = "M01R13"
-"""
+PROJECT_TOML = FILM_PROJECT + "\n" + design_toml() + '\n[fit]\nazimuth_reference_target = "M01R13"\n'
 
 
 def grid_targets(n_meridians=36, n_rings=26, bottom=10.0, top=98.0):
