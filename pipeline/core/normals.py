@@ -191,7 +191,7 @@ class Reduced:
     Jp: np.ndarray  # (n_elim, 2, 3) point Jacobians of the eliminated observations
     Jr: np.ndarray  # (n_elim, 2, q) their reduced-parameter Jacobians
     Zs: np.ndarray  # (n_elim, 3, p) the station columns of Z_o (contiguous: the pair products gather its rows)
-    Zg: np.ndarray  # (n_elim, 3, g) the global columns
+    Zg: np.ndarray  # (n_points, 3, g) per point, the sum of its observations' global columns
     bp: np.ndarray  # (n_points, 3) point right-hand sides
     x_reduced: np.ndarray
     x_points: np.ndarray
@@ -239,6 +239,9 @@ def _point_blocks(topo: Topology, t: Terms):
     Zs += G[:, :, 1:2] * Jr[:, 1:2, :p]
     Zg = np.multiply(G[:, :, 0:1], Jr[:, 0:1, p:])
     Zg += G[:, :, 1:2] * Jr[:, 1:2, p:]
+    # per point: all the globals need (a point's row block of Z has the sum of its observations' global parts)
+    Zg = (topo.point_sum @ Zg.reshape(len(e), 3 * topo.g)).reshape(-1, 3, topo.g) if topo.g else \
+        np.zeros((topo.n_points, 3, 0))
     return Jp, Jr, bp, active, Linv, G, Zs, Zg
 
 
@@ -259,13 +262,12 @@ def _schur(topo: Topology, Jr, bp, Linv, G, Zs, Zg, R: np.ndarray, b: np.ndarray
     (p x p per pair of a point's observations, not (p + g) squared), the globals' blocks are one product
     per station (``Zs^T Zg_j``) and one over the points (``Zg^T Zg``).
     """
-    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
+    p, g, m = topo.p, topo.g, topo.n_stations
     e = topo.elim
     starts = topo.elim_station_start
     point_of = topo.point[e]
     gc = slice(p * m, p * m + g)
     if g:
-        Zg = (topo.point_sum @ Zg.reshape(len(e), 3 * g)).reshape(-1, 3, g)  # per point
         R[gc, gc] -= Zg.reshape(-1, g).T @ Zg.reshape(-1, g)
     for s in range(m):
         lo, hi = starts[s], starts[s + 1]
@@ -369,11 +371,9 @@ def _point_cross_products(topo: Topology, red: Reduced, C: np.ndarray):
     starts = topo.elim_station_start
     V = np.zeros((n_elim, 3, p))
     gc = slice(p * m, p * m + g)
-    U = np.zeros((topo.n_points, 3, g))
-    if g:
-        Zg = (topo.point_sum @ red.Zg.reshape(n_elim, 3 * g)).reshape(-1, 3, g)
-        U = np.matmul(Zg, C[gc, gc])
-        to_global = np.empty((n_elim, 3, g))
+    Zg = red.Zg
+    U = np.matmul(Zg, C[gc, gc])
+    to_global = np.empty((n_elim, 3, g))
     for s in range(m):
         lo, hi = starts[s], starts[s + 1]
         if hi == lo:
@@ -390,12 +390,9 @@ def _point_cross_products(topo: Topology, red: Reduced, C: np.ndarray):
         V[ia] += (np.take(Zs, ib, axis=0).reshape(-1, p) @ C[uc, sc]).reshape(-1, 3, p)
     if g:
         U += (topo.point_sum @ to_global.reshape(n_elim, 3 * g)).reshape(-1, 3, g)
-        Zg_of = Zg
-    else:
-        Zg_of = np.zeros((topo.n_points, 3, 0))
     # inner_j = I + Z_j C Z_j^T = I + sum_o V_o Zs_o^T + U_j Zg_j^T
     VZ = np.matmul(V, Zs.transpose(0, 2, 1)).reshape(n_elim, 9)
-    inner = (topo.point_sum @ VZ).reshape(-1, 3, 3) + np.matmul(U, Zg_of.transpose(0, 2, 1))
+    inner = (topo.point_sum @ VZ).reshape(-1, 3, 3) + np.matmul(U, Zg.transpose(0, 2, 1))
     inner[:, [0, 1, 2], [0, 1, 2]] += 1.0
     return V, U, inner
 
@@ -419,7 +416,7 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     -------
     cov : (n_points, 3, 3); h : (n_obs, 2, 2)
     """
-    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
+    q, m = topo.p + topo.g, topo.n_stations
     e = topo.elim
     cov = np.zeros((topo.n_points, 3, 3))
     h = np.zeros((topo.n_obs, 2, 2))
@@ -471,7 +468,7 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     -------
     x_reduced (dim, r), x_points (n_points, 3, r)
     """
-    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
+    p, g, m = topo.p, topo.g, topo.n_stations
     e = topo.elim
     b = b_reduced.copy()
     for j in topo.reduced_points:
@@ -480,17 +477,12 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     r = b.shape[1]
     point_of = topo.point[e]
     starts = topo.elim_station_start
-    sums = np.zeros((m, q, r))
-    for s in range(m):  # sum over the station's observations of Z_o' y_j(o)
+    for s in range(m):  # sum over the station's observations of Zs_o' y_j(o)
         lo, hi = starts[s], starts[s + 1]
         if hi > lo:
-            yo = y[point_of[lo:hi]].reshape(-1, r)
-            sums[s, :p] = red.Zs[lo:hi].reshape(-1, p).T @ yo
-            if g:
-                sums[s, p:] = red.Zg[lo:hi].reshape(-1, g).T @ yo
-    b[:p * m] -= sums[:, :p].reshape(p * m, r)
-    if g:
-        b[p * m:p * m + g] -= sums[:, p:].sum(axis=0)
+            b[p * s:p * s + p] -= red.Zs[lo:hi].reshape(-1, p).T @ y[point_of[lo:hi]].reshape(-1, r)
+    if g:  # and over the points of Zg_j' y_j
+        b[p * m:p * m + g] -= red.Zg.reshape(-1, g).T @ y.reshape(-1, r)
     x_red = scipy.linalg.cho_solve(red.cho, b * red.scale[:, None], check_finite=False) * red.scale[:, None]
     # back-substitution: x_j = N_j^-1 (b_j - sum_o K_o x) = L_j^-T (y_j - sum_o Z_o x), one product per station
     w = np.zeros_like(y)
@@ -499,8 +491,7 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
         if hi > lo:
             w[point_of[lo:hi]] += (red.Zs[lo:hi].reshape(-1, p) @ x_red[p * s:p * s + p]).reshape(-1, 3, r)
     if g:
-        Zg = (topo.point_sum @ red.Zg.reshape(len(e), 3 * g)).reshape(-1, 3, g)
-        w += np.matmul(Zg, x_red[p * m:p * m + g])
+        w += np.matmul(red.Zg, x_red[p * m:p * m + g])
     x_pts = np.matmul(red.Linv.transpose(0, 2, 1), y - w)
     x_pts[topo.reduced_points] = x_red[p * m + g:].reshape(-1, 3, r)
     return x_red, x_pts
