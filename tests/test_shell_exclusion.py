@@ -21,7 +21,8 @@ from pipeline.core import hyperboloid as hb
 from pipeline.core import shell_fit, shell_zones
 from pipeline.io.tables import point_covariance_matrices
 from pipeline.stages import calibrate, fit, triangulate
-from test_fit import FIT_TOML, PROJECT_TOML, design_toml, inputs_from, settings_from, with_table
+from conftest import FILM_PROJECT, design_toml
+from test_fit import FIT_TOML, inputs_from, settings_from, with_table
 
 BULGE = simulate.Bulge(azimuth_deg=45.0, height=30.0, amplitude_mm=60.0, radius=6.0)
 DENT = simulate.Bulge(azimuth_deg=200.0, height=60.0, amplitude_mm=-40.0, radius=8.0)
@@ -84,7 +85,7 @@ def pipeline_towers(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def settings(tmp_path_factory):
-    return settings_from(tmp_path_factory.mktemp("project"), PROJECT_TOML + design_toml() + FIT_TOML)
+    return settings_from(tmp_path_factory.mktemp("project"), FILM_PROJECT + design_toml() + FIT_TOML)
 
 
 @pytest.fixture(scope="module")
