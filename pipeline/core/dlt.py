@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import geometry, normals
+from . import geometry, kernels, normals
 
 
 @dataclass(frozen=True)
@@ -260,7 +260,14 @@ class DLTModel:
                              extra_sum_squares=ss + ss_control + ss_dist)
 
     def image_terms(self, a, X, extra, topo):
-        """Whitened residuals (observed - computed) and Jacobians of every image observation."""
+        """Whitened residuals (observed - computed) and Jacobians of every image observation, by the compiled
+        kernel (:func:`pipeline.core.kernels.dlt_image_terms`; :meth:`image_terms_numpy` is its reference)."""
+        return kernels.dlt_image_terms(np.ascontiguousarray(a, float), np.ascontiguousarray(X, float), topo.station,
+                                       topo.point, np.ascontiguousarray(self.xy, float),
+                                       np.ascontiguousarray(self.whiten, float))
+
+    def image_terms_numpy(self, a, X, extra, topo):
+        """:meth:`image_terms` array by array (the reference of the compiled kernel)."""
         xy, J_a, J_X = jacobians(a[topo.station], X[topo.point])
         L = self.whiten
         r = np.einsum("nij,nj->ni", L, self.xy - xy)

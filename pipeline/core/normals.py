@@ -32,39 +32,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
-
-# ---------------------------------------------------------------------------------------------
-# closed-form 3x3 algebra, vectorised over (n, 3, 3)
-
-
-def cholesky3(N):
-    """Lower Cholesky factors of (n, 3, 3) symmetric positive definite matrices."""
-    a11, a21, a22 = N[:, 0, 0], N[:, 1, 0], N[:, 1, 1]
-    a31, a32, a33 = N[:, 2, 0], N[:, 2, 1], N[:, 2, 2]
-    l11 = np.sqrt(a11)
-    l21 = a21 / l11
-    l31 = a31 / l11
-    l22 = np.sqrt(a22 - l21 * l21)
-    l32 = (a32 - l31 * l21) / l22
-    l33 = np.sqrt(a33 - l31 * l31 - l32 * l32)
-    L = np.zeros_like(N)
-    L[:, 0, 0], L[:, 1, 0], L[:, 2, 0] = l11, l21, l31
-    L[:, 1, 1], L[:, 2, 1], L[:, 2, 2] = l22, l32, l33
-    return L
-
-
-def inv_lower3(L):
-    """Inverses of (n, 3, 3) lower-triangular matrices."""
-    l11, l21, l31 = L[:, 0, 0], L[:, 1, 0], L[:, 2, 0]
-    l22, l32, l33 = L[:, 1, 1], L[:, 2, 1], L[:, 2, 2]
-    M = np.zeros_like(L)
-    M[:, 0, 0] = 1 / l11
-    M[:, 1, 1] = 1 / l22
-    M[:, 2, 2] = 1 / l33
-    M[:, 1, 0] = -l21 / (l11 * l22)
-    M[:, 2, 1] = -l32 / (l22 * l33)
-    M[:, 2, 0] = (l21 * l32 - l22 * l31) / (l11 * l22 * l33)
-    return M
+from . import kernels
 
 
 # ---------------------------------------------------------------------------------------------
@@ -116,6 +84,11 @@ class Topology:
                                        shape=(self.n_points, n_elim))
         self.station_sum = sp.csr_matrix((np.ones(n_elim), (self.station[self.elim], np.arange(n_elim))),
                                          shape=(self.n_stations, n_elim))
+        # the eliminated observations point by point (within a point in station order), for the kernels
+        self.elim_station = np.ascontiguousarray(self.station[self.elim])
+        self.elim_point = np.ascontiguousarray(self.point[self.elim])
+        self.elim_by_point = np.argsort(self.elim_point, kind="stable")
+        self.elim_point_start = np.searchsorted(self.elim_point[self.elim_by_point], np.arange(self.n_points + 1))
         self._pairs()
 
     def station_cols(self, s):
@@ -217,76 +190,43 @@ def _direct_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
 
 
 def _point_blocks(topo: Topology, t: Terms):
-    """The eliminated observations' Jacobians, the point blocks' inverse Cholesky factors and Z_o."""
+    """The eliminated observations' Jacobians, the point blocks' inverse Cholesky factors and Z_o
+    (:func:`pipeline.core.kernels.point_blocks`)."""
     e = topo.elim
     if len(e) == topo.n_obs:  # no reduced points: views, not copies
         Jp, Jr, r = t.Jp, t.Jr, t.r
     else:
         Jp, Jr, r = t.Jp[e], t.Jr[e], t.r[e]
-    JtJ = _gram2(Jp)
-    N = (topo.point_sum @ JtJ).reshape(-1, 3, 3) + t.point_N
-    bp = (topo.point_sum @ (Jp[:, 0] * r[:, 0:1] + Jp[:, 1] * r[:, 1:2])) + t.point_b
-    active = np.zeros(topo.n_points, bool)
-    active[topo.point[e]] = True
-    N[~active] = np.eye(3)  # reduced or unobserved points: placeholders, never used
-    Linv = inv_lower3(cholesky3(N))
-    # G_o = L_j^-1 Jp_o^T (3, 2); Z_o = G_o Jr_o = L_j^-1 K_o, with K_o = Jp_o^T Jr_o never formed.
-    # G stays a batched matmul: written out it rounds differently (1e-16), and the initial orientation of the
-    # DBAT camcal block then fails (docs/benchmarks.md)
-    G = np.matmul(Linv[topo.point[e]], Jp.transpose(0, 2, 1))
-    p = topo.p
-    Zs = np.multiply(G[:, :, 0:1], Jr[:, 0:1, :p])
-    Zs += G[:, :, 1:2] * Jr[:, 1:2, :p]
-    Zg = np.multiply(G[:, :, 0:1], Jr[:, 0:1, p:])
-    Zg += G[:, :, 1:2] * Jr[:, 1:2, p:]
-    # per point: all the globals need (a point's row block of Z has the sum of its observations' global parts)
-    Zg = (topo.point_sum @ Zg.reshape(len(e), 3 * topo.g)).reshape(-1, 3, topo.g) if topo.g else \
-        np.zeros((topo.n_points, 3, 0))
+    Linv, bp, G, Zs, Zg, active = kernels.point_blocks(Jp, Jr, r, np.ascontiguousarray(t.point_N, float),
+                                                       np.ascontiguousarray(t.point_b, float), topo.elim_by_point,
+                                                       topo.elim_point_start, topo.p)
     return Jp, Jr, bp, active, Linv, G, Zs, Zg
 
 
-def _subtract_pair(R, p, s, u, M):
-    """``R[station s, station u] -= M`` and its transpose (slices: an index array per block cost more than the
-    products at 150 photographs)."""
-    sc, uc = slice(p * s, p * s + p), slice(p * u, p * u + p)
-    R[sc, uc] -= M
-    if s != u:
-        R[uc, sc] -= M.T
-
-
 def _schur(topo: Topology, Jr, bp, Linv, G, Zs, Zg, R: np.ndarray, b: np.ndarray):
-    """Subtract the eliminated points' terms: diagonal station blocks, every station pair, right-hand side.
+    """Subtract the eliminated points' terms: every pair of a point's observations (their stations' block),
+    the stations' blocks with the globals, the globals' block, and the right-hand side
+    (:func:`pipeline.core.kernels.schur_pairs`, :func:`~pipeline.core.kernels.schur_rhs`).
 
     A point's row block of ``Z`` is its stations' ``Zs_o`` side by side and, for the globals, the sum
     ``Zg_j`` of its observations' global parts; the pair products run over the station columns only
-    (p x p per pair of a point's observations, not (p + g) squared), the globals' blocks are one product
-    per station (``Zs^T Zg_j``) and one over the points (``Zg^T Zg``).
+    (p x p per pair of a point's observations, not (p + g) squared).  The kernel sums the upper triangle
+    of the station part (blocks s < u, and the upper triangles of the diagonal blocks); the lower one is
+    its transpose.
     """
-    p, g, m = topo.p, topo.g, topo.n_stations
-    e = topo.elim
-    starts = topo.elim_station_start
-    point_of = topo.point[e]
-    gc = slice(p * m, p * m + g)
-    if g:
-        R[gc, gc] -= Zg.reshape(-1, g).T @ Zg.reshape(-1, g)
-    for s in range(m):
-        lo, hi = starts[s], starts[s + 1]
-        if hi > lo:
-            Zsub = Zs[lo:hi].reshape(-1, p)
-            _subtract_pair(R, p, s, s, Zsub.T @ Zsub)
-            if g:
-                M = Zsub.T @ Zg[point_of[lo:hi]].reshape(-1, g)
-                R[p * s:p * s + p, gc] -= M
-                R[gc, p * s:p * s + p] -= M.T
-    for s, u, ia, ib in topo.pair_groups:
-        _subtract_pair(R, p, s, u, np.take(Zs, ia, axis=0).reshape(-1, p).T @ np.take(Zs, ib, axis=0).reshape(-1, p))
-    y = np.einsum("nij,nj->ni", Linv, bp)  # L^-1 b_p per point
-    w = np.einsum("nia,ni->na", G, y[topo.point[e]])  # G_o^T y_j (2,) per observation
-    u = Jr[:, 0] * w[:, 0:1] + Jr[:, 1] * w[:, 1:2]  # Z_o^T y_j = Jr_o^T G_o^T y_j
-    sums = topo.station_sum @ u
-    b[:p * m] -= sums[:, :p].ravel()
-    if g:
-        b[p * m + np.arange(g)] -= sums[:, p:].sum(axis=0)
+    p, m, g = topo.p, topo.n_stations, topo.g
+    S, SG, GG = np.zeros((m, m, p, p)), np.zeros((m, p, g)), np.zeros((g, g))
+    kernels.schur_pairs(Zs, Zg, topo.elim_station, topo.elim_by_point, topo.elim_point_start, p, m, S, SG, GG)
+    pm = p * m
+    upper = S.transpose(0, 2, 1, 3).reshape(pm, pm)
+    diagonal = np.arange(pm)
+    R[:pm, :pm] -= upper + upper.T
+    R[diagonal, diagonal] += upper[diagonal, diagonal]  # counted twice above
+    SG = SG.reshape(pm, g)
+    R[:pm, pm:pm + g] -= SG
+    R[pm:pm + g, :pm] -= SG.T
+    R[pm:pm + g, pm:pm + g] -= GG
+    kernels.schur_rhs(G, Jr, Linv, bp, topo.elim_station, topo.elim_point, p, m, b)
 
 
 def _reduced_point_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
@@ -311,8 +251,7 @@ def _reduced_point_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray)
 
 def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     """Form the reduced normal equations (eq. 2.12 / 3.7), solve, back-substitute (eq. 3.8)."""
-    p, g, q, m = topo.p, topo.g, topo.p + topo.g, topo.n_stations
-    e = topo.elim
+    p, g, m = topo.p, topo.g, topo.n_stations
     R = np.zeros((topo.dim, topo.dim))
     b = np.zeros(topo.dim)
     _direct_terms(topo, t, R, b)
@@ -330,27 +269,10 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     x_pts = np.zeros((topo.n_points, 3))
     x_pts[topo.reduced_points] = x_red[p * m + g:].reshape(-1, 3)
     # back-substitution: dX_j = N_j^-1 (b_j - sum_o K_o dx_r(o))
-    xr = np.empty((len(e), q))
-    xr[:, :p] = x_red[:p * m].reshape(m, p)[topo.station[e]]
-    if g:
-        xr[:, p:] = x_red[p * m + np.arange(g)]
-    Jx = np.einsum("naq,nq->na", Jr, xr)
-    Kx = Jp[:, 0] * Jx[:, 0:1] + Jp[:, 1] * Jx[:, 1:2]  # K_o dx_r = Jp_o^T (Jr_o dx_r)
-    rhs = bp - topo.point_sum @ Kx
-    Ninv = np.matmul(Linv.transpose(0, 2, 1), Linv)
-    solved = np.einsum("nij,nj->ni", Ninv, rhs)
+    solved = kernels.back_substitute(Jp, Jr, Linv, bp, topo.elim_by_point, topo.elim_point_start, topo.elim_station,
+                                     x_red, p, m)
     x_pts[active] = solved[active]
     return Reduced(cho=cho, scale=scale, Linv=Linv, Jp=Jp, Jr=Jr, Zs=Zs, Zg=Zg, bp=bp, x_reduced=x_red, x_points=x_pts)
-
-
-def _gram2(J):
-    """Per observation J^T J of (n, 2, 3) blocks, flattened to (n, 9)."""
-    a, b = J[:, 0], J[:, 1]
-    out = np.empty((len(J), 3, 3))
-    for i in range(3):
-        for k in range(i, 3):
-            out[:, i, k] = out[:, k, i] = a[:, i] * a[:, k] + b[:, i] * b[:, k]
-    return out.reshape(len(J), 9)
 
 
 def reduced_inverse(red: Reduced) -> np.ndarray:
@@ -358,43 +280,6 @@ def reduced_inverse(red: Reduced) -> np.ndarray:
     n = len(red.scale)
     inv = scipy.linalg.cho_solve(red.cho, np.eye(n), check_finite=False)
     return inv * red.scale[:, None] * red.scale[None, :]
-
-
-def _point_cross_products(topo: Topology, red: Reduced, C: np.ndarray):
-    """``V_o = Z_j C[:, station cols of o]`` (n_elim, 3, p) and ``U_j = Z_j C[:, global cols]`` (n_points, 3, g),
-    with ``Z_j`` the point's whole row block of ``L_j^-1 K`` (its stations' ``Z_o`` side by side, their
-    global parts summed): one product per station and two per pair of stations over their common points."""
-    p, g, m = topo.p, topo.g, topo.n_stations
-    n_elim = len(topo.elim)
-    Zs = red.Zs
-    point_of = topo.point[topo.elim]
-    starts = topo.elim_station_start
-    V = np.zeros((n_elim, 3, p))
-    gc = slice(p * m, p * m + g)
-    Zg = red.Zg
-    U = np.matmul(Zg, C[gc, gc])
-    to_global = np.empty((n_elim, 3, g))
-    for s in range(m):
-        lo, hi = starts[s], starts[s + 1]
-        if hi == lo:
-            continue
-        sc = slice(p * s, p * s + p)
-        Zsub = Zs[lo:hi].reshape(-1, p)
-        V[lo:hi] = (Zsub @ C[sc, sc]).reshape(-1, 3, p)
-        if g:
-            V[lo:hi] += np.matmul(Zg[point_of[lo:hi]], C[gc, sc])
-            to_global[lo:hi] = (Zsub @ C[sc, gc]).reshape(-1, 3, g)
-    for s, u, ia, ib in topo.pair_groups:  # a station pair's common points: each once in ia and in ib
-        sc, uc = slice(p * s, p * s + p), slice(p * u, p * u + p)
-        V[ib] += (np.take(Zs, ia, axis=0).reshape(-1, p) @ C[sc, uc]).reshape(-1, 3, p)
-        V[ia] += (np.take(Zs, ib, axis=0).reshape(-1, p) @ C[uc, sc]).reshape(-1, 3, p)
-    if g:
-        U += (topo.point_sum @ to_global.reshape(n_elim, 3 * g)).reshape(-1, 3, g)
-    # inner_j = I + Z_j C Z_j^T = I + sum_o V_o Zs_o^T + U_j Zg_j^T
-    VZ = np.matmul(V, Zs.transpose(0, 2, 1)).reshape(n_elim, 9)
-    inner = (topo.point_sum @ VZ).reshape(-1, 3, 3) + np.matmul(U, Zg.transpose(0, 2, 1))
-    inner[:, [0, 1, 2], [0, 1, 2]] += 1.0
-    return V, U, inner
 
 
 def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np.ndarray, points: bool = True,
@@ -408,41 +293,26 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     point's covariance is ``L^-T inner L^-1``; for an observation o of station s (``G_o = Jp_o L^-T``,
     2x3; ``own`` its station's and the global columns) the leverage of the full inverse ``Q`` expands to
     ``h_o = Jr_o C[own, own] Jr_o^T - G_o (Z_j C)[:, own] Jr_o^T - (...)^T + G_o inner G_o^T``.
-    ``(Z_j C)[:, own]`` is :func:`_point_cross_products`' ``V_o`` and ``U_j``: built from one product per
-    station and two per station pair, nothing of the size (observations x dim) is formed, and no loop
-    runs over points or over the sets of stations that see them.
+    :func:`pipeline.core.kernels.covariances_and_leverages` evaluates it point by point from C's blocks;
+    nothing of the size (observations x dim) is formed.
 
     Returns
     -------
     cov : (n_points, 3, 3); h : (n_obs, 2, 2)
     """
-    q, m = topo.p + topo.g, topo.n_stations
+    p, g, m = topo.p, topo.g, topo.n_stations
+    pm = p * m
     e = topo.elim
     cov = np.zeros((topo.n_points, 3, 3))
     h = np.zeros((topo.n_obs, 2, 2))
-    V, U, inner = _point_cross_products(topo, red, C)
-    Linv = red.Linv
-    point_of = topo.point[e]
-    active = np.zeros(topo.n_points, bool)
-    active[point_of] = True
-    if points:
-        cov[active] = np.matmul(np.matmul(Linv[active].transpose(0, 2, 1), inner[active]), Linv[active])
-    starts = topo.elim_station_start
-    for s in range(m if leverage else 0):
-        lo, hi = starts[s], starts[s + 1]
-        if hi == lo:
-            continue
-        own = topo.station_cols(s)
-        j = point_of[lo:hi]
-        Jr = red.Jr[lo:hi]  # (n, 2, q)
-        G = np.matmul(red.Jp[lo:hi], Linv[j].transpose(0, 2, 1))  # (n, 2, 3)
-        JC = (Jr.reshape(-1, q) @ C[np.ix_(own, own)]).reshape(-1, 2, q)
-        ZC = np.concatenate([V[lo:hi], U[j]], axis=2)  # (n, 3, q)
-        D = 0.5 * JC - np.matmul(G, ZC)  # the first three terms are D Jr^T + Jr D^T
-        hb = np.matmul(np.matmul(G, inner[j]), G.transpose(0, 2, 1))
-        DJ = np.matmul(D, Jr.transpose(0, 2, 1))
-        hb += DJ + DJ.transpose(0, 2, 1)
-        h[e[lo:hi]] = hb
+    Cb = np.ascontiguousarray(C[:pm, :pm].reshape(m, p, m, p).transpose(0, 2, 1, 3))
+    Csg = np.ascontiguousarray(C[:pm, pm:pm + g].reshape(m, p, g))
+    Cgg = np.ascontiguousarray(C[pm:pm + g, pm:pm + g])
+    h_elim = h if len(e) == topo.n_obs else np.zeros((len(e), 2, 2))
+    kernels.covariances_and_leverages(red.Zs, red.Zg, red.Jp, red.Jr, red.Linv, topo.elim_station, topo.elim_by_point,
+                                      topo.elim_point_start, Cb, Csg, Cgg, p, points, leverage, cov, h_elim)
+    if h_elim is not h:
+        h[e] = h_elim
     for j in topo.reduced_points:
         cp = topo.point_cols(j)
         cov[j] = C[np.ix_(cp, cp)]

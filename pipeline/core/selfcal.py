@@ -51,9 +51,14 @@ import numpy as np
 
 from .distortion import (coefficient_derivatives, correction_and_derivatives,
                          correction_and_principal_point_derivatives)
+from . import kernels
 from .dlt import DLTModel, constraints, jacobians, project, q_values
 
 INTERIOR = ("c", "xp", "yp")
+# Newton's method for the adjusted image coordinates (:func:`adjusted_coordinates`): misclosure relative to
+# 1 + |projective| at which a point has converged, and the most iterations
+ADJUSTED_TOL = 1e-14
+ADJUSTED_ITERATIONS = 12
 
 
 def global_column(camera: int, k: int, terms, per_camera: bool, interior: bool = False) -> int:
@@ -64,7 +69,8 @@ def global_column(camera: int, k: int, terms, per_camera: bool, interior: bool =
     return camera * block + (len(terms) + k if interior else tuple(terms).index(k))
 
 
-def adjusted_coordinates(xy, projective, pp, coef, tol: float = 1e-14, iterations: int = 12):
+def adjusted_coordinates(xy, projective, pp, coef, tol: float = ADJUSTED_TOL,
+                         iterations: int = ADJUSTED_ITERATIONS):
     """The image coordinates whose eq. 3.1 correction gives the projective ones: ``l + d(l) = projective``.
 
     Newton's method from the measured coordinates: about three evaluations, the correction being smooth and
@@ -211,6 +217,22 @@ class SelfCalibrationModel(DLTModel):
     # --- observation equations 3.1 ---------------------------------------------------------------
 
     def image_terms(self, a, X, extra, topo):
+        """Whitened residuals and Jacobians of eq. 3.1, by the compiled kernel
+        (:func:`pipeline.core.kernels.selfcal_image_terms`; :meth:`image_terms_numpy` is its reference)."""
+        if self.per_camera:
+            pp, J_pp = self.camera_interior(extra)[self.station_camera, 1:3], np.zeros((0, 2, 11))
+        else:
+            pp, J_pp = principal_points(a)
+        coef = self.coefficients(extra)
+        return kernels.selfcal_image_terms(
+            np.ascontiguousarray(a, float), np.ascontiguousarray(X, float), topo.station, topo.point,
+            np.ascontiguousarray(self.xy, float), np.ascontiguousarray(self.whiten, float), self.station_camera,
+            np.ascontiguousarray(pp, float), np.ascontiguousarray(J_pp, float), np.ascontiguousarray(coef, float),
+            np.array(self.terms, np.int64), self.per_camera, self.block, self.g, self.adjusted,
+            ADJUSTED_TOL, ADJUSTED_ITERATIONS)
+
+    def image_terms_numpy(self, a, X, extra, topo):
+        """:meth:`image_terms` array by array (the reference of the compiled kernel)."""
         st = topo.station
         xy_p, J_a, J_X = jacobians(a[st], X[topo.point])
         cam = self.station_camera[st]

@@ -1,0 +1,72 @@
+"""The compiled kernels (``pipeline.core.kernels``) against the numpy reference implementations they
+replace: the same residuals and Jacobians to rounding, in every mode of the self-calibrating model
+(adjusted or measured coordinates, per-camera or per-station interior, two cameras, a subset of the
+terms), with correlated whitening, and with image points where Newton's method for the adjusted
+coordinates backs off (far outside the image)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.core import dlt, normals, selfcal
+from test_selfcal_model import _block
+
+
+def _assert_same(got, want):
+    for g, w, name in zip(got, want, ("r", "Jr", "Jp")):
+        assert g.shape == w.shape, name
+        scale = max(np.abs(w).max(), 1e-300)
+        np.testing.assert_allclose(g, w, rtol=1e-11, atol=1e-13 * scale, err_msg=name)
+
+
+def _correlated_whitening(n, rng):
+    A = rng.normal(0, 1, (n, 2, 2)) * 30 + np.eye(2) * 300.0
+    A[:, 0, 1] = 0.0  # lower triangular: an inverse Cholesky factor
+    return A
+
+
+@pytest.mark.parametrize("adjusted", [True, False])
+@pytest.mark.parametrize("per_camera", [True, False])
+def test_selfcal_kernel_matches_numpy(per_camera, adjusted):
+    model, topo, a, X, extra = _block(per_camera, adjusted=adjusted)
+    rng = np.random.default_rng(11)
+    model.whiten = _correlated_whitening(len(model.xy), rng)
+    got = model.image_terms(a, X, extra, topo)
+    want = model.image_terms_numpy(a, X, extra, topo)
+    _assert_same(got, want)
+    assert np.abs(want[1][:, :, 11:]).max() > 0  # the global columns are exercised
+
+
+def test_selfcal_kernel_with_a_subset_of_terms_and_strong_distortion():
+    model, topo, a, X, extra = _block(True, adjusted=True)
+    model.terms = (0, 3)
+    model.block = len(model.terms) + 3
+    model.g = model.block * model.n_cameras
+    model.held[:, 1] = 0.08  # K2 held at a value of its own
+    topo = normals.Topology(topo.station, topo.point, topo.n_stations, topo.n_points, p=11, g=model.g)
+    extra = np.zeros(model.g)
+    for k in range(2):
+        extra[model.term_column(k, 0)] = 0.4  # strong: Newton's method takes several steps
+        extra[model.term_column(k, 3)] = 0.01
+        extra[[model.interior_column(k, i) for i in range(3)]] = [1.0, 0.01, -0.02]
+    _assert_same(model.image_terms(a, X, extra, topo), model.image_terms_numpy(a, X, extra, topo))
+
+
+def test_selfcal_kernel_where_newton_backs_off():
+    """Points far outside the image, where eq. 3.1 has no inverse near them (a gross error's
+    intersection): both implementations keep the same last iterate."""
+    model, topo, a, X, extra = _block(True, adjusted=True)
+    model.xy = model.xy.copy()
+    model.xy[::7] *= 40.0
+    extra[[model.term_column(k, 0) for k in range(2)]] = -0.6
+    got = model.image_terms(a, X, extra, topo)
+    want = model.image_terms_numpy(a, X, extra, topo)
+    _assert_same(got, want)
+
+
+def test_dlt_kernel_matches_numpy():
+    model, topo, a, X, extra = _block(True)
+    rng = np.random.default_rng(5)
+    plain = dlt.DLTModel(model.xy, _correlated_whitening(len(model.xy), rng), model.interior, 1e-2)
+    _assert_same(plain.image_terms(a, X, np.zeros(0), topo), plain.image_terms_numpy(a, X, np.zeros(0), topo))
