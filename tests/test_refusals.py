@@ -256,3 +256,21 @@ def test_a_principal_distance_ten_times_wrong_is_named_as_the_interior_orientati
     toml = (folder / "project.toml").read_text().replace("principal_distance = 401.35", "principal_distance = 4013.5")
     (folder / "project.toml").write_text(toml)
     one_error(tmp_path, capsys, folder, "triangulate", "cannot be oriented consistently", "interior orientation")
+
+
+def test_starts_stopping_at_different_stations_name_the_block_and_at_one_that_station():
+    """Which error a block that no start orients gets: the decision itself, on made-up attempts (the case
+    above reaches either branch depending on the rounding of the normal equations)."""
+    from pipeline.core.orientation.network import _orientation_failure
+
+    def attempt(station, n_oriented):
+        return {"order": list(range(n_oriented)), "error": PipelineError(
+            f"station '{station}' cannot be oriented: no pose fits its 15 intersected points",
+            file="observations.csv", column="station", value=station)}
+
+    ids = np.array(["S1", "S2", "S3"])
+    same = _orientation_failure([attempt("S2", 5), attempt("S2", 9)], ids)
+    assert same.value == "S2" and "no pose fits" in same.message
+    different = _orientation_failure([attempt("S2", 5), attempt("S3", 9), attempt("S1", 4)], ids)
+    assert different.value is None and "cannot be oriented consistently" in different.message
+    assert "interior orientation" in different.message and "the furthest: station 'S3'" in different.message

@@ -234,106 +234,126 @@ def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_
 
 
 @numba.njit(**_JIT)
-def point_blocks(Jp, Jr, r, point_N, point_b, by_point, point_start, p):
-    """Per point: its normal block ``N_j = sum Jp^T Jp + point_N`` and right-hand side, the inverse of
-    N_j's Cholesky factor; per observation ``G_o = L_j^-1 Jp_o^T`` and the station columns of
-    ``Z_o = G_o Jr_o``; per point the sum ``Zg_j`` of its observations' global columns
-    (``pipeline.core.normals``' notation).  A point without observations gets the identity (a placeholder,
-    never used).
+def _point_factor(Jp, r, point_N, point_b, by_point, lo, hi, j, Li, bpj, N):
+    """Point j's normal block ``N_j = sum Jp^T Jp + point_N`` (into the work array N) and right-hand side
+    ``sum Jp^T r + point_b`` (into bpj); the inverse of N_j's closed-form Cholesky factor into Li."""
+    for i in range(3):
+        bpj[i] = 0.0
+        for k in range(3):
+            N[i, k] = 0.0
+    for e in range(lo, hi):
+        o = by_point[e]
+        for i in range(3):
+            for k in range(i, 3):
+                N[i, k] += Jp[o, 0, i] * Jp[o, 0, k] + Jp[o, 1, i] * Jp[o, 1, k]
+            bpj[i] += Jp[o, 0, i] * r[o, 0] + Jp[o, 1, i] * r[o, 1]
+    for i in range(3):
+        for k in range(i, 3):
+            N[i, k] += point_N[j, i, k]
+        bpj[i] += point_b[j, i]
+    l11 = np.sqrt(N[0, 0])
+    l21 = N[0, 1] / l11
+    l31 = N[0, 2] / l11
+    l22 = np.sqrt(N[1, 1] - l21 * l21)
+    l32 = (N[1, 2] - l31 * l21) / l22
+    l33 = np.sqrt(N[2, 2] - l31 * l31 - l32 * l32)
+    Li[0, 0] = 1 / l11
+    Li[1, 1] = 1 / l22
+    Li[2, 2] = 1 / l33
+    Li[1, 0] = -l21 / (l11 * l22)
+    Li[2, 1] = -l32 / (l22 * l33)
+    Li[2, 0] = (l21 * l32 - l22 * l31) / (l11 * l22 * l33)
+
+
+@numba.njit(**_JIT)
+def _station_z(Li, Jp, Jr, o, p, Z):
+    """``Z = G_o Jr_o[:, :p]`` (3 x p) with ``G_o = L_j^-1 Jp_o^T``; returns G_o's six entries."""
+    g00 = Li[0, 0] * Jp[o, 0, 0] + Li[0, 1] * Jp[o, 0, 1] + Li[0, 2] * Jp[o, 0, 2]
+    g01 = Li[0, 0] * Jp[o, 1, 0] + Li[0, 1] * Jp[o, 1, 1] + Li[0, 2] * Jp[o, 1, 2]
+    g10 = Li[1, 0] * Jp[o, 0, 0] + Li[1, 1] * Jp[o, 0, 1] + Li[1, 2] * Jp[o, 0, 2]
+    g11 = Li[1, 0] * Jp[o, 1, 0] + Li[1, 1] * Jp[o, 1, 1] + Li[1, 2] * Jp[o, 1, 2]
+    g20 = Li[2, 0] * Jp[o, 0, 0] + Li[2, 1] * Jp[o, 0, 1] + Li[2, 2] * Jp[o, 0, 2]
+    g21 = Li[2, 0] * Jp[o, 1, 0] + Li[2, 1] * Jp[o, 1, 1] + Li[2, 2] * Jp[o, 1, 2]
+    for c in range(p):
+        Z[0, c] = g00 * Jr[o, 0, c] + g01 * Jr[o, 1, c]
+        Z[1, c] = g10 * Jr[o, 0, c] + g11 * Jr[o, 1, c]
+        Z[2, c] = g20 * Jr[o, 0, c] + g21 * Jr[o, 1, c]
+    return g00, g01, g10, g11, g20, g21
+
+
+@numba.njit(**_JIT)
+def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, S, SG, GG, b):
+    """Eliminate every point from the normal equations, point by point (eq. 2.11 / 3.6).
+
+    For point j: its normal block and right-hand side, the inverse ``L_j^-1`` of its Cholesky factor;
+    for its observations ``G_o = L_j^-1 Jp_o^T`` (3 x 2), the station columns ``Zs_o = G_o Jr_o[:, :p]``
+    and the sum ``Zg_j`` of their global columns (``pipeline.core.normals``' notation); then the terms it
+    subtracts from the reduced system: ``Zs_o^T Zs_o'`` for every pair of its observations into
+    ``S[s, u]`` (p x p, their stations s < u; for s = u, an observation with itself, only the upper
+    triangle), ``Zs_o^T Zg_j`` into ``SG[s]`` (p x g), ``Zg_j^T Zg_j`` into ``GG`` (g x g), and
+    ``Z^T L_j^-1 b_j`` from the right-hand side b.  A point's ``Zs`` lives only while it is reduced
+    (:func:`station_z` forms all of them again where the precision needs them).
+
+    The station blocks are accumulated contiguous (an (m, m, p, p) array) and scattered into the reduced
+    matrix afterwards: written into the dense matrix directly, each block's rows lie a matrix row apart, and
+    the pair products took 1.8 times as long (measured on 527,000 image points).
 
     Parameters
     ----------
     Jp, Jr, r : (n, 2, 3), (n, 2, q), (n, 2) the eliminated observations' whitened Jacobians and residuals
     point_N, point_b : (n_points, 3, 3), (n_points, 3) the points' other normal terms (priors, datum)
-    by_point : (n,) the observations ordered by point; point_start : (n_points + 1,) each point's range in it
-    p : parameters per station (the first p columns of Jr)
+    station_of : (n,) station of each observation; by_point : (n,) the observations ordered by point, and
+        within a point by station; point_start : (n_points + 1,) each point's range in by_point
+    p, m : parameters per station (the first p columns of Jr), stations
+    Returns
+    -------
+    Linv (n_points, 3, 3), bp (n_points, 3), Zg (n_points, 3, g), active (n_points,): the points with
+    observations (the others get the identity as Linv, a placeholder never used)
     """
-    n, q = Jr.shape[0], Jr.shape[2]
+    q = Jr.shape[2]
     g = q - p
+    gb = p * m
     n_points = point_start.shape[0] - 1
+    kmax = 0
+    for j in range(n_points):
+        kmax = max(kmax, point_start[j + 1] - point_start[j])
     Linv = np.zeros((n_points, 3, 3))
     bp = np.zeros((n_points, 3))
-    G = np.empty((n, 3, 2))
-    Zs = np.empty((n, 3, p))
     Zg = np.zeros((n_points, 3, g))
     active = np.zeros(n_points, np.bool_)
+    Z = np.empty((kmax, 3, p))
     N = np.empty((3, 3))
+    y = np.empty(3)
     for j in range(n_points):
         lo, hi = point_start[j], point_start[j + 1]
+        Li = Linv[j]
         if hi == lo:
             for i in range(3):
-                Linv[j, i, i] = 1.0
+                Li[i, i] = 1.0
             continue
         active[j] = True
-        for i in range(3):
-            for k in range(3):
-                N[i, k] = 0.0
-            bp[j, i] = 0.0
-        for e in range(lo, hi):
-            o = by_point[e]
-            for i in range(3):
-                for k in range(i, 3):
-                    N[i, k] += Jp[o, 0, i] * Jp[o, 0, k] + Jp[o, 1, i] * Jp[o, 1, k]
-                bp[j, i] += Jp[o, 0, i] * r[o, 0] + Jp[o, 1, i] * r[o, 1]
-        for i in range(3):
-            for k in range(i, 3):
-                N[i, k] += point_N[j, i, k]
-            bp[j, i] += point_b[j, i]
-        # closed-form Cholesky N = L L^T and L^-1 (normals.cholesky3, normals.inv_lower3)
-        l11 = np.sqrt(N[0, 0])
-        l21 = N[0, 1] / l11
-        l31 = N[0, 2] / l11
-        l22 = np.sqrt(N[1, 1] - l21 * l21)
-        l32 = (N[1, 2] - l31 * l21) / l22
-        l33 = np.sqrt(N[2, 2] - l31 * l31 - l32 * l32)
-        Li = Linv[j]
-        Li[0, 0] = 1 / l11
-        Li[1, 1] = 1 / l22
-        Li[2, 2] = 1 / l33
-        Li[1, 0] = -l21 / (l11 * l22)
-        Li[2, 1] = -l32 / (l22 * l33)
-        Li[2, 0] = (l21 * l32 - l22 * l31) / (l11 * l22 * l33)
-        for e in range(lo, hi):
-            o = by_point[e]
-            for a in range(3):
-                g0 = Li[a, 0] * Jp[o, 0, 0] + Li[a, 1] * Jp[o, 0, 1] + Li[a, 2] * Jp[o, 0, 2]
-                g1 = Li[a, 0] * Jp[o, 1, 0] + Li[a, 1] * Jp[o, 1, 1] + Li[a, 2] * Jp[o, 1, 2]
-                G[o, a, 0] = g0
-                G[o, a, 1] = g1
-                for c in range(p):
-                    Zs[o, a, c] = g0 * Jr[o, 0, c] + g1 * Jr[o, 1, c]
-                for c in range(g):
-                    Zg[j, a, c] += g0 * Jr[o, 0, p + c] + g1 * Jr[o, 1, p + c]
-    return Linv, bp, G, Zs, Zg, active
-
-
-@numba.njit(**_JIT)
-def schur_pairs(Zs, Zg, station_of, by_point, point_start, p, m, S, SG, GG):
-    """Accumulate every point's terms of the Schur complement: ``Zs_o^T Zs_o'`` for every pair of a
-    point's observations into ``S[s, u]`` (p x p, their stations s < u; for s = u, an observation with
-    itself, only the upper triangle of the block), ``Zs_o^T Zg_j`` into ``SG[s]``
-    (p x g) and ``Zg_j^T Zg_j`` into ``GG`` (g x g).
-
-    The station blocks are kept contiguous (an (m, m, p, p) array) and scattered into the reduced matrix
-    afterwards: written into the dense matrix directly, each block's rows lie a matrix row apart, and the
-    kernel took 1.8 times as long (measured on 527,000 image points).
-    """
-    n_points = point_start.shape[0] - 1
-    g = Zg.shape[2]
-    for j in range(n_points):
-        lo, hi = point_start[j], point_start[j + 1]
-        for e1 in range(lo, hi):
-            o1 = by_point[e1]
-            s = station_of[o1]
-            A = Zs[o1]
+        _point_factor(Jp, r, point_N, point_b, by_point, lo, hi, j, Li, bp[j], N)
+        for a in range(3):
+            y[a] = Li[a, 0] * bp[j, 0] + Li[a, 1] * bp[j, 1] + Li[a, 2] * bp[j, 2]
+        for i in range(hi - lo):
+            o = by_point[lo + i]
+            g00, g01, g10, g11, g20, g21 = _station_z(Li, Jp, Jr, o, p, Z[i])
+            for c in range(g):
+                j0, j1 = Jr[o, 0, p + c], Jr[o, 1, p + c]
+                Zg[j, 0, c] += g00 * j0 + g01 * j1
+                Zg[j, 1, c] += g10 * j0 + g11 * j1
+                Zg[j, 2, c] += g20 * j0 + g21 * j1
+        for i in range(hi - lo):
+            s = station_of[by_point[lo + i]]
+            A = Z[i]
             Sb = S[s, s]  # the observation with itself: the upper triangle of its symmetric block
             for c1 in range(p):
                 z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
                 for c2 in range(c1, p):
                     Sb[c1, c2] += z0 * A[0, c2] + z1 * A[1, c2] + z2 * A[2, c2]
-            for e2 in range(e1 + 1, hi):
-                B = Zs[by_point[e2]]
-                Sb = S[s, station_of[by_point[e2]]]
+            for i2 in range(i + 1, hi - lo):
+                B = Z[i2]
+                Sb = S[s, station_of[by_point[lo + i2]]]
                 for c1 in range(p):
                     z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
                     for c2 in range(p):
@@ -342,33 +362,23 @@ def schur_pairs(Zs, Zg, station_of, by_point, point_start, p, m, S, SG, GG):
                 z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
                 for c2 in range(g):
                     SG[s, c1, c2] += z0 * Zg[j, 0, c2] + z1 * Zg[j, 1, c2] + z2 * Zg[j, 2, c2]
-        if hi > lo:
-            for c1 in range(g):
-                for c2 in range(g):
-                    GG[c1, c2] += Zg[j, 0, c1] * Zg[j, 0, c2] + Zg[j, 1, c1] * Zg[j, 1, c2] + \
-                        Zg[j, 2, c1] * Zg[j, 2, c2]
+                b[p * s + c1] -= z0 * y[0] + z1 * y[1] + z2 * y[2]
+        for c1 in range(g):
+            for c2 in range(g):
+                GG[c1, c2] += Zg[j, 0, c1] * Zg[j, 0, c2] + Zg[j, 1, c1] * Zg[j, 1, c2] + Zg[j, 2, c1] * Zg[j, 2, c2]
+            b[gb + c1] -= Zg[j, 0, c1] * y[0] + Zg[j, 1, c1] * y[1] + Zg[j, 2, c1] * y[2]
+    return Linv, bp, Zg, active
 
 
 @numba.njit(**_JIT)
-def schur_rhs(G, Jr, Linv, bp, station_of, point_of, p, m, b):
-    """Subtract the eliminated points' terms from the reduced right-hand side b:
-    ``Z_o^T y_j = Jr_o^T G_o^T y_j`` of every observation, with ``y_j = L_j^-1 b_j``."""
-    n, q = Jr.shape[0], Jr.shape[2]
-    n_points = bp.shape[0]
-    y = np.empty((n_points, 3))
-    for j in range(n_points):
-        for a in range(3):
-            y[j, a] = Linv[j, a, 0] * bp[j, 0] + Linv[j, a, 1] * bp[j, 1] + Linv[j, a, 2] * bp[j, 2]
-    gb = p * m
+def station_z(Jp, Jr, Linv, point_of, p):
+    """``Zs_o = L_j^-1 Jp_o^T Jr_o[:, :p]`` (n, 3, p) of every observation (the station columns of
+    ``Z_o``, as :func:`reduce_points` forms them point by point)."""
+    n = Jp.shape[0]
+    Zs = np.empty((n, 3, p))
     for o in range(n):
-        j = point_of[o]
-        w0 = G[o, 0, 0] * y[j, 0] + G[o, 1, 0] * y[j, 1] + G[o, 2, 0] * y[j, 2]
-        w1 = G[o, 0, 1] * y[j, 0] + G[o, 1, 1] * y[j, 1] + G[o, 2, 1] * y[j, 2]
-        base = p * station_of[o]
-        for c in range(p):
-            b[base + c] -= Jr[o, 0, c] * w0 + Jr[o, 1, c] * w1
-        for c in range(p, q):
-            b[gb + c - p] -= Jr[o, 0, c] * w0 + Jr[o, 1, c] * w1
+        _station_z(Linv[point_of[o]], Jp, Jr, o, p, Zs[o])
+    return Zs
 
 
 @numba.njit(**_JIT)

@@ -13,9 +13,12 @@ The unknowns are split in two:
 All inputs are *whitened* (each observation pre-multiplied by the inverse
 Cholesky factor of its covariance), so every normal matrix is ``J^T J``.
 Observations are stored station-major, so that each station's rows form one
-contiguous block and its products are single matrix multiplications; the
-products between two stations are formed once per pair of stations over
-their common points (no Python loop over observations).
+contiguous block and its direct terms are single matrix multiplications.  The
+elimination of the points, the back-substitution and the covariances and
+leverages run point by point in compiled kernels (:mod:`pipeline.core.kernels`),
+which accumulate the station blocks of the Schur complement in a contiguous
+(m, m, p, p) array; the further solves (:func:`solve_more`) are one matrix
+product per station.
 
 Notation per observation o (station s, point j, both 2-row blocks):
 ``Jr_o`` (2, q) derivatives by the station's and the global parameters
@@ -30,7 +33,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
-import scipy.sparse as sp
 
 from . import kernels
 
@@ -78,18 +80,14 @@ class Topology:
         self.station_start = np.searchsorted(self.station, np.arange(self.n_stations + 1))
         es = self.station[self.elim]
         self.elim_station_start = np.searchsorted(es, np.arange(self.n_stations + 1))
-        n_elim = len(self.elim)
-        # per-point / per-station sums through sparse indicator matrices
-        self.point_sum = sp.csr_matrix((np.ones(n_elim), (self.point[self.elim], np.arange(n_elim))),
-                                       shape=(self.n_points, n_elim))
-        self.station_sum = sp.csr_matrix((np.ones(n_elim), (self.station[self.elim], np.arange(n_elim))),
-                                         shape=(self.n_stations, n_elim))
         # the eliminated observations point by point (within a point in station order), for the kernels
         self.elim_station = np.ascontiguousarray(self.station[self.elim])
         self.elim_point = np.ascontiguousarray(self.point[self.elim])
         self.elim_by_point = np.argsort(self.elim_point, kind="stable")
         self.elim_point_start = np.searchsorted(self.elim_point[self.elim_by_point], np.arange(self.n_points + 1))
-        self._pairs()
+        ps, ss = self.elim_point[self.elim_by_point], self.elim_station[self.elim_by_point]
+        if np.any((ps[1:] == ps[:-1]) & (ss[1:] == ss[:-1])):
+            raise ValueError("a station observes a point more than once")
 
     def station_cols(self, s):
         """Reduced-system columns of station s followed by the global ones."""
@@ -100,30 +98,6 @@ class Topology:
         slot = self.reduced_slot[j]
         start = self.p * self.n_stations + self.g + 3 * slot
         return np.arange(start, start + 3)
-
-    def _pairs(self):
-        """Pairs (o, o') of eliminated observations of one point, grouped by station pair s < t."""
-        e = self.elim
-        order = np.lexsort((self.station[e], self.point[e]))
-        pts = self.point[e][order]
-        obs = np.arange(len(e))[order]  # positions within the eliminated list
-        first, second = [], []
-        for d in range(1, len(obs)):  # d-th neighbour in the point-sorted list: up to the most rays a point has
-            same = pts[:-d] == pts[d:]
-            if not same.any():
-                break
-            first.append(obs[:-d][same])
-            second.append(obs[d:][same])
-        a = np.concatenate(first) if first else np.zeros(0, np.int64)
-        b = np.concatenate(second) if second else np.zeros(0, np.int64)
-        sa, sb = self.station[e][a], self.station[e][b]
-        key = sa * self.n_stations + sb
-        srt = np.argsort(key, kind="stable")
-        a, b, key = a[srt], b[srt], key[srt]
-        cuts = np.flatnonzero(np.diff(key)) + 1
-        bounds = np.concatenate([[0], cuts, [len(key)]])
-        self.pair_groups = [(int(key[i] // self.n_stations), int(key[i] % self.n_stations), a[i:j], b[i:j])
-                            for i, j in zip(bounds[:-1], bounds[1:]) if j > i]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -163,11 +137,20 @@ class Reduced:
     Linv: np.ndarray  # (n_points, 3, 3) inverse Cholesky factors of the point blocks
     Jp: np.ndarray  # (n_elim, 2, 3) point Jacobians of the eliminated observations
     Jr: np.ndarray  # (n_elim, 2, q) their reduced-parameter Jacobians
-    Zs: np.ndarray  # (n_elim, 3, p) the station columns of Z_o (contiguous: the pair products gather its rows)
     Zg: np.ndarray  # (n_points, 3, g) per point, the sum of its observations' global columns
     bp: np.ndarray  # (n_points, 3) point right-hand sides
     x_reduced: np.ndarray
     x_points: np.ndarray
+    Zs: np.ndarray | None = None  # (n_elim, 3, p) the station columns of Z_o, formed by station_z when needed
+
+
+def station_z(topo: Topology, red: Reduced) -> np.ndarray:
+    """The station columns ``Zs_o = L_j^-1 Jp_o^T Jr_o[:, :p]`` of every eliminated observation (n_elim, 3, p),
+    formed on the first call and kept in ``red``: the precision and further solves need them, the iterations
+    do not (the reduction forms each point's while it eliminates the point)."""
+    if red.Zs is None:
+        red.Zs = kernels.station_z(red.Jp, red.Jr, red.Linv, topo.elim_point, topo.p)
+    return red.Zs
 
 
 def _add_block(R, rows, cols, M):
@@ -189,34 +172,30 @@ def _direct_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
         b[p * s:p * s + p] += t.station_b[s]
 
 
-def _point_blocks(topo: Topology, t: Terms):
-    """The eliminated observations' Jacobians, the point blocks' inverse Cholesky factors and Z_o
-    (:func:`pipeline.core.kernels.point_blocks`)."""
-    e = topo.elim
-    if len(e) == topo.n_obs:  # no reduced points: views, not copies
-        Jp, Jr, r = t.Jp, t.Jr, t.r
-    else:
-        Jp, Jr, r = t.Jp[e], t.Jr[e], t.r[e]
-    Linv, bp, G, Zs, Zg, active = kernels.point_blocks(Jp, Jr, r, np.ascontiguousarray(t.point_N, float),
-                                                       np.ascontiguousarray(t.point_b, float), topo.elim_by_point,
-                                                       topo.elim_point_start, topo.p)
-    return Jp, Jr, bp, active, Linv, G, Zs, Zg
-
-
-def _schur(topo: Topology, Jr, bp, Linv, G, Zs, Zg, R: np.ndarray, b: np.ndarray):
-    """Subtract the eliminated points' terms: every pair of a point's observations (their stations' block),
-    the stations' blocks with the globals, the globals' block, and the right-hand side
-    (:func:`pipeline.core.kernels.schur_pairs`, :func:`~pipeline.core.kernels.schur_rhs`).
+def _eliminate_points(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
+    """Subtract the eliminated points' terms from the reduced system (the Schur complement,
+    :func:`pipeline.core.kernels.reduce_points`): every pair of a point's observations (their stations'
+    block), the stations' blocks with the globals, the globals' block, and the right-hand side.
 
     A point's row block of ``Z`` is its stations' ``Zs_o`` side by side and, for the globals, the sum
     ``Zg_j`` of its observations' global parts; the pair products run over the station columns only
     (p x p per pair of a point's observations, not (p + g) squared).  The kernel sums the upper triangle
     of the station part (blocks s < u, and the upper triangles of the diagonal blocks); the lower one is
     its transpose.
+
+    Returns the eliminated observations' Jacobians, the points' right-hand sides, which points have
+    observations, the inverse Cholesky factors of their blocks and ``Zg`` per point.
     """
+    e = topo.elim
+    if len(e) == topo.n_obs:  # no reduced points: views, not copies
+        Jp, Jr, r = t.Jp, t.Jr, t.r
+    else:
+        Jp, Jr, r = t.Jp[e], t.Jr[e], t.r[e]
     p, m, g = topo.p, topo.n_stations, topo.g
     S, SG, GG = np.zeros((m, m, p, p)), np.zeros((m, p, g)), np.zeros((g, g))
-    kernels.schur_pairs(Zs, Zg, topo.elim_station, topo.elim_by_point, topo.elim_point_start, p, m, S, SG, GG)
+    Linv, bp, Zg, active = kernels.reduce_points(
+        Jp, Jr, r, np.ascontiguousarray(t.point_N, float), np.ascontiguousarray(t.point_b, float), topo.elim_station,
+        topo.elim_by_point, topo.elim_point_start, p, m, S, SG, GG, b)
     pm = p * m
     upper = S.transpose(0, 2, 1, 3).reshape(pm, pm)
     diagonal = np.arange(pm)
@@ -226,7 +205,7 @@ def _schur(topo: Topology, Jr, bp, Linv, G, Zs, Zg, R: np.ndarray, b: np.ndarray
     R[:pm, pm:pm + g] -= SG
     R[pm:pm + g, :pm] -= SG.T
     R[pm:pm + g, pm:pm + g] -= GG
-    kernels.schur_rhs(G, Jr, Linv, bp, topo.elim_station, topo.elim_point, p, m, b)
+    return Jp, Jr, bp, active, Linv, Zg
 
 
 def _reduced_point_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
@@ -255,8 +234,7 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     R = np.zeros((topo.dim, topo.dim))
     b = np.zeros(topo.dim)
     _direct_terms(topo, t, R, b)
-    Jp, Jr, bp, active, Linv, G, Zs, Zg = _point_blocks(topo, t)
-    _schur(topo, Jr, bp, Linv, G, Zs, Zg, R, b)
+    Jp, Jr, bp, active, Linv, Zg = _eliminate_points(topo, t, R, b)
     _reduced_point_terms(topo, t, R, b)
 
     # Jacobi-scaled Cholesky of the reduced system
@@ -272,7 +250,7 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     solved = kernels.back_substitute(Jp, Jr, Linv, bp, topo.elim_by_point, topo.elim_point_start, topo.elim_station,
                                      x_red, p, m)
     x_pts[active] = solved[active]
-    return Reduced(cho=cho, scale=scale, Linv=Linv, Jp=Jp, Jr=Jr, Zs=Zs, Zg=Zg, bp=bp, x_reduced=x_red, x_points=x_pts)
+    return Reduced(cho=cho, scale=scale, Linv=Linv, Jp=Jp, Jr=Jr, Zg=Zg, bp=bp, x_reduced=x_red, x_points=x_pts)
 
 
 def reduced_inverse(red: Reduced) -> np.ndarray:
@@ -309,7 +287,7 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     Csg = np.ascontiguousarray(C[:pm, pm:pm + g].reshape(m, p, g))
     Cgg = np.ascontiguousarray(C[pm:pm + g, pm:pm + g])
     h_elim = h if len(e) == topo.n_obs else np.zeros((len(e), 2, 2))
-    kernels.covariances_and_leverages(red.Zs, red.Zg, red.Jp, red.Jr, red.Linv, topo.elim_station, topo.elim_by_point,
+    kernels.covariances_and_leverages(station_z(topo, red), red.Zg, red.Jp, red.Jr, red.Linv, topo.elim_station, topo.elim_by_point,
                                       topo.elim_point_start, Cb, Csg, Cgg, p, points, leverage, cov, h_elim)
     if h_elim is not h:
         h[e] = h_elim
@@ -340,6 +318,7 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     """
     p, g, m = topo.p, topo.g, topo.n_stations
     e = topo.elim
+    Zs = station_z(topo, red)
     b = b_reduced.copy()
     for j in topo.reduced_points:
         b[topo.point_cols(j)] += bp[j]
@@ -350,7 +329,7 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     for s in range(m):  # sum over the station's observations of Zs_o' y_j(o)
         lo, hi = starts[s], starts[s + 1]
         if hi > lo:
-            b[p * s:p * s + p] -= red.Zs[lo:hi].reshape(-1, p).T @ y[point_of[lo:hi]].reshape(-1, r)
+            b[p * s:p * s + p] -= Zs[lo:hi].reshape(-1, p).T @ y[point_of[lo:hi]].reshape(-1, r)
     if g:  # and over the points of Zg_j' y_j
         b[p * m:p * m + g] -= red.Zg.reshape(-1, g).T @ y.reshape(-1, r)
     x_red = scipy.linalg.cho_solve(red.cho, b * red.scale[:, None], check_finite=False) * red.scale[:, None]
@@ -359,7 +338,7 @@ def solve_more(topo: Topology, red: Reduced, b_reduced: np.ndarray, bp: np.ndarr
     for s in range(m):  # a station sees a point once
         lo, hi = starts[s], starts[s + 1]
         if hi > lo:
-            w[point_of[lo:hi]] += (red.Zs[lo:hi].reshape(-1, p) @ x_red[p * s:p * s + p]).reshape(-1, 3, r)
+            w[point_of[lo:hi]] += (Zs[lo:hi].reshape(-1, p) @ x_red[p * s:p * s + p]).reshape(-1, 3, r)
     if g:
         w += np.matmul(red.Zg, x_red[p * m:p * m + g])
     x_pts = np.matmul(red.Linv.transpose(0, 2, 1), y - w)

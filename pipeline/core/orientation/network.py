@@ -33,6 +33,12 @@ UNMODELLED_ERROR = 3.0
 # attempt grows the whole block, 22 s each at 152 photographs); a start that oriented most of the block and
 # failed at its last stations is not followed by others at the same tolerance (the lens, not the start)
 INITIAL_PAIRS = 3
+# ... and only from a starting pair whose relative orientation explains at least this share of its common points:
+# a lens not calibrated leaves the pair's geometry sound (1,253 of 1,253 inliers at 43 px of distortion on the
+# digital block), a wrong interior orientation does not (7 of 73 with the principal distance ten times wrong on
+# cet-iasi, where going on at the wide tolerance grew a block of the wrong shape: its distances then disagreed by
+# a factor of four, and the message named the distances instead of the interior orientation)
+WIDENING_PAIR_INLIERS = 0.5
 
 
 @dataclass
@@ -141,10 +147,11 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
                      len(common), int(inl.sum()))
             grown = _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n, sigma_n,
                           threshold_px, rng, station_ids, widen_early=wider_px is not None)
+            grown["closure"] = grown.get("closure") and inl.mean() >= WIDENING_PAIR_INLIERS
             attempts.append(grown)
             if grown["error"] is None and grown["median_error"] < MAX_BLOCK_ERROR:
                 break
-            if wider_px is not None and grown.get("closure"):
+            if wider_px is not None and grown["closure"]:
                 # the block's own errors beyond a calibrated camera's: the lens, not the start or a weak
                 # station (whose pose a wide tolerance would let in wrong: then the caller starts again)
                 if grown["median_error"] > UNMODELLED_ERROR:
@@ -164,7 +171,7 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
             break
     complete = [g for g in attempts if g["error"] is None]
     if not complete:
-        raise max(attempts, key=lambda g: len(g["order"]))["error"]
+        raise _orientation_failure(attempts, station_ids)
     best = min(complete, key=lambda g: g["median_error"])
     if not best["median_error"] < MAX_BLOCK_ERROR:
         raise PipelineError(f"the block cannot be oriented consistently from the images (best median error "
@@ -181,6 +188,20 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
                     "one camera site only) and are left out; first: '%s'", len(missing),
                     np.degrees(MIN_RAY_ANGLE), point_ids[missing[0]])
     return InitialValues(R=best["R"], C=best["C"], X=X, order=best["order"], pair=best["pair"], known=known)
+
+
+def _orientation_failure(attempts, station_ids) -> PipelineError:
+    """The error of a block no start oriented: the station every start stopped at, when they agree on one;
+    the block as a whole when each stopped at another (a wrong interior orientation fails so: with the
+    principal distance ten times wrong, cet-iasi's starts stopped at three different stations)."""
+    stopped = {g["error"].value for g in attempts}
+    furthest = max(attempts, key=lambda g: len(g["order"]))
+    if len(stopped) == 1 or None in stopped:
+        return furthest["error"]
+    names = ", ".join(f"'{v}'" for v in sorted(stopped))
+    return PipelineError(f"the block cannot be oriented consistently from the images (each start stopped at "
+                         f"another station: {names}; the furthest: {furthest['error'].message}); check the "
+                         "interior orientation and the sigmas", file="observations.csv")
 
 
 def _grow(pair, R2, t2, obs, interior, rays, dirs, by_station, s_idx, p_idx, m, n, sigma_n, threshold_px, rng,
