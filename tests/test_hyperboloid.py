@@ -216,12 +216,33 @@ def test_convergence_is_reported():
         hb.fit(X, iso(len(X)), max_iterations=0)
 
 
-def test_normal_sums_are_chunked_without_changing_them(monkeypatch):
-    """The normal equations summed over chunks of 7 points equal one sum (eq. 4.13)."""
-    X = surface_points(TRUE, 300, seed=10) + np.random.default_rng(10).normal(0, SIGMA, (300, 3))
-    whole = hb.fit(X, iso(len(X)))
-    monkeypatch.setattr(hb, "CHUNK", 7)
-    chunked = hb.fit(X, iso(len(X)))
-    np.testing.assert_allclose(chunked.params, whole.params, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(chunked.cov, whole.cov, rtol=1e-8)
-    np.testing.assert_allclose(hb.corrections(X, iso(len(X)), whole.params)[0], whole.corrections, atol=1e-9)
+def test_compiled_sums_and_corrections_equal_the_numpy_condition():
+    """The kernels' normal sums (eq. 4.13), correction step (eq. 4.10, 4.12) and converged corrections
+    against the same formulas written with :func:`condition` (the numpy reference), at a linearisation
+    away from the solution and with correlated covariances."""
+    rng = np.random.default_rng(10)
+    X = surface_points(TRUE, 300, seed=10) + rng.normal(0, SIGMA, (300, 3))
+    L = rng.normal(0, 0.3, (300, 3, 3)) * SIGMA + np.eye(3) * SIGMA
+    cov = np.matmul(L, L.transpose(0, 2, 1))
+    p = hb.fit(X, cov).params + np.array([0.01, -0.02, 0.03, 0.01, -0.05, 1e-4, -2e-4])
+    Xbar = X + rng.normal(0, SIGMA, X.shape)
+    e, B, A = hb.condition(Xbar, p)
+    w = e + np.einsum("ij,ij->i", B, X - Xbar)
+    SB = np.einsum("nij,nj->ni", cov, B)
+    G = np.einsum("ij,ij->i", B, SB)
+    N, C = hb._normal_sums(X, Xbar, cov, p)
+    np.testing.assert_allclose(N, (A / G[:, None]).T @ A, rtol=1e-12)
+    np.testing.assert_allclose(C, (A / G[:, None]).T @ w, rtol=1e-10, atol=1e-12 * np.abs(C).max())
+    delta = -np.linalg.solve(N, C)
+    lam = -(w + A @ delta) / G
+    moved = Xbar.copy()
+    ss = hb._correct(X, moved, cov, p, delta)
+    np.testing.assert_allclose(moved, X + SB * lam[:, None], rtol=0, atol=1e-12)
+    assert ss == pytest.approx(np.sum(lam * lam * G), rel=1e-12)
+    v, conv = hb.corrections(X, cov, p)
+    assert conv.converged
+    np.testing.assert_allclose(hb.condition(X + v, p)[0], 0.0, atol=1e-9)  # m^2: on the surface
+    # the smallest v'Wv that does so: v is along Sigma B' at the corrected point
+    _, Bv, _ = hb.condition(X + v, p)
+    SBv = np.einsum("nij,nj->ni", cov, Bv)
+    np.testing.assert_allclose(np.cross(v, SBv), 0.0, atol=1e-9 * np.abs(v).max() * np.abs(SBv).max())

@@ -15,9 +15,9 @@ The adjustment is the Gauss-Helmert model of eq. 4.8-4.13: one condition per poi
 coordinates as observations with their 3x3 covariance, the seven parameters unknown. At each
 iteration the condition is linearised at the current corrected points ``Xbar = X + v`` (so that
 the iterations converge to the least-squares solution, not only its first approximation); the
-normal equations are summed point by point (eq. 4.13) in chunks of :data:`CHUNK` points
-(:func:`_linearised_chunks`); one iteration keeps its linearisation (12 numbers per point) for the
-corrections, so that each iteration evaluates the condition once.
+normal equations are summed point by point (eq. 4.13) and the corrections formed point by point, in
+compiled kernels (:mod:`pipeline.core.kernels`; :func:`condition` is their numpy reference): nothing of
+the size of the points is stored between the two passes of an iteration.
 
 To be free of the singularity of (alpha, omega) at an axis along X, the adjustment runs in an
 internal frame whose z is the approximate axis (alpha, omega near 0 there); parameters and their
@@ -33,12 +33,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .convergence import Convergence
 
 from .covariance import numeric_jacobian
 
 PARAMETERS = ("X0", "Y0", "Z0", "r", "c", "alpha", "omega")
-CHUNK = 200_000  # points per block of the normal-equation sums (eq. 4.13)
 MAX_ITERATIONS = 50  # Gauss-Helmert iterations at most
 TOLERANCE = 1e-10  # Gauss-Helmert: largest parameter change, lengths relative to r, angles in rad
 STEP_UNIT = "largest parameter change of the last iteration: X0, Y0, Z0, r, c relative to r; alpha, omega in rad"
@@ -191,48 +191,26 @@ def _frame(axis: np.ndarray) -> np.ndarray:
     return np.stack([u, np.cross(a, u), a])
 
 
-def _chunks(n: int):
-    """Slices of at most :data:`CHUNK` of ``n`` points."""
-    for lo in range(0, n, CHUNK):
-        yield slice(lo, min(n, lo + CHUNK))
+def _axis_derivatives(p: np.ndarray):
+    """The axis n of eq. 4.5 and its derivatives by alpha and omega, each (3,)."""
+    alpha, omega = p[5], p[6]
+    n = axis_direction(alpha, omega)
+    dn_da = np.array([np.cos(alpha), np.sin(alpha) * np.sin(omega), -np.sin(alpha) * np.cos(omega)])
+    dn_do = np.array([0.0, -np.cos(alpha) * np.cos(omega), -np.cos(alpha) * np.sin(omega)])
+    return n, dn_da, dn_do
 
 
-def _linearised_chunks(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray):
-    """Eq. 4.8-4.9 linearised at the corrected points ``Xbar``, chunk by chunk (eq. 4.13).
-
-    Yields, per chunk, ``(sl, w, SB, A, G)``: the chunk's slice, the misclosure
-    ``w = e(Xbar) + B (X - Xbar)`` (n,), ``SB = Sigma B'`` (n, 3), A (n, 7) and ``G = B Sigma B'`` (n,).
-    """
-    for sl in _chunks(len(X)):
-        e, B, A = condition(Xbar[sl], p)
-        w = e + np.einsum("ij,ij->i", B, X[sl] - Xbar[sl])
-        S = cov[sl]
-        SB = S[:, :, 0] * B[:, 0:1]
-        SB += S[:, :, 1] * B[:, 1:2]
-        SB += S[:, :, 2] * B[:, 2:3]
-        yield sl, w, SB, A, np.einsum("ij,ij->i", B, SB)
+def _normal_sums(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray):
+    """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13, the condition linearised at the
+    corrected points ``Xbar`` (eq. 4.8, 4.9: ``w = e(Xbar) + B (X - Xbar)``, ``G = B Sigma B'``), point by
+    point (:func:`pipeline.core.kernels.gauss_helmert_normals`; :func:`condition` is its reference)."""
+    return kernels.gauss_helmert_normals(X, Xbar, cov, p, *_axis_derivatives(p))
 
 
-def _normal_sums(chunks):
-    """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13 over linearised chunks."""
-    N = np.zeros((7, 7))
-    C = np.zeros(7)
-    for _, w, _, A, G in chunks:
-        AG = A / G[:, None]
-        N += AG.T @ A
-        C += AG.T @ w
-    return N, C
-
-
-def _correct(X: np.ndarray, Xbar: np.ndarray, chunks, delta: np.ndarray) -> float:
-    """Eq. 4.12 for lambda and eq. 4.10 for v at the linearisation ``chunks`` (the normal sums'): updates
-    ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
-    ss = 0.0
-    for sl, w, SB, A, G in chunks:
-        lam = -(w + A @ delta) / G
-        Xbar[sl] = X[sl] + SB * lam[:, None]
-        ss += float(np.sum(lam * lam * G))
-    return ss
+def _correct(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray, delta: np.ndarray) -> float:
+    """Eq. 4.12 for lambda and eq. 4.10 for v, linearised at ``Xbar`` with the parameters before the step
+    ``delta``: updates ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
+    return kernels.gauss_helmert_correct(X, Xbar, cov, p, *_axis_derivatives(p), delta)
 
 
 def gauss_helmert(X: np.ndarray, cov: np.ndarray, start: np.ndarray, max_iterations: int = MAX_ITERATIONS,
@@ -265,19 +243,19 @@ def gauss_helmert(X: np.ndarray, cov: np.ndarray, start: np.ndarray, max_iterati
     p = np.asarray(start, float).copy()
     Xbar = X.copy()
     converged = False
+    X = np.ascontiguousarray(X, float)
+    cov = np.ascontiguousarray(cov, float)
     for it in range(1, max_iterations + 1):
-        chunks = list(_linearised_chunks(X, Xbar, cov, p))  # kept for the corrections: one linearisation
-        N, C = _normal_sums(chunks)
+        N, C = _normal_sums(X, Xbar, cov, p)
         delta = -np.linalg.solve(N, C)
+        ss = _correct(X, Xbar, cov, p, delta)
         p = p + delta
-        ss = _correct(X, Xbar, chunks, delta)
-        del chunks
         scale = np.array([p[3], p[3], p[3], p[3], p[3], 1.0, 1.0])  # lengths relative to the throat radius
         step = np.abs(delta) / np.abs(scale)
         if np.all(np.abs(delta) < tol * scale):
             converged = True
             break
-    N, _ = _normal_sums(_linearised_chunks(X, Xbar, cov, p))
+    N, _ = _normal_sums(X, Xbar, cov, p)
     convergence = Convergence(converged, it, max_iterations, float(step.max()),
                               f"every parameter change below {tol:g} ({STEP_UNIT})")
     return p, N, Xbar - X, ss, convergence
@@ -346,42 +324,27 @@ def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: 
     """The correction vectors v of eq. 4.10 for fixed parameters.
 
     The smallest ``v' W v`` that puts ``X + v`` on the surface (``v = Sigma B' lambda``, iterated
-    at the corrected point, chunk by chunk, each point until it moves less than
-    :data:`CORRECTION_TOLERANCE`).
+    at the corrected point, each point until it moves less than :data:`CORRECTION_TOLERANCE`;
+    :func:`pipeline.core.kernels.surface_corrections`).
 
     Parameters
     ----------
     X : (n, 3) ndarray, m
     cov : (n, 3, 3) ndarray, m^2
     params : (7,) ndarray, as :attr:`Fit.params`
-    iterations : int, per chunk at most
+    iterations : int, per point at most
 
     Returns
     -------
     v : (n, 3) ndarray, m
-    convergence : Convergence, ``last_step`` the largest change of a corrected point (m) in the
-        last iteration of any chunk, ``iterations`` the most any chunk took
+    convergence : Convergence, ``last_step`` the largest change of a corrected point (m) in its last
+        iteration, ``iterations`` the most any point took
     """
-    X = np.asarray(X, float)
-    v = np.zeros_like(X)
-    converged, used, last = True, 0, 0.0
-    for sl in _chunks(len(X)):
-        Xbar = X[sl].copy()
-        todo = np.arange(len(Xbar))  # the points still moving (a few far off the surface converge slowest)
-        for it in range(1, iterations + 1):
-            Xo, So = X[sl][todo], cov[sl][todo]
-            e, B, _ = condition(Xbar[todo], params)
-            w = e + np.einsum("ij,ij->i", B, Xo - Xbar[todo])
-            SB = np.einsum("nij,nj->ni", So, B)
-            new = Xo - SB * (w / np.einsum("ni,ni->n", B, SB))[:, None]
-            moved = np.abs(new - Xbar[todo]).max(axis=1)
-            Xbar[todo] = new
-            step = float(moved.max(initial=0.0))
-            todo = todo[moved >= CORRECTION_TOLERANCE]
-            if len(todo) == 0:
-                break
-        converged, used, last = converged and len(todo) == 0, max(used, it), max(last, step)
-        v[sl] = Xbar - X[sl]
+    X = np.ascontiguousarray(X, float)
+    v, used, last, converged = kernels.surface_corrections(X, np.ascontiguousarray(cov, float),
+                                                           np.asarray(params, float),
+                                                           _axis_derivatives(params)[0], CORRECTION_TOLERANCE,
+                                                           iterations)
     criterion = f"largest change of a corrected point below {CORRECTION_TOLERANCE:g} m"
     return v, Convergence(converged, used, iterations, last, criterion)
 

@@ -134,6 +134,43 @@ def _adjusted(mx, my, px, py, xp, yp, k1, k2, k3, p1, p2, tol, iterations):
 
 
 @numba.njit(**_JIT)
+def _computed_side(xb, yb, d00, d01, d11, Ja, J_pp, s, per_station_pp, base, terms, per_camera, dcoef, J):
+    """Into J (2, 11 + g): the derivatives of the computed side of eq. 3.1, (m/n) minus the correction, by
+    the station's DLT parameters (with the principal point's dependence on them, per-station interior) and
+    by the globals of the observation's camera (its block from ``base``); (xb, yb) is the adjusted point
+    relative to the principal point, d00, d01, d11 the correction's derivatives by the principal point."""
+    n_terms = terms.shape[0]
+    # derivatives of the correction by K1..P2 (distortion.coefficient_derivatives)
+    r2 = xb * xb + yb * yb
+    r4 = r2 * r2
+    xr2, yr2 = xb * r2, yb * r2
+    dcoef[0, 0], dcoef[0, 1], dcoef[0, 2] = xr2, xr2 * r2, xr2 * r4
+    dcoef[1, 0], dcoef[1, 1], dcoef[1, 2] = yr2, yr2 * r2, yr2 * r4
+    dcoef[0, 3] = r2 + 2 * xb * xb
+    dcoef[0, 4] = 2 * xb * yb
+    dcoef[1, 3] = dcoef[0, 4]
+    dcoef[1, 4] = r2 + 2 * yb * yb
+    for c in range(J.shape[1]):
+        J[0, c] = 0.0
+        J[1, c] = 0.0
+    for c in range(11):
+        if per_station_pp:
+            J[0, c] = Ja[0, c] - (d00 * J_pp[s, 0, c] + d01 * J_pp[s, 1, c])
+            J[1, c] = Ja[1, c] - (d01 * J_pp[s, 0, c] + d11 * J_pp[s, 1, c])
+        else:
+            J[0, c] = Ja[0, c]
+            J[1, c] = Ja[1, c]
+    for t in range(n_terms):
+        J[0, base + t] = -dcoef[0, terms[t]]
+        J[1, base + t] = -dcoef[1, terms[t]]
+    if per_camera:
+        J[0, base + n_terms + 1] = -d00
+        J[1, base + n_terms + 1] = -d01
+        J[0, base + n_terms + 2] = -d01
+        J[1, base + n_terms + 2] = -d11
+
+
+@numba.njit(**_JIT)
 def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms, per_camera,
                         block, g, adjusted, tol, iterations):
     """Whitened residuals (n, 2) and Jacobians by the station's and the global parameters (n, 2, 11 + g)
@@ -152,9 +189,8 @@ def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_
     """
     n = station.shape[0]
     q = 11 + g
-    n_terms = terms.shape[0]
     r = np.empty((n, 2))
-    Jr = np.zeros((n, 2, q))
+    Jr = np.empty((n, 2, q))  # every entry written
     Jp = np.empty((n, 2, 3))
     Ja = np.empty((2, 11))
     JX = np.empty((2, 3))
@@ -176,37 +212,8 @@ def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_
             lx, ly = mx, my
             dx, dy, d00, d01, d11 = _correction(lx, ly, xp, yp, k1, k2, k3, p1, p2)
             ex, ey = mx + dx - x, my + dy - y
-        # derivatives of the correction by K1..P2 at l (distortion.coefficient_derivatives)
-        xb, yb = lx - xp, ly - yp
-        r2 = xb * xb + yb * yb
-        r4 = r2 * r2
-        xr2, yr2 = xb * r2, yb * r2
-        dcoef[0, 0], dcoef[0, 1], dcoef[0, 2] = xr2, xr2 * r2, xr2 * r4
-        dcoef[1, 0], dcoef[1, 1], dcoef[1, 2] = yr2, yr2 * r2, yr2 * r4
-        dcoef[0, 3] = r2 + 2 * xb * xb
-        dcoef[0, 4] = 2 * xb * yb
-        dcoef[1, 3] = dcoef[0, 4]
-        dcoef[1, 4] = r2 + 2 * yb * yb
-        # the computed side's Jacobian: (m/n) minus the correction
-        for c in range(q):
-            J[0, c] = 0.0
-            J[1, c] = 0.0
-        for c in range(11):
-            if per_station_pp:
-                J[0, c] = Ja[0, c] - (d00 * J_pp[s, 0, c] + d01 * J_pp[s, 1, c])
-                J[1, c] = Ja[1, c] - (d01 * J_pp[s, 0, c] + d11 * J_pp[s, 1, c])
-            else:
-                J[0, c] = Ja[0, c]
-                J[1, c] = Ja[1, c]
-        base = 11 + cam * block
-        for t in range(n_terms):
-            J[0, base + t] = -dcoef[0, terms[t]]
-            J[1, base + t] = -dcoef[1, terms[t]]
-        if per_camera:
-            J[0, base + n_terms + 1] = -d00
-            J[1, base + n_terms + 1] = -d01
-            J[0, base + n_terms + 2] = -d01
-            J[1, base + n_terms + 2] = -d11
+        _computed_side(lx - xp, ly - yp, d00, d01, d11, Ja, J_pp, s, per_station_pp, 11 + cam * block, terms,
+                       per_camera, dcoef, J)
         W = whiten[o]
         r[o, 0] = W[0, 0] * ex + W[0, 1] * ey
         r[o, 1] = W[1, 0] * ex + W[1, 1] * ey
@@ -282,6 +289,37 @@ def _station_z(Li, Jp, Jr, o, p, Z):
 
 
 @numba.njit(**_JIT)
+def _subtract_point(Z, k, station_of, by_point, lo, Zgj, y, p, gb, S, SG, GG, b):
+    """One point's terms of the Schur complement (:func:`reduce_points`): its k observations' ``Zs`` in
+    Z[:k], ``Zg_j``, ``y = L_j^-1 b_j``."""
+    g = Zgj.shape[1]
+    for i in range(k):
+        s = station_of[by_point[lo + i]]
+        A = Z[i]
+        Sb = S[s, s]  # the observation with itself: the upper triangle of its symmetric block
+        for c1 in range(p):
+            z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
+            for c2 in range(c1, p):
+                Sb[c1, c2] += z0 * A[0, c2] + z1 * A[1, c2] + z2 * A[2, c2]
+        for i2 in range(i + 1, k):
+            B = Z[i2]
+            Sb = S[s, station_of[by_point[lo + i2]]]
+            for c1 in range(p):
+                z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
+                for c2 in range(p):
+                    Sb[c1, c2] += z0 * B[0, c2] + z1 * B[1, c2] + z2 * B[2, c2]
+        for c1 in range(p):
+            z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
+            for c2 in range(g):
+                SG[s, c1, c2] += z0 * Zgj[0, c2] + z1 * Zgj[1, c2] + z2 * Zgj[2, c2]
+            b[p * s + c1] -= z0 * y[0] + z1 * y[1] + z2 * y[2]
+    for c1 in range(g):
+        for c2 in range(g):
+            GG[c1, c2] += Zgj[0, c1] * Zgj[0, c2] + Zgj[1, c1] * Zgj[1, c2] + Zgj[2, c1] * Zgj[2, c2]
+        b[gb + c1] -= Zgj[0, c1] * y[0] + Zgj[1, c1] * y[1] + Zgj[2, c1] * y[2]
+
+
+@numba.njit(**_JIT)
 def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, S, SG, GG, b):
     """Eliminate every point from the normal equations, point by point (eq. 2.11 / 3.6).
 
@@ -343,30 +381,7 @@ def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start
                 Zg[j, 0, c] += g00 * j0 + g01 * j1
                 Zg[j, 1, c] += g10 * j0 + g11 * j1
                 Zg[j, 2, c] += g20 * j0 + g21 * j1
-        for i in range(hi - lo):
-            s = station_of[by_point[lo + i]]
-            A = Z[i]
-            Sb = S[s, s]  # the observation with itself: the upper triangle of its symmetric block
-            for c1 in range(p):
-                z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
-                for c2 in range(c1, p):
-                    Sb[c1, c2] += z0 * A[0, c2] + z1 * A[1, c2] + z2 * A[2, c2]
-            for i2 in range(i + 1, hi - lo):
-                B = Z[i2]
-                Sb = S[s, station_of[by_point[lo + i2]]]
-                for c1 in range(p):
-                    z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
-                    for c2 in range(p):
-                        Sb[c1, c2] += z0 * B[0, c2] + z1 * B[1, c2] + z2 * B[2, c2]
-            for c1 in range(p):
-                z0, z1, z2 = A[0, c1], A[1, c1], A[2, c1]
-                for c2 in range(g):
-                    SG[s, c1, c2] += z0 * Zg[j, 0, c2] + z1 * Zg[j, 1, c2] + z2 * Zg[j, 2, c2]
-                b[p * s + c1] -= z0 * y[0] + z1 * y[1] + z2 * y[2]
-        for c1 in range(g):
-            for c2 in range(g):
-                GG[c1, c2] += Zg[j, 0, c1] * Zg[j, 0, c2] + Zg[j, 1, c1] * Zg[j, 1, c2] + Zg[j, 2, c1] * Zg[j, 2, c2]
-            b[gb + c1] -= Zg[j, 0, c1] * y[0] + Zg[j, 1, c1] * y[1] + Zg[j, 2, c1] * y[2]
+        _subtract_point(Z, hi - lo, station_of, by_point, lo, Zg[j], y, p, gb, S, SG, GG, b)
     return Linv, bp, Zg, active
 
 
@@ -426,6 +441,100 @@ def back_substitute(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduc
 
 
 @numba.njit(**_JIT)
+def _cross_products(Zs, Zg, station_of, by_point, lo, hi, j, Cb, Csg, Cgg, p, V, U, inner):
+    """Point j's ``U_j = Z_j C[:, globals]`` (3 x g), ``V_o = Z_j C[:, station of o]`` (3 x p) of each of
+    its observations and ``inner = I + Z_j C Z_j^T`` (into the work arrays U, V, inner)."""
+    g = Zg.shape[2]
+    for a in range(3):  # U_j = Zg_j Cgg + sum_o Zs_o Csg[s(o)]
+        for c in range(g):
+            acc = 0.0
+            for k in range(g):
+                acc += Zg[j, a, k] * Cgg[k, c]
+            U[a, c] = acc
+    for e in range(lo, hi):
+        o = by_point[e]
+        s = station_of[o]
+        for a in range(3):
+            for k in range(p):
+                z = Zs[o, a, k]
+                for c in range(g):
+                    U[a, c] += z * Csg[s, k, c]
+    for i in range(hi - lo):  # V_o = Zg_j Csg[s]^T + sum_o' Zs_o' C[s', s]
+        s = station_of[by_point[lo + i]]
+        for a in range(3):
+            for c in range(p):
+                acc = 0.0
+                for k in range(g):
+                    acc += Zg[j, a, k] * Csg[s, c, k]
+                V[i, a, c] = acc
+        for e2 in range(lo, hi):
+            o2 = by_point[e2]
+            Cblk = Cb[station_of[o2], s]
+            for a in range(3):
+                for k in range(p):
+                    z = Zs[o2, a, k]
+                    for c in range(p):
+                        V[i, a, c] += z * Cblk[k, c]
+    for a in range(3):  # inner = I + sum_o V_o Zs_o^T + U_j Zg_j^T
+        for b in range(3):
+            acc = 1.0 if a == b else 0.0
+            for k in range(g):
+                acc += U[a, k] * Zg[j, b, k]
+            inner[a, b] = acc
+    for i in range(hi - lo):
+        o = by_point[lo + i]
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for k in range(p):
+                    acc += V[i, a, k] * Zs[o, b, k]
+                inner[a, b] += acc
+
+
+@numba.njit(**_JIT)
+def _leverage(Jp, Jr, Li, o, s, Vo, U, inner, Cb, Csg, Cgg, p, ho, G, JC, D):
+    """The 2 x 2 leverage ``h_o`` of observation o (station s) into ho; G, JC, D are work arrays."""
+    g = U.shape[1]
+    q = p + g
+    for a in range(3):
+        for r in range(2):
+            G[a, r] = Li[a, 0] * Jp[o, r, 0] + Li[a, 1] * Jp[o, r, 1] + Li[a, 2] * Jp[o, r, 2]
+    for r in range(2):  # JC = Jr_o C[own, own]
+        for c in range(p):
+            acc = 0.0
+            for k in range(p):
+                acc += Jr[o, r, k] * Cb[s, s, k, c]
+            for k in range(g):
+                acc += Jr[o, r, p + k] * Csg[s, c, k]
+            JC[r, c] = acc
+        for c in range(g):
+            acc = 0.0
+            for k in range(p):
+                acc += Jr[o, r, k] * Csg[s, k, c]
+            for k in range(g):
+                acc += Jr[o, r, p + k] * Cgg[k, c]
+            JC[r, p + c] = acc
+    # D = JC / 2 - G_o^T [V_o U_j]  (G_o is 3 x 2: its transpose maps the point's 3 rows to 2)
+    for r in range(2):
+        for c in range(p):
+            D[r, c] = 0.5 * JC[r, c] - (G[0, r] * Vo[0, c] + G[1, r] * Vo[1, c] + G[2, r] * Vo[2, c])
+        for c in range(g):
+            D[r, p + c] = 0.5 * JC[r, p + c] - (G[0, r] * U[0, c] + G[1, r] * U[1, c] + G[2, r] * U[2, c])
+    for r in range(2):
+        for t in range(2):
+            acc = 0.0  # G^T inner G
+            for a in range(3):
+                for b in range(3):
+                    acc += G[a, r] * inner[a, b] * G[b, t]
+            dj = 0.0
+            jd = 0.0
+            for c in range(q):
+                dj += D[r, c] * Jr[o, t, c]
+                jd += D[t, c] * Jr[o, r, c]
+            ho[r, t] = acc + dj + jd
+
+
+@numba.njit(**_JIT)
 def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_start, Cb, Csg, Cgg, p,
                               want_points, want_leverage, cov, h):
     """Point covariances ``L^-T inner L^-1`` and observation leverages ``h_o`` (2 x 2), in whitened units,
@@ -445,7 +554,6 @@ def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_
     """
     n_points = point_start.shape[0] - 1
     g = Zg.shape[2]
-    q = p + g
     kmax = 0
     for j in range(n_points):
         kmax = max(kmax, point_start[j + 1] - point_start[j])
@@ -453,109 +561,141 @@ def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_
     U = np.empty((3, g))
     inner = np.empty((3, 3))
     T = np.empty((3, 3))
-    JC = np.empty((2, q))
-    D = np.empty((2, q))
     G = np.empty((3, 2))
+    JC = np.empty((2, p + g))
+    D = np.empty((2, p + g))
     for j in range(n_points):
         lo, hi = point_start[j], point_start[j + 1]
         if hi == lo:
             continue
-        # U_j = Zg_j Cgg + sum_o Zs_o Csg[s(o)]
-        for a in range(3):
-            for c in range(g):
-                acc = 0.0
-                for k in range(g):
-                    acc += Zg[j, a, k] * Cgg[k, c]
-                U[a, c] = acc
-        for e in range(lo, hi):
-            o = by_point[e]
-            s = station_of[o]
-            for a in range(3):
-                for k in range(p):
-                    z = Zs[o, a, k]
-                    for c in range(g):
-                        U[a, c] += z * Csg[s, k, c]
-        # V_o = Zg_j Csg[s]^T + sum_o' Zs_o' C[s', s]
-        for i in range(hi - lo):
-            s = station_of[by_point[lo + i]]
-            for a in range(3):
-                for c in range(p):
-                    acc = 0.0
-                    for k in range(g):
-                        acc += Zg[j, a, k] * Csg[s, c, k]
-                    V[i, a, c] = acc
-            for e2 in range(lo, hi):
-                o2 = by_point[e2]
-                Cblk = Cb[station_of[o2], s]
-                for a in range(3):
-                    for k in range(p):
-                        z = Zs[o2, a, k]
-                        for c in range(p):
-                            V[i, a, c] += z * Cblk[k, c]
-        # inner = I + sum_o V_o Zs_o^T + U_j Zg_j^T
-        for a in range(3):
-            for b in range(3):
-                acc = 1.0 if a == b else 0.0
-                for k in range(g):
-                    acc += U[a, k] * Zg[j, b, k]
-                inner[a, b] = acc
-        for i in range(hi - lo):
-            o = by_point[lo + i]
-            for a in range(3):
-                for b in range(3):
-                    acc = 0.0
-                    for k in range(p):
-                        acc += V[i, a, k] * Zs[o, b, k]
-                    inner[a, b] += acc
+        _cross_products(Zs, Zg, station_of, by_point, lo, hi, j, Cb, Csg, Cgg, p, V, U, inner)
+        Li = Linv[j]
         if want_points:  # L^-T inner L^-1
-            Li = Linv[j]
             for a in range(3):
                 for b in range(3):
                     T[a, b] = inner[a, 0] * Li[0, b] + inner[a, 1] * Li[1, b] + inner[a, 2] * Li[2, b]
             for a in range(3):
                 for b in range(3):
                     cov[j, a, b] = Li[0, a] * T[0, b] + Li[1, a] * T[1, b] + Li[2, a] * T[2, b]
-        if not want_leverage:
-            continue
-        for i in range(hi - lo):
-            o = by_point[lo + i]
-            s = station_of[o]
-            for a in range(3):
-                for r in range(2):
-                    G[a, r] = Linv[j, a, 0] * Jp[o, r, 0] + Linv[j, a, 1] * Jp[o, r, 1] + Linv[j, a, 2] * Jp[o, r, 2]
-            # JC = Jr_o C[own, own]
-            for r in range(2):
-                for c in range(p):
-                    acc = 0.0
-                    for k in range(p):
-                        acc += Jr[o, r, k] * Cb[s, s, k, c]
-                    for k in range(g):
-                        acc += Jr[o, r, p + k] * Csg[s, c, k]
-                    JC[r, c] = acc
-                for c in range(g):
-                    acc = 0.0
-                    for k in range(p):
-                        acc += Jr[o, r, k] * Csg[s, k, c]
-                    for k in range(g):
-                        acc += Jr[o, r, p + k] * Cgg[k, c]
-                    JC[r, p + c] = acc
-            # D = JC / 2 - G_o^T [V_o U_j]  (G_o is 3 x 2: its transpose maps the point's 3 rows to 2)
-            for r in range(2):
-                for c in range(p):
-                    D[r, c] = 0.5 * JC[r, c] - (G[0, r] * V[i, 0, c] + G[1, r] * V[i, 1, c]
-                                                + G[2, r] * V[i, 2, c])
-                for c in range(g):
-                    D[r, p + c] = 0.5 * JC[r, p + c] - (G[0, r] * U[0, c] + G[1, r] * U[1, c]
-                                                        + G[2, r] * U[2, c])
-            for r in range(2):
-                for t in range(2):
-                    acc = 0.0  # G^T inner G
-                    for a in range(3):
-                        for b in range(3):
-                            acc += G[a, r] * inner[a, b] * G[b, t]
-                    dj = 0.0
-                    jd = 0.0
-                    for c in range(q):
-                        dj += D[r, c] * Jr[o, t, c]
-                        jd += D[t, c] * Jr[o, r, c]
-                    h[o, r, t] = acc + dj + jd
+        if want_leverage:
+            for i in range(hi - lo):
+                o = by_point[lo + i]
+                _leverage(Jp, Jr, Li, o, station_of[o], V[i], U, inner, Cb, Csg, Cgg, p, h[o], G, JC, D)
+
+
+# ---------------------------------------------------------------------------------------------
+# the hyperboloid's Gauss-Helmert adjustment (pipeline.core.hyperboloid, eq. 4.6-4.13)
+
+
+@numba.njit(**_JIT)
+def _shape_constants(p, n, dn_da, dn_do):
+    """Per-adjustment constants of eq. 4.6 and 4.9, as scalars: X0 (3), r, k = 1 + r^2 / c^2, 2r / c^2,
+    2r^2 / c^3, the axis n and its derivatives by alpha and omega (3 each)."""
+    r, c = p[3], p[4]
+    return (p[0], p[1], p[2], r, 1.0 + r * r / (c * c), 2.0 * r / (c * c), 2.0 * r * r / (c * c * c),
+            n[0], n[1], n[2], dn_da[0], dn_da[1], dn_da[2], dn_do[0], dn_do[1], dn_do[2])
+
+
+@numba.njit(**_JIT)
+def _surface(y0, y1, y2, K):
+    """Eq. 4.6 at (y0, y1, y2) with the constants K of :func:`_shape_constants`: e, de/dX (B), z and
+    S = X - X0 (for the angle derivatives)."""
+    s0, s1, s2 = y0 - K[0], y1 - K[1], y2 - K[2]
+    r, k, n0, n1, n2 = K[3], K[4], K[7], K[8], K[9]
+    z = s0 * n0 + s1 * n1 + s2 * n2
+    e = s0 * s0 + s1 * s1 + s2 * s2 - r * r - k * z * z
+    return e, 2.0 * s0 - 2.0 * k * z * n0, 2.0 * s1 - 2.0 * k * z * n1, 2.0 * s2 - 2.0 * k * z * n2, z, s0, s1, s2
+
+
+@numba.njit(**_JIT)
+def _gauss_helmert_row(X, Xbar, cov, i, K):
+    """Point i's condition linearised at its corrected point (eq. 4.8, 4.9): the misclosure
+    ``w = e(Xbar) + B (X - Xbar)``, ``G = B Sigma B'``, ``Sigma B'`` (3) and A (7)."""
+    e, b0, b1, b2, z, s0, s1, s2 = _surface(Xbar[i, 0], Xbar[i, 1], Xbar[i, 2], K)
+    w = e + b0 * (X[i, 0] - Xbar[i, 0]) + b1 * (X[i, 1] - Xbar[i, 1]) + b2 * (X[i, 2] - Xbar[i, 2])
+    r, k = K[3], K[4]
+    a3 = -2.0 * r - K[5] * z * z
+    a4 = K[6] * z * z
+    a5 = -2.0 * k * z * (s0 * K[10] + s1 * K[11] + s2 * K[12])
+    a6 = -2.0 * k * z * (s0 * K[13] + s1 * K[14] + s2 * K[15])
+    sb0 = cov[i, 0, 0] * b0 + cov[i, 0, 1] * b1 + cov[i, 0, 2] * b2
+    sb1 = cov[i, 1, 0] * b0 + cov[i, 1, 1] * b1 + cov[i, 1, 2] * b2
+    sb2 = cov[i, 2, 0] * b0 + cov[i, 2, 1] * b1 + cov[i, 2, 2] * b2
+    G = b0 * sb0 + b1 * sb1 + b2 * sb2
+    return w, G, sb0, sb1, sb2, -b0, -b1, -b2, a3, a4, a5, a6
+
+
+@numba.njit(**_JIT)
+def gauss_helmert_normals(X, Xbar, cov, p, n, dn_da, dn_do):
+    """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13, linearised at ``Xbar``.
+
+    The upper triangle is summed (28 independent sums per point) and mirrored."""
+    K = _shape_constants(p, n, dn_da, dn_do)
+    N = np.zeros((7, 7))
+    C = np.zeros(7)
+    A = np.empty(7)
+    for i in range(X.shape[0]):
+        w, G, _, _, _, A[0], A[1], A[2], A[3], A[4], A[5], A[6] = _gauss_helmert_row(X, Xbar, cov, i, K)
+        inv = 1.0 / G
+        for a in range(7):
+            ag = A[a] * inv
+            C[a] += ag * w
+            for b in range(a, 7):
+                N[a, b] += ag * A[b]
+    for a in range(7):
+        for b in range(a):
+            N[a, b] = N[b, a]
+    return N, C
+
+
+@numba.njit(**_JIT)
+def gauss_helmert_correct(X, Xbar, cov, p, n, dn_da, dn_do, delta):
+    """Eq. 4.12 for lambda and eq. 4.10 for v with the linearisation at ``Xbar`` (parameters ``p``, before
+    the step ``delta``): ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
+    K = _shape_constants(p, n, dn_da, dn_do)
+    d0, d1, d2, d3, d4, d5, d6 = delta[0], delta[1], delta[2], delta[3], delta[4], delta[5], delta[6]
+    ss = 0.0
+    for i in range(X.shape[0]):
+        w, G, sb0, sb1, sb2, a0, a1, a2, a3, a4, a5, a6 = _gauss_helmert_row(X, Xbar, cov, i, K)
+        lam = -(w + a0 * d0 + a1 * d1 + a2 * d2 + a3 * d3 + a4 * d4 + a5 * d5 + a6 * d6) / G
+        Xbar[i, 0] = X[i, 0] + sb0 * lam
+        Xbar[i, 1] = X[i, 1] + sb1 * lam
+        Xbar[i, 2] = X[i, 2] + sb2 * lam
+        ss += lam * lam * G
+    return ss
+
+
+@numba.njit(**_JIT)
+def surface_corrections(X, cov, p, n, tol, iterations):
+    """The corrections v of eq. 4.10 for fixed parameters, point by point: ``v = Sigma B' lambda`` iterated at
+    the corrected point until it moves less than ``tol`` (at most ``iterations`` times).
+
+    Returns v (n, 3), the most iterations a point took, the largest last change of a point, and whether
+    every point converged."""
+    K = _shape_constants(p, n, n, n)
+    m = X.shape[0]
+    v = np.empty((m, 3))
+    used, last, converged = 0, 0.0, True
+    for i in range(m):
+        y0, y1, y2 = X[i, 0], X[i, 1], X[i, 2]
+        done = False
+        step = 0.0
+        it = 0
+        for it in range(1, iterations + 1):
+            e, b0, b1, b2, _, _, _, _ = _surface(y0, y1, y2, K)
+            w = e + b0 * (X[i, 0] - y0) + b1 * (X[i, 1] - y1) + b2 * (X[i, 2] - y2)
+            sb0 = cov[i, 0, 0] * b0 + cov[i, 0, 1] * b1 + cov[i, 0, 2] * b2
+            sb1 = cov[i, 1, 0] * b0 + cov[i, 1, 1] * b1 + cov[i, 1, 2] * b2
+            sb2 = cov[i, 2, 0] * b0 + cov[i, 2, 1] * b1 + cov[i, 2, 2] * b2
+            f = w / (b0 * sb0 + b1 * sb1 + b2 * sb2)
+            n0, n1, n2 = X[i, 0] - sb0 * f, X[i, 1] - sb1 * f, X[i, 2] - sb2 * f
+            step = max(abs(n0 - y0), abs(n1 - y1), abs(n2 - y2))
+            y0, y1, y2 = n0, n1, n2
+            if step < tol:
+                done = True
+                break
+        v[i, 0], v[i, 1], v[i, 2] = y0 - X[i, 0], y1 - X[i, 1], y2 - X[i, 2]
+        used = max(used, it)
+        last = max(last, step)
+        converged = converged and done
+    return v, used, last, converged

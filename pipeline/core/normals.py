@@ -287,8 +287,9 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     Csg = np.ascontiguousarray(C[:pm, pm:pm + g].reshape(m, p, g))
     Cgg = np.ascontiguousarray(C[pm:pm + g, pm:pm + g])
     h_elim = h if len(e) == topo.n_obs else np.zeros((len(e), 2, 2))
-    kernels.covariances_and_leverages(station_z(topo, red), red.Zg, red.Jp, red.Jr, red.Linv, topo.elim_station, topo.elim_by_point,
-                                      topo.elim_point_start, Cb, Csg, Cgg, p, points, leverage, cov, h_elim)
+    kernels.covariances_and_leverages(station_z(topo, red), red.Zg, red.Jp, red.Jr, red.Linv, topo.elim_station,
+                                      topo.elim_by_point, topo.elim_point_start, Cb, Csg, Cgg, p, points, leverage, cov,
+                                      h_elim)
     if h_elim is not h:
         h[e] = h_elim
     for j in topo.reduced_points:
