@@ -16,7 +16,7 @@ coordinates as observations with their 3x3 covariance, the seven parameters unkn
 iteration the condition is linearised at the current corrected points ``Xbar = X + v`` (so that
 the iterations converge to the least-squares solution, not only its first approximation); the
 normal equations are summed point by point (eq. 4.13) and the corrections formed point by point, in
-compiled kernels (:mod:`pipeline.core.kernels`; :func:`condition` is their numpy reference): nothing of
+compiled kernels (:mod:`pipeline.core.fit_kernels`; :func:`condition` is their numpy reference): nothing of
 the size of the points is stored between the two passes of an iteration.
 
 To be free of the singularity of (alpha, omega) at an axis along X, the adjustment runs in an
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels
+from . import fit_kernels
 from .convergence import Convergence
 
 from .covariance import numeric_jacobian
@@ -203,14 +203,14 @@ def _axis_derivatives(p: np.ndarray):
 def _normal_sums(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray):
     """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13, the condition linearised at the
     corrected points ``Xbar`` (eq. 4.8, 4.9: ``w = e(Xbar) + B (X - Xbar)``, ``G = B Sigma B'``), point by
-    point (:func:`pipeline.core.kernels.gauss_helmert_normals`; :func:`condition` is its reference)."""
-    return kernels.gauss_helmert_normals(X, Xbar, cov, p, *_axis_derivatives(p))
+    point (:func:`pipeline.core.fit_kernels.gauss_helmert_normals`; :func:`condition` is its reference)."""
+    return fit_kernels.gauss_helmert_normals(X, Xbar, cov, p, *_axis_derivatives(p))
 
 
 def _correct(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray, delta: np.ndarray) -> float:
     """Eq. 4.12 for lambda and eq. 4.10 for v, linearised at ``Xbar`` with the parameters before the step
     ``delta``: updates ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
-    return kernels.gauss_helmert_correct(X, Xbar, cov, p, *_axis_derivatives(p), delta)
+    return fit_kernels.gauss_helmert_correct(X, Xbar, cov, p, *_axis_derivatives(p), delta)
 
 
 def gauss_helmert(X: np.ndarray, cov: np.ndarray, start: np.ndarray, max_iterations: int = MAX_ITERATIONS,
@@ -325,7 +325,7 @@ def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: 
 
     The smallest ``v' W v`` that puts ``X + v`` on the surface (``v = Sigma B' lambda``, iterated
     at the corrected point, each point until it moves less than :data:`CORRECTION_TOLERANCE`;
-    :func:`pipeline.core.kernels.surface_corrections`).
+    :func:`pipeline.core.fit_kernels.surface_corrections`).
 
     Parameters
     ----------
@@ -341,7 +341,7 @@ def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: 
         iteration, ``iterations`` the most any point took
     """
     X = np.ascontiguousarray(X, float)
-    v, used, last, converged = kernels.surface_corrections(X, np.ascontiguousarray(cov, float),
+    v, used, last, converged = fit_kernels.surface_corrections(X, np.ascontiguousarray(cov, float),
                                                            np.asarray(params, float),
                                                            _axis_derivatives(params)[0], CORRECTION_TOLERANCE,
                                                            iterations)

@@ -24,10 +24,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-_JIT = dict(cache=True, nogil=True, fastmath=False)
+JIT = dict(cache=True, nogil=True, fastmath=False)  # the options of every kernel
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _project(a, X, s, j):
     """Eq. 2.2 for station s, point j: x, y, 1/den."""
     den = a[s, 8] * X[j, 0] + a[s, 9] * X[j, 1] + a[s, 10] * X[j, 2] + 1.0
@@ -37,7 +37,7 @@ def _project(a, X, s, j):
     return x, y, inv
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _fill_dlt_jacobians(a, X, s, j, x, y, inv, Ja, JX):
     """d(x, y)/d(a1..a11) into Ja (2, 11) and d(x, y)/d(X, Y, Z) into JX (2, 3) (eq. 2.6's B, B-bar)."""
     for c in range(11):
@@ -55,7 +55,7 @@ def _fill_dlt_jacobians(a, X, s, j, x, y, inv, Ja, JX):
     Ja[1, 7] = inv
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def dlt_image_terms(a, X, station, point, xy, whiten):
     """Whitened residuals (n, 2), Jacobians by the station's 11 parameters (n, 2, 11) and by the point
     (n, 2, 3) of eq. 2.2 (``DLTModel.image_terms``)."""
@@ -81,7 +81,7 @@ def dlt_image_terms(a, X, station, point, xy, whiten):
     return r, Jr, Jp
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _correction(lx, ly, xp, yp, k1, k2, k3, p1, p2):
     """Eq. 3.1's correction at (lx, ly) and its derivatives by the principal point (minus those by
     (lx, ly)), as ``distortion.correction_and_principal_point_derivatives``: dx, dy, d00, d01, d11."""
@@ -97,7 +97,7 @@ def _correction(lx, ly, xp, yp, k1, k2, k3, p1, p2):
     return dx, dy, d00, -cross, d11
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _adjusted(mx, my, px, py, xp, yp, k1, k2, k3, p1, p2, tol, iterations):
     """``selfcal.adjusted_coordinates`` for one image point: Newton's method on ``l + d(l) = projective``
     from the measured (mx, my); a step that does not reduce the misclosure is undone and the point stops.
@@ -133,7 +133,7 @@ def _adjusted(mx, my, px, py, xp, yp, k1, k2, k3, p1, p2, tol, iterations):
     return lx, ly, d00, d01, d11
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _computed_side(xb, yb, d00, d01, d11, Ja, J_pp, s, per_station_pp, base, terms, per_camera, dcoef, J):
     """Into J (2, 11 + g): the derivatives of the computed side of eq. 3.1, (m/n) minus the correction, by
     the station's DLT parameters (with the principal point's dependence on them, per-station interior) and
@@ -170,7 +170,7 @@ def _computed_side(xb, yb, d00, d01, d11, Ja, J_pp, s, per_station_pp, base, ter
         J[1, base + n_terms + 2] = -d11
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms, per_camera,
                         block, g, adjusted, tol, iterations):
     """Whitened residuals (n, 2) and Jacobians by the station's and the global parameters (n, 2, 11 + g)
@@ -240,7 +240,7 @@ def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_
 # the reduction over 3x3 point blocks (pipeline.core.normals)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _point_factor(Jp, r, point_N, point_b, by_point, lo, hi, j, Li, bpj, N):
     """Point j's normal block ``N_j = sum Jp^T Jp + point_N`` (into the work array N) and right-hand side
     ``sum Jp^T r + point_b`` (into bpj); the inverse of N_j's closed-form Cholesky factor into Li."""
@@ -272,7 +272,7 @@ def _point_factor(Jp, r, point_N, point_b, by_point, lo, hi, j, Li, bpj, N):
     Li[2, 0] = (l21 * l32 - l22 * l31) / (l11 * l22 * l33)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _station_z(Li, Jp, Jr, o, p, Z):
     """``Z = G_o Jr_o[:, :p]`` (3 x p) with ``G_o = L_j^-1 Jp_o^T``; returns G_o's six entries."""
     g00 = Li[0, 0] * Jp[o, 0, 0] + Li[0, 1] * Jp[o, 0, 1] + Li[0, 2] * Jp[o, 0, 2]
@@ -288,7 +288,7 @@ def _station_z(Li, Jp, Jr, o, p, Z):
     return g00, g01, g10, g11, g20, g21
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _subtract_point(Z, k, station_of, by_point, lo, Zgj, y, p, gb, S, SG, GG, b):
     """One point's terms of the Schur complement (:func:`reduce_points`): its k observations' ``Zs`` in
     Z[:k], ``Zg_j``, ``y = L_j^-1 b_j``."""
@@ -319,7 +319,7 @@ def _subtract_point(Z, k, station_of, by_point, lo, Zgj, y, p, gb, S, SG, GG, b)
         b[gb + c1] -= Zgj[0, c1] * y[0] + Zgj[1, c1] * y[1] + Zgj[2, c1] * y[2]
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, S, SG, GG, b):
     """Eliminate every point from the normal equations, point by point (eq. 2.11 / 3.6).
 
@@ -385,7 +385,7 @@ def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start
     return Linv, bp, Zg, active
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def station_z(Jp, Jr, Linv, point_of, p):
     """``Zs_o = L_j^-1 Jp_o^T Jr_o[:, :p]`` (n, 3, p) of every observation (the station columns of
     ``Z_o``, as :func:`reduce_points` forms them point by point)."""
@@ -396,7 +396,7 @@ def station_z(Jp, Jr, Linv, point_of, p):
     return Zs
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def back_substitute(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduced, p, m):
     """The points' corrections (eq. 2.12 / 3.8): ``dX_j = N_j^-1 (b_j - sum_o Jp_o^T Jr_o dx(o))`` with
     ``dx(o)`` the reduced solution's columns of observation o (its station's and the globals),
@@ -440,7 +440,7 @@ def back_substitute(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduc
 # covariances and leverages from the inverse of the reduced system (pipeline.core.normals)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _cross_products(Zs, Zg, station_of, by_point, lo, hi, j, Cb, Csg, Cgg, p, V, U, inner):
     """Point j's ``U_j = Z_j C[:, globals]`` (3 x g), ``V_o = Z_j C[:, station of o]`` (3 x p) of each of
     its observations and ``inner = I + Z_j C Z_j^T`` (into the work arrays U, V, inner)."""
@@ -491,7 +491,7 @@ def _cross_products(Zs, Zg, station_of, by_point, lo, hi, j, Cb, Csg, Cgg, p, V,
                 inner[a, b] += acc
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def _leverage(Jp, Jr, Li, o, s, Vo, U, inner, Cb, Csg, Cgg, p, ho, G, JC, D):
     """The 2 x 2 leverage ``h_o`` of observation o (station s) into ho; G, JC, D are work arrays."""
     g = U.shape[1]
@@ -534,7 +534,7 @@ def _leverage(Jp, Jr, Li, o, s, Vo, U, inner, Cb, Csg, Cgg, p, ho, G, JC, D):
             ho[r, t] = acc + dj + jd
 
 
-@numba.njit(**_JIT)
+@numba.njit(**JIT)
 def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_start, Cb, Csg, Cgg, p,
                               want_points, want_leverage, cov, h):
     """Point covariances ``L^-T inner L^-1`` and observation leverages ``h_o`` (2 x 2), in whitened units,
@@ -582,120 +582,3 @@ def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_
                 o = by_point[lo + i]
                 _leverage(Jp, Jr, Li, o, station_of[o], V[i], U, inner, Cb, Csg, Cgg, p, h[o], G, JC, D)
 
-
-# ---------------------------------------------------------------------------------------------
-# the hyperboloid's Gauss-Helmert adjustment (pipeline.core.hyperboloid, eq. 4.6-4.13)
-
-
-@numba.njit(**_JIT)
-def _shape_constants(p, n, dn_da, dn_do):
-    """Per-adjustment constants of eq. 4.6 and 4.9, as scalars: X0 (3), r, k = 1 + r^2 / c^2, 2r / c^2,
-    2r^2 / c^3, the axis n and its derivatives by alpha and omega (3 each)."""
-    r, c = p[3], p[4]
-    return (p[0], p[1], p[2], r, 1.0 + r * r / (c * c), 2.0 * r / (c * c), 2.0 * r * r / (c * c * c),
-            n[0], n[1], n[2], dn_da[0], dn_da[1], dn_da[2], dn_do[0], dn_do[1], dn_do[2])
-
-
-@numba.njit(**_JIT)
-def _surface(y0, y1, y2, K):
-    """Eq. 4.6 at (y0, y1, y2) with the constants K of :func:`_shape_constants`: e, de/dX (B), z and
-    S = X - X0 (for the angle derivatives)."""
-    s0, s1, s2 = y0 - K[0], y1 - K[1], y2 - K[2]
-    r, k, n0, n1, n2 = K[3], K[4], K[7], K[8], K[9]
-    z = s0 * n0 + s1 * n1 + s2 * n2
-    e = s0 * s0 + s1 * s1 + s2 * s2 - r * r - k * z * z
-    return e, 2.0 * s0 - 2.0 * k * z * n0, 2.0 * s1 - 2.0 * k * z * n1, 2.0 * s2 - 2.0 * k * z * n2, z, s0, s1, s2
-
-
-@numba.njit(**_JIT)
-def _gauss_helmert_row(X, Xbar, cov, i, K):
-    """Point i's condition linearised at its corrected point (eq. 4.8, 4.9): the misclosure
-    ``w = e(Xbar) + B (X - Xbar)``, ``G = B Sigma B'``, ``Sigma B'`` (3) and A (7)."""
-    e, b0, b1, b2, z, s0, s1, s2 = _surface(Xbar[i, 0], Xbar[i, 1], Xbar[i, 2], K)
-    w = e + b0 * (X[i, 0] - Xbar[i, 0]) + b1 * (X[i, 1] - Xbar[i, 1]) + b2 * (X[i, 2] - Xbar[i, 2])
-    r, k = K[3], K[4]
-    a3 = -2.0 * r - K[5] * z * z
-    a4 = K[6] * z * z
-    a5 = -2.0 * k * z * (s0 * K[10] + s1 * K[11] + s2 * K[12])
-    a6 = -2.0 * k * z * (s0 * K[13] + s1 * K[14] + s2 * K[15])
-    sb0 = cov[i, 0, 0] * b0 + cov[i, 0, 1] * b1 + cov[i, 0, 2] * b2
-    sb1 = cov[i, 1, 0] * b0 + cov[i, 1, 1] * b1 + cov[i, 1, 2] * b2
-    sb2 = cov[i, 2, 0] * b0 + cov[i, 2, 1] * b1 + cov[i, 2, 2] * b2
-    G = b0 * sb0 + b1 * sb1 + b2 * sb2
-    return w, G, sb0, sb1, sb2, -b0, -b1, -b2, a3, a4, a5, a6
-
-
-@numba.njit(**_JIT)
-def gauss_helmert_normals(X, Xbar, cov, p, n, dn_da, dn_do):
-    """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13, linearised at ``Xbar``.
-
-    The upper triangle is summed (28 independent sums per point) and mirrored."""
-    K = _shape_constants(p, n, dn_da, dn_do)
-    N = np.zeros((7, 7))
-    C = np.zeros(7)
-    A = np.empty(7)
-    for i in range(X.shape[0]):
-        w, G, _, _, _, A[0], A[1], A[2], A[3], A[4], A[5], A[6] = _gauss_helmert_row(X, Xbar, cov, i, K)
-        inv = 1.0 / G
-        for a in range(7):
-            ag = A[a] * inv
-            C[a] += ag * w
-            for b in range(a, 7):
-                N[a, b] += ag * A[b]
-    for a in range(7):
-        for b in range(a):
-            N[a, b] = N[b, a]
-    return N, C
-
-
-@numba.njit(**_JIT)
-def gauss_helmert_correct(X, Xbar, cov, p, n, dn_da, dn_do, delta):
-    """Eq. 4.12 for lambda and eq. 4.10 for v with the linearisation at ``Xbar`` (parameters ``p``, before
-    the step ``delta``): ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
-    K = _shape_constants(p, n, dn_da, dn_do)
-    d0, d1, d2, d3, d4, d5, d6 = delta[0], delta[1], delta[2], delta[3], delta[4], delta[5], delta[6]
-    ss = 0.0
-    for i in range(X.shape[0]):
-        w, G, sb0, sb1, sb2, a0, a1, a2, a3, a4, a5, a6 = _gauss_helmert_row(X, Xbar, cov, i, K)
-        lam = -(w + a0 * d0 + a1 * d1 + a2 * d2 + a3 * d3 + a4 * d4 + a5 * d5 + a6 * d6) / G
-        Xbar[i, 0] = X[i, 0] + sb0 * lam
-        Xbar[i, 1] = X[i, 1] + sb1 * lam
-        Xbar[i, 2] = X[i, 2] + sb2 * lam
-        ss += lam * lam * G
-    return ss
-
-
-@numba.njit(**_JIT)
-def surface_corrections(X, cov, p, n, tol, iterations):
-    """The corrections v of eq. 4.10 for fixed parameters, point by point: ``v = Sigma B' lambda`` iterated at
-    the corrected point until it moves less than ``tol`` (at most ``iterations`` times).
-
-    Returns v (n, 3), the most iterations a point took, the largest last change of a point, and whether
-    every point converged."""
-    K = _shape_constants(p, n, n, n)
-    m = X.shape[0]
-    v = np.empty((m, 3))
-    used, last, converged = 0, 0.0, True
-    for i in range(m):
-        y0, y1, y2 = X[i, 0], X[i, 1], X[i, 2]
-        done = False
-        step = 0.0
-        it = 0
-        for it in range(1, iterations + 1):
-            e, b0, b1, b2, _, _, _, _ = _surface(y0, y1, y2, K)
-            w = e + b0 * (X[i, 0] - y0) + b1 * (X[i, 1] - y1) + b2 * (X[i, 2] - y2)
-            sb0 = cov[i, 0, 0] * b0 + cov[i, 0, 1] * b1 + cov[i, 0, 2] * b2
-            sb1 = cov[i, 1, 0] * b0 + cov[i, 1, 1] * b1 + cov[i, 1, 2] * b2
-            sb2 = cov[i, 2, 0] * b0 + cov[i, 2, 1] * b1 + cov[i, 2, 2] * b2
-            f = w / (b0 * sb0 + b1 * sb1 + b2 * sb2)
-            n0, n1, n2 = X[i, 0] - sb0 * f, X[i, 1] - sb1 * f, X[i, 2] - sb2 * f
-            step = max(abs(n0 - y0), abs(n1 - y1), abs(n2 - y2))
-            y0, y1, y2 = n0, n1, n2
-            if step < tol:
-                done = True
-                break
-        v[i, 0], v[i, 1], v[i, 2] = y0 - X[i, 0], y1 - X[i, 1], y2 - X[i, 2]
-        used = max(used, it)
-        last = max(last, step)
-        converged = converged and done
-    return v, used, last, converged
