@@ -65,7 +65,7 @@ SOLVERS = ("DENSE_SCHUR", "SPARSE_SCHUR")
 # a cost difference below this is not worth a parameter: the chi^2 quantile's half for the two parameters
 # in which the models differ (COLMAP's fy, our K3), at 0.999
 PARAMETER_ALLOWANCE = 0.5 * float(scipy.stats.chi2.ppf(0.999, 2))
-REPEATS = 2  # each adjustment run this many times, interleaved; the fastest run of each side is compared
+REPEATS = 3  # each adjustment run this many times, interleaved; the fastest run of each side is compared
 CONVERGED_WITHIN = 0.01  # cost units: "at the final cost" for the iteration counts to convergence
 
 

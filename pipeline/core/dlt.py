@@ -83,6 +83,12 @@ def _as_vector(P):
     return np.concatenate([P[:, 0], P[:, 1], P[:, 2, :3]], axis=1)
 
 
+def image_arrays(n_obs: int, q: int):
+    """Empty arrays for a linearisation's whitened residuals (n, 2) and Jacobians by the station's and
+    global parameters (n, 2, q) and by the point (n, 2, 3)."""
+    return np.empty((n_obs, 2)), np.empty((n_obs, 2, q)), np.empty((n_obs, 2, 3))
+
+
 def project(a_obs: np.ndarray, X_obs: np.ndarray):
     """Eq. 2.2 per observation.
 
@@ -249,9 +255,12 @@ class DLTModel:
             out.distances = (ia[ok], ib[ok], d[ok], sigma[ok])
         return out
 
-    def linearise(self, a, X, extra, topo) -> "normals.Terms":
-        """Whitened observation equations 2.6, constraints 2.7 and the a-priori observations (3.3)."""
-        r, Jr, Jp = self.image_terms(a, X, extra, topo)
+    def linearise(self, a, X, extra, topo, out=None) -> "normals.Terms":
+        """Whitened observation equations 2.6, constraints 2.7 and the a-priori observations (3.3).
+
+        ``out``: the image arrays (r, Jr, Jp) of an earlier linearisation of the same block that nothing
+        refers to any more, overwritten instead of allocating new ones (:func:`image_arrays`)."""
+        r, Jr, Jp = self.image_terms(a, X, extra, topo, out)
         station_N, station_b, reduced_N, reduced_b, ss = self.constraint_terms(a, extra, topo)
         point_N, point_b, ss_control = self.control_terms(X, topo)
         reduced_N, reduced_b, ss_dist = self.distance_terms(X, topo, reduced_N, reduced_b)
@@ -259,15 +268,18 @@ class DLTModel:
                              point_b=point_b, reduced_N=reduced_N, reduced_b=reduced_b,
                              extra_sum_squares=ss + ss_control + ss_dist)
 
-    def image_terms(self, a, X, extra, topo):
+    def image_terms(self, a, X, extra, topo, out=None):
         """Whitened residuals (observed - computed) and Jacobians of every image observation, by the compiled
-        kernel (:func:`pipeline.core.kernels.dlt_image_terms`; :meth:`image_terms_numpy` is its reference)."""
-        return kernels.dlt_image_terms(np.ascontiguousarray(a, float), np.ascontiguousarray(X, float), topo.station,
-                                       topo.point, np.ascontiguousarray(self.xy, float),
-                                       np.ascontiguousarray(self.whiten, float))
+        kernel (:func:`pipeline.core.kernels.dlt_image_terms`; :meth:`image_terms_numpy` is its reference),
+        into ``out`` (r, Jr, Jp) when given."""
+        r, Jr, Jp = out if out is not None else image_arrays(topo.n_obs, 11)
+        kernels.dlt_image_terms(np.ascontiguousarray(a, float), np.ascontiguousarray(X, float), topo.station,
+                                topo.point, np.ascontiguousarray(self.xy, float),
+                                np.ascontiguousarray(self.whiten, float), r, Jr, Jp)
+        return r, Jr, Jp
 
-    def image_terms_numpy(self, a, X, extra, topo):
-        """:meth:`image_terms` array by array (the reference of the compiled kernel)."""
+    def image_terms_numpy(self, a, X, extra, topo, out=None):
+        """:meth:`image_terms` array by array (the reference of the compiled kernel; ``out`` is not used)."""
         xy, J_a, J_X = jacobians(a[topo.station], X[topo.point])
         L = self.whiten
         r = np.einsum("nij,nj->ni", L, self.xy - xy)

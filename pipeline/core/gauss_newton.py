@@ -104,19 +104,20 @@ class Solution:
     linear_rate: float = 0.0  # the ratio of the last two full steps (0: fewer than two)
 
 
-def _linearise(model, params, X, extra, topo, datum_N):
-    t = model.linearise(params, X, extra, topo)
+def _linearise(model, params, X, extra, topo, datum_N, out=None):
+    t = model.linearise(params, X, extra, topo, out=out)
     t.point_N = t.point_N + datum_N
     return t
 
 
-def _line_search(model, params, X, extra, delta, topo, datum_N, ss):
-    """Take the Gauss-Newton step, halved while the weighted sum of squares grows (at most 12 times)."""
+def _line_search(model, params, X, extra, delta, topo, datum_N, ss, out=None):
+    """Take the Gauss-Newton step, halved while the weighted sum of squares grows (at most 12 times); each
+    trial linearises into ``out`` (image arrays nothing refers to), or new arrays."""
     d_params, d_X, d_extra = delta
     step = 1.0
     for _ in range(12):
         p_new, X_new, e_new = model.update(params, X, extra, step * d_params, step * d_X, step * d_extra)
-        t_new = _linearise(model, p_new, X_new, e_new, topo, datum_N)
+        t_new = _linearise(model, p_new, X_new, e_new, topo, datum_N, out)
         ss_new = model.sum_squares(t_new)
         if ss_new <= ss * (1 + 1e-12) or step < 1e-3:
             break
@@ -148,10 +149,17 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
     red = None
     converged = False
     previous_dx, rate = np.inf, 0.0
+    # Two sets of image arrays take turns (the Jacobians are some 200 MB at 500,000 image points, and fresh
+    # memory costs a page fault per 4 kB): the line search writes into the set of the linearisation before
+    # the current one, which the factorisation just formed no longer refers to; the current one stays intact
+    # for that factorisation (and for the precision, when it is reused at the end)
+    spare = None
     for it in range(1, options.max_iterations + 1):
         red = normals.reduce_and_solve(topo, t)
         delta = model.split(red.x_reduced, red.x_points, topo)
-        params, X, extra, t, ss_new, step = _line_search(model, params, X, extra, delta, topo, datum_N, ss)
+        current = (t.r, t.Jr, t.Jp)
+        params, X, extra, t, ss_new, step = _line_search(model, params, X, extra, delta, topo, datum_N, ss, spare)
+        spare = current
         max_dx = float(np.abs(step * delta[1]).max()) if delta[1].size else 0.0
         change = abs(ss - ss_new) / max(ss, 1e-300)
         ss = ss_new

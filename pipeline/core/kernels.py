@@ -56,13 +56,10 @@ def _fill_dlt_jacobians(a, X, s, j, x, y, inv, Ja, JX):
 
 
 @numba.njit(**JIT)
-def dlt_image_terms(a, X, station, point, xy, whiten):
+def dlt_image_terms(a, X, station, point, xy, whiten, r, Jr, Jp):
     """Whitened residuals (n, 2), Jacobians by the station's 11 parameters (n, 2, 11) and by the point
-    (n, 2, 3) of eq. 2.2 (``DLTModel.image_terms``)."""
+    (n, 2, 3) of eq. 2.2 (``DLTModel.image_terms``), written into r, Jr, Jp (every entry)."""
     n = station.shape[0]
-    r = np.empty((n, 2))
-    Jr = np.empty((n, 2, 11))
-    Jp = np.empty((n, 2, 3))
     Ja = np.empty((2, 11))
     JX = np.empty((2, 3))
     for o in range(n):
@@ -78,7 +75,6 @@ def dlt_image_terms(a, X, station, point, xy, whiten):
                 Jr[o, i, c] = W[i, 0] * Ja[0, c] + W[i, 1] * Ja[1, c]
             for c in range(3):
                 Jp[o, i, c] = W[i, 0] * JX[0, c] + W[i, 1] * JX[1, c]
-    return r, Jr, Jp
 
 
 @numba.njit(**JIT)
@@ -172,7 +168,7 @@ def _computed_side(xb, yb, d00, d01, d11, Ja, J_pp, s, per_station_pp, base, ter
 
 @numba.njit(**JIT)
 def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms, per_camera,
-                        block, g, adjusted, tol, iterations):
+                        block, g, adjusted, tol, iterations, r, Jr, Jp):
     """Whitened residuals (n, 2) and Jacobians by the station's and the global parameters (n, 2, 11 + g)
     and by the point (n, 2, 3) of the self-calibrating observation equations 3.1.
 
@@ -186,12 +182,10 @@ def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_
     per_camera : the camera's xp, yp are globals (after its k terms and its c); block : globals per camera
     adjusted : eq. 3.1 on the adjusted coordinates (Gauss-Helmert) or, False, on the measured ones
     tol, iterations : of the Newton solution for the adjusted coordinates
+    r, Jr, Jp : (n, 2), (n, 2, 11 + g), (n, 2, 3) the outputs, every entry written
     """
     n = station.shape[0]
     q = 11 + g
-    r = np.empty((n, 2))
-    Jr = np.empty((n, 2, q))  # every entry written
-    Jp = np.empty((n, 2, 3))
     Ja = np.empty((2, 11))
     JX = np.empty((2, 3))
     J = np.empty((2, q))
@@ -233,7 +227,6 @@ def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_
         for c in range(3):
             Jp[o, 0, c] = M00 * JX[0, c] + M01 * JX[1, c]
             Jp[o, 1, c] = M10 * JX[0, c] + M11 * JX[1, c]
-    return r, Jr, Jp
 
 
 # ---------------------------------------------------------------------------------------------

@@ -52,7 +52,7 @@ import numpy as np
 from .distortion import (coefficient_derivatives, correction_and_derivatives,
                          correction_and_principal_point_derivatives)
 from . import kernels
-from .dlt import DLTModel, constraints, jacobians, project, q_values
+from .dlt import DLTModel, constraints, image_arrays, jacobians, project, q_values
 
 INTERIOR = ("c", "xp", "yp")
 # Newton's method for the adjusted image coordinates (:func:`adjusted_coordinates`): misclosure relative to
@@ -216,23 +216,26 @@ class SelfCalibrationModel(DLTModel):
 
     # --- observation equations 3.1 ---------------------------------------------------------------
 
-    def image_terms(self, a, X, extra, topo):
+    def image_terms(self, a, X, extra, topo, out=None):
         """Whitened residuals and Jacobians of eq. 3.1, by the compiled kernel
-        (:func:`pipeline.core.kernels.selfcal_image_terms`; :meth:`image_terms_numpy` is its reference)."""
+        (:func:`pipeline.core.kernels.selfcal_image_terms`; :meth:`image_terms_numpy` is its reference),
+        into ``out`` (r, Jr, Jp) when given."""
         if self.per_camera:
             pp, J_pp = self.camera_interior(extra)[self.station_camera, 1:3], np.zeros((0, 2, 11))
         else:
             pp, J_pp = principal_points(a)
         coef = self.coefficients(extra)
-        return kernels.selfcal_image_terms(
+        r, Jr, Jp = out if out is not None else image_arrays(topo.n_obs, self.p + self.g)
+        kernels.selfcal_image_terms(
             np.ascontiguousarray(a, float), np.ascontiguousarray(X, float), topo.station, topo.point,
             np.ascontiguousarray(self.xy, float), np.ascontiguousarray(self.whiten, float), self.station_camera,
             np.ascontiguousarray(pp, float), np.ascontiguousarray(J_pp, float), np.ascontiguousarray(coef, float),
             np.array(self.terms, np.int64), self.per_camera, self.block, self.g, self.adjusted,
-            ADJUSTED_TOL, ADJUSTED_ITERATIONS)
+            ADJUSTED_TOL, ADJUSTED_ITERATIONS, r, Jr, Jp)
+        return r, Jr, Jp
 
-    def image_terms_numpy(self, a, X, extra, topo):
-        """:meth:`image_terms` array by array (the reference of the compiled kernel)."""
+    def image_terms_numpy(self, a, X, extra, topo, out=None):
+        """:meth:`image_terms` array by array (the reference of the compiled kernel; ``out`` is not used)."""
         st = topo.station
         xy_p, J_a, J_X = jacobians(a[st], X[topo.point])
         cam = self.station_camera[st]
