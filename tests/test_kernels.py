@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core import dlt, normals, selfcal
+from pipeline.core import dlt, normals
 from test_selfcal_model import _block
 
 

@@ -1,9 +1,5 @@
-"""Compiled (numba) kernels of the adjustments' hot loops: one pass over the observations, nothing
-materialised between the steps of a linearisation.
-
-Each kernel computes, observation by observation, what the numpy functions it replaces compute array
-by array (the reference implementations stay, and ``tests/test_kernels.py`` holds the two to agree to
-rounding on random blocks):
+"""Compiled (numba) kernels of the block adjustments' hot loops, observation by observation or point by
+point: one pass over the data, nothing materialised between the steps of a linearisation.
 
 * :func:`dlt_image_terms`: eq. 2.2 and its derivatives (``pipeline.core.dlt.jacobians``), whitened:
   the triangulate stage's observation equations 2.6;
@@ -11,7 +7,14 @@ rounding on random blocks):
   (``pipeline.core.selfcal.SelfCalibrationModel.image_terms_numpy``): the projection, the adjusted image
   coordinates by Newton's method (``selfcal.adjusted_coordinates``) or the correction at the measured
   ones, the derivatives by the DLT parameters, the globals (K1..P2, the camera's principal point) and the
-  point, whitened.
+  point, whitened;
+* :func:`reduce_points`, :func:`back_substitute`, :func:`station_z`, :func:`covariances_and_leverages`:
+  the reduced normal equations of :mod:`pipeline.core.normals` (eq. 2.11, 2.12; 3.6-3.8) and the
+  precision.
+
+The linearisations' numpy forms stay, and ``tests/test_kernels.py`` holds the kernels to them to
+rounding; ``tests/test_normals.py`` holds the reduction, the covariances and the leverages to the dense
+inverse of random blocks.  The fit's kernels are :mod:`pipeline.core.fit_kernels`.
 
 Why compiled: the numpy form of one self-calibrating linearisation runs some 200 passes over arrays of
 the observations' length and allocates their temporaries (0.85 s per linearisation of 527,000 image

@@ -19,7 +19,7 @@ from .. import __version__
 from ..io.results import Results
 from . import conclusions, large
 
-PACKAGES = ("numpy", "scipy", "pandas", "pyarrow", "pyvista", "vtk", "jinja2", "weasyprint")
+PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "pyvista", "vtk", "jinja2", "weasyprint")
 
 
 def targets_table(results: Results) -> pd.DataFrame:
