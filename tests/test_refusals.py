@@ -268,9 +268,8 @@ def test_starts_stopping_at_different_stations_name_the_block_and_at_one_that_st
             f"station '{station}' cannot be oriented: no pose fits its 15 intersected points",
             file="observations.csv", column="station", value=station)}
 
-    ids = np.array(["S1", "S2", "S3"])
-    same = _orientation_failure([attempt("S2", 5), attempt("S2", 9)], ids)
+    same = _orientation_failure([attempt("S2", 5), attempt("S2", 9)])
     assert same.value == "S2" and "no pose fits" in same.message
-    different = _orientation_failure([attempt("S2", 5), attempt("S3", 9), attempt("S1", 4)], ids)
+    different = _orientation_failure([attempt("S2", 5), attempt("S3", 9), attempt("S1", 4)])
     assert different.value is None and "cannot be oriented consistently" in different.message
     assert "interior orientation" in different.message and "the furthest: station 'S3'" in different.message

@@ -88,9 +88,9 @@ def condition(X: np.ndarray, p: np.ndarray):
     B : (n, 3) ndarray, m, de/dX
     A : (n, 7) ndarray, de/d(X0, Y0, Z0, r, c, alpha, omega) (m; m^2/rad for the angles)
     """
-    X0, r, c, alpha, omega = p[0:3], p[3], p[4], p[5], p[6]
+    X0, r, c = p[0:3], p[3], p[4]
     S = X - X0
-    n = axis_direction(alpha, omega)
+    n, dn_da, dn_do = _axis_derivatives(p)
     z = S @ n
     k = 1.0 + r * r / (c * c)
     e = np.einsum("ij,ij->i", S, S) - r * r - k * z * z
@@ -99,8 +99,6 @@ def condition(X: np.ndarray, p: np.ndarray):
     A[:, 0:3] = -B
     A[:, 3] = -2.0 * r - 2.0 * r / (c * c) * z * z
     A[:, 4] = 2.0 * r * r / c ** 3 * z * z
-    dn_da = np.array([np.cos(alpha), np.sin(alpha) * np.sin(omega), -np.sin(alpha) * np.cos(omega)])
-    dn_do = np.array([0.0, -np.cos(alpha) * np.cos(omega), -np.cos(alpha) * np.sin(omega)])
     A[:, 5] = -2.0 * k * z * (S @ dn_da)
     A[:, 6] = -2.0 * k * z * (S @ dn_do)
     return e, B, A

@@ -171,7 +171,7 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
             break
     complete = [g for g in attempts if g["error"] is None]
     if not complete:
-        raise _orientation_failure(attempts, station_ids)
+        raise _orientation_failure(attempts)
     best = min(complete, key=lambda g: g["median_error"])
     if not best["median_error"] < MAX_BLOCK_ERROR:
         raise PipelineError(f"the block cannot be oriented consistently from the images (best median error "
@@ -190,7 +190,7 @@ def _initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold
     return InitialValues(R=best["R"], C=best["C"], X=X, order=best["order"], pair=best["pair"], known=known)
 
 
-def _orientation_failure(attempts, station_ids) -> PipelineError:
+def _orientation_failure(attempts) -> PipelineError:
     """The error of a block no start oriented: the station every start stopped at, when they agree on one;
     the block as a whole when each stopped at another (a wrong interior orientation fails so: with the
     principal distance ten times wrong, cet-iasi's starts stopped at three different stations)."""
