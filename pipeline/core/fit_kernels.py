@@ -35,20 +35,26 @@ def _surface(y0, y1, y2, K):
 
 
 @numba.njit(**JIT)
+def _linearised(X, cov, i, y0, y1, y2, K):
+    """Point i's condition linearised at (y0, y1, y2), its corrected point (eq. 4.8, 4.9): the misclosure
+    ``w = e + B (X - Xbar)``, ``G = B Sigma B'``, ``Sigma B'`` (3), B (3), and z and S for A's last rows."""
+    e, b0, b1, b2, z, s0, s1, s2 = _surface(y0, y1, y2, K)
+    w = e + b0 * (X[i, 0] - y0) + b1 * (X[i, 1] - y1) + b2 * (X[i, 2] - y2)
+    sb0 = cov[i, 0, 0] * b0 + cov[i, 0, 1] * b1 + cov[i, 0, 2] * b2
+    sb1 = cov[i, 1, 0] * b0 + cov[i, 1, 1] * b1 + cov[i, 1, 2] * b2
+    sb2 = cov[i, 2, 0] * b0 + cov[i, 2, 1] * b1 + cov[i, 2, 2] * b2
+    return w, b0 * sb0 + b1 * sb1 + b2 * sb2, sb0, sb1, sb2, b0, b1, b2, z, s0, s1, s2
+
+
+@numba.njit(**JIT)
 def _gauss_helmert_row(X, Xbar, cov, i, K):
-    """Point i's condition linearised at its corrected point (eq. 4.8, 4.9): the misclosure
-    ``w = e(Xbar) + B (X - Xbar)``, ``G = B Sigma B'``, ``Sigma B'`` (3) and A (7)."""
-    e, b0, b1, b2, z, s0, s1, s2 = _surface(Xbar[i, 0], Xbar[i, 1], Xbar[i, 2], K)
-    w = e + b0 * (X[i, 0] - Xbar[i, 0]) + b1 * (X[i, 1] - Xbar[i, 1]) + b2 * (X[i, 2] - Xbar[i, 2])
+    """Point i's condition linearised at its corrected point ``Xbar[i]``: w, G, ``Sigma B'`` (3) and A (7)."""
+    w, G, sb0, sb1, sb2, b0, b1, b2, z, s0, s1, s2 = _linearised(X, cov, i, Xbar[i, 0], Xbar[i, 1], Xbar[i, 2], K)
     r, k = K[3], K[4]
     a3 = -2.0 * r - K[5] * z * z
     a4 = K[6] * z * z
     a5 = -2.0 * k * z * (s0 * K[10] + s1 * K[11] + s2 * K[12])
     a6 = -2.0 * k * z * (s0 * K[13] + s1 * K[14] + s2 * K[15])
-    sb0 = cov[i, 0, 0] * b0 + cov[i, 0, 1] * b1 + cov[i, 0, 2] * b2
-    sb1 = cov[i, 1, 0] * b0 + cov[i, 1, 1] * b1 + cov[i, 1, 2] * b2
-    sb2 = cov[i, 2, 0] * b0 + cov[i, 2, 1] * b1 + cov[i, 2, 2] * b2
-    G = b0 * sb0 + b1 * sb1 + b2 * sb2
     return w, G, sb0, sb1, sb2, -b0, -b1, -b2, a3, a4, a5, a6
 
 
@@ -109,12 +115,8 @@ def surface_corrections(X, cov, p, n, tol, iterations):
         step = 0.0
         it = 0
         for it in range(1, iterations + 1):
-            e, b0, b1, b2, _, _, _, _ = _surface(y0, y1, y2, K)
-            w = e + b0 * (X[i, 0] - y0) + b1 * (X[i, 1] - y1) + b2 * (X[i, 2] - y2)
-            sb0 = cov[i, 0, 0] * b0 + cov[i, 0, 1] * b1 + cov[i, 0, 2] * b2
-            sb1 = cov[i, 1, 0] * b0 + cov[i, 1, 1] * b1 + cov[i, 1, 2] * b2
-            sb2 = cov[i, 2, 0] * b0 + cov[i, 2, 1] * b1 + cov[i, 2, 2] * b2
-            f = w / (b0 * sb0 + b1 * sb1 + b2 * sb2)
+            w, G, sb0, sb1, sb2, _, _, _, _, _, _, _ = _linearised(X, cov, i, y0, y1, y2, K)
+            f = w / G
             n0, n1, n2 = X[i, 0] - sb0 * f, X[i, 1] - sb1 * f, X[i, 2] - sb2 * f
             step = max(abs(n0 - y0), abs(n1 - y1), abs(n2 - y2))
             y0, y1, y2 = n0, n1, n2

@@ -269,14 +269,21 @@ def _point_factor(Jp, r, point_N, point_b, by_point, lo, hi, j, Li, bpj, N):
 
 
 @numba.njit(**JIT)
-def _station_z(Li, Jp, Jr, o, p, Z):
-    """``Z = G_o Jr_o[:, :p]`` (3 x p) with ``G_o = L_j^-1 Jp_o^T``; returns G_o's six entries."""
+def _g(Li, Jp, o):
+    """The six entries of ``G_o = L_j^-1 Jp_o^T`` (3 x 2), row by row."""
     g00 = Li[0, 0] * Jp[o, 0, 0] + Li[0, 1] * Jp[o, 0, 1] + Li[0, 2] * Jp[o, 0, 2]
     g01 = Li[0, 0] * Jp[o, 1, 0] + Li[0, 1] * Jp[o, 1, 1] + Li[0, 2] * Jp[o, 1, 2]
     g10 = Li[1, 0] * Jp[o, 0, 0] + Li[1, 1] * Jp[o, 0, 1] + Li[1, 2] * Jp[o, 0, 2]
     g11 = Li[1, 0] * Jp[o, 1, 0] + Li[1, 1] * Jp[o, 1, 1] + Li[1, 2] * Jp[o, 1, 2]
     g20 = Li[2, 0] * Jp[o, 0, 0] + Li[2, 1] * Jp[o, 0, 1] + Li[2, 2] * Jp[o, 0, 2]
     g21 = Li[2, 0] * Jp[o, 1, 0] + Li[2, 1] * Jp[o, 1, 1] + Li[2, 2] * Jp[o, 1, 2]
+    return g00, g01, g10, g11, g20, g21
+
+
+@numba.njit(**JIT)
+def _station_z(Li, Jp, Jr, o, p, Z):
+    """``Z = G_o Jr_o[:, :p]`` (3 x p) with ``G_o = L_j^-1 Jp_o^T``; returns G_o's six entries."""
+    g00, g01, g10, g11, g20, g21 = _g(Li, Jp, o)
     for c in range(p):
         Z[0, c] = g00 * Jr[o, 0, c] + g01 * Jr[o, 1, c]
         Z[1, c] = g10 * Jr[o, 0, c] + g11 * Jr[o, 1, c]
@@ -492,9 +499,7 @@ def _leverage(Jp, Jr, Li, o, s, Vo, U, inner, Cb, Csg, Cgg, p, ho, G, JC, D):
     """The 2 x 2 leverage ``h_o`` of observation o (station s) into ho; G, JC, D are work arrays."""
     g = U.shape[1]
     q = p + g
-    for a in range(3):
-        for r in range(2):
-            G[a, r] = Li[a, 0] * Jp[o, r, 0] + Li[a, 1] * Jp[o, r, 1] + Li[a, 2] * Jp[o, r, 2]
+    G[0, 0], G[0, 1], G[1, 0], G[1, 1], G[2, 0], G[2, 1] = _g(Li, Jp, o)
     for r in range(2):  # JC = Jr_o C[own, own]
         for c in range(p):
             acc = 0.0
