@@ -7,12 +7,17 @@ station, K1..P2, blunder rounds). Each stage runs in a fresh process, as ``make 
 the import stage's time is the baseline. Targets: triangulate + calibrate under 60 s and every stage
 under 2 GB; sigma0 within [0.95, 1.05]; the points' errors after a similarity fit to the truth
 within [0.8, 1.25] of their shape sigmas (``shape_cov_*``, RMS over RMS); K1..P2 within 3 sigma of the truth.
+
+Then the fit, render and report stages on the same build (fresh processes): the report of the 98,000-target
+block, in its large-survey form (``docs/report.md``). Targets: render + report under 60 s, the PDF under 60
+pages.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -66,6 +71,7 @@ def run(n_points: int = N_POINTS) -> bool:
         t_tri, peak_tri, _ = run_stage("triangulate", folder, build)
         t_cal, peak_cal, last = run_stage("calibrate", folder, build)
         acc = accuracy(survey, build)
+        report = large_report(folder, build)
     total, peak = t_tri + t_cal, max(peak_tri, peak_cal)
     print(f"block: 64 photographs, {len(survey.true_points):,} targets, {len(survey.observations):,} image "
           f"points, distortion {survey.spec.camera.distortion}")
@@ -80,7 +86,20 @@ def run(n_points: int = N_POINTS) -> bool:
           f"sigmas: {terms}; {acc['rejected']:,} of {acc['observations']:,} observations rejected  "
           f"[targets: {'met' if ok_acc else 'MISSED'}]")
     print(f"  {last.split(' INFO ')[-1]}")
-    return ok_time and ok_acc
+    ok_report = report["render"] + report["report"] < 60.0 and report["pages"] < 60
+    print(f"its report (fit {report['fit']:.1f} s before): render {report['render']:.1f} s + report "
+          f"{report['report']:.1f} s = {report['render'] + report['report']:.1f} s, {report['pages']} pages  "
+          f"[targets 60 s, 60 pages: {'met' if ok_report else 'MISSED'}]")
+    return ok_time and ok_acc and ok_report
+
+
+def large_report(folder: Path, build: Path) -> dict:
+    """The fit, render and report stages on a calibrated build (fresh processes): their wall seconds and the
+    PDF's pages."""
+    out = {stage: run_stage(stage, folder, build)[0] for stage in ("fit", "render", "report")}
+    info = subprocess.run(["pdfinfo", str(build / "report.pdf")], capture_output=True, text=True).stdout
+    out["pages"] = int(next(line.split()[-1] for line in info.splitlines() if line.startswith("Pages:")))
+    return out
 
 
 if __name__ == "__main__":
