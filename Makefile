@@ -84,7 +84,7 @@ RENDER_ALSO := $(addprefix $(BUILD_DIR)/render/,stats.json deviation_grid.csv de
 REPORT_ALSO := $(addprefix $(BUILD_DIR)/,targets.csv deviation_grid.csv deviation_surface.vtu profiles.dxf)
 IMPORT_ALL := $(IMPORT_OUT) $(IMPORT_ALSO)
 TRIANGULATE_ALL := $(TRIANGULATE_OUT) $(call block_also,triangulate)
-CALIBRATE_ALL := $(CALIBRATE_OUT) $(call block_also,calibrate) $(BUILD_DIR)/calibrate/shape_modes.parquet
+CALIBRATE_ALL := $(CALIBRATE_OUT) $(call block_also,calibrate) $(addprefix $(BUILD_DIR)/calibrate/,shape_modes.parquet datum_modes.parquet)
 FIT_ALL := $(FIT_OUT) $(FIT_ALSO)
 COMPARE_ALL := $(COMPARE_OUT) $(addprefix $(BUILD_DIR)/compare/,summary.json history.parquet)
 RENDER_ALL := $(RENDER_OUT) $(RENDER_ALSO)
@@ -164,7 +164,7 @@ PREV_FILES := $(if $(PREVIOUS),$(PREV_BUILD)/fit/deviations.parquet $(PREV_BUILD
               $(wildcard $(PREV_BUILD)/compare/history.parquet))
 $(PREV_FILES): previous-epoch ; @:
 
-$(COMPARE_ALL) &: $(CALIBRATE_ALL) $(call settings,project monitoring) $(COMMON_CODE) $(PKG)/core/congruence.py \
+$(COMPARE_ALL) &: $(CALIBRATE_ALL) $(FIT_ALL) $(call settings,project monitoring) $(COMMON_CODE) $(PKG)/core/congruence.py \
                 $(PKG)/core/hyperboloid.py $(PKG)/stages/compare.py $(PREV_FILES) | previous-epoch
 	$(RUN) compare $(PROJECT_DIR) --build $(BUILD_DIR)
 

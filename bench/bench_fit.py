@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.core import hyperboloid as hb
+from pipeline.core import shell_reference
 from pipeline.core import shell_zones
 from pipeline.io.paths import BuildPaths
 from pipeline.io.tables import StageOutputs, provenance
@@ -107,7 +108,8 @@ def neighbour_step(X: np.ndarray, shape: dict, deviations: pd.DataFrame) -> str:
     t1 = time.perf_counter()
     shell_zones.local_test(d, sigma, neighbours, keep, float(shape["outlier_test"]["k"]))
     t2 = time.perf_counter()
-    _, zones = shell_zones.deformation_zones(d, sigma, neighbours, keep, deviations["azimuth_deg"].to_numpy(),
+    groups = shell_reference.features(d, sigma, neighbours, keep)
+    _, zones = shell_zones.deformation_zones(groups, d, sigma, deviations["azimuth_deg"].to_numpy(),
                                              deviations["height_m"].to_numpy(), deviations["point"].to_numpy())
     t3 = time.perf_counter()
     return (f"neighbour step, {len(X):,} points: {t3 - t0:.2f} s (neighbours {t1 - t0:.2f} s, neighbour test "

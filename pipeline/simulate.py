@@ -477,6 +477,10 @@ def _plain(value):
 
 RMS_RESIDUAL_TARGET_UM = 18.6  # the paper's RMS residual (section 5)
 AZIMUTH_REFERENCE = "M01R13"  # the northern meridian at mid-height: azimuth 0 of cet-iasi
+# the samples' control: five low targets (13.5 m above the base) coordinated by total station in the levelled
+# site frame, as a real survey has them; seen by 3 or more photographs in at least one of the two epochs
+SAMPLE_CONTROL = ("M07R02", "M13R02", "M21R02", "M25R02", "M34R02")
+SAMPLE_CONTROL_SIGMA = 0.003  # m per coordinate: a total station at 40-60 m
 
 
 def cet_iasi_spec() -> SurveySpec:
@@ -535,19 +539,33 @@ def true_displacements(earlier: Survey, later: Survey) -> pd.DataFrame:
                          "shape_change_normal_mm": np.einsum("ni,ni->n", shape, n) * 1e3})
 
 
+def with_total_station_control(survey: Survey, names: tuple, sigma: float) -> Survey:
+    """The survey with ``names`` coordinated in the levelled site frame (the truth plus noise of ``sigma`` m per
+    coordinate, from a random stream of its own: the image observations stay those of the survey)."""
+    rng = np.random.default_rng([survey.spec.seed, 2])
+    truth = survey.true_points.set_index("point").loc[list(names), ["X", "Y", "Z"]].to_numpy(float)
+    measured = truth + rng.normal(0.0, sigma, size=truth.shape)
+    control = pd.DataFrame({"point": list(names), "X": measured[:, 0], "Y": measured[:, 1], "Z": measured[:, 2],
+                            "sigma_X": sigma, "sigma_Y": sigma, "sigma_Z": sigma})
+    return dataclasses.replace(survey, control=control, spec=dataclasses.replace(survey.spec, control=tuple(names),
+                                                                                  control_sigma=sigma))
+
+
 def write_scenario(name: str, folder: Path):
     """Write a named sample project (``cet-iasi``, ``cet-iasi-1985``) into ``folder``."""
     if name not in ("cet-iasi", "cet-iasi-1985"):
         raise ValueError(f"unknown scenario {name!r}; known: cet-iasi, cet-iasi-1985")
     first = simulate(cet_iasi_spec())
     survey = first if name == "cet-iasi" else simulate(cet_iasi_1985_spec())
+    survey = with_total_station_control(survey, SAMPLE_CONTROL, SAMPLE_CONTROL_SIGMA)
     tower = survey.spec.tower
     project = {"name": "CET Iasi cooling tower (simulated survey)", "site": "CET Iasi, Romania",
                "tower": "natural-draught cooling tower", "epoch": "1979-06-14", "simulated": True,
                "description": ("SIMULATED survey reproducing the field configuration of Barbalata (1980), "
                                "section 5: TELEMAR 130 x 180 mm plates, c = 400 mm refocused for 120 m, "
                                "eight camera sites on a circle about 120 m from the tower, six plates per "
-                               "site, 932 targets. Known truth in truth/.")}
+                               "site, 932 targets; five low targets coordinated by total station in the levelled "
+                               "site frame (3 mm). Known truth in truth/.")}
     if name == "cet-iasi-1985":
         project |= {"epoch": "1985-06-12", "description": (
             "SIMULATED second epoch of the simulated cet-iasi survey: the same targets and camera, the camera "

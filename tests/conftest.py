@@ -118,10 +118,13 @@ def similarity_fit(source, target, with_scale):
     return s * source @ R.T + t
 
 
-def sample_copy(tmp_path, name="p") -> Path:
-    """A copy of the cet-iasi sample project folder, to mutate."""
+def sample_copy(tmp_path, name="p", control: bool = False) -> Path:
+    """A copy of the cet-iasi sample project folder, to mutate; without its control points unless asked (the
+    free network whose scale rests on its two distances, which the refusals and the scale's tests are about)."""
     folder = tmp_path / name
     shutil.copytree(CET_IASI, folder)
+    if not control:
+        (folder / "control.csv").unlink()
     return folder
 
 

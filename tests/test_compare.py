@@ -25,6 +25,7 @@ CONTRACT_COLUMNS = ["point", "dX_mm", "dY_mm", "dZ_mm", "displacement_normal_mm"
 BASE = dataclasses.replace(simulate.cet_iasi_spec(), n_missing=0)
 ALPHA = 0.001  # [monitoring] alpha, the default
 SEEDS = (1, 2, 3, 4)  # the later epochs' seeds; each pair's earlier epoch has seed + 100
+EPOCHS = []  # every (project folder, build folder) the pairs built: their blocks are judged against truth too
 
 
 def grown(deformation: simulate.Deformation) -> simulate.Deformation:
@@ -58,10 +59,11 @@ def build_pair(root, seed: int, change=None) -> tuple[pd.DataFrame, dict, np.nda
     try:
         for stage in ("import", "triangulate", "calibrate", "fit"):
             assert cli([stage, str(early), "--build", str(root / "build" / "early")]) == 0
-        for stage in ("import", "triangulate", "calibrate", "compare"):
+        for stage in ("import", "triangulate", "calibrate", "fit", "compare"):
             assert cli([stage, str(late), "--build", str(root / "build" / "late")]) == 0
     finally:
         logging.getLogger("pipeline").setLevel(logging.NOTSET)
+    EPOCHS.extend([(early, root / "build" / "early"), (late, root / "build" / "late")])
     out = root / "build" / "late" / "compare"
     table = pd.read_parquet(out / "displacements.parquet")
     truths = [pd.read_csv(e / "truth" / "points.csv").set_index("point") for e in (early, late)]
@@ -131,6 +133,42 @@ def test_no_change_passes_the_global_test(unchanged):
     # the statistics scatter around one as F(h, f) says, not around 0.7 as with the datum left in
     stats = np.array([s["global_test"]["statistic"] for _, s, _ in unchanged])
     assert 0.85 < stats.mean() < 1.15, stats
+
+
+def test_point_sigmas_match_their_errors_for_every_ray_count(changed, unchanged):
+    """The calibrated targets' errors over their stated sigmas, pooled over the 16 epochs the pairs built (free
+    networks: the truth moved onto each block by the rigid motion that realises its inner constraints, no scale):
+    RMS of err / sigma within [0.85, 1.15] for targets seen by 2, 3, 4, 5 and 6 or more photographs.  One epoch's
+    ratios scatter by class (its errors are one draw of its scale and its modes, which fall unevenly on the
+    classes: cet-iasi's own 1.01 / 0.87 / 0.90 / 0.93 / 0.78); pooled they do not.  And the block's scale errors
+    spread as its stated scale sigma says: RMS of the errors over RMS of the sigmas within [0.7, 1.4] (16 draws:
+    a standard error of 18 % on that ratio)."""
+    from conftest import similarity
+    from pipeline.io.tables import point_covariance_matrices
+
+    q = {k: [] for k in ("2", "3", "4", "5", "6+")}
+    scale_error, scale_sigma = [], []
+    for project, build in EPOCHS:
+        points = pd.read_parquet(build / "calibrate" / "points.parquet").set_index("point")
+        truth = pd.read_csv(project / "truth" / "points.csv").set_index("point").loc[points.index]
+        X, T = points[["X", "Y", "Z"]].to_numpy(), truth[["X", "Y", "Z"]].to_numpy()
+        _, R, t = similarity(T, X, with_scale=False)
+        e = X - (T @ R.T + t)
+        C = point_covariance_matrices(points.reset_index())
+        z2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e) / 3
+        rays = points["n_rays"].to_numpy()
+        for k in q:
+            q[k].append(z2[rays >= 6] if k == "6+" else z2[rays == int(k)])
+        s, _, _ = similarity(T, X, with_scale=True)
+        scale_error.append(s - 1.0)
+        summary = json.loads((build / "calibrate" / "summary.json").read_text())
+        scale_sigma.append(summary["datum_covariance"]["scale_sigma_ppm"] * 1e-6)
+    assert len(EPOCHS) >= 16
+    for k, values in q.items():
+        ratio = np.sqrt(np.mean(np.concatenate(values)))
+        assert 0.85 <= ratio <= 1.15, (k, ratio)
+    ratio = np.sqrt(np.mean(np.square(scale_error)) / np.mean(np.square(scale_sigma)))
+    assert 0.7 <= ratio <= 1.4, (ratio, scale_error, scale_sigma)
 
 
 def test_a_moved_quarter_does_not_drag_the_rest(sector):

@@ -160,7 +160,7 @@ def test_the_zone_beyond_tolerance_has_its_place_and_size(tower):
     zones = _category(out, "tolerance")["rows"]
     bulge = next(z for z in zones if z["peak_value"] > 0)
     assert bulge["id"] == "T1" and bulge["status"] == "beyond" and bulge["peak_point"] == "M21R13"
-    sigma = dev["sigma_deviation_mm"].to_numpy()
+    sigma = dev["sigma_design_deviation_mm"].astype(float).to_numpy()  # the sigma of what is judged
     flagged = (dev["exceeds_tolerance"] | dev["possibly_beyond_tolerance"]).to_numpy()
     design = dev["design_deviation_mm"].astype(float).to_numpy()
     members = dev[flagged & (design > 0)]  # nothing else outward is flagged on this tower
@@ -189,9 +189,9 @@ def test_the_zone_beyond_tolerance_has_its_place_and_size(tower):
     assert bulge["height_extent_m"] == pytest.approx(np.ptp(members["height_m"]))
     peak = members.loc[members["design_deviation_mm"].astype(float).idxmax()]
     assert bulge["peak_value"] == pytest.approx(float(peak["design_deviation_mm"]))
-    assert bulge["peak_sigma"] == pytest.approx(peak["sigma_deviation_mm"])
+    assert bulge["peak_sigma"] == pytest.approx(float(peak["sigma_design_deviation_mm"]))
     assert bulge["ratio"] == pytest.approx(bulge["peak_value"] / tol)
-    bound = 4 * peak["sigma_deviation_mm"] + _placement_error_mm(shape, peak["height_m"])
+    bound = 4 * float(peak["sigma_design_deviation_mm"]) + _placement_error_mm(shape, peak["height_m"])
     true_peak = tower["true_mm"][dev.index.get_loc(peak.name)]
     assert abs(bulge["peak_value"] - true_peak) < bound, (bulge["peak_value"], true_peak, bound)
     # the zone of deformation it lies in
@@ -283,7 +283,9 @@ def test_the_summary_verdict_agrees_with_the_conclusions(report):
     in_zones = sum(z["possibly"] for z in zones["rows"])
     assert in_zones + conc["in_no_zone"]["tolerance"] == int(table["possibly_beyond_tolerance"].sum()) \
         == shape["points_possibly_beyond_tolerance"]
-    assert in_zones > 0 and f"in no zone: {conc['in_no_zone']['tolerance']} targets" in section
+    assert in_zones > 0
+    if conc["in_no_zone"]["tolerance"]:
+        assert f"in no zone: {conc['in_no_zone']['tolerance']} targets" in section
     assert zones["more"] == 0 and conc["findings"]["possibly"] == zones["total"]
     possibly = conc["findings"]["possibly"] + conc["findings"]["local_possibly"]
     assert f"{possibly} zone{'' if possibly == 1 else 's'} possibly beyond" in headline

@@ -69,23 +69,27 @@ def true_xyz(survey):
 
 
 def test_deviations_match_the_truth_within_their_sigmas(survey, settings):
-    """RMS(deviation - true deviation) <= 1.2 RMS(sigma_deviation), three seeds; the true deviation
-    is the true point's distance from the best fit to the true points (same weights)."""
+    """RMS(deviation - true deviation) <= 1.2 RMS(sigma_deviation), three seeds; the truth is the same estimator
+    (the reference fit outside the zones, pipeline.core.shell_reference) on the true points with the same
+    weights, and the true deviation the true point's distance from it."""
     P, names = true_xyz(survey)
     diffs, sigmas = [], []
     for seed in range(3):
         inputs, cov = inputs_from(P, names, settings, seed)
         out = fit.run(inputs)
-        truth_fit = hb.fit(P, cov)
-        rho, z = hb.tower_coordinates(P, truth_fit.params)
-        true_d, _, _ = hb.orthogonal_distance(rho, z, truth_fit.params[3], truth_fit.params[4])
+        exact = copy.deepcopy(inputs)
+        exact["points"][["X", "Y", "Z"]] = P
+        truth = fit.run(exact)
+        true_params = np.array([truth["shape"][k] for k in hb.PARAMETERS])
+        rho, z = hb.tower_coordinates(P, true_params)
+        true_d, _, _ = hb.orthogonal_distance(rho, z, true_params[3], true_params[4])
         dev = out["deviations"]
         diffs.append(dev["deviation_mm"].to_numpy() - true_d * 1e3)
         sigmas.append(dev["sigma_deviation_mm"].to_numpy())
         s = out["shape"]
         est = np.array([s[k] for k in hb.PARAMETERS])
         sig = np.array([s[f"sigma_{k}"] for k in hb.PARAMETERS])
-        assert np.all(np.abs(est - truth_fit.params) < 3 * sig)
+        assert np.all(np.abs(est - true_params) < 3 * sig), (est - true_params) / sig
         assert not s["points_excluded"]  # the real deformation (bulges of 25-50 mm) stays in the fit
         assert s["converged"] and s["last_step"] < 1e-10
     rms_diff = np.sqrt(np.mean(np.concatenate(diffs) ** 2))

@@ -51,8 +51,8 @@ def true_centre_values(depth_m, width_m):
 
 
 def local_of(az, z, d, sigma, usable=None):
-    return sl.local_imperfections(az, z, d, sigma, np.ones(len(az), bool) if usable is None else usable, R, C,
-                                  GAUGE_M, GAUGE_R)
+    return sl.local_imperfections(az, z, d, np.ones(len(az), bool) if usable is None else usable, R, C,
+                                  GAUGE_M, GAUGE_R, sl.independent_variance(sigma))
 
 
 def test_a_dent_is_recovered_at_its_centre_within_two_sigma():
@@ -181,7 +181,8 @@ def test_edges_gaps_and_excluded_targets_are_not_determinable():
     assert np.all(np.isnan(gap.meridian[by]))
     assert set(gap.meridian_reason[by]) == {sl.REASONS["gap"].format(line="meridian")}
     # a ring template longer than half the ring
-    short = sl.local_imperfections(az, z, d, sigma, np.ones(len(az), bool), R, C, GAUGE_M, 1.01 * np.pi * rho.max())
+    short = sl.local_imperfections(az, z, d, np.ones(len(az), bool), R, C, GAUGE_M, 1.01 * np.pi * rho.max(),
+                                   sl.independent_variance(sigma))
     assert np.all(np.isnan(short.ring)) and set(short.ring_reason) == {sl.REASONS["short"]}
 
 

@@ -1,7 +1,7 @@
 """The large-survey report (pipeline/render/large.py): above the threshold the PDF lists only the targets
 that matter and says where the full table is, every per-item list is cut with "and K more, all in <file>",
 the figures draw the targets as a field.  No block of 100 000 targets is built here: the threshold and the
-caps are lowered on the cet-iasi sample (932 targets), with a few targets marked excluded and a few marked
+caps are lowered on the cet-iasi sample (931 targets calibrated), with a few targets marked excluded and a few marked
 not determinable in a copy of its build so that every list has something to cut."""
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ def _mark(build):
 
 @pytest.fixture(scope="module")
 def large_report(fitted, tmp_path_factory):
-    """render and report in this process, with the threshold below the sample's 932 targets and the caps
+    """render and report in this process, with the threshold below the sample's 931 targets and the caps
     lowered; returns the build folder, the PDF text and the excluded targets."""
     project, build = fitted
     copy = tmp_path_factory.mktemp("large-build") / "build"
@@ -129,7 +129,8 @@ def test_targets_csv_still_has_every_target(large_report):
     build, _, _ = large_report
     table = pd.read_csv(build / "targets.csv", dtype={"point": str})
     dev = pd.read_parquet(build / "fit" / "deviations.parquet")
-    assert len(table) == len(dev) == 932 and set(table["point"]) == set(dev["point"].astype(str))
+    calibrated = pd.read_parquet(build / "calibrate" / "points.parquet")
+    assert len(table) == len(dev) == len(calibrated) and set(table["point"]) == set(dev["point"].astype(str))
     assert int(table["excluded_from_fit"].sum()) == EXCLUDED
 
 

@@ -97,8 +97,22 @@ def digital(tmp_path_factory):
         survey = simulate.simulate(digital_spec(seed))
         tables = survey_tables(survey, tmp_path_factory.mktemp(f"dig{seed}") / "p", extra_tables=extra)
         tri = triangulate.run(tables, tables["settings"])
-        records.append(judged(survey, tables, calibrate.run(tables, tri, tables["settings"])))
+        record = judged(survey, tables, calibrate.run(tables, tri, tables["settings"]))
+        records.append(record | {"keepable_lost": keepable_lost(survey, tri)})
     return records
+
+
+def keepable_lost(survey, out) -> set:
+    """Targets of three rays or more with one gross error whose good rays come from two sites or more (so that
+    they still intersect without it), lost from ``out`` all the same."""
+    obs = survey.true_observations.merge(survey.true_stations[["station", "site"]], on="station")
+    lost = set(obs["point"]) - set(out["points"]["point"])
+    out_set = set()
+    for point, rows in obs[obs["point"].isin(lost)].groupby("point"):
+        good = rows[~rows["blunder"]]
+        if len(rows) >= 3 and rows["blunder"].sum() == 1 and good["site"].nunique() >= 2:
+            out_set.add(point)
+    return out_set
 
 
 @pytest.mark.parametrize("kind", ["film", "digital"])
@@ -113,6 +127,15 @@ def test_gross_errors_are_located(kind, request):
     assert all(not r["unlisted"] for r in records)  # every target lost is listed, with its reason
     assert p["worst"] <= 5.0, p  # no target's error beyond 5 of its sigmas (three rays or more)
     assert 0.8 <= p["ratio"] <= 1.25, p
+
+
+def test_a_target_keeps_its_good_rays_where_they_intersect(digital):
+    """The triangulate stage, through the digital camera's uncalibrated lens (a model misfit: no chi-square
+    localisation, only the grossest rays go): a gross error pulls its target, and the largest residual is then
+    often a good ray's; taking that one out of a target seen three times left two rays from one site, which do
+    not intersect, and the target was lost with its good rays (3 of them in these surveys).  Now the ray without
+    which the others agree best goes, and a target whose good rays come from two sites keeps them."""
+    assert all(not r["keepable_lost"] for r in digital), [r["keepable_lost"] for r in digital]
 
 
 def test_a_target_seen_twice_with_a_gross_error_is_not_determinable(tmp_path):
@@ -225,9 +248,9 @@ def test_one_bad_image_point_changes_nothing_else(tmp_path, clean_sample, statio
     moved = moved_sample(tmp_path, station, point, dx, dy)
     assert moved["rejected"] - clean_sample["rejected"] == {(station, point)}
     assert clean_sample["rejected"] <= moved["rejected"]
-    assert "scale from 2 distance(s)" in moved["summary"]["datum"]
+    assert moved["summary"]["datum"] == clean_sample["summary"]["datum"]  # the sample's control, kept
     a, b = clean_sample["shape"], moved["shape"]
-    for key in ("r", "c"):  # the throat's position is in the free network's frame, which the run defines
+    for key in ("r", "c"):
         assert abs(a[key] - b[key]) < a[f"sigma_{key}"], key
     da, db = clean_sample["deviations"], moved["deviations"]
     assert int(db["exceeds_tolerance"].sum()) == int(da["exceeds_tolerance"].sum())

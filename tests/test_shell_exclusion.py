@@ -3,8 +3,9 @@
 Simulated towers with a 60 mm bulge and a 40 mm dent (simulate.Bulge), measured two ways: through
 the whole photogrammetric pipeline with 5 um plate noise (triangulate, calibrate: the covariances
 of a real network), and as target coordinates with noise drawn from known covariances (as
-tests/test_fit.py does). The reference deviations are the true points' distances from the best fit
-to the true points with the same weights and no exclusion; tolerances come from the noise.
+tests/test_fit.py does). The reference deviations are the true displacements along the normal: the bulge and
+the dent on the design shell, the surface the reference fit (the shell outside its zones,
+pipeline.core.shell_reference) should recover; tolerances come from the noise.
 """
 
 from __future__ import annotations
@@ -18,8 +19,7 @@ import pytest
 from conftest import survey_tables
 from pipeline import simulate
 from pipeline.core import hyperboloid as hb
-from pipeline.core import shell_fit, shell_zones
-from pipeline.io.tables import point_covariance_matrices
+from pipeline.core import shell_fit, shell_reference, shell_zones
 from pipeline.stages import calibrate, fit, triangulate
 from conftest import FILM_PROJECT, design_toml
 from test_fit import FIT_TOML, inputs_from, settings_from, with_table
@@ -41,19 +41,10 @@ def deformed_spec(seed: int, bulges=(BULGE, DENT)) -> simulate.SurveySpec:
                                deformation=dataclasses.replace(simulate.NO_DEFORMATION, bulges=bulges))
 
 
-def rotation_onto(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """The rotation (3, 3) of the best rigid motion of ``source`` (n, 3) onto ``target`` (Kabsch)."""
-    U, _, Vt = np.linalg.svd((target - target.mean(0)).T @ (source - source.mean(0)))
-    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-
-
-def reference_deviations(true_xyz: np.ndarray, X: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """The true least-squares deviations (n,), m: the true points from the best fit to the true points,
-    weighted by the measured points' covariances carried into the true frame; no exclusion."""
-    R = rotation_onto(X, true_xyz)
-    result = hb.fit(true_xyz, np.matmul(np.matmul(R, cov), R.T))
-    rho, z = hb.tower_coordinates(true_xyz, result.params)
-    return hb.orthogonal_distance(rho, z, result.params[3], result.params[4])[0]
+def reference_deviations(truth) -> np.ndarray:
+    """The true deviations (n,), m: the displacements along the normal of the design shell the bulge and
+    the dent are on (the tower has no other deformation, so that shell is the reference to recover)."""
+    return truth["normal_displacement_mm"].to_numpy() / 1e3
 
 
 def no_exclusion(inputs: dict) -> dict:
@@ -77,9 +68,7 @@ def pipeline_towers(tmp_path_factory):
         inputs = {"points": cal["points"], "stations": cal["stations"], "datum_kind": "free",
                   "settings": tables["settings"], "design_table": None}
         truth = survey.true_points.set_index("point").loc[cal["points"]["point"]]
-        X = cal["points"][["X", "Y", "Z"]].to_numpy()
-        towers.append((truth, inputs, reference_deviations(truth[["X", "Y", "Z"]].to_numpy(), X,
-                                                           point_covariance_matrices(cal["points"]))))
+        towers.append((truth, inputs, reference_deviations(truth)))
     return towers
 
 
@@ -99,8 +88,8 @@ def direct_towers(deformed_truth, settings):
     P, names = deformed_truth[["X", "Y", "Z"]].to_numpy(), deformed_truth["point"].to_numpy()
     towers = []
     for seed in DIRECT_SEEDS:
-        inputs, cov = inputs_from(P, names, settings, seed)
-        towers.append((deformed_truth.set_index("point"), inputs, reference_deviations(P, P, cov)))
+        inputs, _ = inputs_from(P, names, settings, seed)
+        towers.append((deformed_truth.set_index("point"), inputs, reference_deviations(deformed_truth)))
     return towers
 
 
@@ -168,7 +157,8 @@ def test_the_bulge_and_the_dent_are_two_zones(pipeline_towers, direct_towers):
             assert len(members) == z["targets"]
             assert z["peak_point"] in set(members["point"])
             assert np.all(np.sign(members["deviation_mm"]) == z["sign"])
-            assert np.all(np.abs(members["deviation_mm"]) > shell_zones.ZONE_SIGMA * members["sigma_deviation_mm"])
+            size = np.abs(members["deviation_mm"]) / members["sigma_deviation_mm"]  # found on the last round's fit
+            assert np.sum(size > shell_reference.SEED_SIGMA) >= shell_zones.ZONE_MIN_TARGETS
         assert set(dev["zone"]) == {-1, 1, 2}
 
 
@@ -217,8 +207,9 @@ def test_single_targets_off_the_shell_are_excluded_with_their_reason(pipeline_to
             assert abs(row["radial_deviation_mm"] - before - offset * 1e3) < 0.01 * offset * 1e3
         assert np.isfinite(dev["exclusion_statistic"]).all()
         assert s["outlier_test"]["rule"].startswith("isolated targets only")
-        for p in hb.PARAMETERS:  # the blunders do not pull the fit
-            assert abs(s[p] - clean["shape"][p]) < 0.5 * s[f"sigma_{p}"], (kind, p)
+        for p in hb.PARAMETERS:  # the blunders do not pull the fit (in it, the 1.5 m one would by tens of sigma):
+            # the two fits differ by the two targets left out, within the sigmas with the shared errors
+            assert abs(s[p] - clean["shape"][p]) < 1.0 * s[f"sigma_{p}"], (kind, p)
         assert [z["sign"] for z in s["deformation_zones"]] == [z["sign"] for z in clean["shape"]["deformation_zones"]]
 
 
@@ -250,7 +241,8 @@ def shell_points(n: int, seed: int):
 def test_a_perfect_shell_has_no_exclusion_and_no_zone(settings):
     """Noise only: nobody is excluded and no zone is reported, on cet-iasi's 932 targets (five
     seeds) and on 200,000 points, where 3 sigma flags 0.27 % of the targets (checked) and a false zone
-    needs three neighbouring flags of one sign: about 28 x 2 x 0.00135^3 = 1.4e-7 per target."""
+    needs three flags of one sign in one group of neighbours beyond 2 sigma: a group of three beyond 2 sigma
+    (about 28 x 2 x 0.0228^3 = 6.6e-4 per target) all beyond 3 sigma (0.059^3 = 2.1e-4 of them), 1.4e-7."""
     perfect = simulate.simulate(dataclasses.replace(simulate.cet_iasi_spec(),
                                                     deformation=simulate.NO_DEFORMATION)).true_points
     P, names = perfect[["X", "Y", "Z"]].to_numpy(), perfect["point"].to_numpy()
@@ -268,10 +260,8 @@ def test_a_perfect_shell_has_no_exclusion_and_no_zone(settings):
     flagged = np.abs(robust.d) > shell_zones.ZONE_SIGMA * robust.sigma
     expected = 2 * n * 0.00135  # P(|N(0, 1)| > 3) = 0.0027
     assert abs(flagged.sum() - expected) < 5 * np.sqrt(expected), flagged.sum()
-    az = np.degrees(np.arctan2(X[:, 0], X[:, 1])) % 360
-    zone, zones = shell_zones.deformation_zones(robust.d, robust.sigma, robust.neighbours, ~robust.excluded, az,
-                                                robust.z, np.arange(n))
-    assert len(zones) <= 1, zones  # expected 0.03 zones; P(2 or more) = 5e-4
+    found = shell_reference.features(robust.d, robust.sigma, robust.neighbours, ~robust.excluded)
+    assert len(found) <= 1, found  # expected about 0.01 features (module docstring); P(2 or more) below 1e-4
 
 
 def test_the_neighbours_are_the_ring_around_a_target(deformed_truth):

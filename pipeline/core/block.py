@@ -34,9 +34,9 @@ from ..progress import progress
 from . import blunders, diagnosis, dlt, normals
 from .consistency import check_control_fit, check_distances
 from .intersection import leave_one_out, station_centres
-from .datum import Datum, choose_minimal_datum, inner_constraint_datum, shape_covariance
+from .datum import Datum, choose_minimal_datum, datum_part, inner_constraint_datum, shape_covariance
 from .datum import shape_modes as datum_shape_modes
-from .localise import localise
+from .localise import localise, under_misfit
 from .gauss_newton import Options, Solution, adjust, point_covariances, precision
 
 log = logging.getLogger("pipeline.triangulate")
@@ -303,8 +303,10 @@ def _reject_flagged(block, sol, model, norm, state, point_map, flagged, ts, alph
     :data:`SPREAD_SHARE` of the largest), and is otherwise left to the next round.
     """
     stat = ts.stat[np.searchsorted(np.flatnonzero(state.active), flagged)]
-    if misfit is not None:  # a systematic misfit: no localisation, only the grossest go
-        state.reject(flagged, rnd, "gross beyond the misfit: statistic above the largest expected in the block")
+    if misfit is not None:  # a systematic misfit: no chi-square localisation, only the grossest go
+        rows = under_misfit(block, sol, model, norm, state.active, point_map, flagged, ts.factors, is_control)
+        state.reject(rows, rnd, "gross beyond the misfit: statistic above the largest expected in the block (of "
+                                "its target's rays, the one without which the others agree best)")
         return
     decisions = localise(block, sol, model, norm, state.active, point_map, flagged, stat, ts.factors, alpha,
                          is_control)
@@ -430,6 +432,7 @@ def adjust_block(block: Block, norm: dlt.Normalisation, model, a_mm: np.ndarray,
     point_covariances(sol)
     sol.shape_cov = shape_covariance(sol)
     sol.shape_modes = datum_shape_modes(sol, shape_modes) if shape_modes else None
+    sol.datum_part = datum_part(sol, datum.kind, datum.fix_scale) if shape_modes else None
     if datum.kind == "free":
         sol = inner_constraint_datum(sol, round_model, X_ref[used_points], with_scale=datum.fix_scale)
     return BlockResult(solution=sol, norm=norm, model=round_model, datum=datum, active=state.active,

@@ -177,6 +177,152 @@ def shape_modes(sol, k: int = SHAPE_MODES, seed: int = 0) -> np.ndarray:
     return (B @ Vb[:, order] * sol.sigma0).reshape(n, 3, len(order))
 
 
+SIMILARITY = ("tX", "tY", "tZ", "rX", "rY", "rZ", "scale")  # the similarity coordinates of the points' errors
+
+
+@dataclass(frozen=True)
+class DatumPart:
+    """What the block's datum and scale add to its shape covariance: ``C = S C S^T + W`` with
+    ``W = sum_i sign_i u_i u_i^T`` (:func:`datum_part`).
+
+    Attributes
+    ----------
+    modes : (n, 3, m) ndarray, the u_i (m <= 14), in the solution's frame and units, sigma0^2 included
+    signs : (m,) ndarray of +1 / -1
+    similarity_cov : (7, 7) ndarray, covariance of the points' errors' similarity coordinates
+        :data:`SIMILARITY` (shifts and rotations about the centroid of the points, the relative scale), in
+        the solution's units, sigma0^2 included
+    """
+
+    modes: np.ndarray
+    signs: np.ndarray
+    similarity_cov: np.ndarray
+
+    def transformed(self, s: float, R: np.ndarray) -> "DatumPart":
+        """The same part after the block is moved by ``x -> s R x + t``."""
+        T = np.zeros((7, 7))
+        T[0:3, 0:3], T[3:6, 3:6], T[6, 6] = s * R, R, 1.0
+        return DatumPart(modes=s * np.einsum("ij,njk->nik", R, self.modes), signs=self.signs,
+                         similarity_cov=T @ self.similarity_cov @ T.T)
+
+
+def datum_part(sol, kind: str, inner_with_scale: bool) -> DatumPart:
+    """The part of the point covariances that the block's datum and scale carry: ``W = C - S C S^T``.
+
+    ``S C S^T`` is the shape covariance (:func:`shape_covariance`, :func:`shape_modes`); the contract's
+    covariance C of the block's own datum (control, or inner constraints over the points) also holds the
+    errors of the whole block's shift, rotation and scale, which every target shares.  With
+    ``P = E M E^T`` (E the 7 similarity motions of the points, ``M = (E^T E)^-1``) and ``F = C E``:
+    ``C = (S + P) C (S + P)^T = S C S^T + A E^T + E A^T + E B E^T``, ``A = S F M`` (the covariance of the
+    shape with the similarity coordinates ``g = M E^T e`` of the errors), ``B = M E^T F M`` (that of g).
+    The rank-14 part is written as signed modes by an eigen-decomposition of its 14 x 14 core in an
+    orthonormal basis of ``[E A]``.  F comes from one solve with 7 right-hand sides.
+
+    In the datum of inner constraints (a free network, ``inner_with_scale`` False: the distances give the
+    scale) the errors have no shift or rotation, ``C E = [0, S6 C_min x]``: only the scale remains; with
+    control, all seven (the tilt of the block against the control's vertical among them); with the scale
+    in the inner constraints too (no distances, no control) there is nothing (the scale is arbitrary).
+
+    Parameters
+    ----------
+    sol : the solution after :func:`precision` or :func:`point_covariances`, before the datum's move
+    kind : "control" or "free"
+    inner_with_scale : the free network's inner constraints include the scale
+
+    Returns
+    -------
+    DatumPart in the solution's frame and units
+    """
+    topo, n = sol.topo, sol.topo.n_points
+    E = null_space_of_points(sol.X, with_scale=True)  # (n, 3, 7)
+    M = np.linalg.inv(np.einsum("nid,nie->de", E, E))
+    _, F = normals.solve_more(topo, sol.reduced, np.zeros((topo.dim, 7)), E)  # C_min E, whitened
+    if kind == "free":
+        scale_column = F[:, :, 6].copy()
+        F = np.zeros_like(F)
+        if not inner_with_scale:  # C = S6 C_min S6^T, and S6^T E = [0, x]
+            E6 = E[:, :, :6]
+            M6 = np.linalg.inv(np.einsum("nid,nie->de", E6, E6))
+            F[:, :, 6] = scale_column - E6 @ (M6 @ np.einsum("nid,ni->d", E6, scale_column))
+    EtF = np.einsum("nid,nie->de", E, F)
+    B = M @ EtF @ M
+    A = np.matmul(F - np.matmul(E, M @ EtF), M)  # S F M
+    Z = np.concatenate([E, A], axis=2).reshape(3 * n, 14)
+    Q, Rq = np.linalg.qr(Z)
+    core = np.block([[B, np.eye(7)], [np.eye(7), np.zeros((7, 7))]])
+    lam, W = np.linalg.eigh(Rq @ core @ Rq.T)
+    keep = np.abs(lam) > 1e-12 * max(np.abs(lam).max(), 1e-300)
+    modes = (Q @ (W[:, keep] * np.sqrt(np.abs(lam[keep])))).reshape(n, 3, -1) * sol.sigma0
+    return DatumPart(modes=modes, signs=np.sign(lam[keep]), similarity_cov=B * sol.sigma0 ** 2)
+
+
+WEAK_RAYS = 2  # a distance's end seen by this many photographs or fewer is weakly determined
+WEAK_SIGMA_SHARE = 1.5  # or one whose sigma along the distance is this many times the targets' median sigma
+WEAK_SCALE_SHARE = 0.5  # the scale rests on weak distances when they carry this share of its weight or more
+
+
+def scale_support(X: np.ndarray, shape_cov: np.ndarray, n_rays: np.ndarray, names: np.ndarray, ends: np.ndarray,
+                  lengths: np.ndarray, sigmas: np.ndarray, block_names: np.ndarray, scale_sigma: float, kind: str,
+                  n_control: int, n_distances: int) -> dict:
+    """What the block's scale rests on, and a warning where it rests on weakly determined targets.
+
+    Each measured distance fixes the scale to ``sqrt(s_shape^2 + s_d^2) / L``: ``s_shape`` is the block's own
+    sigma of the distance from its two ends' shape covariances along it (the images alone, without the
+    scale; the ends' correlation left out), ``s_d`` the measured distance's sigma.  Its share of the scale is
+    its weight ``1 / (that)^2`` over their sum.  An end seen by :data:`WEAK_RAYS` photographs or fewer, or
+    with a sigma along the distance :data:`WEAK_SIGMA_SHARE` times the targets' median or more, is weak; the
+    scale rests on weak targets when it comes from distances alone and weak distances carry
+    :data:`WEAK_SCALE_SHARE` of its weight, or when there is one distance only.
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m; shape_cov : (n, 3, 3) ndarray, m^2; n_rays : (n,) ints; names : (n,) the points
+    ends : (k, 2) ints into ``block_names``; lengths, sigmas : (k,) ndarrays, m, the measured distances
+    scale_sigma : float, the block's scale sigma (relative); kind : "control" or "free"
+    n_control, n_distances : how many control points and used distances give the scale
+
+    Returns
+    -------
+    dict: ``scale_from`` (words), ``distances`` (per distance: ends, rays, sigmas along it, ppm, share, weak),
+    ``scale_rests_on_weak_targets``, ``warnings`` (one line or none)
+    """
+    row = {str(name): i for i, name in enumerate(names)}
+    point_sigma = np.sqrt(np.trace(shape_cov, axis1=1, axis2=2) / 3.0)
+    median_sigma = float(np.median(point_sigma)) if len(point_sigma) else 0.0
+    records = []
+    for (ia, ib), length, sigma in zip(ends, lengths, sigmas):
+        a, b = row.get(str(block_names[ia])), row.get(str(block_names[ib]))
+        if a is None or b is None:
+            continue
+        u = (X[b] - X[a]) / np.linalg.norm(X[b] - X[a])
+        along = np.sqrt([u @ shape_cov[a] @ u, u @ shape_cov[b] @ u])
+        total = float(np.sqrt(along @ along + sigma ** 2))
+        weak = bool(min(n_rays[a], n_rays[b]) <= WEAK_RAYS or along.max() >= WEAK_SIGMA_SHARE * median_sigma)
+        records.append({"from": str(names[a]), "to": str(names[b]), "length_m": float(length),
+                        "ends_rays": [int(n_rays[a]), int(n_rays[b])], "ends_sigma_along_mm": (along * 1e3).tolist(),
+                        "measured_sigma_mm": float(sigma * 1e3), "sigma_ppm": total / float(length) * 1e6,
+                        "weak": weak})
+    weights = np.array([1.0 / r["sigma_ppm"] ** 2 for r in records])
+    for r, w in zip(records, weights):
+        r["share"] = float(w / weights.sum())
+    weak_share = float(sum(r["share"] for r in records if r["weak"]))
+    from_distances = kind == "free" and n_distances > 0
+    words = (f"control ({n_control} points)" + (f" and {n_distances} distance(s)" if n_distances else "")
+             if kind == "control" else f"{n_distances} distance(s)" if n_distances else "nothing (arbitrary)")
+    rests = bool(from_distances and records and (len(records) == 1 or weak_share >= WEAK_SCALE_SHARE))
+    warnings = []
+    if rests:
+        carried = [r for r in records if r["weak"]] or records
+        names_text = "; ".join(f"{r['from']}-{r['to']} ({r['length_m']:.2f} m, ends seen by {r['ends_rays'][0]} and "
+                               f"{r['ends_rays'][1]} photographs, sigmas along it {r['ends_sigma_along_mm'][0]:.0f} "
+                               f"and {r['ends_sigma_along_mm'][1]:.0f} mm)" for r in carried)
+        one = "one distance only (unchecked)" if len(records) == 1 else "weakly determined targets"
+        warnings.append(f"the block's scale (sigma {scale_sigma * 1e6:.0f} ppm) rests on {one}: {names_text}; "
+                        "measure distances between well-intersected targets (seen by 4 or more photographs), or "
+                        "give control points")
+    return {"scale_from": words, "distances": records, "scale_rests_on_weak_targets": rests, "warnings": warnings}
+
+
 def inner_constraint_datum(sol, model, X_ref: np.ndarray, with_scale: bool):
     """Move a free-network solution to the datum of inner constraints over the object points.
 
@@ -200,5 +346,7 @@ def inner_constraint_datum(sol, model, X_ref: np.ndarray, with_scale: bool):
         sol.shape_cov = s * s * np.matmul(np.matmul(R, sol.shape_cov), R.T)
     if sol.shape_modes is not None:
         sol.shape_modes = s * np.einsum("ij,njk->nik", R, sol.shape_modes)
+    if sol.datum_part is not None:
+        sol.datum_part = sol.datum_part.transformed(s, R)
     sol.C_reduced = model.transform_reduced_cov(C_red, s, R, t, sol.params, topo)
     return sol

@@ -101,6 +101,7 @@ class Solution:
     leverage: np.ndarray | None = None  # (n_obs, 2, 2) whitened
     shape_cov: np.ndarray | None = None  # (n_points, 3, 3) freed of the similarity motions (datum.shape_covariance)
     shape_modes: np.ndarray | None = None  # (n_points, 3, k) the largest modes of that covariance (datum.shape_modes)
+    datum_part: object | None = None  # what the datum and scale add to that covariance (datum.DatumPart)
     linear_rate: float = 0.0  # the ratio of the last two full steps (0: fewer than two)
 
 

@@ -90,7 +90,7 @@ def condition(X: np.ndarray, p: np.ndarray):
     """
     X0, r, c = p[0:3], p[3], p[4]
     S = X - X0
-    n, dn_da, dn_do = _axis_derivatives(p)
+    n, dn_da, dn_do = axis_derivatives(p)
     z = S @ n
     k = 1.0 + r * r / (c * c)
     e = np.einsum("ij,ij->i", S, S) - r * r - k * z * z
@@ -189,7 +189,7 @@ def _frame(axis: np.ndarray) -> np.ndarray:
     return np.stack([u, np.cross(a, u), a])
 
 
-def _axis_derivatives(p: np.ndarray):
+def axis_derivatives(p: np.ndarray):
     """The axis n of eq. 4.5 and its derivatives by alpha and omega, each (3,)."""
     alpha, omega = p[5], p[6]
     n = axis_direction(alpha, omega)
@@ -202,13 +202,13 @@ def _normal_sums(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray
     """``N = sum A'A / G`` (7, 7) and ``C = sum A'w / G`` (7,) of eq. 4.13, the condition linearised at the
     corrected points ``Xbar`` (eq. 4.8, 4.9: ``w = e(Xbar) + B (X - Xbar)``, ``G = B Sigma B'``), point by
     point (:func:`pipeline.core.fit_kernels.gauss_helmert_normals`; :func:`condition` is its reference)."""
-    return fit_kernels.gauss_helmert_normals(X, Xbar, cov, p, *_axis_derivatives(p))
+    return fit_kernels.gauss_helmert_normals(X, Xbar, cov, p, *axis_derivatives(p))
 
 
 def _correct(X: np.ndarray, Xbar: np.ndarray, cov: np.ndarray, p: np.ndarray, delta: np.ndarray) -> float:
     """Eq. 4.12 for lambda and eq. 4.10 for v, linearised at ``Xbar`` with the parameters before the step
     ``delta``: updates ``Xbar = X + v`` in place; returns ``sum v'Wv``."""
-    return fit_kernels.gauss_helmert_correct(X, Xbar, cov, p, *_axis_derivatives(p), delta)
+    return fit_kernels.gauss_helmert_correct(X, Xbar, cov, p, *axis_derivatives(p), delta)
 
 
 def gauss_helmert(X: np.ndarray, cov: np.ndarray, start: np.ndarray, max_iterations: int = MAX_ITERATIONS,
@@ -341,7 +341,7 @@ def corrections(X: np.ndarray, cov: np.ndarray, params: np.ndarray, iterations: 
     X = np.ascontiguousarray(X, float)
     v, used, last, converged = fit_kernels.surface_corrections(X, np.ascontiguousarray(cov, float),
                                                            np.asarray(params, float),
-                                                           _axis_derivatives(params)[0], CORRECTION_TOLERANCE,
+                                                           axis_derivatives(params)[0], CORRECTION_TOLERANCE,
                                                            iterations)
     criterion = f"largest change of a corrected point below {CORRECTION_TOLERANCE:g} m"
     return v, Convergence(converged, used, iterations, last, criterion)

@@ -166,6 +166,53 @@ def localise(block, sol, model, norm, active, point_map, candidates, stat, facto
     return out
 
 
+def under_misfit(block, sol, model, norm, active, point_map, candidates, factors, is_control) -> np.ndarray:
+    """Under a model misfit (round 1 found the lens or the control not to fit: every residual is large, and the
+    chi-square tests above mean nothing), which ray of each flagged target to take out: of its leave-one-out
+    alternatives whose rest still intersect, the one whose rest agree best (the smallest scaled chi-square per
+    degree of freedom).  A gross error pulls the point, and the largest residual is then often a good ray's:
+    taking that one out of a target seen three times can leave two rays from one site, which do not intersect,
+    and the target is lost with its two good rays.  A target of two rays, a control point, or one without an
+    intersecting alternative keeps the flagged (worst) ray's rejection.
+
+    Parameters
+    ----------
+    as :func:`localise`; ``candidates`` the worst failing observation of each flagged target
+
+    Returns
+    -------
+    (k,) int ndarray, the observation to reject for each candidate
+    """
+    obs = block.obs
+    choice = np.asarray(candidates, np.int64).copy()
+    order = np.argsort(obs.point_index[active], kind="stable")
+    act = np.flatnonzero(active)[order]
+    act_points = obs.point_index[act]
+    groups, slots = [], []
+    for k, cand in enumerate(candidates):
+        j = obs.point_index[cand]
+        lo, hi = np.searchsorted(act_points, [j, j + 1])
+        if hi - lo >= 3 and not is_control[j]:
+            groups.append(list(act[lo:hi]))
+            slots.append(k)
+    if not groups:
+        return choice
+    left, group, member, member_problem = _problems(groups)
+    X0 = sol.X[point_map[obs.point_index[left]]]
+    c_img = _corrected_image(block, sol, model, norm, member, sol.X[point_map[obs.point_index[member]]])
+    _, r, solvable = _reintersect(block, sol, c_img, _whitening(block, norm, member),
+                                  factors[obs.station_index[member]], member, member_problem, X0)
+    chi2 = np.bincount(member_problem, weights=np.sum(r * r, axis=1), minlength=len(left))
+    dof = 2 * np.bincount(member_problem, minlength=len(left)) - 3
+    score = np.where(solvable, chi2 / np.maximum(dof, 1), np.inf)
+    for g, k in enumerate(slots):
+        mine = np.flatnonzero(group == g)
+        best = mine[np.argmin(score[mine])]
+        if np.isfinite(score[best]):
+            choice[k] = left[best]
+    return choice
+
+
 def _decide(out: Decisions, owners, group, left, explains, w_left, n_rest, gross):
     """Per target: the one ray that explains the misfit, or not determinable (several do and the failure is
     gross), or the worst."""

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,6 +121,16 @@ def robust_fit(X: np.ndarray, cov: np.ndarray, k: float, up=None, max_rounds: in
     return RobustFit(fit=result, excluded=excluded, rounds=rounds, rho=rho, z=z, d=d, sigma=sigma,
                      neighbours=neighbours, test=test, convergence=convergence,
                      distance_convergence=distance_convergence)
+
+
+def on_reference(robust: RobustFit, reference, X: np.ndarray) -> RobustFit:
+    """The robust fit's record with the reference fit in its place
+    (:func:`pipeline.core.shell_reference.reference_fit`): every point's tower coordinates and deviation from it,
+    and the deviation's sigma with the shared errors; the exclusions and their test stay those of the rounds."""
+    rho, z = hb.tower_coordinates(X, reference.fit.params)
+    d, _, distance_convergence = hb.orthogonal_distance(rho, z, reference.fit.params[3], reference.fit.params[4])
+    return dataclasses.replace(robust, fit=reference.fit, rho=rho, z=z, d=d, sigma=reference.sigma_d,
+                               distance_convergence=distance_convergence)
 
 
 @dataclass(frozen=True)

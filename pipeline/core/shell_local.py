@@ -235,15 +235,29 @@ def gauge_along_lines(key: np.ndarray, u: np.ndarray, half: np.ndarray, metres_p
     return gauge
 
 
-def propagate(idx: np.ndarray, w: np.ndarray, d: np.ndarray, sigma_point: np.ndarray,
-              gradient: np.ndarray | None = None, shape_cov: np.ndarray | None = None):
+def independent_variance(sigma_point: np.ndarray, gradient: np.ndarray | None = None,
+                         shape_cov: np.ndarray | None = None):
+    """The variance of ``W d`` for targets taken as independent: ``sum_j W_rj^2 sigma_j^2`` plus the shape
+    parameters' part ``J C J'`` (``J = W gradient``; None: left out).  A function of the sparse W (k, n); the fit
+    stage hands :func:`local_imperfections` the one with the shared errors instead
+    (:func:`pipeline.core.correlated.combination_variances`)."""
+    def variance_of(W):
+        var = W.power(2) @ (np.asarray(sigma_point, float) ** 2)
+        if gradient is not None and shape_cov is not None:
+            J = W @ gradient
+            var = var + np.sum((J @ shape_cov) * J, axis=1)
+        return var
+    return variance_of
+
+
+def propagate(idx: np.ndarray, w: np.ndarray, d: np.ndarray, variance_of):
     """``sum_j w_j d_j`` per row and its sigma.
 
     Parameters
     ----------
     idx, w : (n, k) targets and weights
-    d : (n,) values (m); sigma_point : (n,) their independent sigmas (m)
-    gradient : (n, 7) d(d)/d(parameters), shape_cov : (7, 7), the shared part (None: left out)
+    d : (n,) values (m)
+    variance_of : callable, the sparse (n, len(d)) weights -> (n,) variances (m^2) (:func:`independent_variance`)
 
     Returns
     -------
@@ -254,12 +268,7 @@ def propagate(idx: np.ndarray, w: np.ndarray, d: np.ndarray, sigma_point: np.nda
     # weights added (the duplicates summed), so that its sigma enters once with the sum
     W = sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), k), idx.ravel())), shape=(n, len(d)))
     W.sum_duplicates()
-    value = W @ d
-    var = W.power(2) @ (sigma_point ** 2)
-    if gradient is not None and shape_cov is not None:
-        J = W @ gradient
-        var = var + np.sum((J @ shape_cov) * J, axis=1)
-    return value, np.sqrt(var)
+    return W @ d, np.sqrt(np.clip(variance_of(W), 0.0, None))
 
 
 @dataclass(frozen=True)
@@ -316,9 +325,8 @@ def slope_weights(gauge: LineGauge, d: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return value, np.where(dense[:, None], w, 0.0), reason
 
 
-def local_imperfections(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.ndarray, sigma_point_m: np.ndarray,
-                        usable: np.ndarray, r: float, c: float, meridian_gauge_m: float, ring_gauge_m: float,
-                        gradient: np.ndarray | None = None, shape_cov: np.ndarray | None = None
+def local_imperfections(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.ndarray, usable: np.ndarray,
+                        r: float, c: float, meridian_gauge_m: float, ring_gauge_m: float, variance_of
                         ) -> LocalImperfections:
     """Eq. L.1 along meridians and rings and eq. L.2 along meridians, for every target.
 
@@ -326,18 +334,17 @@ def local_imperfections(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.n
     ----------
     azimuth_deg, height_m : (n,) ndarrays, the tower frame (deg; m along the axis from the throat)
     d_m : (n,) ndarray, m, deviation from the best-fit surface, outward positive
-    sigma_point_m : (n,) ndarray, m, its sigma from the target's own covariance (:func:`deviation_parts`)
     usable : (n,) bool ndarray, targets on the shell (not excluded from the fit): only they are gauged
     r, c : float, m, the fitted throat radius and imaginary semi-axis (eq. 4.6)
     meridian_gauge_m, ring_gauge_m : float, m, the gauges
-    gradient, shape_cov : (n, 7), (7, 7): the shape parameters' part of the sigma (None: left out)
+    variance_of : callable, the variance of weighted sums of the deviations (:func:`propagate`)
 
     Returns
     -------
     LocalImperfections
     """
     az, z = np.asarray(azimuth_deg, float), np.asarray(height_m, float)
-    d, sp, usable = np.asarray(d_m, float), np.asarray(sigma_point_m, float), np.asarray(usable, bool)
+    d, usable = np.asarray(d_m, float), np.asarray(usable, bool)
     n = len(az)
     rho = r * np.sqrt(1.0 + (z / c) ** 2)  # radius of the fitted surface at each target
     lm, lr = float(meridian_gauge_m), float(ring_gauge_m)
@@ -347,10 +354,10 @@ def local_imperfections(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.n
     merid = gauge_along_lines(m_key, s, np.full(n, lm / 2), np.ones(n), usable, "meridian")
     metres_per_deg = np.radians(1.0) * rho
     ring = gauge_along_lines(r_key, az, lr / 2 / metres_per_deg, metres_per_deg, usable, "ring", period=360.0)
-    mv, ms = propagate(merid.idx, merid.chord_weights(), d, sp, gradient, shape_cov)
-    rv, rs = propagate(ring.idx, ring.chord_weights(), d, sp, gradient, shape_cov)
+    mv, ms = propagate(merid.idx, merid.chord_weights(), d, variance_of)
+    rv, rs = propagate(ring.idx, ring.chord_weights(), d, variance_of)
     slope, w, slope_reason = slope_weights(merid, d)
-    _, ss = propagate(merid.idx, w, d, sp, gradient, shape_cov)
+    _, ss = propagate(merid.idx, w, d, variance_of)
     nan = lambda v, ok: np.where(ok, v, np.nan)  # noqa: E731
     dense = np.isfinite(slope)
     return LocalImperfections(meridian=nan(mv, merid.determinable), sigma_meridian=nan(ms, merid.determinable),

@@ -11,8 +11,9 @@ never at the distribution of all deviations.
 * :func:`local_test`: a target's deviation against the median of its neighbours' (the local
   estimate), tested with both sigmas at ``k`` sigma, against a gross floor, and for coherence.
 * :func:`exclusion_reasons`: one sentence per excluded target.
-* :func:`deformation_zones`: connected groups of neighbouring targets that deviate beyond
-  :data:`ZONE_SIGMA` sigma with one sign, at least :data:`ZONE_MIN_TARGETS` of them.
+* :func:`connected_groups`: targets of one sign connected through their neighbours (the zones of
+  deformation are found with it, :mod:`pipeline.core.shell_reference`, and so are the report's groups).
+* :func:`deformation_zones`: the zones numbered, each described (place, extent, peak, centre).
 
 The paper excludes nothing (CONFORM fits all 932 points, section 5, and lists their deviations
 d_j, eq. 4.14); this module decides which targets are not on the shell at all. The deviations it
@@ -225,7 +226,7 @@ def _azimuth_spans(labels: np.ndarray, azimuth_deg: np.ndarray):
     return a[nxt], a[widest], 360.0 - (following[widest] - a[widest])
 
 
-def _zone_records(members: np.ndarray, labels: np.ndarray, d, sigma, azimuth_deg, z, point_ids) -> list:
+def zone_records(members: np.ndarray, labels: np.ndarray, d, sigma, azimuth_deg, z, point_ids) -> list:
     """One dict per zone (:func:`deformation_zones`): targets, extent, peak, centre, sign.
 
     ``members`` (m,) the targets in zones, ``labels`` (m,) their zone numbers 1, 2, ..., sorted."""
@@ -254,19 +255,43 @@ def _zone_records(members: np.ndarray, labels: np.ndarray, d, sigma, azimuth_deg
     return records
 
 
-def deformation_zones(d: np.ndarray, sigma: np.ndarray, neighbours: np.ndarray, keep: np.ndarray,
-                      azimuth_deg: np.ndarray, z: np.ndarray, point_ids) -> tuple[np.ndarray, list]:
-    """Connected groups of neighbouring targets that deviate significantly the same way.
-
-    A target on the shell is *flagged* when ``|d| > ZONE_SIGMA sigma_d``; two flagged targets of one
-    sign are connected when either is among the other's neighbours; a connected group of at least
-    :data:`ZONE_MIN_TARGETS` is a zone. Zones are numbered 1, 2, ... by decreasing ``|peak|``.
+def connected_groups(member: np.ndarray, sign: np.ndarray, neighbours: np.ndarray) -> list[np.ndarray]:
+    """Connected groups of the ``member`` targets: two of one sign are connected when either is among the
+    other's neighbours.
 
     Parameters
     ----------
-    d, sigma : (n,) ndarrays, m, deviations from the best fit (outward positive) and their sigmas
+    member : (n,) bool ndarray, the targets to group
+    sign : (n,) ndarray, the sign of each target's value (+1, -1): groups never mix signs
     neighbours : (n, m) int ndarray, :func:`shell_neighbours`
-    keep : (n,) bool ndarray, the targets on the shell (excluded targets are in no zone)
+
+    Returns
+    -------
+    list of int ndarrays, the target indices of each group (ascending), in no particular order
+    """
+    index = np.flatnonzero(member)
+    if not len(index):
+        return []
+    local = np.full(len(member), -1, np.int64)
+    local[index] = np.arange(len(index))
+    nb = neighbours[index]
+    link = (local[nb] >= 0) & (np.sign(sign)[nb] == np.sign(sign)[index][:, None]) & (nb != index[:, None])
+    rows = np.repeat(np.arange(len(index)), link.sum(axis=1))
+    graph = csr_matrix((np.ones(len(rows), np.int8), (rows, local[nb[link]])), shape=(len(index), len(index)))
+    _, labels = connected_components(graph, directed=False)
+    order = np.argsort(labels, kind="stable")
+    starts = np.flatnonzero(np.r_[True, labels[order][1:] != labels[order][:-1]])
+    return [np.sort(g) for g in np.split(index[order], starts[1:])]
+
+
+def deformation_zones(groups: list[np.ndarray], d: np.ndarray, sigma: np.ndarray, azimuth_deg: np.ndarray,
+                      z: np.ndarray, point_ids) -> tuple[np.ndarray, list]:
+    """The zones of deformation, numbered 1, 2, ... by decreasing ``|peak|``, and each target's zone.
+
+    Parameters
+    ----------
+    groups : list of int ndarrays, the targets of each zone (:func:`pipeline.core.shell_reference.reference_fit`)
+    d, sigma : (n,) ndarrays, m, deviations from the best fit (outward positive) and their sigmas
     azimuth_deg : (n,) ndarray, deg, 0-360
     z : (n,) ndarray, m, heights along the axis from the throat
     point_ids : (n,) the targets' identifiers
@@ -280,42 +305,12 @@ def deformation_zones(d: np.ndarray, sigma: np.ndarray, neighbours: np.ndarray, 
         ``peak_point``, ``peak_deviation_mm``, ``peak_sigma_mm``, ``peak_azimuth_deg``,
         ``peak_height_m``, ``mean_deviation_mm``
     """
-    with np.errstate(invalid="ignore"):
-        flagged = keep & (np.abs(d) > ZONE_SIGMA * sigma)
-    code = np.where(flagged, np.sign(d), 0).astype(np.int8)  # +1, -1 flagged by sign, 0 not flagged
-    index = np.flatnonzero(flagged)
     zone = np.full(len(d), -1, np.int64)
-    if len(index) < ZONE_MIN_TARGETS:
+    if not groups:
         return zone, []
-    nb = neighbours[index]
-    link = (code[nb] == code[index][:, None]) & (nb != index[:, None])
-    local = np.full(len(d), -1, np.int64)
-    local[index] = np.arange(len(index))
-    columns = local[nb[link]]  # row by row: the rows' pointers are the cumulative link counts
-    pointers = np.r_[0, np.cumsum(link.sum(axis=1))]
-    graph = csr_matrix((np.ones(len(columns), np.int8), columns, pointers), shape=(len(index), len(index)))
-    _, labels = connected_components(graph, directed=False)
-    order = np.argsort(labels, kind="stable")
-    members, labels = index[order], labels[order]
-    starts = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
-    sizes = np.diff(np.r_[starts, len(labels)])
-    peaks = np.maximum.reduceat(np.abs(d[members]), starts)
-    big = np.flatnonzero(sizes >= ZONE_MIN_TARGETS)
-    if not len(big):
-        return zone, []
-    number = np.zeros(len(starts), np.int64)  # group -> zone number (0: too small)
-    number[big[np.argsort(-peaks[big], kind="stable")]] = np.arange(1, len(big) + 1)
-    numbers = np.repeat(number, sizes)
-    order = np.argsort(numbers, kind="stable")
-    members, numbers = members[order], numbers[order]
-    members, numbers = members[numbers > 0], numbers[numbers > 0]
+    peaks = np.array([np.max(np.abs(d[g])) for g in groups])
+    ordered = [groups[i] for i in np.argsort(-peaks, kind="stable")]
+    members = np.concatenate(ordered)
+    numbers = np.repeat(np.arange(1, len(ordered) + 1), [len(g) for g in ordered])
     zone[members] = numbers
-    return zone, _zone_records(members, numbers, d, sigma, azimuth_deg, z, point_ids)
-
-
-def zone_rule() -> dict:
-    """The zone rule and its numbers (``shape.json`` ``deformation_zone_rule``)."""
-    return {"rule": (f"connected groups of at least {ZONE_MIN_TARGETS} neighbouring targets on the shell (each "
-                     f"among the other's {NEIGHBOURS} nearest) whose deviations from the best fit exceed "
-                     f"{ZONE_SIGMA:g} sigma_d with one sign"),
-            "sigma_level": ZONE_SIGMA, "min_targets": ZONE_MIN_TARGETS, "neighbours": NEIGHBOURS}
+    return zone, zone_records(members, numbers, d, sigma, azimuth_deg, z, point_ids)

@@ -12,14 +12,16 @@ import numpy as np
 import pandas as pd
 import scipy.special
 
-from ..core import dlt, geometry
+from ..core import datum, dlt, geometry
 from ..core.block import Block, BlockResult, ImageObservations
+from ..core.correlated import TargetCovariance
 from ..core.covariance import numeric_jacobian, propagate
 from ..core.distortion import TERMS
 from ..core.gauss_newton import CONVERGENCE_CRITERION
 from ..errors import PipelineError
 from .paths import BlockFolder, ImportFolder
-from .tables import COV_INDEX, COV_NAMES, StageOutputs, provenance, read_json, read_parquet, read_provenance
+from .tables import (COV_INDEX, COV_NAMES, StageOutputs, point_covariance_matrices, provenance, read_json,
+                     read_parquet, read_provenance)
 
 DLT_NAMES = [f"a{i + 1}" for i in range(11)]
 # a target whose observations all have redundancy above this in every direction is checked by the test: a
@@ -341,6 +343,10 @@ def block_tables(stage: str, block: Block, obs: pd.DataFrame, result: BlockResul
            "summary": summary}
     if result.solution.shape_modes is not None:
         out["shape_modes"] = shape_modes_table(block, result)
+    if result.solution.datum_part is not None:
+        out["datum_modes"] = datum_modes_table(block, result)
+        summary["datum_covariance"] = datum_covariance_record(block, result, points)
+        summary["warnings"] += summary["datum_covariance"]["warnings"]
     return out
 
 
@@ -354,6 +360,42 @@ def shape_modes_table(block: Block, result: BlockResult) -> pd.DataFrame:
         for a, axis in enumerate("XYZ"):
             table[f"mode_{i + 1:02d}_{axis}"] = V[:, a, i]
     return pd.DataFrame(table)
+
+
+def datum_modes_table(block: Block, result: BlockResult) -> pd.DataFrame:
+    """One row per point (the rows of points.parquet): ``datum_01_X`` .. ``datum_kk_Z``, m, the signed modes of
+    what the block's datum and scale add to the shape covariance (:func:`pipeline.core.datum.datum_part`):
+    ``cov = shape_cov + sum_i sign_i u_i u_i^T`` (the signs in summary.json ``datum_covariance``)."""
+    sol, norm, used = result.solution, result.norm, result.used_points
+    U = sol.datum_part.modes * norm.scale
+    table = {"point": block.point_ids[used]}
+    for i in range(U.shape[2]):
+        for a, axis in enumerate("XYZ"):
+            table[f"datum_{i + 1:02d}_{axis}"] = U[:, a, i]
+    return pd.DataFrame(table)
+
+
+def datum_covariance_record(block: Block, result: BlockResult, points: pd.DataFrame) -> dict:
+    """summary.json ``datum_covariance``: the signs of the datum modes, the sigmas of the block's shift,
+    rotation and scale (:data:`pipeline.core.datum.SIMILARITY`), ``scale_sigma_ppm``, and what the scale rests on
+    (:func:`pipeline.core.datum.scale_support`), with its warnings."""
+    part, norm = result.solution.datum_part, result.norm
+    units = np.array([norm.scale] * 3 + [1.0] * 4)
+    sig = np.sqrt(np.clip(np.diag(part.similarity_cov), 0.0, None)) * units
+    cov = point_covariance_matrices(points, "shape_")
+    model = result.model
+    n_dist = 0 if model.distances is None else len(model.distances[0])
+    support = datum.scale_support(points[["X", "Y", "Z"]].to_numpy(float), cov, points["n_rays"].to_numpy(),
+                                  points["point"].to_numpy().astype(str), block.distance_ends, block.distance,
+                                  block.distance_sigma, block.point_ids, float(sig[6]), result.datum.kind,
+                                  len(block.control_index), n_dist)
+    return {"signs": part.signs.astype(int).tolist(),
+            "rule": "cov = shape_cov + sum_i sign_i u_i u_i^T over the modes of datum_modes.parquet: what the "
+                    "block's shift, rotation and scale add to the shape covariance (shared by every target)",
+            "similarity": list(datum.SIMILARITY),
+            "similarity_sigmas": {name: float(v) for name, v in zip(datum.SIMILARITY, sig)},
+            "similarity_units": "tX, tY, tZ m; rX, rY, rZ rad (about the centroid of the points); scale relative",
+            "scale_sigma_ppm": float(sig[6] * 1e6)} | support
 
 
 def shape_modes_matrix(modes: pd.DataFrame) -> np.ndarray:
@@ -376,7 +418,7 @@ def write_block(folder: BlockFolder, out: dict, inputs: dict):
     """The tables of an adjusted block, published together (points.parquet, the Make target, last)."""
     record = provenance(folder.stage, inputs)
     with StageOutputs(folder.folder, record, last=folder.target) as files:
-        for name in BlockFolder.TABLES + (("shape_modes",) if "shape_modes" in out else ()):
+        for name in BlockFolder.TABLES + tuple(t for t in BlockFolder.COVARIANCE_TABLES if t in out):
             files.parquet(folder.table(name).name, out[name])
         files.json(folder.summary.name, out["summary"] | {"provenance": record})
 
@@ -427,3 +469,35 @@ def warn_if_not_converged(stage: str, summary: dict, log):
 def read_summary(folder: BlockFolder) -> dict:
     """An adjusted block's summary.json."""
     return read_json(folder.summary)
+
+
+def target_covariance(folder: BlockFolder, points: pd.DataFrame, summary: dict) -> TargetCovariance:
+    """The targets' whole covariance (:class:`pipeline.core.correlated.TargetCovariance`) from an adjusted
+    block's tables: each target's 3x3 block of ``points``, and what the targets share, the shape modes and the
+    signed datum modes beside it (calibrate only; without them the targets are taken as independent)."""
+    blocks = point_covariance_matrices(points)
+    modes = []
+    if folder.shape_modes.exists():
+        modes.append(shape_modes_matrix(_rows_of(read_parquet(folder.shape_modes), points)))
+    signs = [np.ones(modes[0].shape[2])] if modes else []
+    datum_record = summary.get("datum_covariance")
+    if folder.datum_modes.exists() and datum_record is not None:
+        table = _rows_of(read_parquet(folder.datum_modes), points)
+        k = len(datum_record["signs"])
+        modes.append(np.stack([table[[f"datum_{i + 1:02d}_{a}" for a in "XYZ"]].to_numpy(float) for i in range(k)],
+                              axis=2) if k else np.zeros((len(points), 3, 0)))
+        signs.append(np.asarray(datum_record["signs"], float))
+    if not modes:
+        return TargetCovariance.independent(blocks)
+    return TargetCovariance.from_blocks_and_modes(blocks, np.concatenate(modes, axis=2), np.concatenate(signs))
+
+
+def _rows_of(table: pd.DataFrame, points: pd.DataFrame) -> pd.DataFrame:
+    """``table`` in the row order of ``points`` (by ``point``), or a PipelineError naming a missing target."""
+    indexed = table.set_index(table["point"].astype(str))
+    missing = ~points["point"].astype(str).isin(indexed.index)
+    if missing.any():
+        raise PipelineError("the block's covariance tables do not match its points: rebuild the calibrate stage",
+                            file="calibrate/points.parquet", column="point",
+                            value=str(points["point"].astype(str)[missing].iloc[0]))
+    return indexed.loc[points["point"].astype(str)]

@@ -61,6 +61,7 @@ class BlockFolder(StageFolder):
 
     target = "points.parquet"
     TABLES = ("stations", "station_covariance", "residuals", "points")
+    COVARIANCE_TABLES = ("shape_modes", "datum_modes")  # calibrate only: what the targets' errors share
 
     def __init__(self, folder: Path, stage: str):
         super().__init__(folder)
@@ -75,6 +76,7 @@ class BlockFolder(StageFolder):
     station_covariance = folder_file("station_covariance.parquet")
     residuals = folder_file("residuals.parquet")
     shape_modes = folder_file("shape_modes.parquet")  # calibrate only
+    datum_modes = folder_file("datum_modes.parquet")  # calibrate only
 
 
 def stage_folder(name: str, stage: str, target: str, doc: str, **files: str) -> type:

@@ -161,7 +161,7 @@ def describe_groups(groups: list[np.ndarray], value: np.ndarray, sigma: np.ndarr
     ordered = [groups[i] for i in np.argsort(-peaks, kind="stable")]
     members = np.concatenate(ordered)
     labels = np.repeat(np.arange(1, len(ordered) + 1), [len(g) for g in ordered])
-    records = shell_zones._zone_records(  # the zones' own description: one shortest arc, one peak, one centre
+    records = shell_zones.zone_records(  # the zones' own description: one shortest arc, one peak, one centre
         members, labels, np.asarray(value, float) / 1e3, np.asarray(sigma, float) / 1e3,
         dev["azimuth_deg"].to_numpy(float), dev["height_m"].to_numpy(float), dev["point"].astype(str).to_numpy())
     throat = _throat_height(dev)
@@ -229,8 +229,10 @@ def tolerance_zones(dev: pd.DataFrame, shape: dict, neighbours: np.ndarray) -> d
     the counts of targets.
     """
     design = dev["design_deviation_mm"].astype(float).to_numpy()
-    value = design if np.isfinite(design).any() else dev["deviation_mm"].to_numpy(float)
-    sigma = dev["sigma_deviation_mm"].to_numpy(float)
+    judged_design = bool(np.isfinite(design).any())
+    value = design if judged_design else dev["deviation_mm"].to_numpy(float)
+    sigma = (dev["sigma_design_deviation_mm"].astype(float).to_numpy()
+             if judged_design and "sigma_design_deviation_mm" in dev else dev["sigma_deviation_mm"].to_numpy(float))
     tol, k = float(shape["tolerance_mm"]), float(shape.get("tolerance_k") or 1.6448536269514722)
     used = ~dev["excluded"].to_numpy(bool)
     resolved = _resolves(sigma[used], k, tol)
@@ -463,7 +465,8 @@ def survey_limits(stats: dict, shape: dict, tolerance: dict, local: dict, moveme
            "results, and so these conclusions, are not final."] if convergence_lines else []
     tol, k = tolerance["limit"], tolerance["k"]
     if not stats.get("accuracy_met", True):
-        out.append(f"The deviations' RMS sigma, {stats['sigma_deviation_rms_mm']:.1f} mm, is above the accuracy goal "
+        out.append(f"The {stats.get('sigma_judged_of', 'deviations')}' RMS sigma, "
+                   f"{stats.get('sigma_judged_rms_mm', stats['sigma_deviation_rms_mm']):.1f} mm, is above the accuracy goal "
                    f"of 20 % of the tolerance ({stats['accuracy_goal_mm']:.1f} mm; survey practice after "
                    f"DIN 18710): a target within ±{k:.2f} sigma of the {tol:.0f} mm tolerance is shown neither within "
                    f"nor beyond it; {tolerance['possibly']} targets are so (possibly beyond).")

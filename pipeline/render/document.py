@@ -27,7 +27,8 @@ def targets_table(results: Results) -> pd.DataFrame:
 
     Columns: ``point``; ``X_m``, ``Y_m``, ``Z_m`` (object frame) with ``sigma_X_mm`` ...; ``n_rays``;
     ``azimuth_deg``, ``height_m``, ``height_above_base_m``; the deviations (mm, outward positive)
-    ``deviation_mm``, ``sigma_deviation_mm``, ``radial_deviation_mm``, ``design_deviation_mm``;
+    ``deviation_mm``, ``sigma_deviation_mm``, ``radial_deviation_mm``, ``design_deviation_mm``,
+    ``sigma_design_deviation_mm`` (with the shared errors); ``in_reference`` (in the reference fit: not in a zone);
     the flags ``excluded_from_fit``, ``beyond_tolerance`` and ``checked`` (by the blunder test in every
     direction, calibrate/points.parquet).
     """
@@ -43,6 +44,9 @@ def targets_table(results: Results) -> pd.DataFrame:
         "deviation_mm": dev["deviation_mm"].to_numpy(), "sigma_deviation_mm": dev["sigma_deviation_mm"].to_numpy(),
         "radial_deviation_mm": dev["radial_deviation_mm"].to_numpy(),
         "design_deviation_mm": dev["design_deviation_mm"].astype(float).to_numpy(),
+        "sigma_design_deviation_mm": (dev["sigma_design_deviation_mm"].astype(float).to_numpy()
+                                      if "sigma_design_deviation_mm" in dev else np.full(len(dev), np.nan)),
+        "in_reference": dev["in_reference"].to_numpy() if "in_reference" in dev else ~dev["excluded"].to_numpy(),
         "excluded_from_fit": dev["excluded"].to_numpy(), "beyond_tolerance": dev["exceeds_tolerance"].to_numpy(),
         "possibly_beyond_tolerance": (dev["possibly_beyond_tolerance"].to_numpy() if "possibly_beyond_tolerance" in dev
                                       else np.zeros(len(dev), bool)),

@@ -45,7 +45,11 @@ def deviation_grid(azimuth: np.ndarray, height: np.ndarray, values: np.ndarray):
     grid_az = np.arange(0.0, 360.0 + 1e-9, GRID_AZIMUTH_STEP)
     lo, hi = np.floor(height.min() / GRID_HEIGHT_STEP), np.ceil(height.max() / GRID_HEIGHT_STEP)
     grid_h = np.arange(lo, hi + 1) * GRID_HEIGHT_STEP
-    return grid_az, grid_h, _linear_on_grid(np.column_stack([az[keep], h[keep]]), v[keep], grid_az, grid_h)
+    grid = _linear_on_grid(np.column_stack([az[keep], h[keep]]), v[keep], grid_az, grid_h)
+    # 360 is azimuth 0: along the top and bottom rows the copies' triangulations may differ at the two seams
+    # (the hull's slivers), and the field is one field
+    grid[:, grid_az >= 360.0 - 1e-9] = grid[:, [0]]
+    return grid_az, grid_h, grid
 
 
 def _linear_on_grid(points: np.ndarray, values: np.ndarray, grid_x: np.ndarray, grid_y: np.ndarray) -> np.ndarray:

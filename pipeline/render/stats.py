@@ -30,6 +30,10 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
     possibly = int(dev["possibly_beyond_tolerance"].sum()) if "possibly_beyond_tolerance" in dev else 0
     tol = float(shape["tolerance_mm"])
     sigma_rms = float(np.sqrt(np.mean(used["sigma_deviation_mm"] ** 2)))
+    # the accuracy goal concerns the deviation the tolerance is judged against: from the design where there is one
+    judged = (used["sigma_design_deviation_mm"].astype(float) if has_design and "sigma_design_deviation_mm" in used
+              else used["sigma_deviation_mm"])
+    sigma_judged = float(np.sqrt(np.nanmean(judged.to_numpy(float) ** 2)))
     accuracy_goal = 0.2 * tol
     stats = {
         "largest_outward": _target(dev.iloc[i_out]), "largest_inward": _target(dev.iloc[i_in]),
@@ -44,7 +48,8 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
         "tolerance_mm": tol, "tolerance_source": shape["tolerance_source"],
         "tolerance_against": shape["tolerance_against"],
         "verdict": _verdict(beyond, possibly, len(dev), tol, has_design, shape.get("tolerance_confidence")),
-        "accuracy_goal_mm": accuracy_goal, "accuracy_met": sigma_rms <= accuracy_goal,
+        "sigma_judged_rms_mm": sigma_judged, "sigma_judged_of": "design deviations" if has_design else "deviations",
+        "accuracy_goal_mm": accuracy_goal, "accuracy_met": sigma_judged <= accuracy_goal,
         "sigma0": cal["sigma0"], "iterations": cal["iterations"], "rms_residual_um": cal["rms_residual_um"],
         "redundancy": cal["redundancy"], "observations": cal["observations"],
         "observations_rejected": cal["observations_rejected"], "points": cal["points"], "stations": cal["stations"],

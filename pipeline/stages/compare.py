@@ -84,7 +84,7 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
             "modes": _modes(here.calibrate), "previous_modes": _modes(there.calibrate),
             "previous_points": read_parquet(there.calibrate.require().points),
             "previous_summary": read_json(there.calibrate.summary),
-            "previous_shape": read_json(there.fit.require().shape),
+            "previous_shape": read_json(there.fit.require().shape), "shape": read_json(here.fit.require().shape),
             "previous_deviations": read_parquet(there.fit.deviations),
             "previous_history": _history_of(there, previous_settings),
             "inputs": read_provenance(here.calibrate.points)["inputs"]}
@@ -127,6 +127,25 @@ def history(previous: pd.DataFrame | None, table: pd.DataFrame, epochs: tuple[st
                                                     + here["displacement_normal_mm"])[known],
                          "sigma_mm": np.hypot(base["sigma_mm"], here["sigma_displacement_normal_mm"])[known]})
     return pd.concat([previous, rows.reset_index(drop=True)], ignore_index=True)
+
+
+def tilt_change(before: dict | None, after: dict | None, years: float) -> dict:
+    """The change of the lean between the epochs (``compare/summary.json`` ``tilt_change``): the difference of the
+    two epochs' lean vectors (``fit/shape.json`` ``axis_tilt``, mm per m in the control frame both share), its
+    size and sigma (the epochs' errors independent: their covariances add), the direction it leans further
+    towards, and the rate; not determinable unless both epochs have a vertical (control in a levelled frame)."""
+    if not (before and after and before.get("determinable") and after.get("determinable")):
+        return {"determinable": False, "reason": "the lean needs control in a levelled frame in both epochs"}
+    change = np.subtract(after["lean_vector_mm_per_m"], before["lean_vector_mm_per_m"])
+    C = np.add(after["lean_covariance"], before["lean_covariance"])
+    size = float(np.linalg.norm(change))
+    unit = change / size if size > 0 else np.array([1.0, 0.0])
+    sigma = float(np.sqrt(max(unit @ C @ unit, 0.0)))
+    return {"determinable": True, "change_mm_per_m": size, "sigma_change_mm_per_m": sigma,
+            "change_vector_mm_per_m": change.tolist(), "change_covariance": C.tolist(),
+            "tilt_before_mm_per_m": before["tilt_mm_per_m"], "tilt_after_mm_per_m": after["tilt_mm_per_m"],
+            "rate_mm_per_m_per_year": size / years if years > 0 else None,
+            "frame": "object X, Y of the control frame (both epochs')"}
 
 
 def _years(epoch: str, previous: str) -> float:
@@ -197,6 +216,8 @@ def run(inputs: dict) -> dict:
                         "stay in every sigma, which is then on the safe side)"),
         "time_s": time.perf_counter() - start,
     }
+    summary["tilt_change"] = tilt_change(inputs["previous_shape"].get("axis_tilt"), inputs["shape"].get("axis_tilt"),
+                                         years)
     chain = history(inputs["previous_history"], table, (summary["previous_epoch"], summary["epoch"]), years)
     summary["history_epochs"] = sorted(chain["epoch"].unique().tolist())
     return {"displacements": table, "summary": summary, "history": chain}

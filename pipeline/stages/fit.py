@@ -36,8 +36,10 @@ import numpy as np
 import pandas as pd
 
 from ..core import hyperboloid as hb
-from ..core import shell_fit, shell_frame, shell_local, shell_zones
+from ..core import shell_fit, shell_frame, shell_local, shell_precision, shell_reference, shell_zones
+from ..core.correlated import TargetCovariance, combination_covariance, combination_variances
 from ..errors import PipelineError
+from ..io import blocks as block_io
 from ..io.csvfiles import read_meridian_table
 from ..io.paths import BuildPaths
 from ..io.settings import load_settings
@@ -85,8 +87,10 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
                             "scale, so no deviation in millimetres can be given; add measured distances between "
                             "targets (two or more, far apart) or three or more control points",
                             file="distances.csv")
-    return {"points": read_parquet(calibrate.points), "stations": read_parquet(calibrate.stations),
-            "datum_kind": summary.get("datum_kind", "free"),
+    points = read_parquet(calibrate.points)
+    return {"points": points, "stations": read_parquet(calibrate.stations),
+            "covariance": block_io.target_covariance(calibrate, points, summary),
+            "datum_kind": summary.get("datum_kind", "free"), "datum_covariance": summary.get("datum_covariance"),
             "settings": settings, "design_table": design_table,
             "inputs": read_provenance(calibrate.points)["inputs"]}
 
@@ -96,13 +100,13 @@ def _nullable(values: np.ndarray | None, n: int):
 
 
 def _deviation_table(points: pd.DataFrame, X: np.ndarray, robust: shell_fit.RobustFit,
-                     dev: shell_fit.PointDeviations, az: np.ndarray, design_radial, design_dev, tol: float,
-                     confidence: float,
-                     throat_height, zone: np.ndarray) -> pd.DataFrame:
+                     dev: shell_fit.PointDeviations, az: np.ndarray, design_radial, design_dev, design_sigma,
+                     tol: float, confidence: float, throat_height, zone: np.ndarray,
+                     in_reference: np.ndarray) -> pd.DataFrame:
     """fit/deviations.parquet: one row per point (../shared/CONTRACT.md and docs/fit.md)."""
     n, z, v = len(X), robust.z, dev.v
-    against = design_dev if design_dev is not None else robust.d
-    beyond, possibly, _ = shell_fit.exceedance(against * 1e3, robust.sigma * 1e3, tol, confidence)
+    against, sigma = (design_dev, design_sigma) if design_dev is not None else (robust.d, robust.sigma)
+    beyond, possibly, _ = shell_fit.exceedance(against * 1e3, sigma * 1e3, tol, confidence)
     return pd.DataFrame({
         "point": points["point"].to_numpy(),
         "azimuth_deg": az,
@@ -111,6 +115,7 @@ def _deviation_table(points: pd.DataFrame, X: np.ndarray, robust: shell_fit.Robu
         "sigma_deviation_mm": robust.sigma * 1e3,
         "radial_deviation_mm": dev.radial * 1e3,
         "design_deviation_mm": _nullable(design_dev * 1e3 if design_dev is not None else None, n),
+        "sigma_design_deviation_mm": _nullable(design_sigma * 1e3 if design_sigma is not None else None, n),
         "design_radial_deviation_mm": _nullable(design_radial * 1e3 if design_radial is not None else None, n),
         "linearised_deviation_mm": dev.linearised * 1e3,
         "vx_mm": v[:, 0] * 1e3, "vy_mm": v[:, 1] * 1e3, "vz_mm": v[:, 2] * 1e3,
@@ -120,6 +125,7 @@ def _deviation_table(points: pd.DataFrame, X: np.ndarray, robust: shell_fit.Robu
         "excluded_reason": pd.array(shell_zones.exclusion_reasons(robust.test, robust.excluded), dtype="string"),
         "exclusion_statistic": robust.test.statistic,
         "zone": zone,
+        "in_reference": in_reference,
         "exceeds_tolerance": beyond,
         "possibly_beyond_tolerance": possibly,
         "X": X[:, 0], "Y": X[:, 1], "Z": X[:, 2],
@@ -132,11 +138,12 @@ def _convergence_record(robust: shell_fit.RobustFit, dev: shell_fit.PointDeviati
 
 
 def _shape_record(points: pd.DataFrame, robust: shell_fit.RobustFit, dev: shell_fit.PointDeviations,
-                  k: float, frame: dict, tol: tuple, has_design: bool) -> dict:
-    """fit/shape.json without the global form: parameters, precision, convergence, conventions, summary."""
+                  k: float, frame: dict, tol: tuple, has_design: bool, cov: np.ndarray) -> dict:
+    """fit/shape.json without the global form: parameters, precision (``cov``, the parameters' covariance with
+    the shared errors), convergence, conventions, summary."""
     result, excluded, d, sigma_d = robust.fit, robust.excluded, robust.d, robust.sigma
-    sig = np.sqrt(np.diag(result.cov))
-    corr = result.cov / np.outer(sig, sig)
+    sig = np.sqrt(np.diag(cov))
+    corr = cov / np.outer(sig, sig)
     shape = {name: float(v) for name, v in zip(hb.PARAMETERS, result.params)}
     shape |= {f"sigma_{name}": float(s) for name, s in zip(hb.PARAMETERS, sig)}
     return shape | {
@@ -176,11 +183,14 @@ def _shape_record(points: pd.DataFrame, robust: shell_fit.RobustFit, dev: shell_
     }
 
 
-def _zones(robust: shell_fit.RobustFit, az: np.ndarray, names: np.ndarray, throat_height):
-    """The zones of deformation (:func:`pipeline.core.shell_zones.deformation_zones`), their heights also
-    above the base where the design's throat height is given (else None)."""
-    zone, zones = shell_zones.deformation_zones(robust.d, robust.sigma, robust.neighbours, ~robust.excluded, az,
-                                                robust.z, names)
+def _zones(ref: shell_reference.Reference, robust: shell_fit.RobustFit, az: np.ndarray, names: np.ndarray,
+           throat_height):
+    """The zones of deformation (the reference's confirmed features,
+    :func:`pipeline.core.shell_zones.deformation_zones`) with their tests against the shared errors, their
+    heights also above the base where the design's throat height is given (else None)."""
+    zone, zones = shell_zones.deformation_zones(ref.zones, robust.d, robust.sigma, az, robust.z, names)
+    for group, test in zip(ref.zones, ref.zone_tests):
+        zones[zone[group[0]] - 1] |= {"mean_sigma_mm": test["mean_sigma_mm"], "statistic": test["statistic"]}
     for record in zones:
         for name in ("height_min", "height_max", "centre_height", "peak_height"):
             record[f"{name}_above_base_m"] = (record[f"{name}_m"] + float(throat_height)
@@ -265,15 +275,15 @@ def _local_largest(names, az, z, value, sigma, throat_height, scale: float) -> l
             for i in shell_local.largest(value, sigma)]
 
 
-def _local(points: pd.DataFrame, X: np.ndarray, cov: np.ndarray, robust: shell_fit.RobustFit, az: np.ndarray,
-           settings, throat_height) -> tuple[pd.DataFrame, dict]:
-    """fit/local.parquet (one row per target) and shape.json ``local`` (:mod:`pipeline.core.shell_local`)."""
+def _local(points: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_reference.Reference, sigma: TargetCovariance,
+           az: np.ndarray, settings, throat_height) -> tuple[pd.DataFrame, dict]:
+    """fit/local.parquet (one row per target) and shape.json ``local`` (:mod:`pipeline.core.shell_local`), the
+    sigmas with the targets' shared errors."""
     params = robust.fit.params
     block = _local_gauges(settings, params, robust.z)
-    sigma_point, gradient = shell_local.deviation_parts(X, cov, params)
-    loc = shell_local.local_imperfections(az, robust.z, robust.d, sigma_point, ~robust.excluded, params[3],
-                                          params[4], block["gauge_meridian_m"], block["gauge_ring_m"], gradient,
-                                          robust.fit.cov)
+    loc = shell_local.local_imperfections(az, robust.z, robust.d, ~robust.excluded, params[3], params[4],
+                                          block["gauge_meridian_m"], block["gauge_ring_m"],
+                                          lambda W: combination_variances(ref.field, sigma, ref.gain, W))
     confidence = settings.tolerance.confidence
     names = points["point"].to_numpy()
     columns = {"point": names, "azimuth_deg": az, "height_m": robust.z}
@@ -304,11 +314,58 @@ def _local(points: pd.DataFrame, X: np.ndarray, cov: np.ndarray, robust: shell_f
     return pd.DataFrame(columns), block
 
 
+def _precision_record(ref: shell_reference.Reference, sigma: TargetCovariance, design_field, on_shell: np.ndarray,
+                      params: np.ndarray, datum: dict | None) -> dict:
+    """The shape's precision with the shared errors: the block's scale, its effect on the throat radius, and the
+    part of the design deviations (or of the deviations) every target shares (the sigma of their mean)."""
+    scale = None if datum is None else datum.get("scale_sigma_ppm")
+    field = design_field if design_field is not None else ref.field
+    record = {"scale_sigma_ppm": scale,
+              "scale_sigma_throat_radius_mm": None if scale is None else float(scale * 1e-6 * params[3] * 1e3),
+              "scale_from": None if datum is None else datum.get("scale_from"),
+              "scale_distances": [] if datum is None else datum.get("distances", []),
+              "scale_rests_on_weak_targets": bool(datum and datum.get("scale_rests_on_weak_targets")),
+              "shared_modes": int(sigma.n_modes),
+              "shared_deviation_sigma_mm": shell_precision.mean_sigma(field, sigma, ref.gain, on_shell) * 1e3,
+              "shared_deviation_of": "design deviations" if design_field is not None else "deviations from the best fit",
+              "covariance": ("the targets' 3x3 blocks with the block's shape modes, datum and scale "
+                             "(calibrate/shape_modes.parquet, datum_modes.parquet)" if sigma.n_modes else
+                             "the targets' 3x3 blocks taken as independent (no shared modes written)")}
+    if datum and datum.get("warnings"):
+        record["warnings"] = list(datum["warnings"])
+    return record
+
+
+def _reference_record(ref: shell_reference.Reference, names: np.ndarray, on_shell: np.ndarray) -> dict:
+    """shape.json ``reference``: how the reference surface was found and what it left out."""
+    return {"rule": shell_reference.__doc__.split("\n\n")[0].replace("\n", " "),
+            "points_in_fit": int(ref.used.sum()), "points_on_shell": int(on_shell.sum()),
+            "points_left_out": int((on_shell & ~ref.used).sum()),
+            "zones_left_out": len(ref.zones), "taken_back": ref.rejected, "rounds": ref.rounds,
+            "broke_down": ref.broke_down, "breakdown_share": shell_reference.MAX_FEATURE_SHARE,
+            "seed_sigma": shell_reference.SEED_SIGMA, "grow_sigma": shell_reference.GROW_SIGMA,
+            "zone_test_sigma": shell_reference.ZONE_TEST_SIGMA,
+            "global_form_harmonics": list(shell_reference.HARMONICS)}
+
+
+def _isolated(ref: shell_reference.Reference, robust: shell_fit.RobustFit, names: np.ndarray, az: np.ndarray) -> list:
+    """Targets on the shell beyond the zones' seed level that are in no zone: one target, to be checked."""
+    in_zone = np.zeros(len(names), bool)
+    for g in ref.zones:
+        in_zone[g] = True
+    with np.errstate(invalid="ignore"):
+        lone = ~robust.excluded & ~in_zone & (np.abs(ref.residual) > shell_reference.SEED_SIGMA * ref.sigma_d)
+    return [{"point": str(names[i]), "deviation_mm": float(robust.d[i] * 1e3), "sigma_mm": float(ref.sigma_d[i] * 1e3),
+             "azimuth_deg": float(az[i]), "height_m": float(robust.z[i])} for i in np.flatnonzero(lone)]
+
+
 def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     """Fit the shell and compute the deviations.
 
     ``inputs``: ``points`` (calibrate/points.parquet), ``stations``, ``datum_kind``, ``settings``
-    (:class:`pipeline.io.settings.Settings`), ``design_table`` (height_m, radius_m, or None).
+    (:class:`pipeline.io.settings.Settings`), ``design_table`` (height_m, radius_m, or None), ``covariance``
+    (:class:`pipeline.core.correlated.TargetCovariance`; absent: the targets' blocks taken as independent) and
+    ``datum_covariance`` (calibrate's summary record of the scale, or None).
     Returns ``{"shape": dict, "deviations": DataFrame, "local": DataFrame}`` (``fit/local.parquet``: the local
     imperfections, :func:`_local`).
     """
@@ -318,46 +375,62 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     meridian = (table["height_m"].to_numpy(), table["radius_m"].to_numpy()) if table is not None else (None, None)
     X = points[["X", "Y", "Z"]].to_numpy(float)
     cov = point_covariance_matrices(points)
+    sigma = inputs.get("covariance") or TargetCovariance.independent(cov)
     k = settings.fit.outlier_k
     try:
         robust = shell_fit.robust_fit(X, cov, k, max_iterations=max_iterations)
+        ref = shell_reference.reference_fit(X, cov, sigma, ~robust.excluded, robust.neighbours, max_iterations)
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise PipelineError(f"no hyperboloid of revolution fits the {len(X)} calibrated points ({exc}): is this "
                             "a cooling tower survey?", file="calibrate/points.parquet") from None
+    robust = shell_fit.on_reference(robust, ref, X)
     params, axis, centre = robust.fit.params, robust.fit.axis, robust.fit.params[0:3]
     _check_against_design(params[3], design, meridian)
     dev = shell_fit.point_deviations(X, cov, params, robust.rho, robust.z)
     centres = dict(zip(stations["station"], stations[["Xc", "Yc", "Zc"]].to_numpy(float)))
-    u, text = shell_frame.azimuth_reference(settings.fit, X, points["point"].to_numpy(), centres, centre, axis)
+    names = points["point"].to_numpy()
+    u, text = shell_frame.azimuth_reference(settings.fit, X, names, centres, centre, axis)
     clockwise = settings.fit.azimuth_sense == "clockwise"
     az = shell_frame.azimuths(X, centre, axis, u, clockwise)
     design_radial, design_dev = shell_fit.design_deviations(design, robust.rho, robust.z, *meridian)
+    design_field = shell_precision.design_field(X, params, design, *meridian) if design_dev is not None else None
+    design_sigma = shell_precision.sigmas(design_field, sigma, ref.gain) if design_field is not None else None
     tol = shell_fit.tolerance(settings.tolerance, design)
-    zone, zones = _zones(robust, az, points["point"].to_numpy(), design.throat_height)
+    zone, zones = _zones(ref, robust, az, names, design.throat_height)
     confidence = settings.tolerance.confidence
-    deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, tol[0], confidence,
-                                  design.throat_height, zone)
+    deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, design_sigma, tol[0],
+                                  confidence, design.throat_height, zone, ref.used)
     shape = _shape_record(points, robust, dev, k, {"u": u, "text": text, "clockwise": clockwise}, tol,
-                          design_dev is not None)
+                          design_dev is not None, ref.gain.cov)
     keep = ~robust.excluded
+    radial = shell_precision.radial_field(X, params)
     shape |= {
         "points_beyond_tolerance": int(deviations["exceeds_tolerance"].sum()),
         "points_possibly_beyond_tolerance": int(deviations["possibly_beyond_tolerance"].sum()),
         "tolerance_confidence": confidence, "tolerance_k": shell_fit.exceedance([], [], 0.0, confidence)[2],
         "tolerance_rule": ("beyond: |deviation| - k sigma > tolerance (exceeded at the one-sided confidence); "
                            "possibly beyond: the tolerance within |deviation| -+ k sigma"),
-        "axis_tilt": (shell_frame.axis_tilt(centre, axis, design, robust.z[keep], u, clockwise)
+        "axis_tilt": (shell_frame.axis_tilt(params, ref.gain.cov, design, robust.z[keep], u, clockwise)
                       if inputs.get("datum_kind") == "control" else dict(FREE_NETWORK)),
-        "rings": shell_frame.ring_fits(az, robust.z, dev.radial * 1e3, keep, RING_BANDS),
+        "rings": shell_frame.ring_fits(az, robust.z, dev.radial * 1e3, keep, RING_BANDS,
+                                       lambda W: combination_covariance(radial, sigma, ref.gain, W) * 1e6),
         "deformation_zones": zones,
-        "deformation_zone_rule": shell_zones.zone_rule(),
+        "deformation_zone_rule": shell_reference.zone_rule(),
+        "isolated_targets": _isolated(ref, robust, names, az),
+        "reference": _reference_record(ref, names, keep),
+        "precision": _precision_record(ref, sigma, design_field, keep, params, inputs.get("datum_covariance")),
         "time_s": time.perf_counter() - start,
     }
+    shape["scale_sigma_ppm"] = shape["precision"]["scale_sigma_ppm"]
     shape |= shell_fit.edge_radii(params, design, *meridian)
-    shape["design"] = ({"shape": design.shape, "placement": "design throat on the fitted throat centre X0, "
-                        "design axis on the fitted axis"} if design_dev is not None else None)
-    local, shape["local"] = _local(points, X, cov, robust, az, settings, design.throat_height)
+    shape["design"] = ({"shape": design.shape, "placement": "design throat on the reference's throat centre X0, "
+                        "design axis on its axis (the best fit outside the zones of deformation)"}
+                       if design_dev is not None else None)
+    local, shape["local"] = _local(points, robust, ref, sigma, az, settings, design.throat_height)
     _warn_unconverged(robust, dev)
+    if ref.broke_down:
+        log.warning("fit: the zones of deformation cover more than %.0f %% of the shell: the reference is the fit "
+                    "of every target, and the deformation pulls it", 100 * shell_reference.MAX_FEATURE_SHARE)
     return {"shape": shape, "deviations": deviations, "local": local}
 
 

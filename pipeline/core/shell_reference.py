@@ -1,0 +1,223 @@
+"""A reference surface the deformation cannot pull: the best fit of the shell outside its zones.
+
+The 7-parameter best fit (eq. 4.7) weighs every target; a large bulge pulls the fitted axis towards it
+and the design placed on that axis with it, so the bulge is reported too small (the unsafe side for an
+FE model) and a false bulge appears opposite.  So the reference is found in rounds
+(:func:`reference_fit`):
+
+1. fit the targets not yet excluded (the isolated targets off the shell never take part,
+   :func:`pipeline.core.shell_fit.robust_fit`);
+2. every target's deviation from that fit, less the shell's global form that no local feature is: the
+   ovalization and trefoil (n = 2, 3 Fourier terms whose amplitudes vary smoothly with height, fitted
+   robustly, :func:`global_form`; over full rings they are orthogonal to the seven parameters, and a bulge on a
+   lobe must not be taken for the whole lobe);
+3. the features of what remains (:func:`features`): connected groups of one sign holding at least
+   :data:`pipeline.core.shell_zones.ZONE_MIN_TARGETS` targets beyond :data:`SEED_SIGMA` sigma, grown over
+   their neighbours beyond :data:`GROW_SIGMA` sigma of the same sign (the flanks of a bulge pull too);
+4. fit again without them, until the features repeat (at most :data:`MAX_ROUNDS` rounds);
+5. each feature is tested with the targets' whole covariance (:mod:`pipeline.core.correlated`): its mean
+   deviation from the final fit against that mean's sigma, shared errors included.  Below
+   :data:`ZONE_TEST_SIGMA` it is a pattern of the network's errors (a weak mode), not of the shell: it is
+   taken back into the fit, and it is no zone.
+
+Breakdown: the rounds hold while the features cover less than :data:`MAX_FEATURE_SHARE` of the targets on
+the shell; beyond that the shell has no undeformed part to refer to, the reference is the fit of all
+targets, and ``broke_down`` says so (the report warns).  ``docs/fit.md`` gives the measured behaviour.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import hyperboloid as hb
+from . import shell_precision, shell_zones
+from .convergence import Convergence
+from .correlated import TargetCovariance, combination_variances
+
+SEED_SIGMA = shell_zones.ZONE_SIGMA  # a feature's core: beyond 3 sigma
+GROW_SIGMA = 2.0  # its flanks: neighbours beyond 2 sigma of the same sign
+ZONE_TEST_SIGMA = 3.0  # a feature's mean deviation must exceed this many of its sigma (shared errors included)
+MAX_FEATURE_SHARE = 0.4  # the breakdown point: features on more than this share of the targets
+MAX_ROUNDS = 8
+HARMONICS = (2, 3)  # the global form taken off before features are sought
+FORM_MIN_TARGETS = 48  # the global form needs this many targets (12 terms fitted) ...
+FORM_MAX_GAP_DEG = 90.0  # ... and no gap in azimuth wider than this (else there is none)
+TUKEY = 4.685  # the biweight's constant (95 % efficiency at the normal)
+ROUND_CRITERION = "the features of a round are those of the round before (at most 8 rounds)"
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The reference fit and what it left out.
+
+    Attributes
+    ----------
+    fit : hb.Fit of the targets on the shell outside the zones
+    used : (n,) bool, the targets in it
+    zones : list of int ndarrays, the confirmed features (zones of deformation)
+    zone_tests : list of dict per zone: ``mean_deviation_mm``, ``mean_sigma_mm``, ``statistic``
+    rejected : list of dict, the features taken back (a pattern of the network's errors): the same keys, ``targets``
+    d : (n,) ndarray, m, every target's orthogonal deviation from the final fit
+    residual : (n,) ndarray, m, the deviations less the global form (what the features were sought in)
+    sigma_d : (n,) ndarray, m, the deviations' sigmas with the shared errors (against the final fit)
+    gain : :class:`pipeline.core.correlated.Gain` of the final fit; field : its deviations linearised
+    rounds : list of dict (round, points, features, targets_in_features)
+    broke_down : bool, the features covered more than :data:`MAX_FEATURE_SHARE`
+    convergence : Convergence of the rounds
+    """
+
+    fit: hb.Fit
+    used: np.ndarray
+    zones: list
+    zone_tests: list
+    rejected: list
+    d: np.ndarray
+    residual: np.ndarray
+    sigma_d: np.ndarray
+    gain: object
+    field: object
+    rounds: list = field(default_factory=list)
+    broke_down: bool = False
+    convergence: Convergence | None = None
+
+
+def global_form(azimuth_deg: np.ndarray, z: np.ndarray, d: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """The shell's global form: n = 2, 3 Fourier terms of ``d`` whose amplitudes vary smoothly with height
+    (quadratic polynomials in ``z``: 12 coefficients, no bins, so that a target more or less does not move
+    the form elsewhere), by iteratively reweighted least squares (Tukey's biweight on the robust scale) over
+    the ``use`` targets; zero where the targets do not go round the shell (a gap in azimuth wider than
+    :data:`FORM_MAX_GAP_DEG`) or are too few.
+
+    Returns
+    -------
+    (n,) ndarray, the form at every target (same unit as ``d``)
+    """
+    rows = np.flatnonzero(use)
+    gaps = np.diff(np.sort(np.r_[azimuth_deg[rows], azimuth_deg[rows].min(initial=0.0) + 360.0]))
+    if len(rows) < FORM_MIN_TARGETS or gaps.max(initial=0.0) > FORM_MAX_GAP_DEG:
+        return np.zeros(len(d))
+    lo, hi = z[rows].min(), z[rows].max()
+    t = (2.0 * z - lo - hi) / max(hi - lo, 1e-9)
+    theta = np.radians(azimuth_deg)
+    heights = np.column_stack([np.ones_like(t), t, t * t - 1.0 / 3.0])
+    basis = np.column_stack([f(k * theta)[:, None] * heights for k in HARMONICS for f in (np.cos, np.sin)])
+    A, y, w = basis[rows], d[rows], np.ones(len(rows))
+    for _ in range(8):
+        coef = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+        res = y - A @ coef
+        scale = shell_zones.MAD_TO_SIGMA * np.median(np.abs(res - np.median(res)))
+        if not scale > 0:
+            break
+        u = np.clip(res / (TUKEY * scale), -1.0, 1.0)
+        w = 1.0 - u * u  # the square root of the biweight's weight
+    return basis @ coef
+
+
+def features(residual: np.ndarray, sigma: np.ndarray, neighbours: np.ndarray, use: np.ndarray) -> list[np.ndarray]:
+    """Connected groups of one sign beyond :data:`GROW_SIGMA` sigma holding at least
+    :data:`pipeline.core.shell_zones.ZONE_MIN_TARGETS` targets beyond :data:`SEED_SIGMA` sigma."""
+    with np.errstate(invalid="ignore"):
+        t = np.abs(residual) / sigma
+    groups = shell_zones.connected_groups(use & (t > GROW_SIGMA), np.sign(residual), neighbours)
+    return [g for g in groups if np.sum(t[g] > SEED_SIGMA) >= shell_zones.ZONE_MIN_TARGETS]
+
+
+def _azimuths(X: np.ndarray, params: np.ndarray) -> np.ndarray:
+    """Azimuths (deg) about the fitted axis from an arbitrary zero: the global form's phase is its own."""
+    axis = hb.axis_direction(params[5], params[6])
+    u = np.cross(axis, np.eye(3)[np.argmin(np.abs(axis))])
+    u /= np.linalg.norm(u)
+    S = X - params[0:3]
+    return np.degrees(np.arctan2(S @ np.cross(axis, u), S @ u)) % 360.0
+
+
+def _state(X, blocks, cov: TargetCovariance, used, on_shell, form, max_iterations):
+    """One round: the fit of the ``used`` targets less the global ``form`` (n, 3) found in the round before (the
+    holes the zones leave must not let the ovalization pull the axis), every target's deviation from it, their
+    sigmas, the new global form (fitted robustly to every target on the shell: a lobe left out of the fit is
+    still a lobe), the deviations less it, and the form as a displacement along the normals."""
+    fit = hb.fit(X[used] - form[used], blocks[used], max_iterations=max_iterations)
+    rho, z = hb.tower_coordinates(X, fit.params)
+    d, _, _ = hb.orthogonal_distance(rho, z, fit.params[3], fit.params[4])
+    gain = shell_precision.fit_gain(X, blocks, fit, used, cov)
+    field_ = shell_precision.best_fit_field(X, fit.params)
+    sigma_d = shell_precision.sigmas(field_, cov, gain)
+    h = global_form(_azimuths(X, fit.params), z, d, on_shell)
+    return fit, d, sigma_d, d - h, gain, field_, h[:, None] * field_.b
+
+
+def _tests(groups, d, field_, cov, gain) -> list[dict]:
+    """Each feature's mean deviation against its sigma with the shared errors."""
+    out = []
+    for g in groups:
+        W = np.zeros((1, len(d)))
+        W[0, g] = 1.0 / len(g)
+        mean, sd = float(d[g].mean()), float(np.sqrt(combination_variances(field_, cov, gain, W)[0]))
+        out.append({"targets": int(len(g)), "mean_deviation_mm": mean * 1e3, "mean_sigma_mm": sd * 1e3,
+                    "statistic": abs(mean) / sd if sd > 0 else float("inf")})
+    return out
+
+
+def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_shell: np.ndarray,
+                  neighbours: np.ndarray, max_iterations: int = hb.MAX_ITERATIONS) -> Reference:
+    """The best fit of the shell outside its zones, and the zones (module docstring).
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m; blocks : (n, 3, 3) ndarray, m^2, the targets' covariance blocks (the fit's weights)
+    cov : the targets' whole covariance; on_shell : (n,) bool, not excluded as isolated
+    neighbours : (n, m) int ndarray, :func:`pipeline.core.shell_zones.shell_neighbours`
+
+    Returns
+    -------
+    Reference
+    """
+    used, previous, rounds, converged, broke = on_shell.copy(), None, [], False, False
+    form = np.zeros_like(X)
+    for rnd in range(1, MAX_ROUNDS + 1):
+        fit, d, sigma_d, residual, gain, field_, form = _state(X, blocks, cov, used, on_shell, form, max_iterations)
+        found = features(residual, sigma_d, neighbours, on_shell)
+        inside = np.zeros(len(X), bool)
+        for g in found:
+            inside[g] = True
+        rounds.append({"round": rnd, "points": int(used.sum()), "features": len(found),
+                       "targets_in_features": int(inside.sum())})
+        if inside.sum() > MAX_FEATURE_SHARE * on_shell.sum():
+            broke, used = True, on_shell.copy()
+            fit, d, sigma_d, residual, gain, field_, form = _state(X, blocks, cov, used, on_shell, np.zeros_like(X),
+                                                                   max_iterations)
+            found = []
+            break
+        key = frozenset(np.flatnonzero(inside).tolist())
+        if key == previous:
+            converged = True
+            break
+        previous, used = key, on_shell & ~inside
+    tests = _tests(found, d, field_, cov, gain)
+    keep = [t["statistic"] >= ZONE_TEST_SIGMA for t in tests]
+    rejected = [t for t, k in zip(tests, keep) if not k]
+    if rejected:  # a pattern of the network's errors: back into the fit, and no zone
+        found = [g for g, k in zip(found, keep) if k]
+        used = on_shell.copy()
+        for g in found:
+            used[g] = False
+        fit, d, sigma_d, residual, gain, field_, form = _state(X, blocks, cov, used, on_shell, form, max_iterations)
+        tests = _tests(found, d, field_, cov, gain)
+    convergence = Convergence(converged or broke, len(rounds), MAX_ROUNDS, float(rounds[-1]["targets_in_features"]),
+                              ROUND_CRITERION)
+    return Reference(fit=fit, used=used, zones=found, zone_tests=tests, rejected=rejected, d=d, residual=residual,
+                     sigma_d=sigma_d, gain=gain, field=field_, rounds=rounds, broke_down=broke,
+                     convergence=convergence)
+
+
+def zone_rule() -> dict:
+    """The zone rule and its numbers (``shape.json`` ``deformation_zone_rule``)."""
+    return {"rule": (f"connected groups of neighbouring targets on the shell (each among the other's "
+                     f"{shell_zones.NEIGHBOURS} nearest) deviating from the best fit, less its global form, by more "
+                     f"than {GROW_SIGMA:g} sigma with one sign, with at least {shell_zones.ZONE_MIN_TARGETS} of them "
+                     f"beyond {SEED_SIGMA:g} sigma, and a mean deviation beyond {ZONE_TEST_SIGMA:g} of its sigma with "
+                     "the errors the targets share"),
+            "sigma_level": SEED_SIGMA, "grow_sigma": GROW_SIGMA, "test_sigma": ZONE_TEST_SIGMA,
+            "min_targets": shell_zones.ZONE_MIN_TARGETS, "neighbours": shell_zones.NEIGHBOURS}
