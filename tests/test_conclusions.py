@@ -25,6 +25,7 @@ from pipeline import simulate
 from pipeline.core import hyperboloid as hb
 from pipeline.errors import PipelineError
 from pipeline.io.settings import Conclusions, load_settings
+from pipeline.core import shell_zones
 from pipeline.render import conclusions as co
 from pipeline.render import document, large, pdf
 
@@ -110,9 +111,9 @@ def test_groups_connect_neighbours_of_one_sign_only():
     member = np.zeros(n, bool)
     member[[0, 1, 2, 3, 5, 6, 9]] = True
     sign = np.array([1, 1, 1, -1, 1, 1, 1, 1, 1, 1])
-    groups = sorted(co.connected_groups(member, sign, neighbours), key=lambda g: g[0])
+    groups = sorted(shell_zones.connected_groups(member, sign, neighbours), key=lambda g: g[0])
     assert [g.tolist() for g in groups] == [[0, 1, 2], [3], [5, 6], [9]]
-    assert co.connected_groups(np.zeros(n, bool), sign, neighbours) == []
+    assert shell_zones.connected_groups(np.zeros(n, bool), sign, neighbours) == []
 
 
 # -- a simulated tower with a known zone beyond tolerance and a known dent ---------------------------------------
@@ -283,12 +284,16 @@ def test_the_summary_verdict_agrees_with_the_conclusions(report):
     in_zones = sum(z["possibly"] for z in zones["rows"])
     assert in_zones + conc["in_no_zone"]["tolerance"] == int(table["possibly_beyond_tolerance"].sum()) \
         == shape["points_possibly_beyond_tolerance"]
-    assert in_zones > 0
     if conc["in_no_zone"]["tolerance"]:
         assert f"in no zone: {conc['in_no_zone']['tolerance']} targets" in section
     assert zones["more"] == 0 and conc["findings"]["possibly"] == zones["total"]
     possibly = conc["findings"]["possibly"] + conc["findings"]["local_possibly"]
-    assert f"{possibly} zone{'' if possibly == 1 else 's'} possibly beyond" in headline
+    if possibly:
+        assert f"{possibly} zone{'' if possibly == 1 else 's'} possibly beyond" in headline
+    isolated = [g for g in shape["tolerance_groups_not_zones"] if g["targets"] == 1]
+    assert conc["findings"]["isolated"] == len(isolated)
+    if isolated:  # one target possibly beyond is no zone: listed to be checked
+        assert f"{len(isolated)} isolated target" in headline and "A check of the" in section
     assert next(c for c in conc["categories"] if c["key"] == "deformation")["total"] == len(shape["deformation_zones"])
     local = next(c for c in conc["categories"] if c["key"] == "local")
     for name, words in (("meridian", "along the meridian gauge"), ("ring", "along the ring template")):
@@ -296,7 +301,7 @@ def test_the_summary_verdict_agrees_with_the_conclusions(report):
         rows = [z for z in local["rows"] if z["along"] == words]
         assert sum(z["above"] for z in rows) == counts["above_limit"]
         assert sum(z["possibly"] for z in rows) + conc["in_no_zone"][name] == counts["possibly_above_limit"]
-    # the level: no target beyond on cet-iasi, some 65 possibly (sigmas of 13-21 mm against 70 mm): a closer survey
+    # the level: no target beyond on cet-iasi, a few possibly (sigmas of 8-20 mm against 70 mm): a closer survey
     assert conc["recommendation"]["level"] == "closer-survey"
     assert "the accuracy goal of 20 % of the tolerance" in section
     assert "by 1980-06-14: 1 year after the epoch 1979-06-14 (a zone of concern)" in section
@@ -308,9 +313,9 @@ def test_the_summary_verdict_agrees_with_the_conclusions(report):
 
 def test_the_report_caps_the_conclusions(report, monkeypatch):
     _, build, _ = report
-    monkeypatch.setattr(large, "ITEMS_LISTED", 2)
+    monkeypatch.setattr(large, "ITEMS_LISTED", 1)
     ctx = _context(build)
     html = pdf.render_html(ctx)
-    zones = next(c for c in ctx["conclusions"]["categories"] if c["key"] == "tolerance")
-    assert zones["total"] > 2
-    assert f"… and {zones['total'] - 2} more, all in targets.csv (beyond_tolerance" in html
+    zones = next(c for c in ctx["conclusions"]["categories"] if c["key"] == "deformation")
+    assert zones["total"] > 1
+    assert f"… and {zones['total'] - 1} more, all in fit/shape.json (deformation_zones" in html

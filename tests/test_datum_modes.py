@@ -89,3 +89,23 @@ def test_control_gives_the_vertical_and_the_scale(builds):
     error = np.array(tilt["lean_vector_mm_per_m"]) - true  # the site frame is the control's: no transform
     z2 = error @ np.linalg.solve(np.array(tilt["lean_covariance"]), error)
     assert z2 < 13.8  # chi-square(2) at 0.001
+
+
+def test_one_distance_is_a_warning_naming_it():
+    """The scale from one distance only is unchecked: a warning naming it, whatever its ends; two distances
+    between well-intersected targets are none."""
+    from pipeline.core import datum
+
+    X = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 20.0, 0.0], [20.0, 20.0, 0.0]])
+    cov = np.broadcast_to(np.eye(3) * 1e-4, (4, 3, 3))
+    names = np.array(["A", "B", "C", "D"])
+    one = datum.scale_support(X, cov, np.array([5, 5, 5, 5]), names, np.array([[0, 1]]), np.array([20.0]),
+                              np.array([0.002]), names, 5e-4, "free", 0, 1)
+    assert one["scale_rests_on_weak_targets"] and "one distance only (unchecked): A-B" in one["warnings"][0]
+    two = datum.scale_support(X, cov, np.array([5, 5, 5, 5]), names, np.array([[0, 1], [2, 3]]),
+                              np.array([20.0, 20.0]), np.array([0.002, 0.002]), names, 4e-4, "free", 0, 2)
+    assert not two["scale_rests_on_weak_targets"] and not two["warnings"]
+    assert [d["share"] for d in two["distances"]] == pytest.approx([0.5, 0.5])
+    weak = datum.scale_support(X, cov, np.array([2, 5, 5, 5]), names, np.array([[0, 1], [2, 3]]),
+                               np.array([20.0, 20.0]), np.array([0.002, 0.002]), names, 4e-4, "free", 0, 2)
+    assert weak["scale_rests_on_weak_targets"] and "A-B" in weak["warnings"][0] and "C-D" not in weak["warnings"][0]

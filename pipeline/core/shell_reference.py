@@ -34,7 +34,7 @@ import numpy as np
 from . import hyperboloid as hb
 from . import shell_precision, shell_zones
 from .convergence import Convergence
-from .correlated import TargetCovariance, combination_variances
+from .correlated import TargetCovariance
 
 SEED_SIGMA = shell_zones.ZONE_SIGMA  # a feature's core: beyond 3 sigma
 GROW_SIGMA = 2.0  # its flanks: neighbours beyond 2 sigma of the same sign
@@ -148,18 +148,6 @@ def _state(X, blocks, cov: TargetCovariance, used, on_shell, form, max_iteration
     return fit, d, sigma_d, d - h, gain, field_, h[:, None] * field_.b
 
 
-def _tests(groups, d, field_, cov, gain) -> list[dict]:
-    """Each feature's mean deviation against its sigma with the shared errors."""
-    out = []
-    for g in groups:
-        W = np.zeros((1, len(d)))
-        W[0, g] = 1.0 / len(g)
-        mean, sd = float(d[g].mean()), float(np.sqrt(combination_variances(field_, cov, gain, W)[0]))
-        out.append({"targets": int(len(g)), "mean_deviation_mm": mean * 1e3, "mean_sigma_mm": sd * 1e3,
-                    "statistic": abs(mean) / sd if sd > 0 else float("inf")})
-    return out
-
-
 def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_shell: np.ndarray,
                   neighbours: np.ndarray, max_iterations: int = hb.MAX_ITERATIONS) -> Reference:
     """The best fit of the shell outside its zones, and the zones (module docstring).
@@ -195,7 +183,7 @@ def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_s
             converged = True
             break
         previous, used = key, on_shell & ~inside
-    tests = _tests(found, d, field_, cov, gain)
+    tests = shell_zones.mean_tests(found, d, field_, cov, gain)
     keep = [t["statistic"] >= ZONE_TEST_SIGMA for t in tests]
     rejected = [t for t, k in zip(tests, keep) if not k]
     if rejected:  # a pattern of the network's errors: back into the fit, and no zone
@@ -204,7 +192,7 @@ def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_s
         for g in found:
             used[g] = False
         fit, d, sigma_d, residual, gain, field_, form = _state(X, blocks, cov, used, on_shell, form, max_iterations)
-        tests = _tests(found, d, field_, cov, gain)
+        tests = shell_zones.mean_tests(found, d, field_, cov, gain)
     convergence = Convergence(converged or broke, len(rounds), MAX_ROUNDS, float(rounds[-1]["targets_in_features"]),
                               ROUND_CRITERION)
     return Reference(fit=fit, used=used, zones=found, zone_tests=tests, rejected=rejected, d=d, residual=residual,

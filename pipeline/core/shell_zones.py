@@ -31,6 +31,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import hyperboloid as hb
+from .correlated import combination_variances
 
 NEIGHBOURS = 8  # the ring of targets around one on a grid of meridians and rings
 MAD_TO_SIGMA = 1.4826
@@ -282,6 +283,43 @@ def connected_groups(member: np.ndarray, sign: np.ndarray, neighbours: np.ndarra
     order = np.argsort(labels, kind="stable")
     starts = np.flatnonzero(np.r_[True, labels[order][1:] != labels[order][:-1]])
     return [np.sort(g) for g in np.split(index[order], starts[1:])]
+
+
+def flagged_groups(value: np.ndarray, sigma: np.ndarray, above: np.ndarray, possibly: np.ndarray, resolved: bool,
+                   neighbours: np.ndarray, keep: np.ndarray):
+    """The groups of targets above a limit or possibly above it, connected by sign (:func:`connected_groups`).
+
+    A target possibly above counts only where the limit is ``resolved`` (the survey can check it) and its
+    value is significant at :data:`ZONE_SIGMA` sigma: a value within 3 sigma of zero that is possibly above is
+    one the survey tells neither from zero nor from the limit, and among hundreds of targets chance alone makes
+    a few dozen such (they are ``undecided``).  Targets not in ``keep`` (excluded from the fit) are in no group.
+
+    Returns
+    -------
+    groups : list of int ndarrays; above, possibly : (n,) bool, the flags that count; undecided : (n,) bool
+    """
+    with np.errstate(invalid="ignore"):
+        significant = np.abs(value) > ZONE_SIGMA * sigma
+    undecided = possibly & keep & ~(resolved & significant)
+    above, possibly = above & keep, possibly & keep & resolved & significant
+    return connected_groups(above | possibly, np.sign(np.nan_to_num(value)), neighbours), above, possibly, undecided
+
+
+def mean_tests(groups: list[np.ndarray], values: np.ndarray, field, cov, gain) -> list[dict]:
+    """Each group's mean value against its sigma with the errors its targets share
+    (:func:`pipeline.core.correlated.combination_variances` of the mean; ``field`` the values linearised, ``cov``
+    the targets' whole covariance, ``gain`` the fit's): ``targets``, ``mean_deviation_mm``, ``mean_sigma_mm``,
+    ``statistic`` (their ratio).  A group whose mean is within a few of its sigma is a pattern of the network's
+    errors (neighbouring targets that err together), not of the shell."""
+    if not groups:
+        return []
+    W = np.zeros((len(groups), len(values)))
+    for r, g in enumerate(groups):
+        W[r, g] = 1.0 / len(g)
+    sd = np.sqrt(combination_variances(field, cov, gain, W))
+    mean = W @ np.nan_to_num(values)
+    return [{"targets": int(len(g)), "mean_deviation_mm": float(m * 1e3), "mean_sigma_mm": float(s * 1e3),
+             "statistic": float(abs(m) / s) if s > 0 else float("inf")} for g, m, s in zip(groups, mean, sd)]
 
 
 def deformation_zones(groups: list[np.ndarray], d: np.ndarray, sigma: np.ndarray, azimuth_deg: np.ndarray,

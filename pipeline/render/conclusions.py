@@ -5,7 +5,7 @@ Zones of concern, four kinds, each from the stage outputs:
 
 * **tolerance** (``T1``, ``T2``, ...): targets beyond or possibly beyond the tolerance
   (``fit/deviations.parquet`` ``exceeds_tolerance``, ``possibly_beyond_tolerance``), grouped by
-  :func:`connected_groups` on the fit's own neighbour structure (:func:`pipeline.core.shell_zones.shell_neighbours`,
+  :func:`pipeline.core.shell_zones.connected_groups` on the fit's own neighbour structure (:func:`pipeline.core.shell_zones.shell_neighbours`,
   the 8 nearest targets on the shell): two flagged targets of one sign are in one zone when one is among the
   other's neighbours, as the zones of deformation are connected; a zone is *beyond* when a target of it is;
 * **local** (``L1``, ...): local imperfections above or possibly above their limit (``fit/local.parquet``), grouped
@@ -33,8 +33,6 @@ import datetime as dt
 
 import numpy as np
 import pandas as pd
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from ..core import shell_zones
 from . import large
@@ -77,35 +75,6 @@ def shell_neighbours(dev: pd.DataFrame, shape: dict) -> np.ndarray:
     return shell_zones.shell_neighbours(dev[["X", "Y", "Z"]].to_numpy(float), params)
 
 
-def connected_groups(member: np.ndarray, sign: np.ndarray, neighbours: np.ndarray) -> list[np.ndarray]:
-    """Connected groups of the ``member`` targets: two of one sign are connected when either is among the
-    other's neighbours (the connection of the zones of deformation, with no least size).
-
-    Parameters
-    ----------
-    member : (n,) bool ndarray, the targets to group
-    sign : (n,) ndarray, the sign of each target's value (+1, -1): groups never mix signs
-    neighbours : (n, m) int ndarray, :func:`shell_neighbours`
-
-    Returns
-    -------
-    list of int ndarrays, the target indices of each group (ascending), in no particular order
-    """
-    index = np.flatnonzero(member)
-    if not len(index):
-        return []
-    local = np.full(len(member), -1, np.int64)
-    local[index] = np.arange(len(index))
-    nb = neighbours[index]
-    link = (local[nb] >= 0) & (np.sign(sign)[nb] == np.sign(sign)[index][:, None]) & (nb != index[:, None])
-    rows = np.repeat(np.arange(len(index)), link.sum(axis=1))
-    graph = csr_matrix((np.ones(len(rows), np.int8), (rows, local[nb[link]])), shape=(len(index), len(index)))
-    _, labels = connected_components(graph, directed=False)
-    order = np.argsort(labels, kind="stable")
-    starts = np.flatnonzero(np.r_[True, labels[order][1:] != labels[order][:-1]])
-    return [np.sort(g) for g in np.split(index[order], starts[1:])]
-
-
 def _throat_height(dev: pd.DataFrame) -> float | None:
     """The design throat height above the base (``height_above_base_m - height_m``), None without one."""
     if "height_above_base_m" not in dev:
@@ -141,7 +110,7 @@ def describe_groups(groups: list[np.ndarray], value: np.ndarray, sigma: np.ndarr
 
     Parameters
     ----------
-    groups : list of int ndarrays, target indices into ``dev`` (:func:`connected_groups`)
+    groups : list of int ndarrays, target indices into ``dev`` (:func:`pipeline.core.shell_zones.connected_groups`)
     value, sigma : (n,) ndarrays, the quantity judged and its sigma, in ``unit`` (mm or deg)
     dev : DataFrame, ``fit/deviations.parquet`` (``point``, ``azimuth_deg``, ``height_m``, ``height_above_base_m``)
     shape : dict, ``fit/shape.json`` (``r``, ``c``: the radius at a zone's centre height for its extent in m)
@@ -196,22 +165,23 @@ def _resolves(sigma: np.ndarray, k: float, limit: float) -> bool:
     return bool(np.isfinite(sigma).any() and k * np.nanmedian(sigma) < limit)
 
 
-def _judged(value, sigma, above, possibly, resolved, dev, neighbours, shape, limit, unit, word) -> tuple[list, int]:
+def _judged(value, sigma, above, possibly, resolved, dev, neighbours, shape, limit, unit, word,
+            groups=None) -> tuple[list, int]:
     """The zones of one flagged quantity, above (``word``: "beyond", "above") first, then possibly, each by
     ``|peak| / limit``, and the number of targets possibly above that are in no zone.
 
-    A target possibly above counts towards a zone only where the limit is ``resolved`` and its value is
-    significant at :data:`pipeline.core.shell_zones.ZONE_SIGMA` (3) sigma, the level of the zones of deformation:
-    a value within 3 sigma of zero that is possibly above is one the survey cannot tell from zero nor from the
-    limit (on cet-iasi's meridian gauge 218 targets of 16 to 40 mm with sigmas of about 21 mm), and among hundreds
-    of targets chance alone makes a few dozen such.  Excluded targets are in no zone."""
+    The groups are :func:`pipeline.core.shell_zones.flagged_groups` (a target possibly above counts only where
+    the limit is resolved and its value is significant at 3 sigma), or ``groups`` as the fit judged them (the
+    tolerance's, tested with the errors their targets share)."""
     keep = ~dev["excluded"].to_numpy(bool)
-    with np.errstate(invalid="ignore"):
-        significant = np.abs(value) > shell_zones.ZONE_SIGMA * sigma
-    undecided = possibly & keep & ~(resolved & significant)
-    above, possibly = above & keep, possibly & keep & resolved & significant
-    groups = connected_groups(above | possibly, np.sign(np.nan_to_num(value)), neighbours)
-    zones = describe_groups(groups, np.nan_to_num(value), np.nan_to_num(sigma), dev, shape, limit, unit)
+    found, above, possibly, undecided = shell_zones.flagged_groups(value, sigma, above, possibly, resolved,
+                                                                   neighbours, keep)
+    if groups is not None:
+        in_zone = np.zeros(len(value), bool)
+        for g in groups:
+            in_zone[g] = True
+        undecided, found = undecided | (possibly & ~in_zone), groups
+    zones = describe_groups(found, np.nan_to_num(value), np.nan_to_num(sigma), dev, shape, limit, unit)
     for z in zones:
         z["above"], z["possibly"] = int(above[z["members"]].sum()), int(possibly[z["members"]].sum())
         z["certain"] = z["above"] > 0
@@ -224,7 +194,8 @@ def tolerance_zones(dev: pd.DataFrame, shape: dict, neighbours: np.ndarray) -> d
     """The zones of targets beyond or possibly beyond the tolerance (``T1``, ...).
 
     The value judged is the deviation the fit checked the tolerance against: from the design where there is
-    one (``design_deviation_mm``), else from the best fit.  Returns ``zones`` (records of
+    one (``design_deviation_mm``), else from the best fit; the zones are the fit's (``tolerance_zone``: judged
+    with the errors their targets share, ``fit/shape.json`` ``tolerance_zones``).  Returns ``zones`` (records of
     :func:`describe_groups` with ``status``, ``above``, ``possibly``, ``deformation_zones``), ``resolved`` and
     the counts of targets.
     """
@@ -239,10 +210,15 @@ def tolerance_zones(dev: pd.DataFrame, shape: dict, neighbours: np.ndarray) -> d
     beyond = dev["exceeds_tolerance"].to_numpy(bool)
     possibly = (dev["possibly_beyond_tolerance"].to_numpy(bool) if "possibly_beyond_tolerance" in dev
                 else np.zeros(len(dev), bool))
-    zones, undecided = _judged(value, sigma, beyond, possibly, resolved, dev, neighbours, shape, tol, "mm", "beyond")
+    label = dev["tolerance_zone"].to_numpy(int)  # the fit's zones, judged with the errors their targets share
+    groups = [np.flatnonzero(label == z) for z in np.unique(label[label > 0])]
+    zones, undecided = _judged(value, sigma, beyond, possibly, resolved, dev, neighbours, shape, tol, "mm", "beyond",
+                               groups)
     zone_of = dev["zone"].to_numpy(int) if "zone" in dev else np.full(len(dev), -1)
     for i, z in enumerate(zones, 1):
         z["id"], z["status"] = f"T{i}", "beyond" if z["certain"] else "possibly beyond"
+        if z["targets"] == 1:
+            z["status"] += " (one target: isolated, check it)"
         z["deformation_zones"] = sorted(int(n) for n in set(zone_of[z["members"]]) if n > 0)
         z["note"] = ", ".join(f"Z{n}" for n in z["deformation_zones"])
         z["limit_text"] = f"{tol:.0f} mm"
@@ -323,7 +299,7 @@ def movement_zones(displacements: pd.DataFrame | None, summary: dict | None, dev
     sigma = disp["sigma_displacement_normal_mm"].to_numpy(float)
     moved = _flag(disp["significant"])
     rate = disp["rate_normal_mm_per_year"].to_numpy(float)
-    groups = connected_groups(moved, np.sign(np.nan_to_num(value)), neighbours)
+    groups = shell_zones.connected_groups(moved, np.sign(np.nan_to_num(value)), neighbours)
     zones = describe_groups(groups, np.nan_to_num(value), np.nan_to_num(sigma), dev, shape, None, "mm")
     points = dev["point"].astype(str).to_numpy()
     for i, z in enumerate(zones, 1):
@@ -363,10 +339,13 @@ def _headline(findings: dict, date: str) -> str:
     if fe:
         return (f"Zones of concern: {fe}. The settings imply an FE re-check of the shell with the measured "
                 f"imperfection field; next survey by {date}.")
-    if possibly:
-        return (f"No zone shown beyond a limit; {_count(possibly, 'zone')} possibly beyond (the limit within "
-                f"their uncertainty). The settings imply a closer survey of those zones before a decision; "
-                f"next survey by {date}.")
+    isolated = findings.get("isolated", 0)
+    if possibly or isolated:
+        what = [f"{_count(possibly, 'zone')} possibly beyond (the limit within their uncertainty)" if possibly else "",
+                f"{_count(isolated, 'isolated target')} possibly beyond the tolerance (one target alone is no "
+                "zone: check it)" if isolated else ""]
+        return (f"No zone shown beyond a limit; {'; '.join(w for w in what if w)}. The settings imply a closer survey "
+                f"of {'those zones' if possibly else 'those targets'} before a decision; next survey by {date}.")
     if moved:
         return (f"Within the tolerance and the local limits; significant movement since "
                 f"{findings['previous_epoch']}. The settings imply the next survey sooner, by {date}.")
@@ -394,7 +373,7 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
     ``next_survey`` (``date``, ``interval_years``, ``reason``, ``source``)
     """
     fe = findings["beyond"] + findings["local_above"] > 0
-    closer = findings["possibly"] + findings["local_possibly"] > 0
+    closer = findings["possibly"] + findings["local_possibly"] + findings.get("isolated", 0) > 0
     moved = findings["moved"] > 0 or bool(findings["changed_as_a_whole"])
     concern = fe or closer or moved
     years = float(intervals["concern_years"] if concern else intervals["regular_years"])
@@ -403,9 +382,13 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
     if fe:
         actions.append("An FE re-check of the shell with the measured imperfection field (the zones beyond a limit "
                        f"above, in their place and size). Deliverables: {DELIVERABLES}.")
-    if closer:
+    if findings["possibly"] + findings["local_possibly"]:
         actions.append("A closer survey of the zones only possibly beyond a limit, more precise than this one (a "
                        "deviation sigma well below the margin to the limit), before a decision on them.")
+    if findings.get("isolated", 0):
+        actions.append(f"A check of the {_count(findings['isolated'], 'isolated target')} possibly beyond the "
+                       "tolerance: their image measurements and their place on the shell (one target alone may be a "
+                       "faulty target or a feature smaller than the target spacing).")
     if moved:
         what = (f"{_count(findings['moved'], 'zone')} of significant movement" if findings["moved"] else
                 "a change of the shell significant as a whole but at no single target")
@@ -472,8 +455,10 @@ def survey_limits(stats: dict, shape: dict, tolerance: dict, local: dict, moveme
                    f"nor beyond it; {tolerance['possibly']} targets are so (possibly beyond).")
     if tolerance["resolved"] and tolerance["undecided"]:
         n = tolerance["undecided"]
-        out.append(f"Possibly beyond the tolerance but in no zone: {_count(n, 'target')} with a deviation within 3 "
-                   "sigma of zero, which the survey tells neither from zero nor from the tolerance.")
+        out.append(f"Possibly beyond the tolerance but in no zone: {_count(n, 'target')}: alone (isolated, to be "
+                   "checked), in a group whose mean is within 3 sigma with the errors its targets share (a pattern of "
+                   "the network's errors), or with a deviation within 3 sigma of zero, which the survey tells neither "
+                   "from zero nor from the tolerance (fit/shape.json tolerance_groups_not_zones).")
     if not tolerance["resolved"]:
         out.append(f"The tolerance is not resolved: {k:.2f} times the median deviation sigma "
                    f"({tolerance['sigma_median']:.1f} mm) exceeds it; the {tolerance['possibly']} targets possibly "
@@ -514,8 +499,10 @@ def _categories(shape: dict, tolerance: dict, local: dict, deformation: list, mo
     out = [_category("tolerance", "Beyond or possibly beyond the tolerance",
                      f"Beyond the {tol:.0f} mm tolerance against the {against} (|deviation| − {k:.3f} sigma above "
                      f"it) or possibly beyond (the tolerance within ±{k:.3f} sigma, the deviation beyond 3 sigma), in "
-                     "zones of neighbouring targets of one sign (each among the other's 8 nearest on the shell); Z: "
-                     "the zone of deformation it lies in.",
+                     "zones of neighbouring targets of one sign (each among the other's 8 nearest on the shell) judged "
+                     "with the errors they share: a zone of targets only possibly beyond has two or more and a mean "
+                     "beyond 3 of its sigma (a target alone is isolated: to be checked); Z: the zone of deformation it "
+                     "lies in.",
                      tolerance["zones"], f"No target beyond the {tol:.0f} mm tolerance, nor possibly beyond with a "
                      "deviation beyond 3 sigma."),
            _category("local", "Local imperfections above or possibly above their limit",
@@ -524,8 +511,10 @@ def _categories(shape: dict, tolerance: dict, local: dict, deformation: list, mo
                      local["zones"], "No local imperfection above its limit, nor possibly above with a value beyond "
                      "3 sigma (see below)." if local["available"] else "Not computed in this build."),
            _category("deformation", "Zones of deformation",
-                     "The zones of section 5 (3 targets or more beyond 3 sigma from the best fit): departures beyond "
-                     "the noise, acted on only where a limit is exceeded (above); peak / limit against the tolerance.",
+                     "The zones of section 5 (neighbouring targets beyond 2 sigma from the best fit less its global "
+                     "form, 3 or more of them beyond 3 sigma, their mean beyond 3 of its sigma with the errors they "
+                     "share): departures beyond the noise, left out of the reference surface, acted on only where a "
+                     "limit is exceeded (above); peak / limit against the tolerance.",
                      deformation, "No zone of deformation.")]
     if movement is not None:
         whole = " The shell changed significantly as a whole (global test), but at no single target." \
@@ -570,6 +559,7 @@ def conclusions(dev: pd.DataFrame, shape: dict, stats: dict, settings: dict, epo
     count = lambda zones, certain: sum(1 for z in zones if z["certain"] == certain)  # noqa: E731
     findings = {"beyond": count(tolerance["zones"], True), "possibly": count(tolerance["zones"], False),
                 "local_above": count(loc["zones"], True), "local_possibly": count(loc["zones"], False),
+                "isolated": sum(1 for g in shape.get("tolerance_groups_not_zones", []) if g["targets"] == 1),
                 "moved": len(movement["zones"]) if movement else 0,
                 "changed_as_a_whole": bool(movement and movement["changed_as_a_whole"]),
                 "previous_epoch": movement["previous_epoch"] if movement else None,

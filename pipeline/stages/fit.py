@@ -348,6 +348,40 @@ def _reference_record(ref: shell_reference.Reference, names: np.ndarray, on_shel
             "global_form_harmonics": list(shell_reference.HARMONICS)}
 
 
+def _tolerance_zones(deviations: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_reference.Reference, field,
+                     sigma: TargetCovariance, tol: float, k: float) -> tuple[np.ndarray, list, list]:
+    """The groups of targets beyond or possibly beyond the tolerance (:func:`pipeline.core.shell_zones.flagged_groups`),
+    each judged with the errors its targets share: a group with a target beyond is a zone (one such target alone
+    is an isolated one, marked so); a group of possibly-beyond targets only is a zone where it has two or more and
+    its mean deviation exceeds :data:`pipeline.core.shell_reference.ZONE_TEST_SIGMA` of its sigma, else it is a
+    pattern of the network's errors, or one target to check (``rejected``).  Returns each target's zone (-1
+    none; numbered by decreasing peak), the zones' tests and the rejected groups' tests."""
+    design = deviations["design_deviation_mm"].astype(float).to_numpy()
+    judged = np.isfinite(design).any()
+    value = (design if judged else deviations["deviation_mm"].to_numpy(float)) / 1e3
+    s = (deviations["sigma_design_deviation_mm"].astype(float).to_numpy() if judged
+         else deviations["sigma_deviation_mm"].to_numpy(float)) / 1e3
+    keep = ~robust.excluded
+    resolved = bool(keep.any() and k * np.nanmedian(s[keep]) * 1e3 < tol)
+    groups, above, _, _ = shell_zones.flagged_groups(value, s, deviations["exceeds_tolerance"].to_numpy(bool),
+                                                     deviations["possibly_beyond_tolerance"].to_numpy(bool),
+                                                     resolved, robust.neighbours, keep)
+    groups = sorted(groups, key=lambda g: -np.max(np.abs(value[g])))
+    tests = shell_zones.mean_tests(groups, value, field, sigma, ref.gain)
+    label, zones, rejected = np.full(len(value), -1, np.int64), [], []
+    names = deviations["point"].to_numpy()
+    for g, t in zip(groups, tests):
+        certain = bool(above[g].any())
+        if certain or (len(g) > 1 and t["statistic"] >= shell_reference.ZONE_TEST_SIGMA):
+            label[g] = len(zones) + 1
+            zones.append({"zone": len(zones) + 1, "beyond": certain, "isolated": len(g) == 1} | t)
+        else:  # one target possibly beyond is no zone (an isolated target, to check), nor a pattern of the errors
+            rejected.append(t | {"points": [str(p) for p in names[g]],
+                                 "why": "one target: isolated, check" if len(g) == 1 else
+                                        "a pattern of the network's errors: its mean is within its sigma"})
+    return label, zones, rejected
+
+
 def _isolated(ref: shell_reference.Reference, robust: shell_fit.RobustFit, names: np.ndarray, az: np.ndarray) -> list:
     """Targets on the shell beyond the zones' seed level that are in no zone: one target, to be checked."""
     in_zone = np.zeros(len(names), bool)
@@ -400,6 +434,9 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     confidence = settings.tolerance.confidence
     deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, design_sigma, tol[0],
                                   confidence, design.throat_height, zone, ref.used)
+    deviations["tolerance_zone"], tolerance_zones, not_zones = _tolerance_zones(
+        deviations, robust, ref, design_field if design_field is not None else ref.field, sigma, tol[0],
+        shell_fit.exceedance([], [], 0.0, settings.tolerance.confidence)[2])
     shape = _shape_record(points, robust, dev, k, {"u": u, "text": text, "clockwise": clockwise}, tol,
                           design_dev is not None, ref.gain.cov)
     keep = ~robust.excluded
@@ -416,6 +453,12 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
                                        lambda W: combination_covariance(radial, sigma, ref.gain, W) * 1e6),
         "deformation_zones": zones,
         "deformation_zone_rule": shell_reference.zone_rule(),
+        "tolerance_zones": tolerance_zones, "tolerance_groups_not_zones": not_zones,
+        "tolerance_zone_rule": ("connected groups of targets beyond or possibly beyond the tolerance (possibly beyond "
+                                "counted where the survey resolves the tolerance and the deviation is beyond 3 sigma); "
+                                "a group with a target beyond is a zone, one of possibly-beyond targets only where it has "
+                                f"two or more and its mean deviation exceeds {shell_reference.ZONE_TEST_SIGMA:g} of its sigma with the "
+                                "errors its targets share"),
         "isolated_targets": _isolated(ref, robust, names, az),
         "reference": _reference_record(ref, names, keep),
         "precision": _precision_record(ref, sigma, design_field, keep, params, inputs.get("datum_covariance")),
