@@ -139,3 +139,39 @@ def test_every_design_deviation_within_its_sigma(monte_carlo):
     _, rows = monte_carlo
     z = np.concatenate([row["z"] for row in rows])
     assert 0.9 <= np.sqrt(np.mean(z ** 2)) <= 1.1  # 28,800 values, but correlated within a draw
+
+
+def test_the_propagation_is_the_dense_one():
+    """combination_variances / combination_covariance and the gain's covariance against the dense product
+    W L Sigma L' W' on a small random case (own blocks, modes of both signs, a rank-one gain per target)."""
+    from pipeline.core import correlated as co
+
+    rng = np.random.default_rng(4)
+    n, q, m = 30, 7, 5
+    A = rng.normal(size=(n, 3, 3))
+    own = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    U = rng.normal(size=(n, 3, m))
+    signs = np.array([1.0, 1.0, 1.0, 1.0, -1.0])
+    U[:, :, 4] *= 0.05  # the negative mode small: Sigma stays positive definite
+    cov = co.TargetCovariance(own=own, modes=U, signs=signs)
+    u, B = rng.normal(size=(n, q)), rng.normal(size=(n, 3))
+    field = co.LinearField(b=rng.normal(size=(n, 3)), a=rng.normal(size=(n, q)))
+    g = co.gain(u, B, cov)
+    Sigma = np.zeros((3 * n, 3 * n))
+    for j in range(n):
+        Sigma[3 * j:3 * j + 3, 3 * j:3 * j + 3] = own[j]
+    Uf = U.reshape(3 * n, m)
+    Sigma += (Uf * signs) @ Uf.T
+    K = np.zeros((q, 3 * n))
+    for j in range(n):
+        K[:, 3 * j:3 * j + 3] = np.outer(u[j], B[j])
+    L = field.a @ K
+    for j in range(n):
+        L[j, 3 * j:3 * j + 3] += field.b[j]
+    np.testing.assert_allclose(g.cov, K @ Sigma @ K.T, rtol=1e-10, atol=1e-10)
+    W = rng.normal(size=(4, n)) * (rng.random((4, n)) < 0.3)
+    dense = W @ L @ Sigma @ L.T @ W.T
+    np.testing.assert_allclose(co.combination_covariance(field, cov, g, W), dense, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(co.combination_variances(field, cov, g, W), np.diag(dense), rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(co.combination_variances(field, cov, g), np.diag(L @ Sigma @ L.T), rtol=1e-10)
+    np.testing.assert_allclose(co.quadratic(field.b, own, B), np.einsum("ni,nij,nj->n", field.b, own, B))

@@ -15,7 +15,7 @@ with U the (n, 3, m) modes and ``own_j = cov_j - (U diag(signs) U^T)_jj`` what i
 the covariance of what it estimates is propagated with the whole Sigma:
 
 * the shape parameters ``p`` (eq. 4.9): ``dp = sum_j K_j e_j``, the Gauss-Helmert gain
-  ``K_j = -N^-1 A_j^T B_j / G_j`` (eq. 4.12, 4.13), so ``cov(p) = sum_j K_j own_j K_j^T + (K U) S (K U)^T``;
+  ``K_j = -N^-1 A_j^T B_j / G_j`` (eq. 4.12, 4.13; rank one), so ``cov(p) = sum_j K_j own_j K_j^T + (K U) S (K U)^T``;
 * every per-target quantity linearised as ``dy_j = b_j . e_j + a_j . dp`` (a deviation from the best fit
   or from the design placed on it; :class:`LinearField`), and every linear combination of them, ``W dy``
   (a zone's mean, the mean over the shell, a gauge's chord, a ring's Fourier terms): the variance of
@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
+
+from . import fit_kernels
 
 
 @dataclass(frozen=True)
@@ -52,7 +54,7 @@ class TargetCovariance:
     @classmethod
     def independent(cls, cov: np.ndarray) -> "TargetCovariance":
         """Targets taken as independent: their 3x3 blocks and no modes."""
-        return cls(own=np.asarray(cov, float), modes=np.zeros((len(cov), 3, 0)), signs=np.zeros(0))
+        return cls(own=np.ascontiguousarray(cov, dtype=float), modes=np.zeros((len(cov), 3, 0)), signs=np.zeros(0))
 
     @classmethod
     def from_blocks_and_modes(cls, cov: np.ndarray, modes: np.ndarray, signs: np.ndarray) -> "TargetCovariance":
@@ -62,7 +64,7 @@ class TargetCovariance:
         own = np.asarray(cov, float) - shared
         w, V = np.linalg.eigh(0.5 * (own + own.transpose(0, 2, 1)))
         own = np.einsum("nik,nk,njk->nij", V, np.clip(w, 0.0, None), V)
-        return cls(own=own, modes=np.asarray(modes, float), signs=np.asarray(signs, float))
+        return cls(own=np.ascontiguousarray(own), modes=np.asarray(modes, float), signs=np.asarray(signs, float))
 
     @property
     def n_modes(self) -> int:
@@ -76,50 +78,58 @@ class TargetCovariance:
         return TargetCovariance(own=self.own[rows], modes=self.modes[rows], signs=self.signs)
 
 
+def quadratic(a: np.ndarray, M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n,) ``a_j' M_j b_j`` for (n, 3) a, b and (n, 3, 3) M (a compiled kernel,
+    :func:`pipeline.core.fit_kernels.quadratic_forms`)."""
+    c = np.ascontiguousarray
+    return fit_kernels.quadratic_forms(c(a, dtype=float), c(M, dtype=float), c(b, dtype=float))
+
+
 @dataclass(frozen=True)
 class Gain:
-    """How the estimated parameters follow the targets' errors: ``dp = sum_j K_j e_j``.
+    """How the estimated parameters follow the targets' errors: ``dp = sum_j u_j (B_j . e_j)``.
+
+    The Gauss-Helmert gain of a target is rank one (one condition per target, eq. 4.8): ``K_j = u_j B_j'``
+    with ``u_j = -N^-1 A_j' / G_j``.
 
     Attributes
     ----------
-    K : (n, q, 3) ndarray (zero for targets that took no part)
+    u : (n, q) ndarray (zero for targets that took no part); B : (n, 3) ndarray, de/dX
     KU : (q, m) ndarray, ``sum_j K_j U_j``
     own_cov : (q, q) ndarray, ``sum_j K_j own_j K_j^T``
     cov : (q, q) ndarray, the parameters' whole covariance
     """
 
-    K: np.ndarray
+    u: np.ndarray
+    B: np.ndarray
     KU: np.ndarray
     own_cov: np.ndarray
     cov: np.ndarray
 
 
-def gain(K: np.ndarray, sigma: TargetCovariance) -> Gain:
-    """The parameters' covariance ``cov(p) = sum_j K_j own_j K_j^T + (K U) S (K U)^T`` (module docstring)."""
-    K = np.asarray(K, float)
-    KU = np.einsum("nqi,nik->qk", K, sigma.modes)
-    own_cov = np.einsum("nqi,nij,nrj->qr", K, sigma.own, K)
+def gain(u: np.ndarray, B: np.ndarray, sigma: TargetCovariance) -> Gain:
+    """The parameters' covariance ``cov(p) = sum_j K_j own_j K_j^T + (K U) S (K U)^T`` (module docstring) of the
+    rank-one gains ``K_j = u_j B_j'``."""
+    u, B = np.asarray(u, float), np.asarray(B, float)
+    own_cov = (u * quadratic(B, sigma.own, B)[:, None]).T @ u
+    KU = u.T @ np.einsum("ni,nik->nk", B, sigma.modes)
     cov = own_cov + (KU * sigma.signs) @ KU.T
-    return Gain(K=K, KU=KU, own_cov=0.5 * (own_cov + own_cov.T), cov=0.5 * (cov + cov.T))
+    return Gain(u=u, B=B, KU=KU, own_cov=0.5 * (own_cov + own_cov.T), cov=0.5 * (cov + cov.T))
 
 
 def gauss_helmert_gain(A: np.ndarray, B: np.ndarray, blocks: np.ndarray, N_inv: np.ndarray,
-                       used: np.ndarray) -> np.ndarray:
-    """``K_j = -N^-1 A_j^T B_j / G_j`` (eq. 4.12, 4.13 linearised in the observed coordinates), zero where
-    ``used`` is False.
+                       used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``K_j = -N^-1 A_j^T B_j / G_j = u_j B_j'`` (eq. 4.12, 4.13 linearised in the observed coordinates), zero
+    where ``used`` is False: returns u (n, q) and B.
 
     Parameters
     ----------
     A : (n, q) ndarray, de/dp; B : (n, 3) ndarray, de/dX; blocks : (n, 3, 3) the weights' covariances (eq. 4.7)
     N_inv : (q, q) ndarray, the inverse normal matrix of the fit; used : (n,) bool, the targets in the fit
-
-    Returns
-    -------
-    (n, q, 3) ndarray
     """
-    G = np.einsum("ni,nij,nj->n", B, blocks, B)
+    G = quadratic(B, blocks, B)
     scale = np.where(used, -1.0 / G, 0.0)
-    return np.einsum("qr,nr,ni->nqi", N_inv, A * scale[:, None], B)
+    return (A * scale[:, None]) @ N_inv.T, B
 
 
 @dataclass(frozen=True)
@@ -136,20 +146,14 @@ class LinearField:
     a: np.ndarray
 
 
-def _weights(W, n: int):
-    if W is None:
-        return scipy.sparse.identity(n, format="csr")
-    return scipy.sparse.csr_matrix(W)
-
-
 def _parts(field: LinearField, sigma: TargetCovariance, g: Gain, W):
     """For the rows of ``W dy``: the own-block variances of the direct terms, the direct-by-parameter cross
     sums, the parameter coefficients ``W a`` and the modes' coefficients."""
-    bob = np.einsum("ni,nij,nj->n", field.b, sigma.own, field.b)  # b_j own_j b_j
-    P = np.einsum("nqi,nij,nj->nq", g.K, sigma.own, field.b)  # K_j own_j b_j
+    bob = quadratic(field.b, sigma.own, field.b)  # b_j own_j b_j
+    P = g.u * quadratic(g.B, sigma.own, field.b)[:, None]  # K_j own_j b_j
     bU = np.einsum("ni,nik->nk", field.b, sigma.modes)
-    Wa = W @ field.a
-    G = W @ bU + Wa @ g.KU  # each row's coefficients on the modes
+    Wa = field.a if W is None else W @ field.a
+    G = (bU if W is None else W @ bU) + Wa @ g.KU  # each row's coefficients on the modes
     return bob, P, Wa, G
 
 
@@ -159,18 +163,21 @@ def combination_variances(field: LinearField, sigma: TargetCovariance, g: Gain, 
     ``var_r = sum_j W_rj^2 b_j own_j b_j + 2 (W P)_r . (W a)_r + (W a)_r own_cov (W a)_r + g_r S g_r``, with
     ``P_j = K_j own_j b_j`` and ``g_r = (W (b U))_r + (W a)_r (K U)`` (module docstring).
     """
-    W = _weights(W, len(field.b))
-    bob, P, Wa, G = _parts(field, sigma, g, W)
-    var = (W.multiply(W) @ bob + 2.0 * np.sum((W @ P) * Wa, axis=1)
-           + np.einsum("rq,qs,rs->r", Wa, g.own_cov, Wa) + np.sum(G * G * sigma.signs, axis=1))
+    if W is None:  # every target's own: W is the identity
+        bob, P, Wa, G = _parts(field, sigma, g, None)
+        var = bob + 2.0 * np.sum(P * Wa, axis=1)
+    else:
+        W = scipy.sparse.csr_matrix(W)
+        bob, P, Wa, G = _parts(field, sigma, g, W)
+        var = W.multiply(W) @ bob + 2.0 * np.sum((W @ P) * Wa, axis=1)
+    var = var + np.sum((Wa @ g.own_cov) * Wa, axis=1) + np.sum(G * G * sigma.signs, axis=1)
     return np.clip(var, 0.0, None)
 
 
 def combination_covariance(field: LinearField, sigma: TargetCovariance, g: Gain, W) -> np.ndarray:
     """(k, k) covariance of ``W dy`` for a few rows (a zone's targets, a ring's Fourier terms)."""
-    W = _weights(W, len(field.b))
+    W = scipy.sparse.csr_matrix(W)
     bob, P, Wa, G = _parts(field, sigma, g, W)
     WP = W @ P
-    own_direct = (W @ scipy.sparse.diags(bob) @ W.T).toarray() if scipy.sparse.issparse(W) else W @ (bob[:, None] * W.T)
-    C = own_direct + WP @ Wa.T + Wa @ WP.T + Wa @ g.own_cov @ Wa.T + (G * sigma.signs) @ G.T
+    C = (W @ scipy.sparse.diags(bob) @ W.T).toarray() + WP @ Wa.T + Wa @ WP.T + Wa @ g.own_cov @ Wa.T + (G * sigma.signs) @ G.T
     return 0.5 * (C + C.T)

@@ -128,3 +128,16 @@ def surface_corrections(X, cov, p, n, tol, iterations):
         last = max(last, step)
         converged = converged and done
     return v, used, last, converged
+
+
+@numba.njit(**JIT)
+def quadratic_forms(a, M, b):
+    """(n,) ``a_i' M_i b_i`` for (n, 3) a, b and (n, 3, 3) M, point by point (the propagation of
+    :mod:`pipeline.core.correlated`; ``np.einsum("ni,nij,nj->n", a, M, b)`` is its reference)."""
+    out = np.empty(a.shape[0])
+    for i in range(a.shape[0]):
+        s = 0.0
+        for j in range(3):
+            s += a[i, j] * (M[i, j, 0] * b[i, 0] + M[i, j, 1] * b[i, 1] + M[i, j, 2] * b[i, 2])
+        out[i] = s
+    return out

@@ -264,7 +264,8 @@ def _angles_to_object(R: np.ndarray, flip: float):
     return lambda a: np.array(angles_of_axis(flip * R.T @ axis_direction(a[0], a[1])))
 
 
-def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterations: int = MAX_ITERATIONS) -> Fit:
+def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterations: int = MAX_ITERATIONS,
+        start: np.ndarray | None = None) -> Fit:
     """The best-fitting hyperboloid of revolution (eq. 4.7: sum v'Wv smallest).
 
     Parameters
@@ -275,6 +276,8 @@ def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterat
         frame's +Z when the axis is within 60 degrees of it, else the sense that puts most of the
         shell below the throat, as in every real tower)
     max_iterations : int, Gauss-Helmert iterations at most
+    start : (7,) ndarray or None, parameters to start from (a fit of nearly the same points); None: the
+        algebraic quadric fit (:func:`algebraic_start`)
 
     Returns
     -------
@@ -288,7 +291,11 @@ def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterat
     cov = np.asarray(cov, float)
     if len(X) < 8:
         raise ValueError(f"{len(X)} points cannot determine a hyperboloid (7 parameters)")
-    centre, r, c, axis = algebraic_start(X)
+    if start is None:
+        centre, r, c, axis = algebraic_start(X)
+    else:
+        centre, r, c, axis = np.asarray(start[0:3], float), float(start[3]), float(start[4]), \
+            axis_direction(start[5], start[6])
     R = _frame(axis)
     origin = centre
     Xi = (X - origin) @ R.T

@@ -13,6 +13,7 @@ with ovalization fitted ring by ring (:func:`ring_fits`).
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse
 
 from ..errors import PipelineError
 from . import hyperboloid as hb
@@ -197,8 +198,9 @@ def ring_fits(azimuth_deg: np.ndarray, z: np.ndarray, radial_mm: np.ndarray, kee
                "ovalization_azimuth_deg": float(np.mod(0.5 * np.degrees(np.arctan2(coef[4], coef[3])), 180)),
                "range_mm": float(np.ptp(radial_mm[sel]))}
         if covariance_of is not None:
-            W = np.zeros((5, len(z)))
-            W[:, sel] = pinv
+            cols = np.flatnonzero(sel)
+            W = scipy.sparse.csr_matrix((pinv.ravel(), (np.repeat(np.arange(5), len(cols)), np.tile(cols, 5))),
+                                        shape=(5, len(z)))
             C = covariance_of(W)
             row["sigma_radius_change_mm"] = float(np.sqrt(max(C[0, 0], 0.0)))
             for name, (i, j) in (("centre_offset", (1, 2)), ("ovalization", (3, 4))):

@@ -21,6 +21,7 @@ The fields:
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse
 
 from . import hyperboloid as hb
 from .correlated import Gain, LinearField, TargetCovariance, combination_variances, gain, gauss_helmert_gain
@@ -41,7 +42,7 @@ def fit_gain(X: np.ndarray, blocks: np.ndarray, fit: hb.Fit, used: np.ndarray, s
     """
     _, B, A = hb.condition(np.asarray(X, float), fit.params)
     N_inv = fit.cov / fit.sigma0 ** 2 if fit.sigma0 > 0 else fit.cov
-    return gain(gauss_helmert_gain(A, B, blocks, N_inv, np.asarray(used, bool)), sigma)
+    return gain(*gauss_helmert_gain(A, B, blocks, N_inv, np.asarray(used, bool)), sigma)
 
 
 def best_fit_field(X: np.ndarray, params: np.ndarray) -> LinearField:
@@ -107,6 +108,6 @@ def sigmas(field: LinearField, sigma: TargetCovariance, g: Gain) -> np.ndarray:
 def mean_sigma(field: LinearField, sigma: TargetCovariance, g: Gain, rows: np.ndarray) -> float:
     """Sigma (m) of the mean of the field over ``rows`` (bool or indices): the part the targets share."""
     rows = np.flatnonzero(rows) if np.asarray(rows).dtype == bool else np.asarray(rows)
-    W = np.zeros((1, len(field.b)))
-    W[0, rows] = 1.0 / max(len(rows), 1)
+    W = scipy.sparse.csr_matrix((np.full(len(rows), 1.0 / max(len(rows), 1)), (np.zeros(len(rows), int), rows)),
+                                shape=(1, len(field.b)))
     return float(np.sqrt(combination_variances(field, sigma, g, W)[0]))

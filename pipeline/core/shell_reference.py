@@ -14,7 +14,8 @@ FE model) and a false bulge appears opposite.  So the reference is found in roun
 3. the features of what remains (:func:`features`): connected groups of one sign holding at least
    :data:`pipeline.core.shell_zones.ZONE_MIN_TARGETS` targets beyond :data:`SEED_SIGMA` sigma, grown over
    their neighbours beyond :data:`GROW_SIGMA` sigma of the same sign (the flanks of a bulge pull too);
-4. fit again without them, until the features repeat (at most :data:`MAX_ROUNDS` rounds);
+4. fit again without them, until the features repeat (but for :data:`SETTLED_SHARE` of the targets; at most
+   :data:`MAX_ROUNDS` rounds);
 5. each feature is tested with the targets' whole covariance (:mod:`pipeline.core.correlated`): its mean
    deviation from the final fit against that mean's sigma, shared errors included.  Below
    :data:`ZONE_TEST_SIGMA` it is a pattern of the network's errors (a weak mode), not of the shell: it is
@@ -41,11 +42,15 @@ GROW_SIGMA = 2.0  # its flanks: neighbours beyond 2 sigma of the same sign
 ZONE_TEST_SIGMA = 3.0  # a feature's mean deviation must exceed this many of its sigma (shared errors included)
 MAX_FEATURE_SHARE = 0.4  # the breakdown point: features on more than this share of the targets
 MAX_ROUNDS = 8
+SETTLED_SHARE = 0.005  # the rounds end when the features change by at most this share of the targets (4 in 932)
 HARMONICS = (2, 3)  # the global form taken off before features are sought
 FORM_MIN_TARGETS = 48  # the global form needs this many targets (12 terms fitted) ...
 FORM_MAX_GAP_DEG = 90.0  # ... and no gap in azimuth wider than this (else there is none)
 TUKEY = 4.685  # the biweight's constant (95 % efficiency at the normal)
-ROUND_CRITERION = "the features of a round are those of the round before (at most 8 rounds)"
+FORM_ITERATIONS = 6  # of the global form's reweighting
+FORM_SAMPLE = 100_000  # the global form is fitted to at most this many targets, evenly taken
+ROUND_CRITERION = ("the features of a round are those of the round before, but for 0.5 % of the targets at most "
+                   "(at most 8 rounds)")
 
 
 @dataclass(frozen=True)
@@ -83,35 +88,47 @@ class Reference:
     convergence: Convergence | None = None
 
 
-def global_form(azimuth_deg: np.ndarray, z: np.ndarray, d: np.ndarray, use: np.ndarray) -> np.ndarray:
-    """The shell's global form: n = 2, 3 Fourier terms of ``d`` whose amplitudes vary smoothly with height
-    (quadratic polynomials in ``z``: 12 coefficients, no bins, so that a target more or less does not move
-    the form elsewhere), by iteratively reweighted least squares (Tukey's biweight on the robust scale) over
-    the ``use`` targets; zero where the targets do not go round the shell (a gap in azimuth wider than
-    :data:`FORM_MAX_GAP_DEG`) or are too few.
+def form_basis(azimuth_deg: np.ndarray, z: np.ndarray, use: np.ndarray) -> np.ndarray | None:
+    """The global form's 12 functions at every target: n = 2, 3 Fourier terms whose amplitudes are quadratic in
+    height (Legendre-like in ``z`` scaled to [-1, 1] over the ``use`` targets); None where the targets do not go
+    round the shell (a gap in azimuth wider than :data:`FORM_MAX_GAP_DEG`) or are too few.  Taken once per
+    reference: the rounds move the axis by millimetres, which moves the functions by nothing that matters."""
+    rows = np.flatnonzero(use)
+    gaps = np.diff(np.sort(np.r_[azimuth_deg[rows], azimuth_deg[rows].min(initial=0.0) + 360.0]))
+    if len(rows) < FORM_MIN_TARGETS or gaps.max(initial=0.0) > FORM_MAX_GAP_DEG:
+        return None
+    lo, hi = z[rows].min(), z[rows].max()
+    t = (2.0 * z - lo - hi) / max(hi - lo, 1e-9)
+    theta = np.radians(azimuth_deg)
+    heights = np.column_stack([np.ones_like(t), t, t * t - 1.0 / 3.0])
+    return np.column_stack([f(k * theta)[:, None] * heights for k in HARMONICS for f in (np.cos, np.sin)])
+
+
+def global_form(basis: np.ndarray | None, d: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """The shell's global form (:func:`form_basis`) fitted to ``d`` by iteratively reweighted least squares
+    (Tukey's biweight on the robust scale) over the ``use`` targets (at most :data:`FORM_SAMPLE` of them, evenly
+    taken: 12 coefficients need no more), with no bins, so that a target more or less does not move the form
+    elsewhere; zero without a basis.
 
     Returns
     -------
     (n,) ndarray, the form at every target (same unit as ``d``)
     """
-    rows = np.flatnonzero(use)
-    gaps = np.diff(np.sort(np.r_[azimuth_deg[rows], azimuth_deg[rows].min(initial=0.0) + 360.0]))
-    if len(rows) < FORM_MIN_TARGETS or gaps.max(initial=0.0) > FORM_MAX_GAP_DEG:
+    if basis is None:
         return np.zeros(len(d))
-    lo, hi = z[rows].min(), z[rows].max()
-    t = (2.0 * z - lo - hi) / max(hi - lo, 1e-9)
-    theta = np.radians(azimuth_deg)
-    heights = np.column_stack([np.ones_like(t), t, t * t - 1.0 / 3.0])
-    basis = np.column_stack([f(k * theta)[:, None] * heights for k in HARMONICS for f in (np.cos, np.sin)])
+    rows = np.flatnonzero(use)
+    rows = rows[::max(1, int(np.ceil(len(rows) / FORM_SAMPLE)))]
     A, y, w = basis[rows], d[rows], np.ones(len(rows))
-    for _ in range(8):
-        coef = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+    coef = np.zeros(A.shape[1])
+    for _ in range(FORM_ITERATIONS):
+        Aw = A * w[:, None]
+        coef = np.linalg.lstsq(Aw.T @ A, Aw.T @ y, rcond=None)[0]  # the 12 x 12 normal equations
         res = y - A @ coef
         scale = shell_zones.MAD_TO_SIGMA * np.median(np.abs(res - np.median(res)))
         if not scale > 0:
             break
         u = np.clip(res / (TUKEY * scale), -1.0, 1.0)
-        w = 1.0 - u * u  # the square root of the biweight's weight
+        w = (1.0 - u * u) ** 2  # the biweight
     return basis @ coef
 
 
@@ -120,8 +137,9 @@ def features(residual: np.ndarray, sigma: np.ndarray, neighbours: np.ndarray, us
     :data:`pipeline.core.shell_zones.ZONE_MIN_TARGETS` targets beyond :data:`SEED_SIGMA` sigma."""
     with np.errstate(invalid="ignore"):
         t = np.abs(residual) / sigma
-    groups = shell_zones.connected_groups(use & (t > GROW_SIGMA), np.sign(residual), neighbours)
-    return [g for g in groups if np.sum(t[g] > SEED_SIGMA) >= shell_zones.ZONE_MIN_TARGETS]
+    labels = shell_zones.group_labels(use & (t > GROW_SIGMA), np.sign(residual), neighbours)
+    seeds = np.bincount(labels[(labels >= 0) & (t > SEED_SIGMA)], minlength=labels.max() + 1)
+    return shell_zones.split_groups(labels, seeds >= shell_zones.ZONE_MIN_TARGETS)
 
 
 def _azimuths(X: np.ndarray, params: np.ndarray) -> np.ndarray:
@@ -133,23 +151,36 @@ def _azimuths(X: np.ndarray, params: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(S @ np.cross(axis, u), S @ u)) % 360.0
 
 
-def _state(X, blocks, cov: TargetCovariance, used, on_shell, form, max_iterations):
+def _state(X, blocks, cov: TargetCovariance, used, on_shell, form, basis, max_iterations, start=None, fit=None,
+           sigma_d=None):
     """One round: the fit of the ``used`` targets less the global ``form`` (n, 3) found in the round before (the
-    holes the zones leave must not let the ovalization pull the axis), every target's deviation from it, their
-    sigmas, the new global form (fitted robustly to every target on the shell: a lobe left out of the fit is
-    still a lobe), the deviations less it, and the form as a displacement along the normals."""
-    fit = hb.fit(X[used] - form[used], blocks[used], max_iterations=max_iterations)
+    holes the zones leave must not let the ovalization pull the axis; ``fit`` given: that one), every target's
+    deviation from it, the new global form (fitted robustly to every target on the shell: a lobe left out of the
+    fit is still a lobe), the deviations less it, the form as a displacement along the normals, the form's
+    functions (:func:`form_basis`, about the first round's axis), and the deviations' sigmas with the shared
+    errors (given ``sigma_d``, those of the round before: they barely move between rounds, and only the features
+    are sought with them; the precision of the final fit is :func:`_precision`)."""
+    if fit is None:
+        fit = hb.fit(X[used] - form[used], blocks[used], max_iterations=max_iterations, start=start)
     rho, z = hb.tower_coordinates(X, fit.params)
     d, _, _ = hb.orthogonal_distance(rho, z, fit.params[3], fit.params[4])
+    if sigma_d is None:
+        sigma_d = _precision(X, blocks, cov, used, fit)[2]
+    if basis is None:
+        basis = form_basis(_azimuths(X, fit.params), z, on_shell)
+    h = global_form(basis, d, on_shell)
+    return fit, d, sigma_d, d - h, h[:, None] * shell_precision.best_fit_field(X, fit.params).b, basis
+
+
+def _precision(X, blocks, cov: TargetCovariance, used, fit):
+    """The fit's gain, its deviations linearised and their sigmas with the shared errors."""
     gain = shell_precision.fit_gain(X, blocks, fit, used, cov)
     field_ = shell_precision.best_fit_field(X, fit.params)
-    sigma_d = shell_precision.sigmas(field_, cov, gain)
-    h = global_form(_azimuths(X, fit.params), z, d, on_shell)
-    return fit, d, sigma_d, d - h, gain, field_, h[:, None] * field_.b
+    return gain, field_, shell_precision.sigmas(field_, cov, gain)
 
 
 def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_shell: np.ndarray,
-                  neighbours: np.ndarray, max_iterations: int = hb.MAX_ITERATIONS) -> Reference:
+                  neighbours: np.ndarray, first: hb.Fit, max_iterations: int = hb.MAX_ITERATIONS) -> Reference:
     """The best fit of the shell outside its zones, and the zones (module docstring).
 
     Parameters
@@ -157,15 +188,18 @@ def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_s
     X : (n, 3) ndarray, m; blocks : (n, 3, 3) ndarray, m^2, the targets' covariance blocks (the fit's weights)
     cov : the targets' whole covariance; on_shell : (n,) bool, not excluded as isolated
     neighbours : (n, m) int ndarray, :func:`pipeline.core.shell_zones.shell_neighbours`
+    first : the fit of every target on the shell (the first round's: :func:`pipeline.core.shell_fit.robust_fit`'s)
 
     Returns
     -------
     Reference
     """
     used, previous, rounds, converged, broke = on_shell.copy(), None, [], False, False
-    form = np.zeros_like(X)
+    form, basis, sigma_d = np.zeros_like(X), None, None
     for rnd in range(1, MAX_ROUNDS + 1):
-        fit, d, sigma_d, residual, gain, field_, form = _state(X, blocks, cov, used, on_shell, form, max_iterations)
+        fit, d, sigma_d, residual, form, basis = _state(X, blocks, cov, used, on_shell, form, basis, max_iterations,
+                                                        fit.params if rnd > 1 else None,
+                                                        first if rnd == 1 else None, sigma_d)
         found = features(residual, sigma_d, neighbours, on_shell)
         inside = np.zeros(len(X), bool)
         for g in found:
@@ -173,16 +207,15 @@ def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_s
         rounds.append({"round": rnd, "points": int(used.sum()), "features": len(found),
                        "targets_in_features": int(inside.sum())})
         if inside.sum() > MAX_FEATURE_SHARE * on_shell.sum():
-            broke, used = True, on_shell.copy()
-            fit, d, sigma_d, residual, gain, field_, form = _state(X, blocks, cov, used, on_shell, np.zeros_like(X),
-                                                                   max_iterations)
-            found = []
+            broke, used, found = True, on_shell.copy(), []
+            fit, d, _, residual, form, basis = _state(X, blocks, cov, used, on_shell, np.zeros_like(X), basis,
+                                                      max_iterations, fit.params, first, sigma_d)
             break
-        key = frozenset(np.flatnonzero(inside).tolist())
-        if key == previous:
+        if previous is not None and np.sum(inside != previous) <= SETTLED_SHARE * on_shell.sum():
             converged = True
             break
-        previous, used = key, on_shell & ~inside
+        previous, used = inside, on_shell & ~inside
+    gain, field_, sigma_d = _precision(X, blocks, cov, used, fit)
     tests = shell_zones.mean_tests(found, d, field_, cov, gain)
     keep = [t["statistic"] >= ZONE_TEST_SIGMA for t in tests]
     rejected = [t for t, k in zip(tests, keep) if not k]
@@ -191,7 +224,9 @@ def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_s
         used = on_shell.copy()
         for g in found:
             used[g] = False
-        fit, d, sigma_d, residual, gain, field_, form = _state(X, blocks, cov, used, on_shell, form, max_iterations)
+        fit, d, _, residual, form, basis = _state(X, blocks, cov, used, on_shell, form, basis, max_iterations,
+                                                  fit.params, None, sigma_d)
+        gain, field_, sigma_d = _precision(X, blocks, cov, used, fit)
         tests = shell_zones.mean_tests(found, d, field_, cov, gain)
     convergence = Convergence(converged or broke, len(rounds), MAX_ROUNDS, float(rounds[-1]["targets_in_features"]),
                               ROUND_CRITERION)

@@ -256,6 +256,33 @@ def zone_records(members: np.ndarray, labels: np.ndarray, d, sigma, azimuth_deg,
     return records
 
 
+def group_labels(member: np.ndarray, sign: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """(n,) int: the connected group of every ``member`` target (0, 1, ...; -1 for the others); two of one sign
+    are connected when either is among the other's neighbours (:func:`shell_neighbours`)."""
+    index = np.flatnonzero(member)
+    labels = np.full(len(member), -1, np.int64)
+    if not len(index):
+        return labels
+    local = np.full(len(member), -1, np.int64)
+    local[index] = np.arange(len(index))
+    nb = neighbours[index]
+    link = (local[nb] >= 0) & (np.sign(sign)[nb] == np.sign(sign)[index][:, None]) & (nb != index[:, None])
+    rows = np.repeat(np.arange(len(index)), link.sum(axis=1))
+    graph = csr_matrix((np.ones(len(rows), np.int8), (rows, local[nb[link]])), shape=(len(index), len(index)))
+    _, labels[index] = connected_components(graph, directed=False)
+    return labels
+
+
+def split_groups(labels: np.ndarray, keep: np.ndarray | None = None) -> list[np.ndarray]:
+    """The target indices (ascending) of every group of :func:`group_labels` (those with ``keep[label]``)."""
+    index = np.flatnonzero(labels >= 0)
+    if keep is not None:
+        index = index[keep[labels[index]]]
+    order = index[np.argsort(labels[index], kind="stable")]
+    starts = np.flatnonzero(np.r_[True, labels[order][1:] != labels[order][:-1]]) if len(order) else []
+    return [np.sort(g) for g in np.split(order, starts[1:])] if len(order) else []
+
+
 def connected_groups(member: np.ndarray, sign: np.ndarray, neighbours: np.ndarray) -> list[np.ndarray]:
     """Connected groups of the ``member`` targets: two of one sign are connected when either is among the
     other's neighbours.
@@ -270,19 +297,7 @@ def connected_groups(member: np.ndarray, sign: np.ndarray, neighbours: np.ndarra
     -------
     list of int ndarrays, the target indices of each group (ascending), in no particular order
     """
-    index = np.flatnonzero(member)
-    if not len(index):
-        return []
-    local = np.full(len(member), -1, np.int64)
-    local[index] = np.arange(len(index))
-    nb = neighbours[index]
-    link = (local[nb] >= 0) & (np.sign(sign)[nb] == np.sign(sign)[index][:, None]) & (nb != index[:, None])
-    rows = np.repeat(np.arange(len(index)), link.sum(axis=1))
-    graph = csr_matrix((np.ones(len(rows), np.int8), (rows, local[nb[link]])), shape=(len(index), len(index)))
-    _, labels = connected_components(graph, directed=False)
-    order = np.argsort(labels, kind="stable")
-    starts = np.flatnonzero(np.r_[True, labels[order][1:] != labels[order][:-1]])
-    return [np.sort(g) for g in np.split(index[order], starts[1:])]
+    return split_groups(group_labels(member, sign, neighbours))
 
 
 def flagged_groups(value: np.ndarray, sigma: np.ndarray, above: np.ndarray, possibly: np.ndarray, resolved: bool,
@@ -313,9 +328,10 @@ def mean_tests(groups: list[np.ndarray], values: np.ndarray, field, cov, gain) -
     errors (neighbouring targets that err together), not of the shell."""
     if not groups:
         return []
-    W = np.zeros((len(groups), len(values)))
-    for r, g in enumerate(groups):
-        W[r, g] = 1.0 / len(g)
+    rows = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+    cols = np.concatenate(groups)
+    W = csr_matrix((np.repeat([1.0 / len(g) for g in groups], [len(g) for g in groups]), (rows, cols)),
+                   shape=(len(groups), len(values)))
     sd = np.sqrt(combination_variances(field, cov, gain, W))
     mean = W @ np.nan_to_num(values)
     return [{"targets": int(len(g)), "mean_deviation_mm": float(m * 1e3), "mean_sigma_mm": float(s * 1e3),

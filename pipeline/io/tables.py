@@ -234,4 +234,4 @@ def point_covariance_matrices(points: pd.DataFrame, prefix: str = "") -> np.ndar
     """(n, 3, 3) from the contract's cov_XX .. cov_ZZ columns of a points table (m^2); with ``prefix``
     "shape_", from the shape covariances the block stages write beside them."""
     c = points[[prefix + name for name in COV_NAMES]].to_numpy()
-    return np.stack([c[:, [0, 1, 2]], c[:, [1, 3, 4]], c[:, [2, 4, 5]]], axis=1)
+    return np.ascontiguousarray(np.stack([c[:, [0, 1, 2]], c[:, [1, 3, 4]], c[:, [2, 4, 5]]], axis=1))

@@ -407,13 +407,14 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     settings, points, stations = inputs["settings"], inputs["points"], inputs["stations"]
     design, table = settings.design, inputs.get("design_table")
     meridian = (table["height_m"].to_numpy(), table["radius_m"].to_numpy()) if table is not None else (None, None)
-    X = points[["X", "Y", "Z"]].to_numpy(float)
+    X = np.ascontiguousarray(points[["X", "Y", "Z"]].to_numpy(float))  # row by row, as the kernels read them
     cov = point_covariance_matrices(points)
     sigma = inputs.get("covariance") or TargetCovariance.independent(cov)
     k = settings.fit.outlier_k
     try:
         robust = shell_fit.robust_fit(X, cov, k, max_iterations=max_iterations)
-        ref = shell_reference.reference_fit(X, cov, sigma, ~robust.excluded, robust.neighbours, max_iterations)
+        ref = shell_reference.reference_fit(X, cov, sigma, ~robust.excluded, robust.neighbours, robust.fit,
+                                            max_iterations)
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise PipelineError(f"no hyperboloid of revolution fits the {len(X)} calibrated points ({exc}): is this "
                             "a cooling tower survey?", file="calibrate/points.parquet") from None
