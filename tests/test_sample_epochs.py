@@ -68,3 +68,49 @@ def test_the_report_states_the_test_and_the_verdict(built):
     assert (verdict[:1].upper() + verdict[1:]) in text
     assert text.count(verdict[1:]) >= 2  # on the summary page and in section 7
     assert f"{summary['n_significant']} of {summary['n_compared']} targets" in text
+
+
+@pytest.mark.parametrize("name", ["cet-iasi", "cet-iasi-1985"])
+def test_the_shape_against_the_samples_truth(built, name):
+    """Both sample epochs against their truth, with no transformation (the control's levelled site frame is the
+    truth's): the design deviations' shared error within three of its stated sigma and their RMS error over sigma
+    in [0.7, 1.3] (one survey is one draw of what its targets share: with sigma^2 = own^2 + shared^2, 10.6 and 9 mm
+    here, the ratio runs from about 0.76, a shared error near zero, to 1.3 at two sigma of it); at every planted feature larger than the tolerance the peak within 2 sigma; no target flagged
+    beyond that is truly inside by 2 sigma, none truly beyond by 2 sigma flagged neither; the throat radius within
+    2.5 sigma_r of the best fit of the true points; the lean within 2.5 sigma (chi-square(2)) and sigma_tilt below
+    0.5 mm/m."""
+    root, _ = built
+    build = root / "build" / name
+    truth = pd.read_csv(SAMPLES / name / "truth" / "points.csv").set_index("point")
+    spec = json.loads((SAMPLES / name / "truth" / "truth.json").read_text())["spec"]
+    shape = json.loads((build / "fit" / "shape.json").read_text())
+    dev = pd.read_parquet(build / "fit" / "deviations.parquet").set_index("point")
+    w = truth.loc[dev.index, "normal_displacement_mm"].to_numpy()
+    dd, s = dev["design_deviation_mm"].to_numpy(float), dev["sigma_design_deviation_mm"].to_numpy(float)
+    error = dd - w
+    assert abs(error.mean()) < 3 * shape["precision"]["shared_deviation_sigma_mm"]
+    assert 0.7 <= np.sqrt(np.mean((error / s) ** 2)) <= 1.3
+    tol = shape["tolerance_mm"]
+    beyond, possibly = dev["exceeds_tolerance"].to_numpy(), dev["possibly_beyond_tolerance"].to_numpy()
+    assert not np.any(beyond & (np.abs(w) + 2 * s < tol))
+    assert not np.any((np.abs(w) - 2 * s > tol) & ~beyond & ~possibly)
+    radius = 25.0 * np.sqrt(1 + ((dev["height_above_base_m"].to_numpy() - 78.0) / 56.04) ** 2)
+    for b in spec["deformation"]["bulges"]:
+        arc = radius * np.radians((dev["azimuth_deg"].to_numpy() - b["azimuth_deg"] + 180) % 360 - 180)
+        near = np.hypot(arc, dev["height_above_base_m"].to_numpy() - b["height"]) < 1.5 * b["radius"]
+        peak = np.flatnonzero(near)[np.argmax(np.abs(w[near]))]
+        if abs(w[peak]) > tol:
+            assert abs(error[peak]) < 2 * s[peak], (b, dd[peak], w[peak], s[peak])
+    tilt = shape["axis_tilt"]
+    lean = spec["deformation"]["lean_mm_per_m"] * np.array([np.sin(np.radians(spec["deformation"]["lean_azimuth_deg"])),
+                                                           np.cos(np.radians(spec["deformation"]["lean_azimuth_deg"]))])
+    e = np.array(tilt["lean_vector_mm_per_m"]) - lean
+    assert e @ np.linalg.solve(np.array(tilt["lean_covariance"]), e) < 2.5 ** 2 * 2  # about 2.5 sigma in 2-D
+    assert tilt["sigma_tilt_mm_per_m"] < 0.5
+    from pipeline.core import hyperboloid as hb
+    points = pd.read_parquet(build / "calibrate" / "points.parquet").set_index("point")
+    used = dev.index[dev["in_reference"].to_numpy()]
+    cov = np.broadcast_to(np.eye(3) * 1e-4, (len(used), 3, 3))
+    true_r = hb.fit(truth.loc[used, ["X", "Y", "Z"]].to_numpy(), cov).params[3]
+    assert abs(shape["r"] - true_r) < 2.5 * shape["sigma_r"], (shape["r"], true_r, shape["sigma_r"])
+    assert len(points) == len(dev)

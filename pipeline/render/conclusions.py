@@ -171,16 +171,17 @@ def _judged(value, sigma, above, possibly, resolved, dev, neighbours, shape, lim
     ``|peak| / limit``, and the number of targets possibly above that are in no zone.
 
     The groups are :func:`pipeline.core.shell_zones.flagged_groups` (a target possibly above counts only where
-    the limit is resolved and its value is significant at 3 sigma), or ``groups`` as the fit judged them (the
-    tolerance's, tested with the errors their targets share)."""
+    the limit is resolved and its value is significant at 3 sigma; one such target alone is no zone), or
+    ``groups`` as the fit judged them (the tolerance's, tested with the errors their targets share)."""
     keep = ~dev["excluded"].to_numpy(bool)
     found, above, possibly, undecided = shell_zones.flagged_groups(value, sigma, above, possibly, resolved,
                                                                    neighbours, keep)
-    if groups is not None:
-        in_zone = np.zeros(len(value), bool)
-        for g in groups:
-            in_zone[g] = True
-        undecided, found = undecided | (possibly & ~in_zone), groups
+    # one target only possibly above is no zone (isolated: to be checked)
+    found = groups if groups is not None else [g for g in found if len(g) > 1 or above[g].any()]
+    in_zone = np.zeros(len(value), bool)
+    for g in found:
+        in_zone[g] = True
+    undecided = undecided | (possibly & ~in_zone)
     zones = describe_groups(found, np.nan_to_num(value), np.nan_to_num(sigma), dev, shape, limit, unit)
     for z in zones:
         z["above"], z["possibly"] = int(above[z["members"]].sum()), int(possibly[z["members"]].sum())
@@ -493,6 +494,17 @@ def _category(key: str, title: str, intro: str, zones: list[dict], empty: str) -
             "more": cap["more"], "file": FILES[key], "empty": empty}
 
 
+def _isolated_text(shape: dict) -> str:
+    """The targets possibly beyond the tolerance alone (``fit/shape.json`` ``tolerance_groups_not_zones``), named."""
+    alone = [g for g in shape.get("tolerance_groups_not_zones", []) if g["targets"] == 1]
+    if not alone:
+        return ""
+    listed = ", ".join(f"{g['points'][0]} ({g['mean_deviation_mm']:+.0f} ± {g['mean_sigma_mm']:.0f} mm)"
+                       for g in alone[:large.ITEMS_LISTED])
+    more = f" and {len(alone) - large.ITEMS_LISTED} more" if len(alone) > large.ITEMS_LISTED else ""
+    return f" Isolated targets possibly beyond, to be checked: {listed}{more} (fit/shape.json tolerance_groups_not_zones)."
+
+
 def _categories(shape: dict, tolerance: dict, local: dict, deformation: list, movement: dict | None) -> list[dict]:
     """The four lists of zones of concern with their introductions (the template prints them in turn)."""
     tol, k, against = tolerance["limit"], tolerance["k"], shape.get("tolerance_against", "design")
@@ -502,9 +514,8 @@ def _categories(shape: dict, tolerance: dict, local: dict, deformation: list, mo
                      "zones of neighbouring targets of one sign (each among the other's 8 nearest on the shell) judged "
                      "with the errors they share: a zone of targets only possibly beyond has two or more and a mean "
                      "beyond 3 of its sigma (a target alone is isolated: to be checked); Z: the zone of deformation it "
-                     "lies in.",
-                     tolerance["zones"], f"No target beyond the {tol:.0f} mm tolerance, nor possibly beyond with a "
-                     "deviation beyond 3 sigma."),
+                     "lies in." + _isolated_text(shape),
+                     tolerance["zones"], f"No zone beyond the {tol:.0f} mm tolerance, nor possibly beyond it."),
            _category("local", "Local imperfections above or possibly above their limit",
                      "Above the local limit or possibly above (section 6.1; the value beyond 3 sigma), in zones as "
                      "above, per gauge.",
