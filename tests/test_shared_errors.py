@@ -142,7 +142,7 @@ def test_every_design_deviation_within_its_sigma(monte_carlo):
 
 
 def test_the_propagation_is_the_dense_one():
-    """combination_variances / combination_covariance and the gain's covariance against the dense product
+    """Propagation's variances and covariance and the gain's covariance against the dense product
     W L Sigma L' W' on a small random case (own blocks, modes of both signs, a rank-one gain per target)."""
     from pipeline.core import correlated as co
 
@@ -171,7 +171,8 @@ def test_the_propagation_is_the_dense_one():
     np.testing.assert_allclose(g.cov, K @ Sigma @ K.T, rtol=1e-10, atol=1e-10)
     W = rng.normal(size=(4, n)) * (rng.random((4, n)) < 0.3)
     dense = W @ L @ Sigma @ L.T @ W.T
-    np.testing.assert_allclose(co.combination_covariance(field, cov, g, W), dense, rtol=1e-10, atol=1e-9)
-    np.testing.assert_allclose(co.combination_variances(field, cov, g, W), np.diag(dense), rtol=1e-10, atol=1e-9)
-    np.testing.assert_allclose(co.combination_variances(field, cov, g), np.diag(L @ Sigma @ L.T), rtol=1e-10)
+    propagation = co.Propagation(field, cov, g)
+    np.testing.assert_allclose(propagation.covariance(W), dense, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(propagation.variances(W), np.diag(dense), rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(propagation.variances(), np.diag(L @ Sigma @ L.T), rtol=1e-10)
     np.testing.assert_allclose(co.quadratic(field.b, own, B), np.einsum("ni,nij,nj->n", field.b, own, B))

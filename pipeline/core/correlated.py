@@ -20,7 +20,7 @@ the covariance of what it estimates is propagated with the whole Sigma:
   or from the design placed on it; :class:`LinearField`), and every linear combination of them, ``W dy``
   (a zone's mean, the mean over the shell, a gauge's chord, a ring's Fourier terms): the variance of
   each row of ``W dy`` from the own blocks, the modes and their cross terms, without forming an n x n
-  matrix (:func:`combination_covariance`, :func:`combination_variances`).
+  matrix (:class:`Propagation`).
 
 Units are the caller's (m, m^2 here); nothing is scaled by a fit's own sigma0 (the deformation, not the
 photogrammetry, makes the fit's residuals larger than the targets' sigmas).
@@ -146,38 +146,44 @@ class LinearField:
     a: np.ndarray
 
 
-def _parts(field: LinearField, sigma: TargetCovariance, g: Gain, W):
-    """For the rows of ``W dy``: the own-block variances of the direct terms, the direct-by-parameter cross
-    sums, the parameter coefficients ``W a`` and the modes' coefficients."""
-    bob = quadratic(field.b, sigma.own, field.b)  # b_j own_j b_j
-    P = g.u * quadratic(g.B, sigma.own, field.b)[:, None]  # K_j own_j b_j
-    bU = np.einsum("ni,nik->nk", field.b, sigma.modes)
-    Wa = field.a if W is None else W @ field.a
-    G = (bU if W is None else W @ bU) + Wa @ g.KU  # each row's coefficients on the modes
-    return bob, P, Wa, G
-
-
-def combination_variances(field: LinearField, sigma: TargetCovariance, g: Gain, W=None) -> np.ndarray:
-    """Variances of the rows of ``W dy`` (W: (k, n), sparse or dense; None: every target's own ``dy_j``).
+class Propagation:
+    """The variances and covariances of linear combinations ``W dy`` of one linearised field with the targets'
+    whole covariance and a fit's gain; the per-target parts are formed once (a field is propagated for several
+    W: the three gauges of the local imperfections, the bands of the ring fits).
 
     ``var_r = sum_j W_rj^2 b_j own_j b_j + 2 (W P)_r . (W a)_r + (W a)_r own_cov (W a)_r + g_r S g_r``, with
     ``P_j = K_j own_j b_j`` and ``g_r = (W (b U))_r + (W a)_r (K U)`` (module docstring).
     """
-    if W is None:  # every target's own: W is the identity
-        bob, P, Wa, G = _parts(field, sigma, g, None)
-        var = bob + 2.0 * np.sum(P * Wa, axis=1)
-    else:
+
+    def __init__(self, field: LinearField, sigma: TargetCovariance, g: Gain):
+        self.field, self.signs, self.gain = field, sigma.signs, g
+        self.bob = quadratic(field.b, sigma.own, field.b)  # b_j own_j b_j
+        self.P = g.u * quadratic(g.B, sigma.own, field.b)[:, None]  # K_j own_j b_j
+        self.bU = np.einsum("ni,nik->nk", field.b, sigma.modes)
+
+    def _rows(self, W):
+        """The parameter and mode coefficients of the rows of W (None: the identity)."""
+        Wa = self.field.a if W is None else W @ self.field.a
+        G = (self.bU if W is None else W @ self.bU) + Wa @ self.gain.KU
+        return Wa, G
+
+    def variances(self, W=None) -> np.ndarray:
+        """(k,) variances of the rows of ``W dy`` (W: (k, n), sparse or dense; None: every target's own ``dy_j``)."""
+        if W is None:
+            Wa, G = self._rows(None)
+            var = self.bob + 2.0 * np.einsum("nq,nq->n", self.P, Wa)
+        else:
+            W = scipy.sparse.csr_matrix(W)
+            Wa, G = self._rows(W)
+            var = W.multiply(W) @ self.bob + 2.0 * np.einsum("nq,nq->n", W @ self.P, Wa)
+        var = var + np.einsum("nq,nq->n", Wa @ self.gain.own_cov, Wa) + np.einsum("nk,nk,k->n", G, G, self.signs)
+        return np.clip(var, 0.0, None)
+
+    def covariance(self, W) -> np.ndarray:
+        """(k, k) covariance of ``W dy`` for a few rows (a zone's targets, a ring's Fourier terms)."""
         W = scipy.sparse.csr_matrix(W)
-        bob, P, Wa, G = _parts(field, sigma, g, W)
-        var = W.multiply(W) @ bob + 2.0 * np.sum((W @ P) * Wa, axis=1)
-    var = var + np.sum((Wa @ g.own_cov) * Wa, axis=1) + np.sum(G * G * sigma.signs, axis=1)
-    return np.clip(var, 0.0, None)
-
-
-def combination_covariance(field: LinearField, sigma: TargetCovariance, g: Gain, W) -> np.ndarray:
-    """(k, k) covariance of ``W dy`` for a few rows (a zone's targets, a ring's Fourier terms)."""
-    W = scipy.sparse.csr_matrix(W)
-    bob, P, Wa, G = _parts(field, sigma, g, W)
-    WP = W @ P
-    C = (W @ scipy.sparse.diags(bob) @ W.T).toarray() + WP @ Wa.T + Wa @ WP.T + Wa @ g.own_cov @ Wa.T + (G * sigma.signs) @ G.T
-    return 0.5 * (C + C.T)
+        Wa, G = self._rows(W)
+        WP = W @ self.P
+        C = ((W @ scipy.sparse.diags(self.bob) @ W.T).toarray() + WP @ Wa.T + Wa @ WP.T
+             + Wa @ self.gain.own_cov @ Wa.T + (G * self.signs) @ G.T)
+        return 0.5 * (C + C.T)

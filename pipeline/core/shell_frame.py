@@ -171,7 +171,7 @@ def ring_fits(azimuth_deg: np.ndarray, z: np.ndarray, radial_mm: np.ndarray, kee
     keep : (n,) bool ndarray, the points on the shell
     bands : int
     covariance_of : callable or None: ``W`` (5, n) -> (5, 5) covariance (mm^2) of ``W`` times the radial
-        deviations (:func:`pipeline.core.correlated.combination_covariance`); None: no sigmas
+        deviations (:meth:`pipeline.core.correlated.Propagation.covariance`); None: no sigmas
 
     Returns
     -------

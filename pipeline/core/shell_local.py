@@ -240,7 +240,7 @@ def independent_variance(sigma_point: np.ndarray, gradient: np.ndarray | None = 
     """The variance of ``W d`` for targets taken as independent: ``sum_j W_rj^2 sigma_j^2`` plus the shape
     parameters' part ``J C J'`` (``J = W gradient``; None: left out).  A function of the sparse W (k, n); the fit
     stage hands :func:`local_imperfections` the one with the shared errors instead
-    (:func:`pipeline.core.correlated.combination_variances`)."""
+    (:meth:`pipeline.core.correlated.Propagation.variances`)."""
     def variance_of(W):
         var = W.power(2) @ (np.asarray(sigma_point, float) ** 2)
         if gradient is not None and shape_cov is not None:

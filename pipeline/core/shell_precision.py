@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse
 
 from . import hyperboloid as hb
-from .correlated import Gain, LinearField, TargetCovariance, combination_variances, gain, gauss_helmert_gain
+from .correlated import Gain, LinearField, Propagation, TargetCovariance, gain, gauss_helmert_gain
 from .design import design_radius
 
 
@@ -100,14 +100,9 @@ def design_field(X: np.ndarray, params: np.ndarray, design, table_heights=None, 
     return _placed_field(X, params, slope, zero, zero)
 
 
-def sigmas(field: LinearField, sigma: TargetCovariance, g: Gain) -> np.ndarray:
-    """(n,) every target's sigma of the field, with the shared errors (m)."""
-    return np.sqrt(combination_variances(field, sigma, g))
-
-
-def mean_sigma(field: LinearField, sigma: TargetCovariance, g: Gain, rows: np.ndarray) -> float:
-    """Sigma (m) of the mean of the field over ``rows`` (bool or indices): the part the targets share."""
+def mean_sigma(propagation: Propagation, rows: np.ndarray) -> float:
+    """Sigma (m) of the mean of a propagated field over ``rows`` (bool or indices): the part the targets share."""
     rows = np.flatnonzero(rows) if np.asarray(rows).dtype == bool else np.asarray(rows)
     W = scipy.sparse.csr_matrix((np.full(len(rows), 1.0 / max(len(rows), 1)), (np.zeros(len(rows), int), rows)),
-                                shape=(1, len(field.b)))
-    return float(np.sqrt(combination_variances(field, sigma, g, W)[0]))
+                                shape=(1, len(propagation.bob)))
+    return float(np.sqrt(propagation.variances(W)[0]))

@@ -35,7 +35,7 @@ import numpy as np
 from . import hyperboloid as hb
 from . import shell_precision, shell_zones
 from .convergence import Convergence
-from .correlated import TargetCovariance
+from .correlated import Propagation, TargetCovariance
 
 SEED_SIGMA = shell_zones.ZONE_SIGMA  # a feature's core: beyond 3 sigma
 GROW_SIGMA = 2.0  # its flanks: neighbours beyond 2 sigma of the same sign
@@ -67,7 +67,8 @@ class Reference:
     d : (n,) ndarray, m, every target's orthogonal deviation from the final fit
     residual : (n,) ndarray, m, the deviations less the global form (what the features were sought in)
     sigma_d : (n,) ndarray, m, the deviations' sigmas with the shared errors (against the final fit)
-    gain : :class:`pipeline.core.correlated.Gain` of the final fit; field : its deviations linearised
+    gain : :class:`pipeline.core.correlated.Gain` of the final fit; propagation : its deviations' (linearised,
+        :class:`pipeline.core.correlated.Propagation`)
     rounds : list of dict (round, points, features, targets_in_features)
     broke_down : bool, the features covered more than :data:`MAX_FEATURE_SHARE`
     convergence : Convergence of the rounds
@@ -82,7 +83,7 @@ class Reference:
     residual: np.ndarray
     sigma_d: np.ndarray
     gain: object
-    field: object
+    propagation: object
     rounds: list = field(default_factory=list)
     broke_down: bool = False
     convergence: Convergence | None = None
@@ -173,10 +174,10 @@ def _state(X, blocks, cov: TargetCovariance, used, on_shell, form, basis, max_it
 
 
 def _precision(X, blocks, cov: TargetCovariance, used, fit):
-    """The fit's gain, its deviations linearised and their sigmas with the shared errors."""
+    """The fit's gain, its deviations' propagation and their sigmas with the shared errors."""
     gain = shell_precision.fit_gain(X, blocks, fit, used, cov)
-    field_ = shell_precision.best_fit_field(X, fit.params)
-    return gain, field_, shell_precision.sigmas(field_, cov, gain)
+    propagation = Propagation(shell_precision.best_fit_field(X, fit.params), cov, gain)
+    return gain, propagation, np.sqrt(propagation.variances())
 
 
 def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_shell: np.ndarray,
@@ -215,8 +216,8 @@ def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_s
             converged = True
             break
         previous, used = inside, on_shell & ~inside
-    gain, field_, sigma_d = _precision(X, blocks, cov, used, fit)
-    tests = shell_zones.mean_tests(found, d, field_, cov, gain)
+    gain, propagation, sigma_d = _precision(X, blocks, cov, used, fit)
+    tests = shell_zones.mean_tests(found, d, propagation)
     keep = [t["statistic"] >= ZONE_TEST_SIGMA for t in tests]
     rejected = [t for t, k in zip(tests, keep) if not k]
     if rejected:  # a pattern of the network's errors: back into the fit, and no zone
@@ -226,12 +227,12 @@ def reference_fit(X: np.ndarray, blocks: np.ndarray, cov: TargetCovariance, on_s
             used[g] = False
         fit, d, _, residual, form, basis = _state(X, blocks, cov, used, on_shell, form, basis, max_iterations,
                                                   fit.params, None, sigma_d)
-        gain, field_, sigma_d = _precision(X, blocks, cov, used, fit)
-        tests = shell_zones.mean_tests(found, d, field_, cov, gain)
+        gain, propagation, sigma_d = _precision(X, blocks, cov, used, fit)
+        tests = shell_zones.mean_tests(found, d, propagation)
     convergence = Convergence(converged or broke, len(rounds), MAX_ROUNDS, float(rounds[-1]["targets_in_features"]),
                               ROUND_CRITERION)
     return Reference(fit=fit, used=used, zones=found, zone_tests=tests, rejected=rejected, d=d, residual=residual,
-                     sigma_d=sigma_d, gain=gain, field=field_, rounds=rounds, broke_down=broke,
+                     sigma_d=sigma_d, gain=gain, propagation=propagation, rounds=rounds, broke_down=broke,
                      convergence=convergence)
 
 

@@ -31,7 +31,6 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import hyperboloid as hb
-from .correlated import combination_variances
 
 NEIGHBOURS = 8  # the ring of targets around one on a grid of meridians and rings
 MAD_TO_SIGMA = 1.4826
@@ -320,10 +319,9 @@ def flagged_groups(value: np.ndarray, sigma: np.ndarray, above: np.ndarray, poss
     return connected_groups(above | possibly, np.sign(np.nan_to_num(value)), neighbours), above, possibly, undecided
 
 
-def mean_tests(groups: list[np.ndarray], values: np.ndarray, field, cov, gain) -> list[dict]:
-    """Each group's mean value against its sigma with the errors its targets share
-    (:func:`pipeline.core.correlated.combination_variances` of the mean; ``field`` the values linearised, ``cov``
-    the targets' whole covariance, ``gain`` the fit's): ``targets``, ``mean_deviation_mm``, ``mean_sigma_mm``,
+def mean_tests(groups: list[np.ndarray], values: np.ndarray, propagation) -> list[dict]:
+    """Each group's mean value against its sigma with the errors its targets share (``propagation``, the values'
+    :class:`pipeline.core.correlated.Propagation`): ``targets``, ``mean_deviation_mm``, ``mean_sigma_mm``,
     ``statistic`` (their ratio).  A group whose mean is within a few of its sigma is a pattern of the network's
     errors (neighbouring targets that err together), not of the shell."""
     if not groups:
@@ -332,7 +330,7 @@ def mean_tests(groups: list[np.ndarray], values: np.ndarray, field, cov, gain) -
     cols = np.concatenate(groups)
     W = csr_matrix((np.repeat([1.0 / len(g) for g in groups], [len(g) for g in groups]), (rows, cols)),
                    shape=(len(groups), len(values)))
-    sd = np.sqrt(combination_variances(field, cov, gain, W))
+    sd = np.sqrt(propagation.variances(W))
     mean = W @ np.nan_to_num(values)
     return [{"targets": int(len(g)), "mean_deviation_mm": float(m * 1e3), "mean_sigma_mm": float(s * 1e3),
              "statistic": float(abs(m) / s) if s > 0 else float("inf")} for g, m, s in zip(groups, mean, sd)]

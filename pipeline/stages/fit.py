@@ -37,7 +37,7 @@ import pandas as pd
 
 from ..core import hyperboloid as hb
 from ..core import shell_fit, shell_frame, shell_local, shell_precision, shell_reference, shell_zones
-from ..core.correlated import TargetCovariance, combination_covariance, combination_variances
+from ..core.correlated import Propagation, TargetCovariance
 from ..errors import PipelineError
 from ..io import blocks as block_io
 from ..io.csvfiles import read_meridian_table
@@ -283,7 +283,7 @@ def _local(points: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_referen
     block = _local_gauges(settings, params, robust.z)
     loc = shell_local.local_imperfections(az, robust.z, robust.d, ~robust.excluded, params[3], params[4],
                                           block["gauge_meridian_m"], block["gauge_ring_m"],
-                                          lambda W: combination_variances(ref.field, sigma, ref.gain, W))
+                                          ref.propagation.variances)
     confidence = settings.tolerance.confidence
     names = points["point"].to_numpy()
     columns = {"point": names, "azimuth_deg": az, "height_m": robust.z}
@@ -314,20 +314,19 @@ def _local(points: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_referen
     return pd.DataFrame(columns), block
 
 
-def _precision_record(ref: shell_reference.Reference, sigma: TargetCovariance, design_field, on_shell: np.ndarray,
+def _precision_record(sigma: TargetCovariance, judged: Propagation, has_design: bool, on_shell: np.ndarray,
                       params: np.ndarray, datum: dict | None) -> dict:
     """The shape's precision with the shared errors: the block's scale, its effect on the throat radius, and the
     part of the design deviations (or of the deviations) every target shares (the sigma of their mean)."""
     scale = None if datum is None else datum.get("scale_sigma_ppm")
-    field = design_field if design_field is not None else ref.field
     record = {"scale_sigma_ppm": scale,
               "scale_sigma_throat_radius_mm": None if scale is None else float(scale * 1e-6 * params[3] * 1e3),
               "scale_from": None if datum is None else datum.get("scale_from"),
               "scale_distances": [] if datum is None else datum.get("distances", []),
               "scale_rests_on_weak_targets": bool(datum and datum.get("scale_rests_on_weak_targets")),
               "shared_modes": int(sigma.n_modes),
-              "shared_deviation_sigma_mm": shell_precision.mean_sigma(field, sigma, ref.gain, on_shell) * 1e3,
-              "shared_deviation_of": "design deviations" if design_field is not None else "deviations from the best fit",
+              "shared_deviation_sigma_mm": shell_precision.mean_sigma(judged, on_shell) * 1e3,
+              "shared_deviation_of": "design deviations" if has_design else "deviations from the best fit",
               "covariance": ("the targets' 3x3 blocks with the block's shape modes, datum and scale "
                              "(calibrate/shape_modes.parquet, datum_modes.parquet)" if sigma.n_modes else
                              "the targets' 3x3 blocks taken as independent (no shared modes written)")}
@@ -348,8 +347,8 @@ def _reference_record(ref: shell_reference.Reference, names: np.ndarray, on_shel
             "global_form_harmonics": list(shell_reference.HARMONICS)}
 
 
-def _tolerance_zones(deviations: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_reference.Reference, field,
-                     sigma: TargetCovariance, tol: float, k: float) -> tuple[np.ndarray, list, list]:
+def _tolerance_zones(deviations: pd.DataFrame, robust: shell_fit.RobustFit, judged: Propagation, tol: float,
+                     k: float) -> tuple[np.ndarray, list, list]:
     """The groups of targets beyond or possibly beyond the tolerance (:func:`pipeline.core.shell_zones.flagged_groups`),
     each judged with the errors its targets share: a group with a target beyond is a zone (one such target alone
     is an isolated one, marked so); a group of possibly-beyond targets only is a zone where it has two or more and
@@ -357,9 +356,9 @@ def _tolerance_zones(deviations: pd.DataFrame, robust: shell_fit.RobustFit, ref:
     pattern of the network's errors, or one target to check (``rejected``).  Returns each target's zone (-1
     none; numbered by decreasing peak), the zones' tests and the rejected groups' tests."""
     design = deviations["design_deviation_mm"].astype(float).to_numpy()
-    judged = np.isfinite(design).any()
-    value = (design if judged else deviations["deviation_mm"].to_numpy(float)) / 1e3
-    s = (deviations["sigma_design_deviation_mm"].astype(float).to_numpy() if judged
+    against_design = np.isfinite(design).any()
+    value = (design if against_design else deviations["deviation_mm"].to_numpy(float)) / 1e3
+    s = (deviations["sigma_design_deviation_mm"].astype(float).to_numpy() if against_design
          else deviations["sigma_deviation_mm"].to_numpy(float)) / 1e3
     keep = ~robust.excluded
     resolved = bool(keep.any() and k * np.nanmedian(s[keep]) * 1e3 < tol)
@@ -367,7 +366,7 @@ def _tolerance_zones(deviations: pd.DataFrame, robust: shell_fit.RobustFit, ref:
                                                      deviations["possibly_beyond_tolerance"].to_numpy(bool),
                                                      resolved, robust.neighbours, keep)
     groups = sorted(groups, key=lambda g: -np.max(np.abs(value[g])))
-    tests = shell_zones.mean_tests(groups, value, field, sigma, ref.gain)
+    tests = shell_zones.mean_tests(groups, value, judged)
     label, zones, rejected = np.full(len(value), -1, np.int64), [], []
     names = deviations["point"].to_numpy()
     for g, t in zip(groups, tests):
@@ -428,20 +427,22 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     clockwise = settings.fit.azimuth_sense == "clockwise"
     az = shell_frame.azimuths(X, centre, axis, u, clockwise)
     design_radial, design_dev = shell_fit.design_deviations(design, robust.rho, robust.z, *meridian)
-    design_field = shell_precision.design_field(X, params, design, *meridian) if design_dev is not None else None
-    design_sigma = shell_precision.sigmas(design_field, sigma, ref.gain) if design_field is not None else None
+    # what the tolerance is judged against, propagated: the design deviations (else those from the best fit)
+    judged = (Propagation(shell_precision.design_field(X, params, design, *meridian), sigma, ref.gain)
+              if design_dev is not None else ref.propagation)
+    design_sigma = np.sqrt(judged.variances()) if design_dev is not None else None
     tol = shell_fit.tolerance(settings.tolerance, design)
     zone, zones = _zones(ref, robust, az, names, design.throat_height)
     confidence = settings.tolerance.confidence
     deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, design_sigma, tol[0],
                                   confidence, design.throat_height, zone, ref.used)
     deviations["tolerance_zone"], tolerance_zones, not_zones = _tolerance_zones(
-        deviations, robust, ref, design_field if design_field is not None else ref.field, sigma, tol[0],
+        deviations, robust, judged, tol[0],
         shell_fit.exceedance([], [], 0.0, settings.tolerance.confidence)[2])
     shape = _shape_record(points, robust, dev, k, {"u": u, "text": text, "clockwise": clockwise}, tol,
                           design_dev is not None, ref.gain.cov)
     keep = ~robust.excluded
-    radial = shell_precision.radial_field(X, params)
+    radial = Propagation(shell_precision.radial_field(X, params), sigma, ref.gain)
     shape |= {
         "points_beyond_tolerance": int(deviations["exceeds_tolerance"].sum()),
         "points_possibly_beyond_tolerance": int(deviations["possibly_beyond_tolerance"].sum()),
@@ -451,7 +452,7 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
         "axis_tilt": (shell_frame.axis_tilt(params, ref.gain.cov, design, robust.z[keep], u, clockwise)
                       if inputs.get("datum_kind") == "control" else dict(FREE_NETWORK)),
         "rings": shell_frame.ring_fits(az, robust.z, dev.radial * 1e3, keep, RING_BANDS,
-                                       lambda W: combination_covariance(radial, sigma, ref.gain, W) * 1e6),
+                                       lambda W: radial.covariance(W) * 1e6),
         "deformation_zones": zones,
         "deformation_zone_rule": shell_reference.zone_rule(),
         "tolerance_zones": tolerance_zones, "tolerance_groups_not_zones": not_zones,
@@ -462,7 +463,8 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
                                 "errors its targets share"),
         "isolated_targets": _isolated(ref, robust, names, az),
         "reference": _reference_record(ref, names, keep),
-        "precision": _precision_record(ref, sigma, design_field, keep, params, inputs.get("datum_covariance")),
+        "precision": _precision_record(sigma, judged, design_dev is not None, keep, params,
+                                       inputs.get("datum_covariance")),
         "time_s": time.perf_counter() - start,
     }
     shape["scale_sigma_ppm"] = shape["precision"]["scale_sigma_ppm"]
