@@ -34,6 +34,22 @@ PY := $(VENV)/bin/python
 VENV_STAMP := $(VENV)/.requirements-stamp
 SYSDEPS_STAMP := $(VENV)/.sysdeps-stamp
 RUN := PYTHONPATH=$(ROOT) $(PY) -m pipeline
+STAGE_GOALS := import triangulate calibrate fit compare epoch render report imperfections
+
+# The settings and the code's imports are read while this Makefile is read, with the venv's Python: on the first
+# call of a fresh clone there is none yet, so the venv is made first and the goals run again in a make that has it
+# (else [monitoring] previous would be unknown to this one: the comparison left out, render failing).
+ifeq ($(wildcard $(VENV_STAMP)),)
+ifneq ($(filter $(STAGE_GOALS) $(BUILD_DIR)/%,$(MAKECMDGOALS)),)
+FIRST_CALL := yes
+endif
+endif
+ifdef FIRST_CALL
+.PHONY: $(MAKECMDGOALS)
+$(MAKECMDGOALS):
+	@$(MAKE) --no-print-directory venv
+	@$(MAKE) --no-print-directory $@
+else
 
 INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
           $(wildcard $(PROJECT_DIR)/distances.csv $(PROJECT_DIR)/control.csv)
@@ -43,15 +59,22 @@ INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
 # The split runs while this Makefile is read, so that Make compares the files' times as they are now;
 # an invalid project.toml stops here with the pipeline's one-line message.
 SETTINGS_DIR := $(BUILD_DIR)/settings
-STAGE_GOALS := import triangulate calibrate fit compare epoch render report imperfections
+# the code each stage runs, from the package's imports (pipeline/codedeps.py): CODE_<stage>, written while this
+# Makefile is read (rewritten only when it changes), so that touching any module a stage imports re-runs it
+CODE_DEPS := $(VENV)/code-deps.mk
 ifneq ($(filter $(STAGE_GOALS) $(BUILD_DIR)/%,$(MAKECMDGOALS)),)
 ifneq ($(wildcard $(VENV_STAMP)),)
 SETTINGS_ERROR := $(shell PYTHONPATH=$(ROOT) $(PY) -m pipeline settings $(PROJECT_DIR) --out $(SETTINGS_DIR) 2>&1 >/dev/null | tail -1)
 ifneq ($(SETTINGS_ERROR),)
 $(error $(SETTINGS_ERROR))
 endif
+CODE_DEPS_ERROR := $(shell PYTHONPATH=$(ROOT) $(PY) -m pipeline code-deps --out $(CODE_DEPS) 2>&1 >/dev/null | tail -1)
+ifneq ($(CODE_DEPS_ERROR),)
+$(error $(CODE_DEPS_ERROR))
 endif
 endif
+endif
+-include $(CODE_DEPS)
 settings = $(addprefix $(SETTINGS_DIR)/,$(addsuffix .json,$(1)))
 ALL_SETTINGS := $(call settings,project camera stations calibration adjustment design tolerance fit monitoring conclusions)
 
@@ -60,13 +83,7 @@ PREVIOUS := $(if $(wildcard $(SETTINGS_DIR)/monitoring.json),$(shell $(PY) -c 'i
 PREV_DIR := $(if $(PREVIOUS),$(abspath $(PROJECT_DIR)/$(PREVIOUS)))
 PREV_BUILD := $(if $(PREVIOUS),$(abspath $(BUILD_DIR)/..)/$(notdir $(PREV_DIR)))
 
-# the code each stage runs
 PKG := $(ROOT)/pipeline
-COMMON_CODE := $(filter-out $(PKG)/fleet.py,$(wildcard $(PKG)/*.py $(PKG)/io/*.py)) $(addprefix $(PKG)/core/,convergence.py covariance.py distortion.py geometry.py)
-BLOCK_CODE := $(addprefix $(PKG)/core/,block.py blunders.py consistency.py covariance.py datum.py diagnosis.py dlt.py \
-              gauss_newton.py initial.py intersection.py localise.py normals.py) $(wildcard $(PKG)/core/orientation/*.py)
-SHAPE_CODE := $(PKG)/core/design.py $(PKG)/core/covariance.py $(wildcard $(PKG)/core/hyperboloid*.py $(PKG)/core/shell*.py)
-RENDER_CODE := $(wildcard $(PKG)/render/*.py)
 
 IMPORT_OUT := $(BUILD_DIR)/import/observations.parquet
 TRIANGULATE_OUT := $(BUILD_DIR)/triangulate/points.parquet
@@ -137,20 +154,18 @@ $(ALL_SETTINGS): | $(VENV_STAMP)
 	$(RUN) settings $(PROJECT_DIR) --out $(SETTINGS_DIR)
 
 $(IMPORT_ALL) &: $(filter-out $(PROJECT_DIR)/project.toml,$(INPUTS)) $(call settings,camera stations) \
-               $(COMMON_CODE) $(PKG)/stages/import_.py | $(VENV_STAMP)
+               $(CODE_import) | $(VENV_STAMP)
 	$(RUN) import $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(TRIANGULATE_ALL) &: $(IMPORT_ALL) $(call settings,adjustment) $(COMMON_CODE) $(BLOCK_CODE) \
-                    $(PKG)/stages/triangulate.py | $(VENV_STAMP)
+$(TRIANGULATE_ALL) &: $(IMPORT_ALL) $(call settings,adjustment) $(CODE_triangulate) | $(VENV_STAMP)
 	$(RUN) triangulate $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(CALIBRATE_ALL) &: $(TRIANGULATE_ALL) $(call settings,adjustment calibration camera) $(COMMON_CODE) $(BLOCK_CODE) \
-                  $(addprefix $(PKG)/core/,selfcal.py calibration.py) $(PKG)/stages/calibrate.py | $(VENV_STAMP)
+$(CALIBRATE_ALL) &: $(TRIANGULATE_ALL) $(call settings,adjustment calibration camera) $(CODE_calibrate) | $(VENV_STAMP)
 	$(RUN) calibrate $(PROJECT_DIR) --build $(BUILD_DIR)
 
 # the fit also reads a design meridian table, a CSV in the project folder
-$(FIT_ALL) &: $(CALIBRATE_ALL) $(call settings,design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
-            $(PKG)/stages/fit.py $(wildcard $(PROJECT_DIR)/*.csv) | $(VENV_STAMP)
+$(FIT_ALL) &: $(CALIBRATE_ALL) $(call settings,design tolerance fit) $(CODE_fit) $(wildcard $(PROJECT_DIR)/*.csv) \
+            | $(VENV_STAMP)
 	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
 
 # the earlier epoch is brought up to date first (its own make, in its own build folder); the comparison is
@@ -164,18 +179,19 @@ PREV_FILES := $(if $(PREVIOUS),$(PREV_BUILD)/fit/deviations.parquet $(PREV_BUILD
               $(wildcard $(PREV_BUILD)/compare/history.parquet))
 $(PREV_FILES): previous-epoch ; @:
 
-$(COMPARE_ALL) &: $(CALIBRATE_ALL) $(FIT_ALL) $(call settings,project monitoring) $(COMMON_CODE) $(PKG)/core/congruence.py \
-                $(PKG)/core/hyperboloid.py $(PKG)/stages/compare.py $(PREV_FILES) | previous-epoch
+# the earlier epoch's project.toml too: its [project] epoch is the comparison's start
+$(COMPARE_ALL) &: $(CALIBRATE_ALL) $(FIT_ALL) $(call settings,project monitoring) $(CODE_compare) $(PREV_FILES) \
+                $(if $(PREVIOUS),$(wildcard $(PREV_DIR)/project.toml)) | previous-epoch
 	$(RUN) compare $(PROJECT_DIR) --build $(BUILD_DIR)
 
 # with [monitoring] previous, the report has the comparison (its figures and its section)
 COMPARE_IF := $(if $(PREVIOUS),$(COMPARE_ALL))
-$(RENDER_ALL) &: $(FIT_ALL) $(COMPARE_IF) $(call settings,project design tolerance fit) $(COMMON_CODE) $(SHAPE_CODE) \
-               $(RENDER_CODE) $(PKG)/stages/render.py | $(VENV_STAMP) $(SYSDEPS_STAMP)
+$(RENDER_ALL) &: $(FIT_ALL) $(COMPARE_IF) $(call settings,project design tolerance fit monitoring) $(CODE_render) \
+               | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(REPORT_ALL) &: $(RENDER_ALL) $(COMPARE_IF) $(ALL_SETTINGS) $(COMMON_CODE) $(RENDER_CODE) $(PKG)/stages/report.py \
-               $(wildcard $(ROOT)/templates/*) | $(VENV_STAMP) $(SYSDEPS_STAMP)
+$(REPORT_ALL) &: $(RENDER_ALL) $(COMPARE_IF) $(ALL_SETTINGS) $(CODE_report) $(wildcard $(ROOT)/templates/*) \
+               | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
 
 venv: $(VENV_STAMP) ## create .venv with the pinned packages
@@ -208,4 +224,5 @@ bench: | $(VENV_STAMP) $(BENCH_STAMP) ## timing benchmarks, as ratios against ba
 clean: ## remove build/ (keeps .venv)
 	rm -rf $(ROOT)/build
 
+endif  # FIRST_CALL
 endif

@@ -48,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     split = sub.add_parser("settings", help="validate project.toml and write one JSON file per table (for Make)")
     split.add_argument("project_dir", type=Path, help="project folder")
     split.add_argument("--out", type=Path, required=True, help="folder for <table>.json")
+    deps = sub.add_parser("code-deps", help="write the Make fragment of the code each stage runs (its imports)")
+    deps.add_argument("--out", type=Path, required=True, help="the fragment to write (rewritten only when it changes)")
     sim = sub.add_parser("simulate", help="write a simulated sample project")
     sim.add_argument("scenario", help="scenario name (cet-iasi, cet-iasi-1985)")
     sim.add_argument("out", type=Path, help="project folder to write")
@@ -67,6 +69,12 @@ def main(argv=None) -> int:
         if args.command == "settings":
             from .io.settings import load_settings, write_table_records
             write_table_records(load_settings(args.project_dir / "project.toml"), args.out)
+            return 0
+        if args.command == "code-deps":
+            from .codedeps import make_fragment
+            from .io.tables import replace_if_changed
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            replace_if_changed(args.out, make_fragment(STAGES).encode())
             return 0
         if args.command == "simulate":
             from . import simulate

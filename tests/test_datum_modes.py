@@ -13,7 +13,7 @@ import pytest
 
 from conftest import CET_IASI
 from pipeline.__main__ import main as cli
-from pipeline.io import blocks as block_io
+from pipeline.io.target_covariance import read_target_covariance
 from pipeline.io.paths import BuildPaths
 from pipeline.io.tables import point_covariance_matrices, read_json, read_parquet
 
@@ -45,7 +45,7 @@ def test_every_block_is_the_shape_block_and_the_datum_modes(builds, kind):
     points = read_parquet(folder.points)
     summary = read_json(folder.summary)
     cov, shape = point_covariance_matrices(points), point_covariance_matrices(points, "shape_")
-    modes = block_io.target_covariance(folder, points, summary)
+    modes = read_target_covariance(folder, points, summary)
     datum = read_parquet(folder.datum_modes)
     k = len(summary["datum_covariance"]["signs"])
     U = np.stack([datum[[f"datum_{i + 1:02d}_{a}" for a in "XYZ"]].to_numpy() for i in range(k)], axis=2)

@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import time
+from pathlib import Path
 
 from conftest import REPO
 
@@ -151,3 +152,42 @@ def test_file_system_errors_are_one_line(tmp_path):
     (project / "observations.csv").unlink()
     (project / "observations.csv").mkdir()  # a folder where a file should be
     assert cli(["import", str(project), "--build", str(tmp_path / "b")]) == 2
+
+
+def test_every_module_a_stage_loads_is_its_prerequisite():
+    """The code prerequisites come from the imports (pipeline/codedeps.py): every module of the package that a
+    stage's process loads is in its CODE_<stage> list (the compiled kernels among them, which the lists kept by
+    hand had missed), and the modules of other commands are not."""
+    import json
+    import sys
+
+    from pipeline.__main__ import STAGES
+    from pipeline.codedeps import stage_code
+
+    code = stage_code(STAGES)
+    assert REPO / "pipeline" / "core" / "kernels.py" in code["triangulate"]
+    assert REPO / "pipeline" / "core" / "fit_kernels.py" in code["fit"]
+    assert REPO / "pipeline" / "core" / "correlated.py" in code["fit"]
+    assert REPO / "pipeline" / "simulate.py" not in code["import"]  # the simulate command's, not a stage's
+    for stage, module in STAGES.items():
+        probe = ("import importlib, json, sys; import pipeline.__main__; importlib.import_module(sys.argv[1]); "
+                 "print(json.dumps(sorted(m.__file__ for m in list(sys.modules.values()) "
+                 "if getattr(m, '__file__', None) and m.__name__.split('.')[0] == 'pipeline')))")
+        proc = subprocess.run([sys.executable, "-c", probe, module], capture_output=True, text=True, check=True,
+                              env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=REPO)
+        loaded = {Path(f).resolve() for f in json.loads(proc.stdout)}
+        assert loaded <= set(code[stage]), (stage, sorted(str(f) for f in loaded - set(code[stage])))
+
+
+def test_a_module_only_the_imports_name_reruns_its_stage(tmp_path):
+    """Touching core/correlated.py (imported by the fit through shell_precision, in no list kept by hand) makes
+    the fit stale and leaves the calibration as it is."""
+    project = tmp_path / "survey"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
+    make("fit", *args)
+    assert make("-q", "fit", *args, check=False).returncode == 0
+    time.sleep(0.05)
+    (REPO / "pipeline" / "core" / "correlated.py").touch()
+    assert make("-q", "fit", *args, check=False).returncode == 1
+    assert make("-q", "calibrate", *args, check=False).returncode == 0  # the adjustment does not import it

@@ -114,3 +114,41 @@ def test_the_shape_against_the_samples_truth(built, name):
     true_r = hb.fit(truth.loc[used, ["X", "Y", "Z"]].to_numpy(), cov).params[3]
     assert abs(shape["r"] - true_r) < 2.5 * shape["sigma_r"], (shape["r"], true_r, shape["sigma_r"])
     assert len(points) == len(dev)
+
+
+def _ran(root, build, stages):
+    """``make report`` of the later epoch again: the stages of the later epoch that ran (its earlier epoch's make
+    runs first, as a step that always runs, and here finds its own build up to date)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MAKEFLAGS")}
+    proc = subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "report",
+                           f"PROJECT_DIR={root / 'surveys' / 'cet-iasi-1985'}", f"BUILD_DIR={build}"],
+                          env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return {s for s in stages if f" -m pipeline {s} " in proc.stdout and
+            f" -m pipeline {s} {root / 'surveys' / 'cet-iasi'} " not in proc.stdout}
+
+
+def test_the_earlier_epochs_date_and_the_monitoring_table_are_prerequisites(built):
+    """Changing the earlier epoch's [project] epoch re-runs the comparison (its start) and what follows; removing
+    [monitoring] previous re-runs render (which reads it), not the adjustments: each edit re-runs what depends on
+    it and nothing else."""
+    root, build = built
+    stages = ("import", "triangulate", "calibrate", "fit", "compare", "render", "report")
+    assert _ran(root, build, stages) == set()
+    earlier = root / "surveys" / "cet-iasi" / "project.toml"
+    toml = earlier.read_text()
+    try:
+        earlier.write_text(toml.replace('epoch = "1979-06-14"', 'epoch = "1979-06-15"'))
+        assert _ran(root, build, stages) == {"compare", "render", "report"}
+        summary = json.loads((build / "compare" / "summary.json").read_text())
+        assert summary["previous_epoch"] == "1979-06-15"
+    finally:
+        earlier.write_text(toml)
+    later = root / "surveys" / "cet-iasi-1985" / "project.toml"
+    toml = later.read_text()
+    try:
+        later.write_text(toml.replace('[monitoring]\nprevious = "../cet-iasi"\n', ""))
+        assert _ran(root, build, stages) == {"render", "report"}
+        assert "Significant movement since" not in pdf_text(build / "report.pdf")
+    finally:
+        later.write_text(toml)

@@ -39,10 +39,10 @@ from ..core import hyperboloid as hb
 from ..core import shell_fit, shell_frame, shell_local, shell_precision, shell_reference, shell_zones
 from ..core.correlated import Propagation, TargetCovariance
 from ..errors import PipelineError
-from ..io import blocks as block_io
 from ..io.csvfiles import read_meridian_table
 from ..io.paths import BuildPaths
 from ..io.settings import load_settings
+from ..io.target_covariance import read_target_covariance
 from ..io.tables import (StageOutputs, point_covariance_matrices, provenance, read_json, read_parquet,
                          read_provenance)
 
@@ -89,7 +89,7 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
                             file="distances.csv")
     points = read_parquet(calibrate.points)
     return {"points": points, "stations": read_parquet(calibrate.stations),
-            "covariance": block_io.target_covariance(calibrate, points, summary),
+            "covariance": read_target_covariance(calibrate, points, summary),
             "datum_kind": summary.get("datum_kind", "free"), "datum_covariance": summary.get("datum_covariance"),
             "settings": settings, "design_table": design_table,
             "inputs": read_provenance(calibrate.points)["inputs"]}

@@ -1,0 +1,83 @@
+"""The code each stage runs, from the package's imports (``python -m pipeline code-deps``, for Make).
+
+A stage's outputs are stale when any module it imports changed, however deep the import. The Makefile
+does not list modules by hand (a list kept by hand missed ``core/kernels.py``, and the fit then stayed up
+to date when its kernels changed): it includes a fragment this module writes, one variable per stage,
+
+    CODE_fit := pipeline/__main__.py pipeline/stages/fit.py pipeline/core/hyperboloid.py ...
+
+the closure of the package-internal imports (``import pipeline.x``, ``from .x import y``, ``from ..core
+import a, b``; inside functions too, where a stage imports lazily) of the stage's module and of the command
+line's own body (which imports the stage by name, and its other commands' modules in their functions), read
+from the source with :mod:`ast` (no module is imported). ``tests/test_make.py`` holds it to the modules a stage really loads.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parent
+ROOT = PACKAGE.parent
+
+
+def _module_file(name: str) -> Path | None:
+    """The file of module ``pipeline.a.b`` (a package's ``__init__.py``), or None outside the package."""
+    parts = name.split(".")
+    if parts[0] != PACKAGE.name:
+        return None
+    path = ROOT.joinpath(*parts)
+    if (path / "__init__.py").is_file():
+        return path / "__init__.py"
+    return path.with_suffix(".py") if path.with_suffix(".py").is_file() else None
+
+
+def _imports(path: Path, top_level_only: bool = False) -> set[str]:
+    """The package-internal modules ``path`` imports (absolute names; ``from .x import y`` also names ``.x.y``,
+    which is a module when y is one); with ``top_level_only``, those of the module's own body only."""
+    package = ".".join(path.relative_to(ROOT).parent.parts)  # the module's package (a package's own, for __init__)
+    out = set()
+    tree = ast.parse(path.read_text(), str(path))
+    for node in (tree.body if top_level_only else ast.walk(tree)):
+        if isinstance(node, ast.Import):
+            out |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[:len(package.split(".")) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            out.add(base)
+            out |= {f"{base}.{alias.name}" for alias in node.names}
+    return out
+
+
+def closure(*modules: str, shallow: tuple = ()) -> list[Path]:
+    """Every package file the ``modules`` import, directly or not, with the packages' ``__init__.py`` on the way;
+    sorted.  Of the ``shallow`` modules only the imports of their own body count (the command line imports a
+    stage, or the simulator, in the function that runs it)."""
+    seen: set[Path] = set()
+    todo = list(modules)
+    shallow_files = {_module_file(name) for name in shallow}
+    while todo:
+        name = todo.pop()
+        parts = name.split(".")
+        for k in range(1, len(parts) + 1):  # importing a.b.c runs a/__init__.py and a/b/__init__.py first
+            path = _module_file(".".join(parts[:k]))
+            if path is not None and path not in seen:
+                seen.add(path)
+                todo += sorted(_imports(path, top_level_only=path in shallow_files))
+    return sorted(seen)
+
+
+def stage_code(stages: dict) -> dict[str, list[Path]]:
+    """Per stage of ``stages`` (name -> module), the files it runs: the command line's and its own closure."""
+    main = f"{PACKAGE.name}.__main__"
+    return {name: closure(main, module, shallow=(main,)) for name, module in stages.items()}
+
+
+def make_fragment(stages: dict) -> str:
+    """The Make fragment: ``CODE_<stage> := <files>`` (absolute paths), one line per stage."""
+    lines = ["# written by python -m pipeline code-deps: the code each stage runs (pipeline/codedeps.py)"]
+    for name, files in stage_code(stages).items():
+        lines.append(f"CODE_{name} := " + " ".join(str(f) for f in files))
+    return "\n".join(lines) + "\n"
