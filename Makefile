@@ -80,7 +80,7 @@ ALL_SETTINGS := $(call settings,project camera stations calibration adjustment d
 
 # [monitoring] previous: the earlier epoch, built beside this build folder under its folder's name (CONTRACT.md)
 PREVIOUS := $(if $(wildcard $(SETTINGS_DIR)/monitoring.json),$(shell $(PY) -c 'import json,sys; print(json.load(open(sys.argv[1])).get("previous") or "")' $(SETTINGS_DIR)/monitoring.json))
-PREV_DIR := $(if $(PREVIOUS),$(abspath $(PROJECT_DIR)/$(PREVIOUS)))
+PREV_DIR := $(if $(PREVIOUS),$(abspath $(if $(filter /%,$(PREVIOUS)),$(PREVIOUS),$(PROJECT_DIR)/$(PREVIOUS))))
 PREV_BUILD := $(if $(PREVIOUS),$(abspath $(BUILD_DIR)/..)/$(notdir $(PREV_DIR)))
 
 PKG := $(ROOT)/pipeline

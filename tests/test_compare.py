@@ -129,7 +129,7 @@ def test_no_change_passes_the_global_test(unchanged):
     for table, summary, _ in unchanged:
         g = summary["global_test"]
         assert g["congruent"] and g["statistic"] < g["critical_value"], g
-        assert table["significant"].sum() <= 2
+        assert table["significant"].sum() == 0  # a target is called moved only after the global test finds a change
     # the statistics scatter around one as F(h, f) says, not around 0.7 as with the datum left in
     stats = np.array([s["global_test"]["statistic"] for _, s, _ in unchanged])
     assert 0.85 < stats.mean() < 1.15, stats

@@ -257,7 +257,10 @@ def compare(early: Epoch, late: Epoch, alpha: float = 0.001, alpha0: float = 0.0
     statistic, critical = _global_test(p, use, alpha)
     d_s, cov, stat = _estimate(p, use)
     removed = sorted((int(i) for i in np.flatnonzero(first_use & ~use)), key=lambda i: -stat[i])
-    significant = stat > scipy.stats.f.isf(alpha0, 3, p.f)
+    # a target is called moved only once the global test over all targets has found a change (a closed test: with
+    # no change, a movement claim at any target has the chance alpha of that test, not alpha0 times the targets)
+    everything = first > first_critical if stable is None else np.greater(*_global_test(p, np.ones(n, bool), alpha))
+    significant = (stat > scipy.stats.f.isf(alpha0, 3, p.f)) & bool(everything)
     return Comparison(d=d_s, cov=cov, datum=use, statistic=stat, significant=significant,
                       global_statistic=float(statistic), global_critical=float(critical), first_statistic=float(first),
                       first_critical=float(first_critical), first_dof=3 * int(first_use.sum()) - HELMERT,

@@ -103,6 +103,20 @@ def _reintersect(block, sol, c_img, L, s2, member, member_problem, X0):
     return X, np.einsum("nij,nj->ni", L, c_img - proj) * w[:, None], solvable
 
 
+def _leave_one_out(block, sol, model, norm, point_map, groups, factors):
+    """Every leave-one-out problem of the ``groups`` (a target's rays each): the ray left out and its group, the
+    point intersected again from the rest (orientations held), the rest's scaled chi-square and ray count, and
+    whether the rest intersect."""
+    obs = block.obs
+    left, group, member, member_problem = _problems(groups)
+    X0 = sol.X[point_map[obs.point_index[left]]]
+    c_img = _corrected_image(block, sol, model, norm, member, sol.X[point_map[obs.point_index[member]]])
+    X, r, solvable = _reintersect(block, sol, c_img, _whitening(block, norm, member),
+                                  factors[obs.station_index[member]], member, member_problem, X0)
+    chi2 = np.bincount(member_problem, weights=np.sum(r * r, axis=1), minlength=len(left))
+    return left, group, X, chi2, np.bincount(member_problem, minlength=len(left)), solvable
+
+
 def _whitening(block, norm, rows):
     obs = block.obs
     return dlt.whitening(obs.sigma[rows, 0] / norm.c0, obs.sigma[rows, 1] / norm.c0, obs.rho[rows])
@@ -143,14 +157,7 @@ def localise(block, sol, model, norm, active, point_map, candidates, stat, facto
             cand_stat.append(s_c)
     if not groups:
         return out
-    left, group, member, member_problem = _problems(groups)
-    X0 = sol.X[point_map[obs.point_index[left]]]
-    c_img = _corrected_image(block, sol, model, norm, member, sol.X[point_map[obs.point_index[member]]])
-    L = _whitening(block, norm, member)
-    X, r, solvable = _reintersect(block, sol, c_img, L, factors[obs.station_index[member]], member,
-                                  member_problem, X0)
-    chi2 = np.bincount(member_problem, weights=np.sum(r * r, axis=1), minlength=len(left))
-    n_rest = np.bincount(member_problem, minlength=len(left))
+    left, group, X, chi2, n_rest, solvable = _leave_one_out(block, sol, model, norm, point_map, groups, factors)
     p_rest = scipy.special.chdtrc(2 * n_rest - 3, chi2)
     c_left = _corrected_image(block, sol, model, norm, left, X)
     proj, _ = dlt.project(sol.params[obs.station_index[left]], X)
@@ -197,13 +204,8 @@ def under_misfit(block, sol, model, norm, active, point_map, candidates, factors
             slots.append(k)
     if not groups:
         return choice
-    left, group, member, member_problem = _problems(groups)
-    X0 = sol.X[point_map[obs.point_index[left]]]
-    c_img = _corrected_image(block, sol, model, norm, member, sol.X[point_map[obs.point_index[member]]])
-    _, r, solvable = _reintersect(block, sol, c_img, _whitening(block, norm, member),
-                                  factors[obs.station_index[member]], member, member_problem, X0)
-    chi2 = np.bincount(member_problem, weights=np.sum(r * r, axis=1), minlength=len(left))
-    dof = 2 * np.bincount(member_problem, minlength=len(left)) - 3
+    left, group, _, chi2, n_rest, solvable = _leave_one_out(block, sol, model, norm, point_map, groups, factors)
+    dof = 2 * n_rest - 3
     score = np.where(solvable, chi2 / np.maximum(dof, 1), np.inf)
     for g, k in enumerate(slots):
         mine = np.flatnonzero(group == g)

@@ -389,6 +389,8 @@ def _check_value(meta: dict, value, where: str, file: str):
             _check_range(meta, v, lambda msg: fail(msg.replace("must", "each must")))
         return (float(value[0]), float(value[1]))
     if kind == "date":
+        if isinstance(value, datetime.datetime):  # a TOML date-time: the day is what counts (documented)
+            return value.date().isoformat()
         if isinstance(value, datetime.date):
             return value.isoformat()
         if isinstance(value, str):

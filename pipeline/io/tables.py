@@ -31,6 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
+from ..errors import PipelineError
 
 METADATA_KEY = b"tower_inspect"
 STALE_AFTER_S = 300  # a temporary without a pid in its name is stale after this (s)
@@ -148,8 +149,18 @@ def replace_if_changed(path: Path, data: bytes) -> bool:
     return True
 
 
+UNREADABLE = ("is not readable ({reason}): an earlier build was cut short or the file was damaged; delete it and "
+              "run make again, which rebuilds it")
+
+
 def read_parquet(path: Path) -> pd.DataFrame:
-    return pd.read_parquet(path)
+    """A stage's Parquet output; a truncated or damaged one is a PipelineError naming it (and how to rebuild it)."""
+    try:
+        return pd.read_parquet(path)
+    except (pa.ArrowException, OSError) as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise PipelineError(UNREADABLE.format(reason=str(exc).splitlines()[0][:120]), file=str(path)) from None
 
 
 def read_provenance(path: Path) -> dict:
@@ -158,7 +169,11 @@ def read_provenance(path: Path) -> dict:
 
 
 def read_json(path: Path) -> dict:
-    return json.loads(Path(path).read_text())
+    """A stage's JSON output; a truncated or damaged one is a PipelineError naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise PipelineError(UNREADABLE.format(reason=str(exc)[:120]), file=str(path)) from None
 
 
 class StageOutputs:

@@ -22,6 +22,7 @@ import pandas as pd
 
 from ..core import congruence, hyperboloid as hb
 from ..errors import PipelineError
+from ..io.epochs import epoch_chain, previous_folder
 from ..io.paths import BuildPaths
 from ..io.settings import load_settings
 from ..io.blocks import shape_modes_matrix
@@ -38,7 +39,7 @@ ZONE_BANDS = 3  # ... times this many height bands of equal target counts
 
 def previous_build(project_dir: Path, build_dir: Path, previous: str) -> tuple[Path, Path]:
     """The previous epoch's project folder and its build folder (beside this one, by its folder's name)."""
-    folder = (Path(project_dir) / previous).resolve()
+    folder = previous_folder(project_dir, previous)
     return folder, Path(build_dir).resolve().parent / folder.name
 
 
@@ -73,10 +74,8 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
     if previous is None:
         raise PipelineError("has no [monitoring] previous: nothing to compare with", file="project.toml",
                             column="monitoring.previous")
+    epoch_chain(project_dir)  # the chain of epochs: no cycle, every one a project folder dated before the next
     prev_dir, prev_build = previous_build(project_dir, build_dir, previous)
-    if not (prev_dir / "project.toml").is_file():
-        raise PipelineError(f"names {prev_dir}, which is not a project folder", file="project.toml",
-                            column="monitoring.previous", value=previous)
     here, there = BuildPaths(build_dir), BuildPaths(prev_build)
     previous_settings = load_settings(prev_dir / "project.toml")
     return {"settings": settings, "previous_settings": previous_settings,
