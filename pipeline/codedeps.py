@@ -9,7 +9,8 @@ to date when its kernels changed): it includes a fragment this module writes, on
 the closure of the package-internal imports (``import pipeline.x``, ``from .x import y``, ``from ..core
 import a, b``; inside functions too, where a stage imports lazily) of the stage's module and of the command
 line's own body (which imports the stage by name, and its other commands' modules in their functions), read
-from the source with :mod:`ast` (no module is imported). ``tests/test_make.py`` holds it to the modules a stage really loads.
+from the source with :mod:`ast` (no module is imported). ``tests/test_make.py`` holds it to the modules a stage
+really loads.
 """
 
 from __future__ import annotations

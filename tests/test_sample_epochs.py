@@ -74,11 +74,11 @@ def test_the_report_states_the_test_and_the_verdict(built):
 def test_the_shape_against_the_samples_truth(built, name):
     """Both sample epochs against their truth, with no transformation (the control's levelled site frame is the
     truth's): the design deviations' shared error within three of its stated sigma and their RMS error over sigma
-    in [0.7, 1.3] (one survey is one draw of what its targets share: with sigma^2 = own^2 + shared^2, 10.6 and 9 mm
-    here, the ratio runs from about 0.76, a shared error near zero, to 1.3 at two sigma of it); at every planted feature larger than the tolerance the peak within 2 sigma; no target flagged
-    beyond that is truly inside by 2 sigma, none truly beyond by 2 sigma flagged neither; the throat radius within
-    2.5 sigma_r of the best fit of the true points; the lean within 2.5 sigma (chi-square(2)) and sigma_tilt below
-    0.5 mm/m."""
+    in [0.7, 1.3] (one survey is one draw of what its targets share: with sigma^2 = own^2 + shared^2, 10.6 and 9
+    mm here, the ratio runs from about 0.76, a shared error near zero, to 1.3 at two sigma of it); at every
+    planted feature larger than the tolerance the peak within 2 sigma; no target flagged beyond that is truly
+    inside by 2 sigma, none truly beyond by 2 sigma flagged neither; the throat radius within 2.5 sigma_r of the
+    best fit of the true points; the lean within 2.5 sigma (chi-square(2)) and sigma_tilt below 0.5 mm/m."""
     root, _ = built
     build = root / "build" / name
     truth = pd.read_csv(SAMPLES / name / "truth" / "points.csv").set_index("point")

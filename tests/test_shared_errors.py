@@ -1,9 +1,9 @@
 """The shape's sigmas with what the targets share (pipeline.core.correlated, shell_precision): Monte Carlo.
 
-A small tower (24 meridians x 12 rings, a 150 mm bulge that the reference leaves out, the lean of cet-iasi) in a levelled control frame; the
-targets' errors are drawn from a known covariance of the kind a block has: each target's own anisotropic
-3x3 block, a few smooth patterns of the network (a flare of the meridians, a bending, an ovalization of the
-errors), the block's scale and its tilt against the control.  Over many draws the spread of every estimate
+A small tower (24 meridians x 12 rings, a 150 mm bulge that the reference leaves out, the lean of cet-iasi) in a
+levelled control frame; the targets' errors are drawn from a known covariance of the kind a block has: each
+target's own anisotropic 3x3 block, a few smooth patterns of the network (a flare of the meridians, a bending, an
+ovalization of the errors), the block's scale and its tilt against the control.  Over many draws the spread of every estimate
 about the same estimator's noise-free value must be the sigma the fit states (the stated sigmas barely vary
 between draws: their RMS is used).  With N draws the ratio of a standard deviation to its true value scatters
 by 1 / sqrt(2 N): 7 % at N = 100, so the 20 % band of the issue is about three of those.
@@ -95,7 +95,8 @@ def monte_carlo(tmp_path_factory):
     for _ in range(DRAWS):
         out = fit.run(inputs_for(draw(P, cov, rng), names, blocks, cov, settings))
         s, dev = out["shape"], out["deviations"]
-        design_error = dev["design_deviation_mm"].to_numpy(float) - exact["deviations"]["design_deviation_mm"].to_numpy(float)
+        design_error = (dev["design_deviation_mm"].to_numpy(float)
+                        - exact["deviations"]["design_deviation_mm"].to_numpy(float))
         rows.append({"r": s["r"], "sigma_r": s["sigma_r"], "c": s["c"], "sigma_c": s["sigma_c"],
                      "tilt": np.array(s["axis_tilt"]["lean_vector_mm_per_m"]),
                      "tilt_cov": np.array(s["axis_tilt"]["lean_covariance"]),

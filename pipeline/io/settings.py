@@ -59,7 +59,7 @@ class ProjectInfo:
 
     name: str = key(REQUIRED, kind="str", doc="shown on the report")
     site: str = key("", kind="str", doc="plant and location")
-    epoch: str = key(REQUIRED, kind="date", doc="date of the photography, ISO 8601")
+    epoch: str = key(REQUIRED, kind="date", doc="date of the photography, ISO 8601 (a TOML date-time: its day)")
     tower: str = key("", kind="str", doc="tower identifier at the site")
     simulated: bool = key(False, kind="bool", doc="true for a simulated survey (stated on the report)")
     description: str = key("", kind="str", doc="free text: method, conditions, weather, operating state")
@@ -254,7 +254,8 @@ class FitSettings:
 class Monitoring:
     """``[monitoring]``: this survey repeats an earlier one of the same tower (compare stage)."""
 
-    previous: str | None = key(None, kind="str", doc="the earlier epoch's project folder, relative to this one")
+    previous: str | None = key(None, kind="str", doc="the earlier epoch's project folder, relative to this one or "
+                               "absolute (the chain is checked: docs/compare.md)")
     alpha: float = key(0.001, kind="float", low=1e-9, high=0.1, doc="significance level of the global congruence "
                        "test")
     alpha0: float = key(0.001, kind="float", low=1e-9, high=0.1, doc="significance level of each target's test")

@@ -5,7 +5,8 @@ Zones of concern, four kinds, each from the stage outputs:
 
 * **tolerance** (``T1``, ``T2``, ...): targets beyond or possibly beyond the tolerance
   (``fit/deviations.parquet`` ``exceeds_tolerance``, ``possibly_beyond_tolerance``), grouped by
-  :func:`pipeline.core.shell_zones.connected_groups` on the fit's own neighbour structure (:func:`pipeline.core.shell_zones.shell_neighbours`,
+  :func:`pipeline.core.shell_zones.connected_groups` on the fit's own neighbour structure
+  (:func:`pipeline.core.shell_zones.shell_neighbours`,
   the 8 nearest targets on the shell): two flagged targets of one sign are in one zone when one is among the
   other's neighbours, as the zones of deformation are connected; a zone is *beyond* when a target of it is;
 * **local** (``L1``, ...): local imperfections above or possibly above their limit (``fit/local.parquet``), grouped
@@ -449,8 +450,8 @@ def survey_limits(stats: dict, shape: dict, tolerance: dict, local: dict, moveme
            "results, and so these conclusions, are not final."] if convergence_lines else []
     tol, k = tolerance["limit"], tolerance["k"]
     if not stats.get("accuracy_met", True):
-        out.append(f"The {stats.get('sigma_judged_of', 'deviations')}' RMS sigma, "
-                   f"{stats.get('sigma_judged_rms_mm', stats['sigma_deviation_rms_mm']):.1f} mm, is above the accuracy goal "
+        out.append(f"The {stats['sigma_judged_of']}' RMS sigma, {stats['sigma_judged_rms_mm']:.1f} mm, is above the "
+                   "accuracy goal "
                    f"of 20 % of the tolerance ({stats['accuracy_goal_mm']:.1f} mm; survey practice after "
                    f"DIN 18710): a target within ±{k:.2f} sigma of the {tol:.0f} mm tolerance is shown neither within "
                    f"nor beyond it; {tolerance['possibly']} targets are so (possibly beyond).")
@@ -502,7 +503,8 @@ def _isolated_text(shape: dict) -> str:
     listed = ", ".join(f"{g['points'][0]} ({g['mean_deviation_mm']:+.0f} ± {g['mean_sigma_mm']:.0f} mm)"
                        for g in alone[:large.ITEMS_LISTED])
     more = f" and {len(alone) - large.ITEMS_LISTED} more" if len(alone) > large.ITEMS_LISTED else ""
-    return f" Isolated targets possibly beyond, to be checked: {listed}{more} (fit/shape.json tolerance_groups_not_zones)."
+    return (f" Isolated targets possibly beyond, to be checked: {listed}{more} (fit/shape.json "
+            "tolerance_groups_not_zones).")
 
 
 def _categories(shape: dict, tolerance: dict, local: dict, deformation: list, movement: dict | None) -> list[dict]:

@@ -458,9 +458,9 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
         "tolerance_zones": tolerance_zones, "tolerance_groups_not_zones": not_zones,
         "tolerance_zone_rule": ("connected groups of targets beyond or possibly beyond the tolerance (possibly beyond "
                                 "counted where the survey resolves the tolerance and the deviation is beyond 3 sigma); "
-                                "a group with a target beyond is a zone, one of possibly-beyond targets only where it has "
-                                f"two or more and its mean deviation exceeds {shell_reference.ZONE_TEST_SIGMA:g} of its sigma with the "
-                                "errors its targets share"),
+                                "a group with a target beyond is a zone, one of possibly-beyond targets only where it "
+                                f"has two or more and its mean deviation exceeds {shell_reference.ZONE_TEST_SIGMA:g} "
+                                "of its sigma with the errors its targets share"),
         "isolated_targets": _isolated(ref, robust, names, az),
         "reference": _reference_record(ref, names, keep),
         "precision": _precision_record(sigma, judged, design_dev is not None, keep, params,
