@@ -50,9 +50,14 @@ def true_centre_values(depth_m, width_m):
     return tuple(depth_m * (1 - np.exp(-0.5 * (g / 2) ** 2 / width_m ** 2)) for g in (GAUGE_M, GAUGE_R))
 
 
+def independent_variance(sigma_point):
+    """The variance of weighted sums of the deviations of independent targets: ``sum_j W_rj^2 sigma_j^2``."""
+    return lambda W: W.power(2) @ (np.asarray(sigma_point, float) ** 2)
+
+
 def local_of(az, z, d, sigma, usable=None):
     return sl.local_imperfections(az, z, d, np.ones(len(az), bool) if usable is None else usable, R, C,
-                                  GAUGE_M, GAUGE_R, sl.independent_variance(sigma))
+                                  GAUGE_M, GAUGE_R, independent_variance(sigma))
 
 
 def test_a_dent_is_recovered_at_its_centre_within_two_sigma():
@@ -182,7 +187,7 @@ def test_edges_gaps_and_excluded_targets_are_not_determinable():
     assert set(gap.meridian_reason[by]) == {sl.REASONS["gap"].format(line="meridian")}
     # a ring template longer than half the ring
     short = sl.local_imperfections(az, z, d, np.ones(len(az), bool), R, C, GAUGE_M, 1.01 * np.pi * rho.max(),
-                                   sl.independent_variance(sigma))
+                                   independent_variance(sigma))
     assert np.all(np.isnan(short.ring)) and set(short.ring_reason) == {sl.REASONS["short"]}
 
 

@@ -32,7 +32,6 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from . import hyperboloid as hb
 
 MERIDIAN_GAUGE_FACTOR = 4.0  # l_gx = 4 sqrt(r t), EN 1993-1-6:2007 8.4.4 (2)
 RING_GAUGE_FACTOR = 2.3  # l_gtheta = 2.3 (l^2 r t)^(1/4), at most r, EN 1993-1-6:2007 8.4.4 (2)
@@ -104,20 +103,6 @@ def meridian_arc(z: np.ndarray, r: float, c: float, step_m: float = 0.05) -> np.
     ds = np.sqrt(1.0 + slope ** 2)
     s = np.concatenate([[0.0], np.cumsum((ds[1:] + ds[:-1]) / 2 * np.diff(grid))])
     return np.interp(z, grid, s - np.interp(0.0, grid, s))
-
-
-def deviation_parts(X: np.ndarray, cov: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The two parts of a deviation's variance (as :func:`pipeline.core.hyperboloid.normal_deviation_sigma`).
-
-    Returns
-    -------
-    sigma_point : (n,) ndarray, m, the point's own sigma along the surface normal
-    gradient : (n, 7) ndarray, d(deviation)/d(parameters) (``A / |grad e|`` of eq. 4.9)
-    """
-    _, B, A = hb.condition(np.asarray(X, float), params)
-    g = np.linalg.norm(B, axis=1)
-    normal = B / g[:, None]
-    return np.sqrt(np.einsum("ni,nij,nj->n", normal, cov, normal)), A / g[:, None]
 
 
 def line_keys(coord: np.ndarray, gap: float, width: float, period: float | None = None) -> np.ndarray:
@@ -235,21 +220,6 @@ def gauge_along_lines(key: np.ndarray, u: np.ndarray, half: np.ndarray, metres_p
     return gauge
 
 
-def independent_variance(sigma_point: np.ndarray, gradient: np.ndarray | None = None,
-                         shape_cov: np.ndarray | None = None):
-    """The variance of ``W d`` for targets taken as independent: ``sum_j W_rj^2 sigma_j^2`` plus the shape
-    parameters' part ``J C J'`` (``J = W gradient``; None: left out).  A function of the sparse W (k, n); the fit
-    stage hands :func:`local_imperfections` the one with the shared errors instead
-    (:meth:`pipeline.core.correlated.Propagation.variances`)."""
-    def variance_of(W):
-        var = W.power(2) @ (np.asarray(sigma_point, float) ** 2)
-        if gradient is not None and shape_cov is not None:
-            J = W @ gradient
-            var = var + np.sum((J @ shape_cov) * J, axis=1)
-        return var
-    return variance_of
-
-
 def propagate(idx: np.ndarray, w: np.ndarray, d: np.ndarray, variance_of):
     """``sum_j w_j d_j`` per row and its sigma.
 
@@ -257,7 +227,8 @@ def propagate(idx: np.ndarray, w: np.ndarray, d: np.ndarray, variance_of):
     ----------
     idx, w : (n, k) targets and weights
     d : (n,) values (m)
-    variance_of : callable, the sparse (n, len(d)) weights -> (n,) variances (m^2) (:func:`independent_variance`)
+    variance_of : callable, the sparse (n, len(d)) weights -> (n,) variances (m^2)
+        (:meth:`pipeline.core.correlated.Propagation.variances`)
 
     Returns
     -------

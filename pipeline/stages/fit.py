@@ -381,6 +381,27 @@ def _tolerance_zones(deviations: pd.DataFrame, robust: shell_fit.RobustFit, judg
     return label, zones, rejected
 
 
+def _tolerance_record(deviations: pd.DataFrame, robust: shell_fit.RobustFit, judged: Propagation, tol: float,
+                      confidence: float) -> dict:
+    """shape.json's tolerance entries: the counts, the rule, and the zones judged with the shared errors (their
+    number for each target in ``deviations['tolerance_zone']``)."""
+    k = shell_fit.exceedance([], [], 0.0, confidence)[2]
+    deviations["tolerance_zone"], zones, not_zones = _tolerance_zones(deviations, robust, judged, tol, k)
+    return {
+        "points_beyond_tolerance": int(deviations["exceeds_tolerance"].sum()),
+        "points_possibly_beyond_tolerance": int(deviations["possibly_beyond_tolerance"].sum()),
+        "tolerance_confidence": confidence, "tolerance_k": k,
+        "tolerance_rule": ("beyond: |deviation| - k sigma > tolerance (exceeded at the one-sided confidence); "
+                           "possibly beyond: the tolerance within |deviation| -+ k sigma"),
+        "tolerance_zones": zones, "tolerance_groups_not_zones": not_zones,
+        "tolerance_zone_rule": ("connected groups of targets beyond or possibly beyond the tolerance (possibly beyond "
+                                "counted where the survey resolves the tolerance and the deviation is beyond 3 sigma); "
+                                "a group with a target beyond is a zone, one of possibly-beyond targets only where it "
+                                f"has two or more and its mean deviation exceeds {shell_reference.ZONE_TEST_SIGMA:g} "
+                                "of its sigma with the errors its targets share"),
+    }
+
+
 def _isolated(ref: shell_reference.Reference, robust: shell_fit.RobustFit, names: np.ndarray, az: np.ndarray) -> list:
     """Targets on the shell beyond the zones' seed level that are in no zone: one target, to be checked."""
     in_zone = np.zeros(len(names), bool)
@@ -436,31 +457,17 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     confidence = settings.tolerance.confidence
     deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, design_sigma, tol[0],
                                   confidence, design.throat_height, zone, ref.used)
-    deviations["tolerance_zone"], tolerance_zones, not_zones = _tolerance_zones(
-        deviations, robust, judged, tol[0],
-        shell_fit.exceedance([], [], 0.0, settings.tolerance.confidence)[2])
     shape = _shape_record(points, robust, dev, k, {"u": u, "text": text, "clockwise": clockwise}, tol,
                           design_dev is not None, ref.gain.cov)
     keep = ~robust.excluded
     radial = Propagation(shell_precision.radial_field(X, params), sigma, ref.gain)
-    shape |= {
-        "points_beyond_tolerance": int(deviations["exceeds_tolerance"].sum()),
-        "points_possibly_beyond_tolerance": int(deviations["possibly_beyond_tolerance"].sum()),
-        "tolerance_confidence": confidence, "tolerance_k": shell_fit.exceedance([], [], 0.0, confidence)[2],
-        "tolerance_rule": ("beyond: |deviation| - k sigma > tolerance (exceeded at the one-sided confidence); "
-                           "possibly beyond: the tolerance within |deviation| -+ k sigma"),
+    shape |= _tolerance_record(deviations, robust, judged, tol[0], confidence) | {
         "axis_tilt": (shell_frame.axis_tilt(params, ref.gain.cov, design, robust.z[keep], u, clockwise)
                       if inputs.get("datum_kind") == "control" else dict(FREE_NETWORK)),
         "rings": shell_frame.ring_fits(az, robust.z, dev.radial * 1e3, keep, RING_BANDS,
                                        lambda W: radial.covariance(W) * 1e6),
         "deformation_zones": zones,
         "deformation_zone_rule": shell_reference.zone_rule(),
-        "tolerance_zones": tolerance_zones, "tolerance_groups_not_zones": not_zones,
-        "tolerance_zone_rule": ("connected groups of targets beyond or possibly beyond the tolerance (possibly beyond "
-                                "counted where the survey resolves the tolerance and the deviation is beyond 3 sigma); "
-                                "a group with a target beyond is a zone, one of possibly-beyond targets only where it "
-                                f"has two or more and its mean deviation exceeds {shell_reference.ZONE_TEST_SIGMA:g} "
-                                "of its sigma with the errors its targets share"),
         "isolated_targets": _isolated(ref, robust, names, az),
         "reference": _reference_record(ref, names, keep),
         "precision": _precision_record(sigma, judged, design_dev is not None, keep, params,
