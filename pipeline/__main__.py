@@ -69,8 +69,9 @@ def main(argv=None) -> int:
         if args.command == "settings":
             from .io.epochs import epoch_chain
             from .io.settings import load_settings, write_table_records
-            write_table_records(load_settings(args.project_dir / "project.toml"), args.out)
-            epoch_chain(args.project_dir)  # before any make runs: a cycle would recurse without end
+            settings = load_settings(args.project_dir / "project.toml")
+            epoch_chain(args.project_dir)  # before any make runs (a cycle would recurse without end) and any file
+            write_table_records(settings, args.out)
             return 0
         if args.command == "code-deps":
             from .codedeps import make_fragment

@@ -78,7 +78,7 @@ def test_make_stops_at_once_on_a_self_reference(tmp_path):
     proc = subprocess.run(["make", "--no-print-directory", "-C", str(REPO), "report", f"PROJECT_DIR={project}",
                            f"BUILD_DIR={tmp_path / 'out'}"], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode != 0 and "names this survey itself as its previous epoch" in proc.stderr
-    assert not (tmp_path / "out" / "import").exists()
+    assert not (tmp_path / "out").exists()  # nothing written, not even the settings
 
 
 def test_a_truncated_file_of_an_earlier_build_is_named(tmp_path):
