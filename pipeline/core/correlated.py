@@ -74,9 +74,6 @@ class TargetCovariance:
         """(n, 3, 3) each target's whole covariance block."""
         return self.own + np.einsum("nik,k,njk->nij", self.modes, self.signs, self.modes)
 
-    def subset(self, rows: np.ndarray) -> "TargetCovariance":
-        return TargetCovariance(own=self.own[rows], modes=self.modes[rows], signs=self.signs)
-
 
 def quadratic(a: np.ndarray, M: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(n,) ``a_j' M_j b_j`` for (n, 3) a, b and (n, 3, 3) M (a compiled kernel,

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import hyperboloid as hb
-from . import shell_precision, shell_zones
+from . import shell_frame, shell_precision, shell_zones
 from .convergence import Convergence
 from .correlated import Propagation, TargetCovariance
 
@@ -147,9 +147,7 @@ def _azimuths(X: np.ndarray, params: np.ndarray) -> np.ndarray:
     """Azimuths (deg) about the fitted axis from an arbitrary zero: the global form's phase is its own."""
     axis = hb.axis_direction(params[5], params[6])
     u = np.cross(axis, np.eye(3)[np.argmin(np.abs(axis))])
-    u /= np.linalg.norm(u)
-    S = X - params[0:3]
-    return np.degrees(np.arctan2(S @ np.cross(axis, u), S @ u)) % 360.0
+    return shell_frame.azimuths(X, params[0:3], axis, u / np.linalg.norm(u), clockwise=False)
 
 
 def _state(X, blocks, cov: TargetCovariance, used, on_shell, form, basis, max_iterations, start=None, fit=None,

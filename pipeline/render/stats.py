@@ -145,7 +145,7 @@ def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFra
         "mdd_median_mm": float(d["mdd_mm"].median()),
         "normalised_rms": float(np.sqrt(np.mean(z[d["datum"].to_numpy(bool)] ** 2))) if "datum" in d else None,
         "alpha0": summary["alpha0"], "power": summary["power"], "covariances": summary.get("covariances", ""),
-        "tilt_change": summary.get("tilt_change", {"determinable": False, "reason": "not compared"}),
+        "tilt_change": summary["tilt_change"],
         "datum": summary.get("datum", ""),
         "history": _history_rows(history) if history is not None and history["epoch"].nunique() >= 3 else None,
     }
