@@ -34,7 +34,7 @@ PY := $(VENV)/bin/python
 VENV_STAMP := $(VENV)/.requirements-stamp
 SYSDEPS_STAMP := $(VENV)/.sysdeps-stamp
 RUN := PYTHONPATH=$(ROOT) $(PY) -m pipeline
-STAGE_GOALS := import triangulate calibrate fit compare epoch render report imperfections
+STAGE_GOALS := import triangulate calibrate fit compare epoch assess render report imperfections
 
 # The settings and the code's imports are read while this Makefile is read, with the venv's Python: on the first
 # call of a fresh clone there is none yet, so the venv is made first and the goals run again in a make that has it
@@ -59,8 +59,9 @@ INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
 # The split runs while this Makefile is read, so that Make compares the files' times as they are now;
 # an invalid project.toml stops here with the pipeline's one-line message.
 SETTINGS_DIR := $(BUILD_DIR)/settings
-# the code each stage runs, from the package's imports (pipeline/codedeps.py): CODE_<stage>, written while this
-# Makefile is read (rewritten only when it changes), so that touching any module a stage imports re-runs it
+# the code each stage runs, from the package's imports, and the settings tables it declares (pipeline/codedeps.py):
+# CODE_<stage> and SETTINGS_<stage>, written while this Makefile is read (rewritten only when it changes), so that
+# touching any module a stage imports, or a table it reads, re-runs it
 CODE_DEPS := $(VENV)/code-deps.mk
 ifneq ($(filter $(STAGE_GOALS) $(BUILD_DIR)/%,$(MAKECMDGOALS)),)
 ifneq ($(wildcard $(VENV_STAMP)),)
@@ -76,7 +77,7 @@ endif
 endif
 -include $(CODE_DEPS)
 settings = $(addprefix $(SETTINGS_DIR)/,$(addsuffix .json,$(1)))
-ALL_SETTINGS := $(call settings,project camera stations calibration adjustment design tolerance fit monitoring conclusions)
+ALL_SETTINGS := $(call settings,$(SETTINGS_report))
 
 # [monitoring] previous: the earlier epoch, built beside this build folder under its folder's name (CONTRACT.md)
 PREVIOUS := $(if $(wildcard $(SETTINGS_DIR)/monitoring.json),$(shell $(PY) -c 'import json,sys; print(json.load(open(sys.argv[1])).get("previous") or "")' $(SETTINGS_DIR)/monitoring.json))
@@ -90,24 +91,26 @@ TRIANGULATE_OUT := $(BUILD_DIR)/triangulate/points.parquet
 CALIBRATE_OUT := $(BUILD_DIR)/calibrate/points.parquet
 FIT_OUT := $(BUILD_DIR)/fit/deviations.parquet
 COMPARE_OUT := $(BUILD_DIR)/compare/displacements.parquet
+ASSESS_OUT := $(BUILD_DIR)/assess/findings.json
 RENDER_OUT := $(BUILD_DIR)/render/figures.json
 REPORT_OUT := $(BUILD_DIR)/report.pdf
 # every other file a stage writes: grouped with its target (&:), so that a deleted one is rebuilt
 IMPORT_ALSO := $(addprefix $(BUILD_DIR)/import/,stations.parquet cameras.parquet points.parquet distances.parquet \
                control.parquet project.json summary.json)
 block_also = $(addprefix $(BUILD_DIR)/$(1)/,stations.parquet station_covariance.parquet residuals.parquet summary.json)
-FIT_ALSO := $(BUILD_DIR)/fit/shape.json $(BUILD_DIR)/fit/local.parquet
-RENDER_ALSO := $(addprefix $(BUILD_DIR)/render/,stats.json deviation_grid.csv deviation_surface.vtu profiles.dxf)
+FIT_ALSO := $(addprefix $(BUILD_DIR)/fit/,shape.json local.parquet neighbours.parquet)
+RENDER_ALSO := $(addprefix $(BUILD_DIR)/render/,deviation_grid.csv deviation_surface.vtu profiles.dxf)
 REPORT_ALSO := $(addprefix $(BUILD_DIR)/,targets.csv deviation_grid.csv deviation_surface.vtu profiles.dxf)
 IMPORT_ALL := $(IMPORT_OUT) $(IMPORT_ALSO)
 TRIANGULATE_ALL := $(TRIANGULATE_OUT) $(call block_also,triangulate)
 CALIBRATE_ALL := $(CALIBRATE_OUT) $(call block_also,calibrate) $(addprefix $(BUILD_DIR)/calibrate/,shape_modes.parquet datum_modes.parquet)
 FIT_ALL := $(FIT_OUT) $(FIT_ALSO)
 COMPARE_ALL := $(COMPARE_OUT) $(addprefix $(BUILD_DIR)/compare/,summary.json history.parquet)
+ASSESS_ALL := $(ASSESS_OUT) $(BUILD_DIR)/assess/zones.parquet
 RENDER_ALL := $(RENDER_OUT) $(RENDER_ALSO)
 REPORT_ALL := $(REPORT_OUT) $(REPORT_ALSO)
 
-.PHONY: help import triangulate calibrate fit compare epoch previous-epoch render report imperfections reports test bench clean venv sysdeps
+.PHONY: help import triangulate calibrate fit compare epoch previous-epoch assess render report imperfections reports test bench clean venv sysdeps
 .DEFAULT_GOAL := help
 
 help: ## list the targets and variables
@@ -128,6 +131,7 @@ calibrate: $(CALIBRATE_ALL) ## self-calibrating block adjustment, eq. 3.1-3.12 (
 fit: $(FIT_ALL) ## best-fitting hyperboloid and deviations, eq. 4.6-4.14 (CONFORM)
 compare: $(COMPARE_ALL) ## this epoch against [monitoring] previous: displacements, congruence tests
 epoch: $(FIT_ALL) $(if $(PREVIOUS),$(COMPARE_ALL)) ## the fit and, with [monitoring] previous, the comparison (what a later epoch reads)
+assess: $(ASSESS_ALL) ## every verdict once: zones of concern, recommendation, next survey (assess/findings.json)
 render: $(RENDER_ALL) ## off-screen figures for the report
 report: $(REPORT_ALL) ## the PDF inspection report, build/<project>/report.pdf
 
@@ -153,18 +157,18 @@ reports: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## every project under SURVEYS (defaul
 $(ALL_SETTINGS): | $(VENV_STAMP)
 	$(RUN) settings $(PROJECT_DIR) --out $(SETTINGS_DIR)
 
-$(IMPORT_ALL) &: $(filter-out $(PROJECT_DIR)/project.toml,$(INPUTS)) $(call settings,camera stations) \
+$(IMPORT_ALL) &: $(filter-out $(PROJECT_DIR)/project.toml,$(INPUTS)) $(call settings,$(SETTINGS_import)) \
                $(CODE_import) | $(VENV_STAMP)
 	$(RUN) import $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(TRIANGULATE_ALL) &: $(IMPORT_ALL) $(call settings,adjustment) $(CODE_triangulate) | $(VENV_STAMP)
+$(TRIANGULATE_ALL) &: $(IMPORT_ALL) $(call settings,$(SETTINGS_triangulate)) $(CODE_triangulate) | $(VENV_STAMP)
 	$(RUN) triangulate $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(CALIBRATE_ALL) &: $(TRIANGULATE_ALL) $(call settings,adjustment calibration camera) $(CODE_calibrate) | $(VENV_STAMP)
+$(CALIBRATE_ALL) &: $(TRIANGULATE_ALL) $(call settings,$(SETTINGS_calibrate)) $(CODE_calibrate) | $(VENV_STAMP)
 	$(RUN) calibrate $(PROJECT_DIR) --build $(BUILD_DIR)
 
 # the fit also reads a design meridian table, a CSV in the project folder
-$(FIT_ALL) &: $(CALIBRATE_ALL) $(call settings,design tolerance fit) $(CODE_fit) $(wildcard $(PROJECT_DIR)/*.csv) \
+$(FIT_ALL) &: $(CALIBRATE_ALL) $(call settings,$(SETTINGS_fit)) $(CODE_fit) $(wildcard $(PROJECT_DIR)/*.csv) \
             | $(VENV_STAMP)
 	$(RUN) fit $(PROJECT_DIR) --build $(BUILD_DIR)
 
@@ -180,17 +184,21 @@ PREV_FILES := $(if $(PREVIOUS),$(PREV_BUILD)/fit/deviations.parquet $(PREV_BUILD
 $(PREV_FILES): previous-epoch ; @:
 
 # the earlier epoch's project.toml too: its [project] epoch is the comparison's start
-$(COMPARE_ALL) &: $(CALIBRATE_ALL) $(FIT_ALL) $(call settings,project monitoring) $(CODE_compare) $(PREV_FILES) \
+$(COMPARE_ALL) &: $(CALIBRATE_ALL) $(FIT_ALL) $(call settings,$(SETTINGS_compare)) $(CODE_compare) $(PREV_FILES) \
                 $(if $(PREVIOUS),$(wildcard $(PREV_DIR)/project.toml)) | previous-epoch
 	$(RUN) compare $(PROJECT_DIR) --build $(BUILD_DIR)
 
 # with [monitoring] previous, the report has the comparison (its figures and its section)
 COMPARE_IF := $(if $(PREVIOUS),$(COMPARE_ALL))
-$(RENDER_ALL) &: $(FIT_ALL) $(COMPARE_IF) $(call settings,project design tolerance fit monitoring) $(CODE_render) \
+$(ASSESS_ALL) &: $(FIT_ALL) $(CALIBRATE_ALL) $(COMPARE_IF) $(call settings,$(SETTINGS_assess)) $(CODE_assess) \
+               | $(VENV_STAMP)
+	$(RUN) assess $(PROJECT_DIR) --build $(BUILD_DIR)
+
+$(RENDER_ALL) &: $(FIT_ALL) $(COMPARE_IF) $(call settings,$(SETTINGS_render)) $(CODE_render) \
                | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(REPORT_ALL) &: $(RENDER_ALL) $(COMPARE_IF) $(ALL_SETTINGS) $(CODE_report) $(wildcard $(ROOT)/templates/*) \
+$(REPORT_ALL) &: $(RENDER_ALL) $(ASSESS_ALL) $(COMPARE_IF) $(ALL_SETTINGS) $(CODE_report) $(wildcard $(ROOT)/templates/*) \
                | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
 

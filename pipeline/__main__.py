@@ -23,6 +23,7 @@ STAGES = {
     "calibrate": "pipeline.stages.calibrate",
     "fit": "pipeline.stages.fit",
     "compare": "pipeline.stages.compare",
+    "assess": "pipeline.stages.assess",
     "render": "pipeline.stages.render",
     "report": "pipeline.stages.report",
     "imperfections": "pipeline.stages.imperfections",  # main(project_dir, build_dir, nodes_csv, ...)
@@ -63,7 +64,7 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     try:
         if args.command == "keys":
-            from .io.settings import schema_as_markdown
+            from .io.keys import schema_as_markdown
             print(schema_as_markdown())
             return 0
         if args.command == "settings":

@@ -1,4 +1,5 @@
-"""The code each stage runs, from the package's imports (``python -m pipeline code-deps``, for Make).
+"""The code each stage runs, from the package's imports, and the settings it reads (``python -m pipeline
+code-deps``, for Make).
 
 A stage's outputs are stale when any module it imports changed, however deep the import. The Makefile
 does not list modules by hand (a list kept by hand missed ``core/kernels.py``, and the fit then stayed up
@@ -11,6 +12,10 @@ import a, b``; inside functions too, where a stage imports lazily) of the stage'
 line's own body (which imports the stage by name, and its other commands' modules in their functions), read
 from the source with :mod:`ast` (no module is imported). ``tests/test_make.py`` holds it to the modules a stage
 really loads.
+
+Beside it, ``SETTINGS_<stage> := design tolerance fit``: the tables of project.toml the stage declares (its
+module's ``SETTINGS``, read from the source too), which :func:`pipeline.io.settings.load_settings` lets it read
+and no other; the Makefile makes the stage depend on exactly those ``settings/<table>.json`` files.
 """
 
 from __future__ import annotations
@@ -76,9 +81,22 @@ def stage_code(stages: dict) -> dict[str, list[Path]]:
     return {name: closure(main, module, shallow=(main,)) for name, module in stages.items()}
 
 
+def declared_settings(module: str) -> tuple[str, ...]:
+    """The tables of project.toml the stage module ``module`` declares it reads: its ``SETTINGS``, a tuple of
+    names (a ValueError where the module has none, or not as a literal)."""
+    tree = ast.parse(_module_file(module).read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "SETTINGS" for t in node.targets):
+            return tuple(ast.literal_eval(node.value))
+    raise ValueError(f"{module} declares no SETTINGS (the tables of project.toml it reads)")
+
+
 def make_fragment(stages: dict) -> str:
-    """The Make fragment: ``CODE_<stage> := <files>`` (absolute paths), one line per stage."""
-    lines = ["# written by python -m pipeline code-deps: the code each stage runs (pipeline/codedeps.py)"]
+    """The Make fragment: ``CODE_<stage> := <files>`` (absolute paths) and ``SETTINGS_<stage> := <tables>``, one
+    line each per stage."""
+    lines = ["# written by python -m pipeline code-deps: the code each stage runs and the settings it reads "
+             "(pipeline/codedeps.py)"]
     for name, files in stage_code(stages).items():
         lines.append(f"CODE_{name} := " + " ".join(str(f) for f in files))
+        lines.append(f"SETTINGS_{name} := " + " ".join(declared_settings(stages[name])))
     return "\n".join(lines) + "\n"

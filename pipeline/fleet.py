@@ -54,7 +54,7 @@ LOCK_FILE = ".lock"  # in each build folder: held while a fleet job's make may w
 INDEX_LOCK_FILE = ".index.lock"  # in the build root: held while index.csv and index.html are written
 SKIPPED_FOLDERS = ("truth",)  # the simulator's known truth beside a project's inputs; never a survey
 CONTRACT_COLUMNS = ["project", "tower", "epoch", "status", "verdict", "report", "error"]
-EXTRA_COLUMNS = ["site", "largest_deviation_mm", "largest_deviation_target", "largest_deviation_azimuth_deg",
+EXTRA_COLUMNS = ["site", "level", "next_survey", "largest_deviation_mm", "largest_deviation_target", "largest_deviation_azimuth_deg",
                  "largest_deviation_height_m", "beyond_tolerance", "targets", "tolerance_mm", "previous",
                  "previous_epoch", "significant_movements", "congruent", "log"]
 COLUMNS = CONTRACT_COLUMNS + EXTRA_COLUMNS
@@ -338,11 +338,15 @@ def _number(value, fmt: str) -> str:
     return "" if value is None else format(value, fmt)
 
 
-def _deviation_fields(stats: dict) -> dict:
-    """The larger of the largest outward and inward deviations, and the tolerance counts (render/stats.json)."""
+def _finding_fields(findings: dict) -> dict:
+    """The report's verdict and level, the larger of the largest outward and inward deviations and the tolerance
+    counts (assess/findings.json: the index judges nothing itself)."""
+    stats = findings.get("statistics") or {}
     ends = [stats.get(k) for k in ("largest_outward", "largest_inward") if stats.get(k)]
     largest = max(ends, key=lambda t: abs(t["deviation_mm"]), default=None)
-    out = {"verdict": stats.get("verdict", ""), "beyond_tolerance": _number(stats.get("beyond_tolerance"), "d"),
+    out = {"verdict": findings.get("verdict", ""), "level": findings.get("level", ""),
+           "next_survey": (findings.get("recommendation") or {}).get("next_survey", {}).get("date", ""),
+           "beyond_tolerance": _number(stats.get("beyond_tolerance"), "d"),
            "targets": _number(stats.get("targets"), "d"), "tolerance_mm": _number(stats.get("tolerance_mm"), "g")}
     if largest is not None:
         out |= {"largest_deviation_mm": _number(largest["deviation_mm"], ".1f"),
@@ -379,9 +383,9 @@ def index_row(survey: dict, status: dict | None, build_root: Path, epochs: dict)
         return row
     build = Path(survey["build"])
     row["report"] = (build / "report.pdf").relative_to(build_root).as_posix()
-    stats = _read_json(build / "render" / "stats.json")
-    if stats:
-        row |= _deviation_fields(stats)
+    findings = _read_json(build / "assess" / "findings.json")
+    if findings:
+        row |= _finding_fields(findings)
     compare = _read_json(build / "compare" / "summary.json")
     if compare:
         row |= {k: v for k, v in _compare_fields(compare).items() if v}

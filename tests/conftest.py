@@ -87,13 +87,22 @@ def make_project(tmp_path):
 
 
 def survey_tables(survey, folder, project=None, extra_tables=None):
-    """Write a simulated survey as a project folder and return its import tables."""
-    from pipeline.stages import import_ as import_survey
+    """Write a simulated survey as a project folder and return its import tables with its settings
+    (:func:`imported`)."""
     from pipeline import simulate
 
     simulate.write_project(survey, folder, project or {"name": "simulated", "epoch": "2026-01-01"},
                            extra_tables)
-    return import_survey.run(folder)
+    return imported(folder)
+
+
+def imported(folder):
+    """The import stage's tables of a project folder, with ``settings``: every table of its project.toml (the
+    import reads only its own; the later stages run in the tests take these)."""
+    from pipeline.stages import import_ as import_survey
+    from pipeline.io.settings import load_settings
+
+    return import_survey.run(folder) | {"settings": load_settings(Path(folder) / "project.toml")}
 
 
 def similarity(source, target, with_scale):

@@ -19,7 +19,7 @@ from pipeline import simulate
 from pipeline.stages import triangulate
 
 import oracle_selfcal as osc
-from conftest import REPO, similarity_fit, survey_tables
+from conftest import REPO, imported, similarity_fit, survey_tables
 
 NOISE_PX = 0.3  # = the a-priori sigma
 SEEDS = (31, 32, 33)
@@ -193,9 +193,8 @@ def test_equals_the_independent_collinearity_self_calibration(interior, no_rejec
 
 def test_cet_iasi_calibrates_near_the_papers_residual():
     """The committed sample: the stage runs from its project.toml and reports its calibration."""
-    from pipeline.stages import import_ as import_survey
 
-    tables = import_survey.run(REPO / "sample_projects" / "cet-iasi")
+    tables = imported(REPO / "sample_projects" / "cet-iasi")
     out = calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])
     s = out["summary"]
     assert 0.9 <= s["sigma0"] <= 1.1
@@ -265,12 +264,11 @@ def test_calibrate_needs_the_triangulate_stage(tmp_path):
 def test_real_networks_run_with_their_settings(name, tmp_path):
     """The real projects of ../shared/realdata: import, triangulate, calibrate as their project.toml asks."""
     from conftest import SHARED
-    from pipeline.stages import import_ as import_survey
 
     folder = SHARED / "realdata" / name
     if not folder.is_dir():
         pytest.skip("../shared/realdata is not beside the repository")
-    tables = import_survey.run(folder)
+    tables = imported(folder)
     out = calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])
     s = out["summary"]
     cam = next(iter(s["cameras"].values()))

@@ -194,14 +194,15 @@ def test_a_small_block_keeps_most_of_its_shape_beside_the_modes(tmp_path, monkey
     given (a small block's 60 modes would leave nothing per target), and what is left per target is still
     a covariance."""
     from pipeline.core import block, datum
-    from pipeline.stages import calibrate, import_, triangulate
+    from conftest import imported
+    from pipeline.stages import calibrate, triangulate
 
     solutions = []
     monkeypatch.setattr(block, "datum_shape_modes", lambda sol, k: solutions.append(sol) or datum.shape_modes(sol, k))
     spec = dataclasses.replace(simulate.SurveySpec(), n_meridians=18, n_rings=10, seed=3,
                                camera=simulate.digital_24mm(), apriori_sigma=0.5)
     simulate.write_project(simulate.simulate(spec), tmp_path / "p", {"name": "t", "epoch": "2026-01-01"})
-    tables = import_.run(tmp_path / "p")
+    tables = imported(tmp_path / "p")
     calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])
     sol = solutions[-1]
     n = sol.topo.n_points

@@ -1,4 +1,4 @@
-"""The report's conclusions (pipeline/render/conclusions.py): the decision rules on constructed counts, the next
+"""The conclusions (the assess stage, pipeline/assess/, and the section printing them): the decision rules on constructed counts, the next
 survey date, the grouping on the shell's neighbours, the place and size of a known zone beyond tolerance and of a
 known local dent on a simulated tower (through fit.main), the capping of the lists, and the summary page's
 verdict agreeing with the conclusions and with targets.csv and shape.json on the cet-iasi report.
@@ -24,10 +24,12 @@ from test_report import built  # noqa: F401  (the cet-iasi pipeline fixture)
 from pipeline import simulate
 from pipeline.core import hyperboloid as hb
 from pipeline.errors import PipelineError
+from pipeline.io.results import Comparison
 from pipeline.io.settings import Conclusions, load_settings
 from pipeline.core import shell_zones
-from pipeline.render import conclusions as co
-from pipeline.render import document, large, pdf
+from pipeline.assess import findings as assessment
+from pipeline.assess import rules
+from pipeline.render import conclusions, document, large, pdf
 
 INTERVALS = {"regular_years": 5.0, "concern_years": 1.0, "source": ""}
 NOTHING = {"beyond": 0, "possibly": 0, "local_above": 0, "local_possibly": 0, "moved": 0,
@@ -38,20 +40,20 @@ SETTINGS = {"survey_interval_years": 5.0, "survey_interval_concern_years": 1.0, 
 # -- the rules ----------------------------------------------------------------------------------------------
 
 def test_nothing_found_means_the_next_regular_survey():
-    out = co.recommend(NOTHING, INTERVALS, "1979-06-14")
+    out = rules.recommend(NOTHING, INTERVALS, "1979-06-14")
     assert out["level"] == "regular" and not out["concern"]
     assert out["next_survey"]["date"] == "1984-06-14" and out["next_survey"]["interval_years"] == 5.0
     assert out["headline"].startswith("No zone of concern") and "1984-06-14" in out["headline"]
     assert "movement" not in out["headline"]  # no comparison: nothing said about movement
     assert len(out["actions"]) == 1 and "next regular survey, 5 years" in out["actions"][0]
-    assert out["next_survey"]["source"] == co.INTERVAL_CHOICE and "not taken from a standard" in co.INTERVAL_CHOICE
-    with_previous = co.recommend(NOTHING | {"previous_epoch": "1975-05-01"}, INTERVALS, "1979-06-14")
+    assert out["next_survey"]["source"] == rules.INTERVAL_CHOICE and "not taken from a standard" in rules.INTERVAL_CHOICE
+    with_previous = rules.recommend(NOTHING | {"previous_epoch": "1975-05-01"}, INTERVALS, "1979-06-14")
     assert "no significant movement since 1975-05-01" in with_previous["headline"]
 
 
 @pytest.mark.parametrize("key", ["beyond", "local_above"])
 def test_beyond_a_limit_means_an_fe_recheck_with_the_deliverables(key):
-    out = co.recommend(NOTHING | {key: 2}, INTERVALS, "1979-06-14")
+    out = rules.recommend(NOTHING | {key: 2}, INTERVALS, "1979-06-14")
     assert out["level"] == "fe-recheck" and out["concern"]
     assert out["next_survey"]["date"] == "1980-06-14"  # the concern interval
     assert len(out["actions"]) == 1 and out["actions"][0].startswith("An FE re-check")
@@ -63,7 +65,7 @@ def test_beyond_a_limit_means_an_fe_recheck_with_the_deliverables(key):
 
 @pytest.mark.parametrize("key", ["possibly", "local_possibly"])
 def test_only_possibly_beyond_means_a_closer_survey(key):
-    out = co.recommend(NOTHING | {key: 1}, INTERVALS, "1979-06-14")
+    out = rules.recommend(NOTHING | {key: 1}, INTERVALS, "1979-06-14")
     assert out["level"] == "closer-survey" and out["concern"]
     assert len(out["actions"]) == 1 and out["actions"][0].startswith("A closer survey")
     assert "1 zone possibly beyond" in out["headline"] and "1980-06-14" in out["headline"]
@@ -71,7 +73,7 @@ def test_only_possibly_beyond_means_a_closer_survey(key):
 
 @pytest.mark.parametrize("change", [{"moved": 3}, {"changed_as_a_whole": True}])
 def test_significant_movement_means_a_shorter_interval(change):
-    out = co.recommend(NOTHING | change | {"previous_epoch": "1975-05-01"}, INTERVALS, "1979-06-14")
+    out = rules.recommend(NOTHING | change | {"previous_epoch": "1975-05-01"}, INTERVALS, "1979-06-14")
     assert out["level"] == "shorter-interval" and out["next_survey"]["date"] == "1980-06-14"
     assert "since 1975-05-01" in out["actions"][0] and "1 year, instead of the regular 5 years" in out["actions"][0]
     assert ("3 zones of significant movement" in out["actions"][0]) == ("moved" in change)
@@ -79,7 +81,7 @@ def test_significant_movement_means_a_shorter_interval(change):
 
 def test_every_rule_that_applies_is_an_action_the_strongest_is_the_level():
     findings = NOTHING | {"beyond": 1, "possibly": 4, "moved": 1, "previous_epoch": "1975-05-01"}
-    out = co.recommend(findings, INTERVALS | {"source": "owner's inspection plan 2025"}, "1979-06-14")
+    out = rules.recommend(findings, INTERVALS | {"source": "owner's inspection plan 2025"}, "1979-06-14")
     assert out["level"] == "fe-recheck"
     assert [a.split(" ")[1] for a in out["actions"]] == ["FE", "closer", "next"]
     assert out["next_survey"]["source"] == "owner's inspection plan 2025"
@@ -89,7 +91,7 @@ def test_every_rule_that_applies_is_an_action_the_strongest_is_the_level():
                                                 ("2024-02-29", 1, "2025-02-28"), ("2026-11-30", 0.25, "2027-02-28"),
                                                 ("1985-06-12", 1, "1986-06-12"), ("2020-01-31", 2.5, "2022-07-31")])
 def test_the_next_survey_date(epoch, years, date):
-    assert co.next_survey_date(epoch, years) == date
+    assert rules.next_survey_date(epoch, years) == date
 
 
 def test_the_intervals_are_settings_with_a_stated_choice(tmp_path):
@@ -136,9 +138,21 @@ def tower(tmp_path_factory):
     dev = pd.read_parquet(folder / "build" / "fit" / "deviations.parquet")
     true_mm = pd.Series(spec.deformation.normal_displacement_mm(spec.tower, truth["azimuth_deg"].to_numpy(),
                                                                 truth["height_m"].to_numpy()), index=truth["point"])
-    stats = {"accuracy_met": True, "sigma_deviation_rms_mm": 2.0, "accuracy_goal_mm": 14.0, "targets": len(dev)}
-    out = co.conclusions(dev, shape, stats, SETTINGS, "1979-06-14", local=local)
-    return {"dev": dev, "shape": shape, "local": local, "out": out, "true_mm": true_mm.reindex(dev["point"]).to_numpy()}
+    neighbours = assessment.neighbour_indices(pd.read_parquet(folder / "build" / "fit" / "neighbours.parquet"), dev)
+    out = section_of(dev, shape, neighbours, local)
+    return {"dev": dev, "shape": shape, "local": local, "out": out, "neighbours": neighbours,
+            "true_mm": true_mm.reindex(dev["point"]).to_numpy()}
+
+
+def section_of(dev, shape, neighbours, local, comparison=None):
+    """The assess stage's findings on a fit, and the conclusions section printing them."""
+    found = assessment.assess(dev, shape, CALIBRATE, {}, SETTINGS, "1979-06-14", neighbours, local, comparison)
+    return conclusions.section(found, shape)
+
+
+CALIBRATE = {"sigma0": 1.0, "iterations": 1, "rms_residual_um": 1.0, "redundancy": 100, "observations": 200,
+             "observations_rejected": 0, "points": 1, "stations": 1, "point_sigma_mean_mm": 1.0,
+             "point_sigma_max_mm": 1.0}
 
 
 def _category(out, key):
@@ -225,10 +239,15 @@ def test_a_movement_zone_from_the_comparison(tower):
              & (dev["design_deviation_mm"].astype(float) > 0)).to_numpy()  # the bulge's zone T1
     disp = pd.DataFrame({"point": dev["point"], "displacement_normal_mm": np.where(moved, 100.0, 1.0),
                          "sigma_displacement_normal_mm": 10.0, "significant": moved,
-                         "rate_normal_mm_per_year": np.where(moved, 20.0, 0.2)})
-    summary = {"previous_epoch": "1974-06-14", "global_test": {"congruent": False}}
-    stats = {"accuracy_met": True, "changes": {"mdd_median_mm": 37.0, "power": 0.8}}
-    out = co.conclusions(dev, shape, stats, SETTINGS, "1979-06-14", local=tower["local"], comparison=(disp, summary))
+                         "rate_normal_mm_per_year": np.where(moved, 20.0, 0.2), "mdd_mm": 37.0,
+                         "test_statistic": np.where(moved, 100.0, 0.01), "dX_mm": 0.0, "dY_mm": 0.0, "dZ_mm": 0.0,
+                         "azimuth_deg": dev["azimuth_deg"], "height_m": dev["height_m"], "datum": ~moved})
+    summary = {"previous_epoch": "1974-06-14", "epoch": "1979-06-14", "years": 5.0, "n_compared": len(dev),
+               "n_significant": int(moved.sum()), "datum_points": int((~moved).sum()), "alpha0": 0.001,
+               "power": 0.8, "tilt_change": None,
+               "global_test": {"statistic": 9.0, "critical_value": 1.2, "alpha": 0.05, "congruent": False}}
+    history = pd.DataFrame({"epoch": ["1974-06-14"]})
+    out = section_of(dev, shape, tower["neighbours"], tower["local"], Comparison(disp, summary, history))
     movement = _category(out, "movement")
     assert movement["total"] == 1 and movement["rows"][0]["targets"] == int(moved.sum())
     assert movement["rows"][0]["note"] == "+20.0 mm/year" and movement["rows"][0]["id"] == "M1"
@@ -238,12 +257,11 @@ def test_a_movement_zone_from_the_comparison(tower):
 
 def test_the_lists_are_capped(tower, monkeypatch):
     monkeypatch.setattr(large, "ITEMS_LISTED", 1)
-    stats = {"accuracy_met": True, "targets": len(tower["dev"])}
-    out = co.conclusions(tower["dev"], tower["shape"], stats, SETTINGS, "1979-06-14", local=tower["local"])
+    out = section_of(tower["dev"], tower["shape"], tower["neighbours"], tower["local"])
     cat = _category(out, "tolerance")
     assert cat["total"] >= 2 and len(cat["rows"]) == 1 and cat["more"] == cat["total"] - 1
     assert cat["file"].startswith("targets.csv")
-    assert all("members" not in row for c in out["categories"] for row in c["rows"])
+    assert all("members" not in row and "points" not in row for c in out["categories"] for row in c["rows"])
 
 
 # -- the cet-iasi report ------------------------------------------------------------------------------------
@@ -257,13 +275,12 @@ def report(built):
 
 def _context(build):
     from pipeline.io.paths import BuildPaths
-    from pipeline.io.results import read_render_outputs, read_results
+    from pipeline.io.results import read_figures, read_findings, read_results
     from pipeline.io.settings import load_settings as load
 
     paths = BuildPaths(build)
-    figures, stats = read_render_outputs(paths)
     cfg = load(build.parent / "cet-iasi" / "project.toml").table_records()
-    return document.context(read_results(paths), cfg, figures, stats, paths.render.folder)
+    return document.context(read_results(paths), cfg, read_figures(paths), read_findings(paths), paths.render.folder)
 
 
 def test_the_summary_verdict_agrees_with_the_conclusions(report):

@@ -131,8 +131,11 @@ def test_the_index_lists_every_survey_at_depth_one_and_two(fleet_run):
     by = {r["project"]: r for r in rows}
     for project in OK:
         r = by[project]
-        stats = json.loads((build / project / "render" / "stats.json").read_text())
-        assert r["status"] == "ok" and r["error"] == "" and r["verdict"] == stats["verdict"]
+        findings = json.loads((build / project / "assess" / "findings.json").read_text())
+        stats = findings["statistics"]  # the report's own verdict and level: one verdict everywhere
+        assert r["status"] == "ok" and r["error"] == "" and r["verdict"] == findings["recommendation"]["headline"]
+        assert r["level"] == findings["recommendation"]["level"]
+        assert r["next_survey"] == findings["recommendation"]["next_survey"]["date"]
         assert r["report"] == f"{project}/report.pdf" and r["epoch"] == f"{project[-4:]}-06-14"
         assert r["beyond_tolerance"] == str(stats["beyond_tolerance"]) and r["targets"] == "180"
         largest = max(stats["largest_outward"], stats["largest_inward"], key=lambda t: abs(t["deviation_mm"]))
@@ -274,21 +277,27 @@ def test_the_error_line_of_a_log():
     assert fleet.error_line("", 137) == "make exited with status 137"
 
 
-def test_a_row_takes_the_numbers_from_stats_and_compare(tmp_path):
+def test_a_row_takes_the_numbers_from_the_findings_and_compare(tmp_path):
+    """The index's verdict is the findings' (the report's headline), not one of its own: a tower whose only
+    concern is a local imperfection has the FE re-check in its row though no target is beyond tolerance."""
     build = tmp_path / "b" / "t" / "1985"
-    (build / "render").mkdir(parents=True)
+    (build / "assess").mkdir(parents=True)
     (build / "compare").mkdir()
     target = {"sigma_mm": 5.0, "azimuth_deg": 90.0, "height_m": -10.0}
-    (build / "render" / "stats.json").write_text(json.dumps({
-        "verdict": "2 of 180 targets beyond", "beyond_tolerance": 2, "targets": 180, "tolerance_mm": 70.0,
-        "largest_outward": {"point": "P1", "deviation_mm": 40.0} | target,
-        "largest_inward": {"point": "P2", "deviation_mm": -81.26} | target}))
+    headline = "Zones of concern: 1 local imperfection above its limit. The settings imply an FE re-check"
+    (build / "assess" / "findings.json").write_text(json.dumps({
+        "verdict": headline, "level": "fe-recheck", "recommendation": {"next_survey": {"date": "1986-06-14"}},
+        "statistics": {"verdict": "within tolerance", "beyond_tolerance": 0, "targets": 180, "tolerance_mm": 70.0,
+                       "largest_outward": {"point": "P1", "deviation_mm": 40.0} | target,
+                       "largest_inward": {"point": "P2", "deviation_mm": -81.26} | target}}))
     (build / "compare" / "summary.json").write_text(json.dumps({
         "previous_epoch": "1979-06-14", "n_significant": 9, "global_test": {"congruent": False}}))
     survey = {"project": "t/1985", "tower": "T", "site": "", "epoch": "1985-06-14", "previous": "../1979",
               "previous_project": "t/1979", "build": str(build), "log": str(tmp_path / "b/logs/t/1985.log")}
     row = fleet.index_row(survey, {"status": "ok", "error": ""}, tmp_path / "b", {"t/1979": "1979-06-14"})
     assert row["largest_deviation_mm"] == "-81.3" and row["largest_deviation_target"] == "P2"
+    assert (row["verdict"], row["level"], row["next_survey"]) == (headline, "fe-recheck", "1986-06-14")
+    assert row["beyond_tolerance"] == "0"
     assert (row["significant_movements"], row["congruent"], row["previous_epoch"]) == ("9", "false", "1979-06-14")
     assert row["report"] == "t/1985/report.pdf" and row["log"] == "logs/t/1985.log"
     (build / "compare" / "summary.json").unlink()

@@ -37,7 +37,7 @@ def chain(tmp_path_factory):
     try:
         for k, name in enumerate(names):
             stages = ["import", "triangulate", "calibrate", "fit"] + (["compare"] if k else [])
-            stages += ["render", "report"] if k == 2 else []
+            stages += ["assess", "render", "report"] if k == 2 else []
             for stage in stages:
                 assert cli([stage, str(root / name), "--build", str(root / "build" / name)]) == 0
     finally:

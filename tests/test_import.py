@@ -381,6 +381,6 @@ def test_settings_split_rewrites_only_the_tables_that_changed(make_project, tmp_
 
 def test_readme_lists_every_key_as_the_settings_define_it():
     from conftest import REPO
-    from pipeline.io.settings import schema_as_markdown
+    from pipeline.io.keys import schema_as_markdown
 
     assert schema_as_markdown() in (REPO / "README.md").read_text()

@@ -17,7 +17,7 @@ import pytest
 
 from conftest import CET_IASI, REPO
 
-STAGES = ("import", "triangulate", "calibrate", "fit", "render", "report")
+STAGES = ("import", "triangulate", "calibrate", "fit", "assess", "render", "report")
 ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {
     "PYTHONPATH": str(REPO), "SOURCE_DATE_EPOCH": "1700000000"}
 

@@ -8,6 +8,8 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
+
 from conftest import REPO
 
 
@@ -101,7 +103,7 @@ def test_a_fit_setting_reruns_fit_and_what_follows_only(tmp_path):
     (project / "project.toml").write_text(toml.replace("[fit]\n", "[fit]\noutlier_k = 6.0\n"))
     for stage in ("import", "triangulate", "calibrate"):
         assert make("-q", stage, *args, check=False).returncode == 0, stage  # nothing to redo
-    for stage in ("fit", "render", "report"):
+    for stage in ("fit", "assess", "render", "report"):
         assert make("-q", stage, *args, check=False).returncode == 1, stage  # stale
     time.sleep(0.05)
     (project / "project.toml").write_text(toml.replace("[fit]\n", "[adjustment]\nalpha = 0.002\n\n[fit]\n"))
@@ -191,3 +193,26 @@ def test_a_module_only_the_imports_name_reruns_its_stage(tmp_path):
     (REPO / "pipeline" / "core" / "correlated.py").touch()
     assert make("-q", "fit", *args, check=False).returncode == 1
     assert make("-q", "calibrate", *args, check=False).returncode == 0  # the adjustment does not import it
+
+
+def test_each_stage_reads_only_the_settings_it_declares(tmp_path):
+    """A stage's settings prerequisites are the tables its module declares (SETTINGS, in the generated fragment);
+    load_settings gives it those and refuses any other, so a stage cannot read a table Make does not know of."""
+    from pipeline.__main__ import STAGES
+    from pipeline.codedeps import declared_settings, make_fragment
+    from pipeline.io.settings import TABLES, load_settings
+
+    fragment = make_fragment(STAGES)
+    for stage, module in STAGES.items():
+        declared = declared_settings(module)
+        assert f"SETTINGS_{stage} := {' '.join(declared)}\n" in fragment
+        assert set(declared) <= set(TABLES)
+    assert declared_settings(STAGES["report"]) == tuple(TABLES)  # the report prints every table
+    assert declared_settings(STAGES["fit"]) == ("design", "tolerance", "fit")
+    settings = load_settings(REPO / "sample_projects" / "cet-iasi" / "project.toml", ("design", "tolerance", "fit"))
+    assert settings.fit.outlier_k > 0
+    with pytest.raises(LookupError, match=r"\[monitoring\] of project.toml is read by a stage that does not declare"):
+        settings.monitoring.previous
+    with pytest.raises(LookupError, match=r"\[camera\]"):
+        settings.camera["any"]
+    assert set(settings.table_records()) == {"design", "tolerance", "fit"}

@@ -39,7 +39,7 @@ def built(tmp_path_factory):
     project = tmp_path_factory.mktemp("rep") / "cet-iasi"
     shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
     build = project.parent / "build"
-    for stage in ("import", "triangulate", "calibrate", "fit", "render", "report"):
+    for stage in ("import", "triangulate", "calibrate", "fit", "assess", "render", "report"):
         run_stage(stage, project, build)
     return build, pdf_text(build / "report.pdf")
 
@@ -73,7 +73,7 @@ def test_summary_figures_equal_the_stage_outputs(built):
     against = dev["design_deviation_mm"].astype(float).abs()
     assert (dev["exceeds_tolerance"] == (against - sig > shape["tolerance_mm"])).all()
     assert "SIMULATED SURVEY" in text  # the sample is labelled as simulated
-    stats = json.loads((build / "render" / "stats.json").read_text())
+    stats = json.loads((build / "assess" / "findings.json").read_text())["statistics"]
     assert sum(z["targets"] for z in stats["by_sector"]) == len(used)
     assert sum(z["targets"] for z in stats["by_zone"].values()) == len(used)
     assert "Deviations by sector" in text
@@ -125,13 +125,14 @@ NOT_FINAL = "stopped at its iteration limit without converging"
 
 
 def _report_after_editing(built, tmp_path, file, changes):
-    """The report stage alone on a copy of the build whose ``file`` (JSON) has ``changes``: its PDF text."""
+    """The assess and report stages on a copy of the build whose ``file`` (JSON) has ``changes``: its PDF text."""
     build, _ = built
     copy = tmp_path / "build"
     shutil.copytree(build, copy)
     record = json.loads((copy / file).read_text())
     (copy / file).write_text(json.dumps(record | changes))
-    run_stage("report", build.parent / "cet-iasi", copy)
+    for stage in ("assess", "report"):
+        run_stage(stage, build.parent / "cet-iasi", copy)
     return pdf_text(copy / "report.pdf")
 
 

@@ -86,8 +86,9 @@ def large_report(fitted, tmp_path_factory):
     mp.setattr(large, "NAMES_LISTED", NAMES)
     mp.setattr(network, "RESIDUAL_CELL_OBS", 50)  # the sample's plates have some 100 points: draw them as cells
     mp.setattr(network, "RESIDUAL_CELL_MIN", 2)
-    from pipeline.stages import render, report
+    from pipeline.stages import assess, render, report
     try:
+        assess.main(project, copy)
         render.main(project, copy)
         report.main(project, copy)
     finally:
@@ -166,23 +167,28 @@ def test_the_figures_draw_a_field(large_report):
     assert "Mean residual vector" in figures["residuals.png"]["caption"]
     assert "median" in figures["meridians.png"]["caption"] and "median" in figures["rings.png"]["caption"]
     assert "cell_m" in figures["network.png"]["range"]
-    stats = json.loads((build / "render" / "stats.json").read_text())
-    assert stats["large_survey"] == {"large": True, "threshold": 500}
+    figures = json.loads((build / "render" / "figures.json").read_text())
+    assert figures["large_survey"] == {"large": True, "threshold": 500}
 
 
 # the pieces, without the pipeline
 
 
 def test_the_grid_is_scipys_linear_interpolation():
+    """The maps' grid is the package's one deviation field (core/shell_field) at the grid's nodes: scipy's linear
+    interpolation on the targets repeated at -/+ 360 deg, NaN beyond them, 360 the same as 0."""
     rng = np.random.default_rng(3)
-    pts = rng.uniform([0, -5], [40, 5], size=(400, 2))
-    values = np.sin(pts[:, 0] / 5) * 20 + pts[:, 1]
-    gx, gy = np.arange(0.0, 40.5, 0.5), np.arange(-6.0, 6.5, 0.5)
-    ours = grid._linear_on_grid(pts, values, gx, gy)
-    X, Y = np.meshgrid(gx, gy)
-    ref = scipy.interpolate.LinearNDInterpolator(pts, values)(X, Y)
-    assert np.array_equal(np.isnan(ours), np.isnan(ref)) and np.isnan(ours).any()
-    np.testing.assert_allclose(ours, ref, atol=1e-9, equal_nan=True)
+    az, h = rng.uniform(0, 360, 400), rng.uniform(-5, 5, 400)
+    values = np.sin(np.radians(az) * 3) * 20 + h
+    ga, gh, ours = grid.deviation_grid(az, h, values)
+    rep = np.concatenate([az - 360, az, az + 360])
+    keep = (rep > -60) & (rep < 420)
+    ref = scipy.interpolate.LinearNDInterpolator(np.column_stack([rep, np.tile(h, 3)])[keep],
+                                                 np.tile(values, 3)[keep])(*np.meshgrid(ga, gh))
+    inner = ga < 360
+    assert np.array_equal(np.isnan(ours[:, inner]), np.isnan(ref[:, inner])) and np.isnan(ours).any()
+    np.testing.assert_allclose(ours[:, inner], ref[:, inner], atol=1e-9, equal_nan=True)
+    np.testing.assert_array_equal(ours[:, -1], ours[:, 0])
 
 
 def _lattice(hole=None):

@@ -41,9 +41,9 @@ def pdf_text_bytes(data: bytes) -> bytes:
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    """cet-iasi up to render, once."""
+    """cet-iasi up to render (and assess), once."""
     build = tmp_path_factory.mktemp("repro") / "build"
-    for stage in ("import", "triangulate", "calibrate", "fit", "render"):
+    for stage in ("import", "triangulate", "calibrate", "fit", "assess", "render"):
         run_stage(stage, build)
     return build
 

@@ -19,7 +19,7 @@ from pipeline import simulate
 from pipeline.stages import calibrate, fit, triangulate
 from pipeline.stages import import_ as import_survey
 
-from conftest import REPO, SHARED, similarity_fit, survey_tables
+from conftest import REPO, SHARED, imported, similarity_fit, survey_tables
 
 FILM_NOISE = 0.005  # mm: 5 um plate noise
 GROSS = (20.0, 60.0)  # gross errors of 20 to 60 noise sigmas (0.1 to 0.3 mm on film)
@@ -163,7 +163,7 @@ def real(tmp_path_factory):
         folder = SHARED / "realdata" / name
         if not folder.is_dir():
             pytest.skip("../shared/realdata is not beside the repository")
-        tables = import_survey.run(folder)
+        tables = imported(folder)
         settings = tables["settings"]
         off = dataclasses.replace(settings, adjustment=dataclasses.replace(settings.adjustment,
                                                                              reject_blunders=False))

@@ -58,7 +58,7 @@ def test_the_simulated_change_is_recovered(built):
 def test_the_report_states_the_test_and_the_verdict(built):
     _, build = built
     text = pdf_text(build / "report.pdf")
-    stats = json.loads((build / "render" / "stats.json").read_text())["changes"]
+    stats = json.loads((build / "assess" / "findings.json").read_text())["statistics"]["changes"]
     summary = json.loads((build / "compare" / "summary.json").read_text())
     g = summary["global_test"]
     assert "7 Changes since 1979-06-14" in text
@@ -130,16 +130,16 @@ def _ran(root, build, stages):
 
 def test_the_earlier_epochs_date_and_the_monitoring_table_are_prerequisites(built):
     """Changing the earlier epoch's [project] epoch re-runs the comparison (its start) and what follows; removing
-    [monitoring] previous re-runs render (which reads it), not the adjustments: each edit re-runs what depends on
+    [monitoring] previous re-runs assess and render (which read it), not the adjustments: each edit re-runs what depends on
     it and nothing else."""
     root, build = built
-    stages = ("import", "triangulate", "calibrate", "fit", "compare", "render", "report")
+    stages = ("import", "triangulate", "calibrate", "fit", "compare", "assess", "render", "report")
     assert _ran(root, build, stages) == set()
     earlier = root / "surveys" / "cet-iasi" / "project.toml"
     toml = earlier.read_text()
     try:
         earlier.write_text(toml.replace('epoch = "1979-06-14"', 'epoch = "1979-06-15"'))
-        assert _ran(root, build, stages) == {"compare", "render", "report"}
+        assert _ran(root, build, stages) == {"compare", "assess", "render", "report"}
         summary = json.loads((build / "compare" / "summary.json").read_text())
         assert summary["previous_epoch"] == "1979-06-15"
     finally:
@@ -148,7 +148,7 @@ def test_the_earlier_epochs_date_and_the_monitoring_table_are_prerequisites(buil
     toml = later.read_text()
     try:
         later.write_text(toml.replace('[monitoring]\nprevious = "../cet-iasi"\n', ""))
-        assert _ran(root, build, stages) == {"render", "report"}
+        assert _ran(root, build, stages) == {"assess", "render", "report"}
         assert "Significant movement since" not in pdf_text(build / "report.pdf")
     finally:
         later.write_text(toml)

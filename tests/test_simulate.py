@@ -11,11 +11,10 @@ import pytest
 
 from pipeline.core import distortion, geometry
 
-from pipeline.stages import import_ as import_survey
 
 from pipeline import simulate
 
-from conftest import REPO
+from conftest import REPO, imported
 
 CET = REPO / "sample_projects" / "cet-iasi"
 
@@ -35,7 +34,7 @@ def test_committed_second_epoch_is_what_the_seeded_simulator_writes(tmp_path):
 
 
 def test_cet_iasi_matches_the_paper_configuration():
-    result = import_survey.run(CET)
+    result = imported(CET)
     s = result["summary"]
     assert s["points"] == 932 and s["stations"] == 48 and s["distances"] == 2
     assert result["settings"].project.simulated is True

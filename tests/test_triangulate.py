@@ -16,7 +16,7 @@ from pipeline.stages import import_ as import_survey
 from pipeline.stages import triangulate
 from pipeline.errors import PipelineError
 
-from conftest import REPO, similarity_fit, survey_tables
+from conftest import REPO, imported, similarity_fit, survey_tables
 
 SIGMA = 0.01  # mm, image noise = a-priori sigma
 
@@ -151,9 +151,7 @@ def test_equals_the_independent_collinearity_adjustment(clean):
 
 
 def test_cet_iasi_converges_from_automatic_approximations():
-    from pipeline.stages import import_ as import_survey
-
-    out = run_triangulate(import_survey.run(REPO / "sample_projects" / "cet-iasi"))
+    out = run_triangulate(imported(REPO / "sample_projects" / "cet-iasi"))
     s = out["summary"]
     assert s["iterations"] <= 6  # the paper needed 4
     assert all(r["iterations"] <= 8 for r in s["blunder_test"]["rounds"])

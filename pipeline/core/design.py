@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import hyperboloid as hb
+
 
 def design_radius(design, z: np.ndarray, table_heights: np.ndarray | None = None,
                   table_radii: np.ndarray | None = None):
@@ -39,5 +41,5 @@ def design_radius(design, z: np.ndarray, table_heights: np.ndarray | None = None
         c = np.full_like(z, float(design.c))
     else:
         c = np.where(z < 0, float(design.c_lower), float(design.c_upper))
-    radius = rt * np.sqrt(1.0 + (z / c) ** 2)
+    radius = hb.radius_at(z, rt, c)
     return radius, rt * rt * z / (c * c * radius)

@@ -1,10 +1,9 @@
-"""The deviation field w(azimuth, height) at arbitrary points on or near the shell (an FE model's nodes).
+"""The deviation field w(azimuth, height) at any points on or near the shell: an FE model's nodes, and the
+nodes of the maps' grid (:func:`pipeline.render.grid.deviation_grid`), one field for both.
 
-The field is the one the maps show (:mod:`pipeline.render.grid`): linear on the Delaunay triangulation
-of the targets in the unrolled (azimuth, height) plane, the targets repeated at azimuth -/+ 360 (within
-:data:`PERIODIC_BAND_DEG` of the seam) so that 0 and 360 are the same field; nothing beyond the
-triangulation.  Here it is evaluated at scattered points, not on a grid: each point is located in its
-triangle by bucketing the points into cells and testing every triangle against the points of the cells
+Linear on the Delaunay triangulation of the targets in the unrolled (azimuth, height) plane, the targets repeated
+at azimuth -/+ 360 (within :data:`PERIODIC_BAND_DEG` of the seam) so that 0 and 360 are the same field; nothing
+beyond the triangulation.  Each point is located in its triangle by bucketing the points into cells and testing every triangle against the points of the cells
 its bounding box covers (:func:`locate`; scipy's ``Delaunay.find_simplex`` spends 15-20 s building its
 barycentric transforms for the 270 000 triangles of 100 000 targets, this about a second).
 
@@ -117,8 +116,7 @@ class PeriodicTriangulation:
 
 
 def periodic_triangulation(azimuth: np.ndarray, height: np.ndarray) -> PeriodicTriangulation:
-    """The triangulation the maps interpolate on (the same points in the same order as
-    :func:`pipeline.render.grid.deviation_grid`); ``azimuth`` (n,) deg 0-360, ``height`` (n,) m."""
+    """The triangulation the field is interpolated on; ``azimuth`` (n,) deg 0-360, ``height`` (n,) m."""
     n = len(azimuth)
     az = np.concatenate([azimuth - 360.0, azimuth, azimuth + 360.0])
     h = np.concatenate([height, height, height])

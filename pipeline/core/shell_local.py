@@ -32,6 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from . import hyperboloid as hb
+
 
 MERIDIAN_GAUGE_FACTOR = 4.0  # l_gx = 4 sqrt(r t), EN 1993-1-6:2007 8.4.4 (2)
 RING_GAUGE_FACTOR = 2.3  # l_gtheta = 2.3 (l^2 r t)^(1/4), at most r, EN 1993-1-6:2007 8.4.4 (2)
@@ -317,7 +319,7 @@ def local_imperfections(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.n
     az, z = np.asarray(azimuth_deg, float), np.asarray(height_m, float)
     d, usable = np.asarray(d_m, float), np.asarray(usable, bool)
     n = len(az)
-    rho = r * np.sqrt(1.0 + (z / c) ** 2)  # radius of the fitted surface at each target
+    rho = hb.radius_at(z, r, c)  # radius of the fitted surface at each target
     lm, lr = float(meridian_gauge_m), float(ring_gauge_m)
     m_key = line_keys(az, np.degrees(LINE_GAP * lm / r), np.degrees(LINE_WIDTH * lm / r), period=360.0)
     r_key = line_keys(z, LINE_GAP * lm, LINE_WIDTH * lm)  # across a line the shell's local scale: the meridian gauge

@@ -88,14 +88,18 @@ def stage_folder(name: str, stage: str, target: str, doc: str, **files: str) -> 
 
 FitFolder = stage_folder("FitFolder", "fit", "deviations.parquet",
                          "The best-fit hyperboloid and every target's deviation (CONTRACT.md).",
-                         shape="shape.json", deviations="deviations.parquet", local="local.parquet")
+                         shape="shape.json", deviations="deviations.parquet", local="local.parquet",
+                         neighbours="neighbours.parquet")
 CompareFolder = stage_folder("CompareFolder", "compare", "displacements.parquet",
                              "This epoch against the previous one: displacements and the tests (CONTRACT.md).",
                              displacements="displacements.parquet", summary="summary.json",
                              history="history.parquet")
+AssessFolder = stage_folder("AssessFolder", "assess", "findings.json",
+                            "Every judgement of the survey: findings.json, and the targets of each zone of concern.",
+                            findings="findings.json", zones="zones.parquet")
 RenderFolder = stage_folder("RenderFolder", "render", "figures.json",
-                            "The report's figures (PNG, listed in figures.json), its statistics, the gridded "
-                            "deviations.", figures="figures.json", stats="stats.json",
+                            "The report's figures (PNG, listed in figures.json), the gridded deviations.",
+                            figures="figures.json",
                             deviation_grid="deviation_grid.csv", deviation_surface="deviation_surface.vtu",
                             profiles_dxf="profiles.dxf")
 ReportFolder = stage_folder("ReportFolder", "report", "report.pdf",
@@ -108,7 +112,8 @@ ImperfectionsFolder = stage_folder("ImperfectionsFolder", "imperfections", "summ
 
 
 class BuildPaths:
-    """The build folder of one project: ``import``, ``triangulate``, ``calibrate``, ``fit``, ``render``,
+    """The build folder of one project: ``import``, ``triangulate``, ``calibrate``, ``fit``, ``compare``,
+    ``assess``, ``render``,
     ``report`` (the folder itself) and ``settings`` (one JSON file per project.toml table)."""
 
     def __init__(self, build_dir: Path):
@@ -118,6 +123,7 @@ class BuildPaths:
         self.calibrate = BlockFolder(self.root / "calibrate", "calibrate")
         self.fit = FitFolder(self.root / "fit")
         self.compare = CompareFolder(self.root / "compare")
+        self.assess = AssessFolder(self.root / "assess")
         self.render = RenderFolder(self.root / "render")
         self.report = ReportFolder(self.root)
         self.imperfections = ImperfectionsFolder(self.root / "imperfections")

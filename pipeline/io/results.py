@@ -2,8 +2,8 @@
 
 One reader, so that neither stage imports the other: :func:`read_results` (fit, calibrate,
 triangulate and import outputs), :func:`read_observations` (the image measurements, for the
-residual figure) and :func:`read_render_outputs` (the render stage's figures and statistics, for the
-report).  Every path comes from :class:`pipeline.io.paths.BuildPaths`, and a missing stage is
+residual figure), :func:`read_findings` (the assess stage's judgements) and :func:`read_figures` (the render
+stage's figure records, for the report).  Every path comes from :class:`pipeline.io.paths.BuildPaths`, and a missing stage is
 reported by :meth:`pipeline.io.paths.StageFolder.require`.
 """
 
@@ -93,7 +93,11 @@ def read_observations(paths: BuildPaths) -> pd.DataFrame:
     return read_parquet(paths.import_.require().observations)
 
 
-def read_render_outputs(paths: BuildPaths) -> tuple[list[dict], dict]:
-    """The render stage's figure records (``figures.json``) and statistics (``stats.json``)."""
-    render = paths.render.require()
-    return read_json(render.figures)["figures"], read_json(render.stats)
+def read_figures(paths: BuildPaths) -> list[dict]:
+    """The render stage's figure records (``figures.json``)."""
+    return read_json(paths.render.require().figures)["figures"]
+
+
+def read_findings(paths: BuildPaths) -> dict:
+    """The assess stage's findings (``assess/findings.json``): every verdict the report prints."""
+    return read_json(paths.assess.require().findings)

@@ -27,7 +27,6 @@ from ..core.distortion import TERMS as DISTORTION_TERMS
 from ..errors import PipelineError
 
 REQUIRED = dataclasses.MISSING
-TERM_UNITS = ("mm^-2", "mm^-4", "mm^-6", "mm^-1", "mm^-1")
 
 
 def key(default=None, *, kind: str, doc: str, unit: str = "", choices: tuple = (), low=None, high=None,
@@ -309,19 +308,21 @@ class Settings:
         return self.stations.camera_of.get(station, self.stations.camera)
 
     def table_records(self) -> dict[str, dict]:
-        """Every table as JSON-ready values (``camera`` as one record per camera, with its derived
-        plate ``format`` and ``sigma_mm``)."""
-        out = {name: _record(getattr(self, name)) for name in TABLES if name != "camera"}
-        out["camera"] = {name: _record(cam) | {"format": list(cam.format_mm), "sigma_mm": cam.sigma_mm}
-                         for name, cam in self.camera.items()}
-        return {name: out[name] for name in TABLES}
+        """Every table read (all, or those declared to :func:`load_settings`) as JSON-ready values (``camera`` as
+        one record per camera, with its derived plate ``format`` and ``sigma_mm``)."""
+        declared = [name for name in TABLES if not isinstance(getattr(self, name), UndeclaredTable)]
+        out = {name: _record(getattr(self, name)) for name in declared if name != "camera"}
+        if "camera" in declared:
+            out["camera"] = {name: _record(cam) | {"format": list(cam.format_mm), "sigma_mm": cam.sigma_mm}
+                             for name, cam in self.camera.items()}
+        return {name: out[name] for name in declared}
 
 
 def _record(table) -> dict:
-    return {f.name: _plain(getattr(table, f.name)) for f in dataclasses.fields(table)}
+    return {f.name: plain_value(getattr(table, f.name)) for f in dataclasses.fields(table)}
 
 
-def _plain(value):
+def plain_value(value):
     if isinstance(value, tuple):
         return list(value)
     if isinstance(value, dict):
@@ -496,17 +497,34 @@ def _read_toml(path: Path) -> dict:
         raise PipelineError(f"not UTF-8 text: {exc}", file=file) from None
 
 
-def load_settings(path: Path) -> Settings:
+class UndeclaredTable:
+    """A table a stage did not declare (its module's ``SETTINGS``): reading it is a bug of the stage, not of the
+    project, and raises at once.  Make re-runs a stage only when a table it declares changes (the stage's
+    prerequisites are its declared tables), so a stage that read another one would go stale unseen."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def _refuse(self, *_):
+        raise LookupError(f"[{self._name}] of project.toml is read by a stage that does not declare it (add it to "
+                          "the stage module's SETTINGS, which Make's prerequisites come from)")
+
+    __getattr__ = __getitem__ = __iter__ = __contains__ = __len__ = _refuse
+
+
+def load_settings(path: Path, only: tuple[str, ...] | None = None) -> Settings:
     """Read and validate project.toml.
 
     Parameters
     ----------
     path : the project.toml file
+    only : the tables the caller reads (a stage's ``SETTINGS``); every other one is an
+        :class:`UndeclaredTable`, which refuses to be read.  None: every table.
 
     Returns
     -------
     Settings, every key present (its default where the file omits it); with one camera and no
-    ``stations.camera``, that camera is every station's.
+    ``stations.camera``, that camera is every station's.  The whole file is validated whatever ``only`` is.
 
     Raises
     ------
@@ -534,6 +552,11 @@ def load_settings(path: Path) -> Settings:
         tables["stations"] = dataclasses.replace(tables["stations"], camera=next(iter(cameras)))
     settings = Settings(camera=cameras, **tables)
     _check_cross_keys(settings, file)
+    if only is not None:
+        if set(only) - set(TABLES):
+            raise ValueError(f"no such table of project.toml: {sorted(set(only) - set(TABLES))}")
+        settings = dataclasses.replace(settings, **{name: UndeclaredTable(name) for name in TABLES
+                                                    if name not in only})
     return settings
 
 
@@ -555,38 +578,3 @@ def write_table_records(settings: Settings, folder: Path) -> list[str]:
         if replace_if_changed(folder / f"{name}.json", text.encode()):
             changed.append(name)
     return changed
-
-
-def _range_text(meta: dict) -> str:
-    low, high = meta["low"], meta["high"]
-    if low is None and high is None:
-        return ""
-    if low == 0.0 and meta["low_open"] and high is None:
-        return "> 0"
-    left = "(" if meta["low_open"] else "["
-    right = ")" if meta["high_open"] else "]"
-    return f"{left}{'-inf' if low is None else f'{low:g}'}, {'inf' if high is None else f'{high:g}'}{right}"
-
-
-def schema_as_markdown() -> str:
-    """The key reference as a Markdown table (for the README)."""
-    rows = ["| key | type | default | unit | range | meaning |", "| --- | --- | --- | --- | --- | --- |"]
-    for table, cls in TABLES.items():
-        prefix = "camera.<name>" if table == "camera" else table
-        for f in dataclasses.fields(cls):
-            meta = f.metadata
-            if meta.get("required"):
-                default = "required"
-            else:
-                value = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-                default = "" if value is None else repr(value if meta["kind"] == "pair" else _plain(value))
-            choices = f" ({' / '.join(meta['choices'])})" if meta["choices"] else ""
-            rows.append(f"| `{prefix}.{f.name}` | {meta['kind']} | {default} | {meta['unit']} | {_range_text(meta)} | "
-                        f"{meta['doc']}{choices} |")
-    return "\n".join(rows)
-
-
-def default_of(cls: type, name: str) -> Any:
-    """The default of one key (for documentation and tests)."""
-    f = {f.name: f for f in dataclasses.fields(cls)}[name]
-    return f.default if f.default is not dataclasses.MISSING else f.default_factory()

@@ -10,8 +10,9 @@ image files a figure function is given a path for.
 - :mod:`.maps`, :mod:`.sections`, :mod:`.local`, :mod:`.network`, :mod:`.histograms`: one function per figure
 - :mod:`.profiles`: the sections' data (true scale, tower frame), drawn by :mod:`.sections` and written
   by :mod:`.dxf` (``profiles.dxf``); :mod:`.vtu`: the deviation surface for ParaView
-- :mod:`.figures`: every figure of the report in order, with its caption; :mod:`.stats`: its numbers
-- :mod:`.document`: what the template prints; :mod:`.pdf`: Jinja2 HTML printed by WeasyPrint
+- :mod:`.figures`: every figure of the report in order, with its caption
+- :mod:`.document`: what the template prints (every verdict and number from ``assess/findings.json``);
+  :mod:`.conclusions`: the conclusions section; :mod:`.pdf`: Jinja2 HTML printed by WeasyPrint
 - :mod:`.large`: the large-survey threshold (the targets that matter, fields instead of marks) and the
   caps of the PDF's lists
 

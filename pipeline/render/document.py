@@ -1,7 +1,8 @@
 """What the report's template prints: the context of ``templates/report.html.j2``, and the per-target table.
 
-Everything is read from the stage outputs (:class:`pipeline.io.results.Results`, the render
-stage's figures and statistics); nothing is computed here that the template then would not print.
+Everything is read from the stage outputs (:class:`pipeline.io.results.Results`, the assess stage's findings,
+the render stage's figures); nothing is judged here, and nothing computed that the template then would not
+print.
 """
 
 from __future__ import annotations
@@ -79,30 +80,6 @@ def config_lines(cfg: dict) -> list[tuple[str, str]]:
     return out
 
 
-def convergence(results: Results) -> dict[str, list[str]]:
-    """One sentence per adjustment that stopped at its iteration limit without converging.
-
-    Reads ``converged`` (absent: converged, as in builds before it was published) and
-    ``last_correction_m`` of the triangulate and calibrate summaries, ``converged`` and ``last_step``
-    of the shape.  Returns the sentences of the block adjustments (``adjustment``), of the shape fit
-    (``shape``) and all of them (``all``, for the summary page).
-    """
-    adjustment = []
-    for name, summary in (("triangulate", results.triangulate), ("calibrate", results.calibrate)):
-        if not summary.get("converged", True):
-            last = summary.get("last_correction_m")
-            detail = f" (last largest point correction {last:.3g} m)" if last is not None else ""
-            adjustment.append(f"The {name} adjustment stopped at its iteration limit without converging{detail}: "
-                              f"its results are not final.")
-    shape = []
-    if not results.shape.get("converged", True):
-        last = results.shape.get("last_step")
-        detail = f" (last step {last:.3g})" if last is not None else ""
-        shape.append(f"The shape fit (Gauss-Helmert adjustment of the hyperboloid) stopped at its iteration limit "
-                     f"without converging{detail}: its results are not final.")
-    return {"adjustment": adjustment, "shape": shape, "all": adjustment + shape}
-
-
 def excluded_targets(dev: pd.DataFrame) -> list[dict]:
     """The targets excluded from the fit, with their deviation, statistic and reason (fit/deviations.parquet),
     the largest statistic first."""
@@ -164,17 +141,7 @@ def processed_at() -> dt.datetime:
     return dt.datetime.fromtimestamp(int(epoch), dt.timezone.utc) if epoch else dt.datetime.now(dt.timezone.utc)
 
 
-def conclusions_of(results: Results, cfg: dict, stats: dict) -> dict:
-    """The conclusions section (:func:`pipeline.render.conclusions.conclusions`) from the stage outputs."""
-    comparison = results.comparison
-    return conclusions.conclusions(
-        results.deviations, results.shape, stats, cfg["conclusions"], cfg["project"]["epoch"], local=results.local,
-        comparison=(comparison.displacements, comparison.summary) if comparison is not None else None,
-        not_determinable=len(results.calibrate.get("points_not_determinable", [])),
-        convergence_lines=convergence(results)["all"])
-
-
-def context(results: Results, cfg: dict, figures: list[dict], stats: dict, render_dir: Path) -> dict:
+def context(results: Results, cfg: dict, figures: list[dict], findings: dict, render_dir: Path) -> dict:
     """Everything the template prints.
 
     Parameters
@@ -183,10 +150,11 @@ def context(results: Results, cfg: dict, figures: list[dict], stats: dict, rende
     cfg : the project's settings, defaults filled in, one record per table
         (:meth:`pipeline.io.settings.Settings.table_records`)
     figures : the render stage's figure records (``render/figures.json``)
-    stats : the render stage's statistics (``render/stats.json``)
+    findings : the assess stage's findings (``assess/findings.json``): every verdict and number printed
     render_dir : the folder of the figures' PNG files (absolute)
     """
     cal = results.calibrate
+    stats = findings["statistics"]
     res = results.residuals
     rejected = res[res["outlier"] & (res["rejected_in_round"] > 0)].sort_values("w", ascending=False)
     targets = targets_table(results)
@@ -204,7 +172,7 @@ def context(results: Results, cfg: dict, figures: list[dict], stats: dict, rende
         "targets": listed["rows"], "listed": listed, "stations": results.stations.to_dict("records"),
         "processed": processed_at().strftime("%Y-%m-%d %H:%M UTC"),
         "versions": versions(), "inputs": cal.get("provenance", {}).get("inputs", {}),
-        "config_lines": config_lines(cfg), "convergence": convergence(results),
+        "config_lines": config_lines(cfg), "convergence": findings["convergence"],
         "variance": variance_components(cal),
         "excluded": excluded_list["rows"], "excluded_more": excluded_list["more"],
         "excluded_names": large.capped(results.shape.get("points_excluded", []), large.NAMES_LISTED),
@@ -214,5 +182,5 @@ def context(results: Results, cfg: dict, figures: list[dict], stats: dict, rende
         "significant_more": (max(int(stats["changes"]["n_significant"]) - int(stats["changes"]["listed"]), 0)
                              if "changes" in stats else 0),
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
-        "conclusions": conclusions_of(results, cfg, stats),
+        "conclusions": conclusions.section(findings, results.shape),
     }

@@ -1,8 +1,8 @@
 """Every figure of the report, in the order the report shows them, with its title and caption.
 
 :func:`render_figures` draws them into a folder and returns the records of ``render/figures.json``
-(number, file, title, caption, the data range each shows, pixels, share of drawn pixels), the
-statistics of ``render/stats.json`` and the gridded field of ``render/deviation_grid.csv``.
+(number, file, title, caption, the data range each shows, pixels, share of drawn pixels) and the gridded
+field of ``render/deviation_grid.csv``.
 
 The deviation maps are *unrolled* (cylindrical development: azimuth against height); the field
 between targets is :func:`pipeline.render.grid.deviation_grid`.  Above
@@ -23,7 +23,6 @@ from ..io.results import Results
 from . import changes, histograms, large, local, maps, network, sections
 from .grid import SMOOTH_M, coverage, grid_table, smoothed, used_grid
 from .plotting import CONTOUR_MM
-from .stats import change_stats, summary_stats
 
 
 class FigureList:
@@ -56,8 +55,9 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
 
     Returns
     -------
-    dict with ``figures`` (list of figure records), ``stats`` (dict), ``grid`` (DataFrame,
-    deviation mm by height_m x azimuth) and ``sections`` (the sections' data, true scale, for the DXF)
+    dict with ``figures`` (list of figure records), ``large_survey`` (whether the figures draw fields instead of
+    marks, and the threshold), ``time_s``, ``grid`` (DataFrame, deviation mm by height_m x azimuth) and
+    ``sections`` (the sections' data, true scale, for the DXF)
     """
     start = time.perf_counter()
     dev = results.deviations
@@ -82,14 +82,10 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
     section_data = _sections(figs, dev, results.shape, sections.design_radius_of(design, design_table), dense)
     if local_table is not None:
         local.add_figures(figs, local_table, results.shape, dense)
-    stats = summary_stats(dev, results.shape, results.calibrate)
-    stats["large_survey"] = {"large": dense, "threshold": large.LARGE_SURVEY_TARGETS}
     if results.comparison is not None:
         _changes(figs, results.comparison, results.shape, dense)
-        stats["changes"] = change_stats(results.comparison.displacements, results.comparison.summary,
-                                        results.comparison.history)
-    stats["time_s"] = time.perf_counter() - start
-    return {"figures": figs.records, "stats": stats, "grid": grid_table(grid), "sections": section_data}
+    return {"figures": figs.records, "large_survey": {"large": dense, "threshold": large.LARGE_SURVEY_TARGETS},
+            "time_s": time.perf_counter() - start, "grid": grid_table(grid), "sections": section_data}
 
 
 def _best_fit_map(figs: FigureList, dev: pd.DataFrame, shape: dict, grid, cover: dict | None):

@@ -1,4 +1,4 @@
-"""The tower frame of the figures: where azimuth 0 points and which way azimuth increases.
+"""The tower frame of the figures: where azimuth 0 points, which way azimuth increases, the fitted radius.
 
 The fit stage publishes both in ``fit/shape.json``: ``azimuth_zero_direction`` (unit vector,
 object frame, perpendicular to the axis) and ``azimuth_clockwise`` (seen from above).
@@ -7,6 +7,8 @@ object frame, perpendicular to the axis) and ``azimuth_clockwise`` (seen from ab
 from __future__ import annotations
 
 import numpy as np
+
+from ..core import hyperboloid as hb
 
 
 def clockwise(shape: dict) -> bool:
@@ -22,3 +24,9 @@ def sense_sign(shape: dict) -> float:
 def azimuth_zero(shape: dict) -> np.ndarray:
     """The direction of azimuth 0: (3,) unit vector in the object frame, perpendicular to the axis."""
     return np.asarray(shape["azimuth_zero_direction"], float)
+
+
+def shell_radius(shape: dict, z) -> np.ndarray:
+    """Radius (m) of the best-fit hyperboloid of ``fit/shape.json`` at heights ``z`` (m from the throat), eq. 4.6
+    (:func:`pipeline.core.hyperboloid.radius_at`)."""
+    return hb.radius_at(np.asarray(z, float), float(shape["r"]), float(shape["c"]))

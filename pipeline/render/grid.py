@@ -1,10 +1,9 @@
 """The gridded deviation field: azimuth x height, the interpolation the maps and the shell views show.
 
-The field between targets is interpolated linearly on the Delaunay triangulation of the targets in
-(azimuth, height), with the targets repeated at azimuth -/+ 360 so that the map has no seam at
-0/360; outside the triangulation (beyond the targets' extent) it is NaN.  Each triangle sets the nodes
-inside it (:func:`_linear_on_grid`): the values of :class:`scipy.interpolate.LinearNDInterpolator`, in a
-second for 100 000 targets rather than up to a minute.
+The field between targets is the one deviation field of the package, :mod:`pipeline.core.shell_field`: linear on
+the Delaunay triangulation of the targets in (azimuth, height), with the targets repeated at azimuth -/+ 360 so
+that the map has no seam at 0/360; outside the triangulation (beyond the targets' extent) it is NaN.  Here it is
+evaluated at the nodes of a regular grid (the FE export evaluates it at an FE model's nodes).
 
 For the maps of a large survey (:mod:`pipeline.render.large`): :func:`coverage` (where the field is
 interpolated across a gap in the targets) and :func:`smoothed` (the field the maps show).
@@ -17,10 +16,11 @@ import pandas as pd
 import scipy.ndimage
 import scipy.spatial
 
+from ..core import shell_field
+from .frame import shell_radius
+
 GRID_AZIMUTH_STEP = 1.0  # deg
 GRID_HEIGHT_STEP = 0.5  # m
-EPS = 1e-10  # a node on a triangle's edge, within this in barycentric coordinates, is inside it
-CHUNK = 2_000_000  # (triangle, node) pairs at a time
 
 
 def deviation_grid(azimuth: np.ndarray, height: np.ndarray, values: np.ndarray):
@@ -38,62 +38,18 @@ def deviation_grid(azimuth: np.ndarray, height: np.ndarray, values: np.ndarray):
     heights : (nh,) ndarray, m, in steps of :data:`GRID_HEIGHT_STEP` covering the targets
     grid : (nh, na) ndarray, mm
     """
-    az = np.concatenate([azimuth - 360.0, azimuth, azimuth + 360.0])
-    h = np.concatenate([height, height, height])
-    v = np.concatenate([values, values, values])
-    keep = (az > -60) & (az < 420)
     grid_az = np.arange(0.0, 360.0 + 1e-9, GRID_AZIMUTH_STEP)
     lo, hi = np.floor(height.min() / GRID_HEIGHT_STEP), np.ceil(height.max() / GRID_HEIGHT_STEP)
     grid_h = np.arange(lo, hi + 1) * GRID_HEIGHT_STEP
-    grid = _linear_on_grid(np.column_stack([az[keep], h[keep]]), v[keep], grid_az, grid_h)
+    A, H = np.meshgrid(grid_az, grid_h)
+    tri = shell_field.periodic_triangulation(np.asarray(azimuth, float), np.asarray(height, float))
+    values = np.asarray(values, float)
+    field = shell_field.interpolate(tri, values[:, None], np.zeros(len(values)), A.ravel(), H.ravel())["values"]
+    grid = field[:, 0].reshape(A.shape)
     # 360 is azimuth 0: along the top and bottom rows the copies' triangulations may differ at the two seams
     # (the hull's slivers), and the field is one field
     grid[:, grid_az >= 360.0 - 1e-9] = grid[:, [0]]
     return grid_az, grid_h, grid
-
-
-def _linear_on_grid(points: np.ndarray, values: np.ndarray, grid_x: np.ndarray, grid_y: np.ndarray) -> np.ndarray:
-    """Linear interpolation on the Delaunay triangulation of ``points`` (n, 2) at the nodes of the grid
-    ``grid_x`` (nx,) x ``grid_y`` (ny,), both evenly spaced: each triangle finds the nodes of its bounding box
-    and sets those inside it from its barycentric coordinates; (ny, nx), NaN outside every triangle.
-
-    What :class:`scipy.interpolate.LinearNDInterpolator` gives, without its point location: scipy's
-    barycentric transforms cost seconds per 100 000 triangles (a minute on a loaded machine for the
-    300 000 triangles of a block of 100 000 targets), this a fraction of a second.
-    """
-    tri = scipy.spatial.Delaunay(points)
-    P, V = points[tri.simplices], values[tri.simplices]  # (m, 3, 2), (m, 3)
-    (x0, y0), (x1, y1), (x2, y2) = P[:, 0].T, P[:, 1].T, P[:, 2].T
-    det = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
-    ok = np.abs(det) > 1e-12 * np.maximum(np.ptp(P[:, :, 0], axis=1) * np.ptp(P[:, :, 1], axis=1), 1e-300)
-    dx, dy = grid_x[1] - grid_x[0] if len(grid_x) > 1 else 1.0, grid_y[1] - grid_y[0] if len(grid_y) > 1 else 1.0
-    i_lo = np.maximum(np.ceil((P[:, :, 0].min(axis=1) - grid_x[0]) / dx - 1e-9), 0).astype(np.int64)
-    i_hi = np.minimum(np.floor((P[:, :, 0].max(axis=1) - grid_x[0]) / dx + 1e-9), len(grid_x) - 1).astype(np.int64)
-    j_lo = np.maximum(np.ceil((P[:, :, 1].min(axis=1) - grid_y[0]) / dy - 1e-9), 0).astype(np.int64)
-    j_hi = np.minimum(np.floor((P[:, :, 1].max(axis=1) - grid_y[0]) / dy + 1e-9), len(grid_y) - 1).astype(np.int64)
-    nx, ny = np.maximum(i_hi - i_lo + 1, 0), np.maximum(j_hi - j_lo + 1, 0)
-    count = np.where(ok, nx * ny, 0)
-    out = np.full((len(grid_y), len(grid_x)), np.nan)
-    # the triangles in runs of at most CHUNK entries (triangle, node of its box): a triangle across a wide gap
-    # has thousands of nodes in its box, and all of them at once could take gigabytes
-    ends = np.searchsorted(np.cumsum(count), np.arange(CHUNK, count.sum() + CHUNK, CHUNK), side="right")
-    start = 0
-    for end in np.unique(np.r_[np.maximum(ends, 1), len(count)]):
-        if end <= start:
-            continue
-        c = count[start:end]
-        t = start + np.repeat(np.arange(len(c)), c)  # one entry per (triangle, node of its box)
-        k = np.arange(len(t)) - np.repeat(np.cumsum(c) - c, c)
-        i, j = i_lo[t] + k % nx[t], j_lo[t] + k // nx[t]
-        qx, qy = grid_x[i], grid_y[j]
-        l0 = ((y1[t] - y2[t]) * (qx - x2[t]) + (x2[t] - x1[t]) * (qy - y2[t])) / det[t]
-        l1 = ((y2[t] - y0[t]) * (qx - x2[t]) + (x0[t] - x2[t]) * (qy - y2[t])) / det[t]
-        l2 = 1.0 - l0 - l1
-        inside = (l0 >= -EPS) & (l1 >= -EPS) & (l2 >= -EPS)
-        t, i, j, l0, l1, l2 = t[inside], i[inside], j[inside], l0[inside], l1[inside], l2[inside]
-        out[j, i] = l0 * V[t, 0] + l1 * V[t, 1] + l2 * V[t, 2]
-        start = end
-    return out
 
 
 def used_grid(dev: pd.DataFrame, column: str):
@@ -107,11 +63,6 @@ def grid_table(grid) -> pd.DataFrame:
     """The grid as a table: one row per height (index ``height_m``), one column per azimuth (``"0"`` ... ``"360"``)."""
     ga, gh, G = grid
     return pd.DataFrame(G, index=pd.Index(gh, name="height_m"), columns=[f"{a:g}" for a in ga])
-
-
-def _shell_radius(shape: dict, z):
-    """Radius (m) of the best-fit hyperboloid at heights ``z`` (m from the throat), eq. 4.6."""
-    return shape["r"] * np.sqrt(1.0 + (np.asarray(z, float) / shape["c"]) ** 2)
 
 
 GAP_FACTOR = 1.5  # a node of the grid is in a gap beyond this many target spacings from the nearest target
@@ -139,14 +90,14 @@ def coverage(dev: pd.DataFrame, grid, shape: dict) -> dict:
     """
     used = ~dev["excluded"].to_numpy(bool)
     az, h = dev["azimuth_deg"].to_numpy(float)[used], dev["height_m"].to_numpy(float)[used]
-    circ = 2.0 * np.pi * _shell_radius(shape, h)
-    x = np.radians(az) * _shell_radius(shape, h)
+    circ = 2.0 * np.pi * shell_radius(shape, h)
+    x = np.radians(az) * shell_radius(shape, h)
     points = np.column_stack([np.concatenate([x - circ, x, x + circ]), np.tile(h, 3)])
     tree = scipy.spatial.cKDTree(points)
     spacing = float(np.median(tree.query(np.column_stack([x, h]), k=5)[0][:, 4])) if len(x) > 5 else 0.0
     ga, gh, field = grid
     A, H = np.meshgrid(ga, gh)
-    nodes = np.column_stack([(np.radians(A) * _shell_radius(shape, H)).ravel(), H.ravel()])
+    nodes = np.column_stack([(np.radians(A) * shell_radius(shape, H)).ravel(), H.ravel()])
     nearest = tree.query(nodes, k=1)[0].reshape(A.shape)
     gap = GAP_FACTOR * spacing
     dz = np.diff(np.sort(h))
@@ -184,7 +135,7 @@ def smoothed(grid, shape: dict, sigma_m: float = SMOOTH_M):
     step_h = gh[1] - gh[0] if len(gh) > 1 else GRID_HEIGHT_STEP
     value = scipy.ndimage.gaussian_filter1d(value, sigma_m / step_h, axis=0, mode="constant", truncate=3.0)
     weight = scipy.ndimage.gaussian_filter1d(weight, sigma_m / step_h, axis=0, mode="constant", truncate=3.0)
-    for j, r in enumerate(_shell_radius(shape, gh)):
+    for j, r in enumerate(shell_radius(shape, gh)):
         s = sigma_m / (r * np.radians(ga[1] - ga[0]))
         value[j] = scipy.ndimage.gaussian_filter1d(value[j], s, mode="wrap", truncate=3.0)
         weight[j] = scipy.ndimage.gaussian_filter1d(weight[j], s, mode="wrap", truncate=3.0)

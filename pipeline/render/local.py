@@ -18,11 +18,11 @@ import pandas as pd
 import pyvista as pv
 
 from .grid import coverage, deviation_grid, smoothed
-from .maps import DENSE_MARKS, _contours, _gaps, unrolled_frame
+from .maps import DENSE_MARKS, contour_lines, gap_cells, unrolled_frame
 from .plotting import CONTOUR_MM, plotter, save, symmetric_limit
 
 # narrower than the deviation maps (WIDTH) at the same font sizes: printed 178 mm wide (A4 less the margins),
-# the smallest text (the contour labels of maps._contours, 20 px) is 7.4 pt
+# the smallest text (the contour labels of maps.contour_lines, 20 px) is 7.4 pt
 MAP_PX = 1400
 TEXT_PX = 24  # the colour bar's text
 QUANTITIES = {"meridian": "deviation from the straight meridian gauge",
@@ -84,10 +84,10 @@ def local_map(path, local: pd.DataFrame, name: str, shape: dict, dense: bool):
                label_font_size=TEXT_PX)
     p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
     levels = np.arange(-limit, limit + 1e-9, CONTOUR_MM)
-    _contours(p, mesh, levels[np.abs(levels) > 1e-9])  # no zero line: on a local field it only traces the noise
+    contour_lines(p, mesh, levels[np.abs(levels) > 1e-9])  # no zero line: on a local field it only traces the noise
     size = DENSE_MARKS if dense else 1.0
     if dense:
-        _gaps(p, A, H * yscale, gaps)
+        gap_cells(p, A, H * yscale, gaps)
     else:
         _marks(p, frame, ok, yscale, "black", 4, 0.2)
         _marks(p, frame, ~ok, yscale, "#8c8c8c", 6, 0.2)

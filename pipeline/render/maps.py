@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pyvista as pv
 
-from .frame import sense_sign
+from .frame import sense_sign, shell_radius
 from .plotting import CONTOUR_MM, WIDTH, plotter, save, symmetric_limit
 
 DENSE_MARKS = 0.6  # a large survey's marks of the targets that matter, relative to a small survey's
@@ -50,12 +50,12 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
                vertical=True, position_x=0.87, position_y=0.2, height=0.6, width=0.035, title_font_size=24,
                label_font_size=22)
     p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
-    _contours(p, mesh, np.arange(-limit, limit + 1e-9, CONTOUR_MM))
+    contour_lines(p, mesh, np.arange(-limit, limit + 1e-9, CONTOUR_MM))
     if gaps is None:
         targets = pv.PolyData(np.column_stack([az, h * yscale, np.full(len(az), 0.2)]))
         p.add_mesh(targets, color="black", point_size=4, render_points_as_spheres=True)
     else:
-        _gaps(p, A, H * yscale, gaps)
+        gap_cells(p, A, H * yscale, gaps)
         out = np.isfinite(values) & dev["excluded"].to_numpy()
         if out.any():
             p.add_mesh(pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[out],
@@ -81,7 +81,7 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
                  "colour_limit_mm": float(limit), "height_scale": float(yscale)}
 
 
-def _gaps(p: pv.Plotter, x: np.ndarray, y: np.ndarray, gaps: np.ndarray):
+def gap_cells(p: pv.Plotter, x: np.ndarray, y: np.ndarray, gaps: np.ndarray):
     """Grey over the cells of the map whose corners are all in a gap (``x``, ``y``, ``gaps``: (nh, na))."""
     if not gaps.any():
         return
@@ -105,7 +105,7 @@ def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference:
     p.camera.zoom(1.55)
 
 
-def _contours(p: pv.Plotter, mesh, levels: np.ndarray):
+def contour_lines(p: pv.Plotter, mesh, levels: np.ndarray):
     """Contour lines of the mesh's ``deviation`` at ``levels`` (mm), each labelled once, near the middle
     of its points."""
     lines = mesh.contour(isosurfaces=levels, scalars="deviation")
@@ -142,9 +142,8 @@ def shell_views(path, deviation_mm: np.ndarray, shape: dict, grid):
     img : (h, w, 3) uint8 ndarray; range : dict
     """
     ga, gh, G = grid
-    r, c = shape["r"], shape["c"]
     A, H = np.meshgrid(np.radians(ga), gh)
-    R = r * np.sqrt(1 + (H / c) ** 2)
+    R = shell_radius(shape, H)
     # tower frame: x towards azimuth 0, y towards azimuth 90 (the sense of the maps)
     s = sense_sign(shape)
     mesh = pv.StructuredGrid(R * np.cos(A), s * R * np.sin(A), H)

@@ -33,6 +33,8 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
+from .frame import shell_radius
+
 RadiusOf = Callable[[np.ndarray], np.ndarray]  # heights (n,) m from the throat -> radii (n,) m
 
 MERIDIAN_AZIMUTHS_DEG = tuple(range(0, 360, 45))  # the report's meridian sections
@@ -95,11 +97,6 @@ class Ring:
     measured_azimuth_deg: np.ndarray  # the measured polyline (closed): azimuths ...
     measured_rho_m: np.ndarray  # ... and radii at z_m
     circle: dict | None  # ring_circle(...), or None with fewer than RING_MIN_TARGETS targets
-
-
-def fitted_radius(shape: dict, z) -> np.ndarray:
-    """Radius (m) of the best-fit hyperboloid at heights ``z`` (m from the throat), eq. 4.6."""
-    return shape["r"] * np.sqrt(1 + (np.asarray(z, float) / shape["c"]) ** 2)
 
 
 def binned_median(key: np.ndarray, values: np.ndarray, step: float, lo: float, hi: float):
@@ -183,7 +180,7 @@ def meridian_profiles(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None
     """
     z_all = dev["height_m"].to_numpy(float)
     z = np.linspace(z_all.min(), z_all.max(), CURVE_SAMPLES)
-    best = fitted_radius(shape, z)
+    best = shell_radius(shape, z)
     design = None if radius_of is None else np.asarray(radius_of(z), float)
     ref = best if design is None else design
     slope = np.gradient(ref, z)
@@ -194,11 +191,11 @@ def meridian_profiles(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None
         near = np.flatnonzero(angle_apart(dev["azimuth_deg"].to_numpy(float), az0) < MERIDIAN_HALF_WIDTH_DEG)
         near = near[np.argsort(z_all[near], kind="stable")]
         zz, dd = z_all[near], d_all[near]
-        rho = fitted_radius(shape, zz) + dd / 1e3
+        rho = shell_radius(shape, zz) + dd / 1e3
         if dense and len(near):
             _, md = binned_median(zz, dd, MERIDIAN_BIN_M, z[0], z[-1])
             _, mz = binned_median(zz, zz, MERIDIAN_BIN_M, z[0], z[-1])  # at the median height of the bin's targets
-            mrho = fitted_radius(shape, mz) + md / 1e3
+            mrho = shell_radius(shape, mz) + md / 1e3
         else:
             mz, mrho = zz, rho
         partial = Meridian(float(az0), z, best, design, tol, near, dev["point"].to_numpy(str)[near], zz, rho,
@@ -291,7 +288,7 @@ def ring_sections(dev: pd.DataFrame, shape: dict, heights: dict[str, float], rad
         near = np.flatnonzero(np.abs(z_all - z0) < RING_HALF_HEIGHT_M)
         near = near[np.argsort(az_all[near], kind="stable")]
         az, dd = az_all[near], d_all[near]
-        R = float(fitted_radius(shape, z0))
+        R = float(shell_radius(shape, z0))
         if dense and len(near):
             maz, md = binned_median(az, dd, RING_BIN_DEG, 0.0, 360.0)
         else:
@@ -300,7 +297,7 @@ def ring_sections(dev: pd.DataFrame, shape: dict, heights: dict[str, float], rad
         circle = ring_circle(az[keep], dd[keep], bool(shape["azimuth_clockwise"]))
         design = None if radius_of is None else float(np.asarray(radius_of(np.array([z0])), float)[0])
         out.append(Ring(name, float(z0), R, design, near, dev["point"].to_numpy(str)[near], az, z_all[near],
-                        fitted_radius(shape, z_all[near]) + dd / 1e3, dd, maz, R + md / 1e3, circle))
+                        shell_radius(shape, z_all[near]) + dd / 1e3, dd, maz, R + md / 1e3, circle))
     return out
 
 

@@ -37,6 +37,8 @@ from ..io.settings import Settings, load_settings
 
 log = logging.getLogger("pipeline.calibrate")
 
+SETTINGS = ("adjustment", "calibration", "camera")  # the tables of project.toml this stage reads
+
 
 def setup_of(settings: Settings, station_camera: np.ndarray) -> calibration.CalibrationSetup:
     """The calibration's setup from the settings: cameras in station order of first use."""
@@ -112,7 +114,7 @@ def run(tables: dict, triangulated: dict, settings: Settings) -> dict:
 
 def main(project_dir: Path, build_dir: Path) -> dict:
     paths = BuildPaths(build_dir)
-    settings = load_settings(Path(project_dir) / "project.toml")
+    settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     tables = block_io.read_import(paths.import_)
     out = run(tables, block_io.read_block(paths.triangulate), settings)
     block_io.check_scale(out["summary"])

@@ -32,6 +32,7 @@ from ..io.tables import (StageOutputs, point_covariance_matrices, provenance, re
 log = logging.getLogger("pipeline.compare")
 
 STAGE = "compare"
+SETTINGS = ("project", "monitoring")  # the tables of project.toml this stage reads
 MIN_COMMON = 10  # fewer common targets cannot say whether the tower moved
 ZONE_SECTOR_DEG = 45.0  # the zones of the localisation: sectors of this width (from azimuth 0) ...
 ZONE_BANDS = 3  # ... times this many height bands of equal target counts
@@ -69,7 +70,7 @@ def covariance_prefix(*points: pd.DataFrame) -> str:
 
 def read_inputs(project_dir: Path, build_dir: Path) -> dict:
     """Both epochs' calibrated targets and summaries, the previous fit, and the settings."""
-    settings = load_settings(Path(project_dir) / "project.toml")
+    settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     previous = settings.monitoring.previous
     if previous is None:
         raise PipelineError("has no [monitoring] previous: nothing to compare with", file="project.toml",
@@ -77,7 +78,7 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
     epoch_chain(project_dir)  # the chain of epochs: no cycle, every one a project folder dated before the next
     prev_dir, prev_build = previous_build(project_dir, build_dir, previous)
     here, there = BuildPaths(build_dir), BuildPaths(prev_build)
-    previous_settings = load_settings(prev_dir / "project.toml")
+    previous_settings = load_settings(prev_dir / "project.toml", SETTINGS)
     return {"settings": settings, "previous_settings": previous_settings,
             "points": read_parquet(here.calibrate.require().points), "summary": read_json(here.calibrate.summary),
             "modes": _modes(here.calibrate), "previous_modes": _modes(there.calibrate),

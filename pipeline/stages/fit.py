@@ -3,7 +3,8 @@
 Reads ``<build>/calibrate/points.parquet`` (coordinates and their 3x3 covariances), the calibrate
 stage's stations and summary, and ``project.toml`` (``[design]``, ``[tolerance]``, ``[fit]``, with a
 design meridian table when the design is one); writes ``<build>/fit/shape.json``,
-``<build>/fit/local.parquet`` and ``<build>/fit/deviations.parquet``.  The numerics are in :mod:`pipeline.core`:
+``<build>/fit/local.parquet``, ``<build>/fit/neighbours.parquet`` (every target's nearest on the shell, which
+the zones are grouped on) and ``<build>/fit/deviations.parquet``.  The numerics are in :mod:`pipeline.core`:
 
 1. :func:`pipeline.core.shell_fit.robust_fit`: the Gauss-Helmert adjustment of eq. 4.6-4.13
    (:mod:`pipeline.core.hyperboloid`), each point weighted by the inverse of its covariance, in
@@ -49,6 +50,7 @@ from ..io.tables import (StageOutputs, point_covariance_matrices, provenance, re
 log = logging.getLogger("pipeline.fit")
 
 STAGE = "fit"
+SETTINGS = ("design", "tolerance", "fit")  # the tables of project.toml this stage reads
 RING_BANDS = 12  # height bands of the ring-by-ring circle fits
 # a fitted throat radius this share off the design's is a wrong scale or design, not a deformation (towers in
 # service deviate by centimetres on radii of 25-60 m)
@@ -77,7 +79,7 @@ FREE_NETWORK = {"determinable": False, "reason": "free network: the object frame
 def read_inputs(project_dir: Path, build_dir: Path) -> dict:
     """The calibrate stage's points, stations and datum, the settings and the design meridian table."""
     calibrate = BuildPaths(build_dir).calibrate.require()
-    settings = load_settings(Path(project_dir) / "project.toml")
+    settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     design_table = None
     if settings.design.shape == "meridian-table":
         design_table = read_meridian_table(Path(project_dir) / settings.design.meridian_table)
@@ -420,8 +422,9 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     (:class:`pipeline.io.settings.Settings`), ``design_table`` (height_m, radius_m, or None), ``covariance``
     (:class:`pipeline.core.correlated.TargetCovariance`; absent: the targets' blocks taken as independent) and
     ``datum_covariance`` (calibrate's summary record of the scale, or None).
-    Returns ``{"shape": dict, "deviations": DataFrame, "local": DataFrame}`` (``fit/local.parquet``: the local
-    imperfections, :func:`_local`).
+    Returns ``{"shape": dict, "deviations": DataFrame, "local": DataFrame, "neighbours": DataFrame}``
+    (``fit/local.parquet``: the local imperfections, :func:`_local`; ``fit/neighbours.parquet``:
+    :func:`neighbour_table`).
     """
     start = time.perf_counter()
     settings, points, stations = inputs["settings"], inputs["points"], inputs["stations"]
@@ -484,11 +487,21 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     if ref.broke_down:
         log.warning("fit: the zones of deformation cover more than %.0f %% of the shell: the reference is the fit "
                     "of every target, and the deformation pulls it", 100 * shell_reference.MAX_FEATURE_SHARE)
-    return {"shape": shape, "deviations": deviations, "local": local}
+    return {"shape": shape, "deviations": deviations, "local": local,
+            "neighbours": neighbour_table(names, robust.neighbours)}
+
+
+def neighbour_table(names: np.ndarray, neighbours: np.ndarray) -> pd.DataFrame:
+    """``fit/neighbours.parquet``: per target (``point``, the rows of ``deviations.parquet``) the row numbers of its
+    nearest targets on the shell, itself first (``n0``, ``n1``, ...): the neighbours every zone of the fit and of
+    the assess stage is grouped on (:func:`pipeline.core.shell_zones.shell_neighbours`)."""
+    table = pd.DataFrame(np.asarray(neighbours), columns=[f"n{j}" for j in range(np.shape(neighbours)[1])])
+    return pd.concat([pd.DataFrame({"point": np.asarray(names).astype(str)}), table], axis=1)
 
 
 def main(project_dir: Path, build_dir: Path, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
-    """Read, fit, write ``<build>/fit/shape.json``, ``local.parquet`` and ``deviations.parquet`` (all or none)."""
+    """Read, fit, write ``<build>/fit/shape.json``, ``local.parquet``, ``neighbours.parquet`` and
+    ``deviations.parquet`` (all or none)."""
     inputs = read_inputs(project_dir, build_dir)
     out = run(inputs, max_iterations)
     record = provenance(STAGE, inputs["inputs"])
@@ -496,6 +509,7 @@ def main(project_dir: Path, build_dir: Path, max_iterations: int = hb.MAX_ITERAT
     with StageOutputs(folder.folder, record, last=folder.deviations.name) as files:
         files.json(folder.shape.name, out["shape"] | {"provenance": record})
         files.parquet(folder.local.name, out["local"])
+        files.parquet(folder.neighbours.name, out["neighbours"])
         files.parquet(folder.deviations.name, out["deviations"])
     s = out["shape"]
     log.info("fit: r %.4f m, c %.3f m, sigma0 %.3f, %d iterations%s, %d of %d points excluded (isolated), RMS "

@@ -37,6 +37,7 @@ from ..io.tables import StageOutputs, provenance, read_json, read_parquet, read_
 log = logging.getLogger("pipeline.imperfections")
 
 STAGE = "imperfections"
+SETTINGS = ()  # the tables of project.toml this stage reads
 MAX_OFFSET_M = 1.0  # a node farther than this from the best-fit surface is off the shell (named, no value)
 FIELDS = {"best-fit": "deviation_mm", "design": "design_deviation_mm"}
 NODE_NUMBER = re.compile(r"\+?\d{1,10}")

@@ -36,6 +36,8 @@ from ..io.tables import StageOutputs, provenance, sha256_of
 
 log = logging.getLogger("pipeline.import")
 
+SETTINGS = ("camera", "stations")  # the tables of project.toml this stage reads
+
 MIN_POINTS_PER_STATION = 6  # eleven DLT parameters need at least 6 points (eq. 2.2)
 
 # a row's image sigma against its camera's: beyond a factor of 1000 either way it is a typing error
@@ -267,7 +269,7 @@ def run(project_dir: Path) -> dict:
     if not project_dir.is_dir():
         raise PipelineError("project folder does not exist", file=project_dir)
     files = input_files(project_dir)
-    settings = load_settings(files["project.toml"])
+    settings = load_settings(files["project.toml"], SETTINGS)
     observations = read_observations(files[OBSERVATIONS], settings)
     distances = read_distances(files[DISTANCES]) if DISTANCES in files else pd.DataFrame(
         {"from": pd.Series(dtype=str), "to": pd.Series(dtype=str), "distance": pd.Series(dtype=float),
@@ -318,7 +320,7 @@ def run(project_dir: Path) -> dict:
     inputs = {name: sha256_of(path) for name, path in files.items()}
     return {"observations": observations, "stations": per_station, "cameras": cameras, "points": points,
             "distances": distances.reset_index(drop=True), "control": control.reset_index(drop=True),
-            "config": settings_used(settings), "settings": settings, "summary": summary, "inputs": inputs}
+            "config": settings_used(settings), "summary": summary, "inputs": inputs}
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:

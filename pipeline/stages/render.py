@@ -1,11 +1,10 @@
 """Stage 5, render: the report's figures, off screen (PyVista/VTK through EGL; no X server, no display),
-and the statistics the report prints.
+and the files for CAD and ParaView.
 
 Reads the fit, calibrate and import outputs (:mod:`pipeline.io.results`), with ``[monitoring] previous``
-the compare stage's, and the design of ``project.toml``; writes ``<build>/render/``: one PNG per figure,
-``figures.json`` (number, file, title, caption, the data range each shows), ``stats.json`` (every number
-of the report),
-``deviation_grid.csv`` (the gridded deviation field) and ``deviation_surface.vtu`` (the triangulated targets with
+the compare stage's, and ``[design]`` and ``[monitoring]`` of ``project.toml``; writes ``<build>/render/``: one PNG per figure,
+``figures.json`` (number, file, title, caption, the data range each shows; whether the survey is drawn as a
+large one), ``deviation_grid.csv`` (the gridded deviation field) and ``deviation_surface.vtu`` (the triangulated targets with
 their deviations, for ParaView: :mod:`pipeline.render.vtu`) and ``profiles.dxf`` (the sections' meridians and rings,
 true scale, for CAD: :mod:`pipeline.render.dxf`).  The figures themselves are drawn by
 :mod:`pipeline.render.figures`.
@@ -30,18 +29,19 @@ from ..render.vtu import write_deviation_surface
 log = logging.getLogger("pipeline.render")
 
 STAGE = "render"
+SETTINGS = ("design", "monitoring")  # the tables of project.toml this stage reads
 
 
 def run(results: Results, observations: pd.DataFrame, settings: Settings, design_table: pd.DataFrame | None,
         folder: Path, local_table: pd.DataFrame | None = None) -> dict:
-    """Draw every figure into ``folder``; returns the figure records, the statistics and the gridded field
+    """Draw every figure into ``folder``; returns the figure records and the gridded field
     (:func:`pipeline.render.figures.render_figures`); ``local_table``: ``fit/local.parquet``, or None."""
     return render_figures(results, observations, settings.design, design_table, folder, local_table)
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:
     paths = BuildPaths(build_dir)
-    settings = load_settings(Path(project_dir) / "project.toml")
+    settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     results = read_results(paths, with_comparison=settings.monitoring.previous is not None)
     observations = read_observations(paths)
     design = settings.design
@@ -58,7 +58,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
         files.path(out_dir.profiles_dxf.name).write_bytes(profiles_dxf(out["sections"]["meridians"],
                                                                        out["sections"]["rings"],
                                                                        bool(results.shape["azimuth_clockwise"])))
-        files.json(out_dir.stats.name, out["stats"] | {"provenance": record})
-        files.json(out_dir.figures.name, {"figures": out["figures"], "provenance": record})
-    log.info("render: %d figures in %.1f s", len(out["figures"]), out["stats"]["time_s"])
+        files.json(out_dir.figures.name, {"figures": out["figures"], "large_survey": out["large_survey"],
+                                          "provenance": record})
+    log.info("render: %d figures in %.1f s", len(out["figures"]), out["time_s"])
     return out

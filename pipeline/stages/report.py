@@ -1,8 +1,9 @@
 """Stage 6, report: the PDF inspection report (Jinja2 HTML from ``templates/``, printed by WeasyPrint),
 and beside it the per-target table and the gridded deviation field as CSV.
 
-Reads the outputs of every earlier stage (:mod:`pipeline.io.results`), the render stage's figures
-and the settings of ``project.toml`` (printed as read, defaults filled in); writes
+Reads the outputs of every earlier stage (:mod:`pipeline.io.results`), the assess stage's findings (every
+verdict it prints), the render stage's figures and the settings of ``project.toml`` (printed as read, defaults
+filled in); writes
 ``<build>/targets.csv``, ``<build>/deviation_grid.csv``, ``<build>/deviation_surface.vtu`` and
 ``<build>/profiles.dxf`` (the render stage's, copied) and, last (the Make target),
 ``<build>/report.pdf``, all or none through :func:`pipeline.io.tables.write_all_atomically`
@@ -19,7 +20,7 @@ import time
 from pathlib import Path
 
 from ..io.paths import BuildPaths
-from ..io.results import Results, read_render_outputs, read_results
+from ..io.results import Results, read_figures, read_findings, read_results
 from ..io.settings import Settings, load_settings
 from ..io.tables import write_all_atomically
 from ..render import document, pdf
@@ -27,18 +28,21 @@ from ..render import document, pdf
 log = logging.getLogger("pipeline.report")
 
 STAGE = "report"
+# the tables of project.toml this stage reads: every one (the report prints them all)
+SETTINGS = ("project", "camera", "stations", "calibration", "adjustment", "design", "tolerance", "fit", "monitoring",
+            "conclusions")
 
 
-def run(results: Results, settings: Settings, figures: list[dict], stats: dict, render_dir: Path) -> dict:
+def run(results: Results, settings: Settings, figures: list[dict], findings: dict, render_dir: Path) -> dict:
     """The report's files as bytes (``targets.csv``, ``report.pdf``) and the context the template printed.
 
     Parameters
     ----------
     results : the earlier stages' outputs; settings : the project's settings
-    figures, stats : the render stage's ``figures.json`` records and ``stats.json``
+    figures : the render stage's ``figures.json`` records; findings : ``assess/findings.json``
     render_dir : the folder of the figures' PNG files
     """
-    ctx = document.context(results, settings.table_records(), figures, stats, Path(render_dir).resolve())
+    ctx = document.context(results, settings.table_records(), figures, findings, Path(render_dir).resolve())
     ctx["render_dir"] = pdf.FIGURES_URL  # the images by name, not by the build folder's path
     targets = document.targets_table(results).to_csv(index=False, float_format="%.4f")
     return {"targets.csv": targets.encode(), "report.pdf": pdf.pdf_bytes(pdf.render_html(ctx), render_dir),
@@ -48,10 +52,10 @@ def run(results: Results, settings: Settings, figures: list[dict], stats: dict, 
 def main(project_dir: Path, build_dir: Path) -> dict:
     start = time.perf_counter()
     paths = BuildPaths(build_dir)
-    figures, stats = read_render_outputs(paths)
-    settings = load_settings(Path(project_dir) / "project.toml")
+    figures, findings = read_figures(paths), read_findings(paths)
+    settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     results = read_results(paths, with_comparison=settings.monitoring.previous is not None)
-    out = run(results, settings, figures, stats, paths.render.folder)
+    out = run(results, settings, figures, findings, paths.render.folder)
     files = paths.report
     write_all_atomically({files.targets_csv: out["targets.csv"],
                           files.deviation_grid_csv: paths.render.deviation_grid.read_bytes(),

@@ -29,6 +29,8 @@ from ..io.settings import Settings, load_settings
 
 log = logging.getLogger("pipeline.triangulate")
 
+SETTINGS = ("adjustment",)  # the tables of project.toml this stage reads
+
 
 def run(tables: dict, settings: Settings) -> dict:
     """Triangulate a block from the import tables (reads ``settings.adjustment``); returns the output tables.
@@ -49,7 +51,7 @@ def run(tables: dict, settings: Settings) -> dict:
 
 def main(project_dir: Path, build_dir: Path) -> dict:
     paths = BuildPaths(build_dir)
-    settings = load_settings(Path(project_dir) / "project.toml")
+    settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     tables = block_io.read_import(paths.import_)
     out = run(tables, settings)
     block_io.check_scale(out["summary"])

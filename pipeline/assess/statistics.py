@@ -1,12 +1,12 @@
-"""Every number the report prints about the deviations and the adjustment (render/stats.json)."""
+"""Every number the report prints about the deviations, the adjustment and the comparison (``statistics`` of
+``assess/findings.json``), with the one-line verdict against the tolerance."""
 
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
 
-from . import large
-
+MOVEMENTS_LISTED = 40  # the largest significant movements listed (all in compare/displacements.parquet)
 THROAT_ZONE_M = 10.0  # the throat zone of the statistics: within this height of the throat
 SECTOR_DEG = 45.0  # the sectors of the statistics, centred on azimuth 0, 45, ...
 
@@ -132,7 +132,7 @@ def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFra
              "height_label_m": float(r.height_above_base_m if above_base else r.height_m),
              "statistic": float(r.test_statistic), "mdd_mm": float(r.mdd_mm),
              "dX_mm": float(r.dX_mm), "dY_mm": float(r.dY_mm), "dZ_mm": float(r.dZ_mm)}
-            for r in sig.head(large.ITEMS_LISTED).itertuples()]  # all in compare/displacements.parquet
+            for r in sig.head(MOVEMENTS_LISTED).itertuples()]  # all in compare/displacements.parquet
     z = (d["displacement_normal_mm"] / d["sigma_displacement_normal_mm"]).to_numpy(float)
     return {
         "previous_epoch": summary["previous_epoch"], "epoch": summary["epoch"], "years": summary["years"],
