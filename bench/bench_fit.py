@@ -4,9 +4,9 @@
   write) in a fresh process on 1,000,000 points of a deformed tower with correlated 3x3
   covariances; target: under 15 s, and the adjustment converged (``shape.json`` ``converged``);
 * the neighbour step alone on the same 1,000,000 points (its share of the stage): the neighbours
-  on the fitted shell (:func:`pipeline.core.shell_zones.shell_neighbours`, a k-d tree), the
-  neighbour test of the exclusion rounds (:func:`~pipeline.core.shell_zones.local_test`, once per
-  round) and the deformation zones (:func:`~pipeline.core.shell_zones.deformation_zones`), from
+  on the fitted shell (:func:`pipeline.core.shell.zones.shell_neighbours`, a k-d tree), the
+  neighbour test of the exclusion rounds (:func:`~pipeline.core.shell.zones.local_test`, once per
+  round) and the deformation zones (:func:`~pipeline.core.shell.zones.deformation_zones`), from
   the stage's own parameters and deviations;
 * the adjustment alone against ODRPACK95 implicit ODR (PyPI odrpack) on the same 100,000 points,
   weights and start, timed in the same run.
@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.core import hyperboloid as hb
-from pipeline.core import shell_reference
-from pipeline.core import shell_zones
+from pipeline.core.shell import hyperboloid as hb
+from pipeline.core.shell import reference as shell_reference
+from pipeline.core.shell import zones as shell_zones
 from pipeline.io.paths import BuildPaths
 from pipeline.io.tables import StageOutputs, provenance
 

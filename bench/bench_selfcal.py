@@ -9,7 +9,7 @@ stage's output: its stations' poses (nominal c = 35.0 mm and principal point 0, 
 the camera's nominal interior and zero distortion.
 
 * ours: the calibrate stage's model and start (:func:`prepare`, as ``pipeline.stages.calibrate.run``
-  builds them), one call of ``pipeline.core.gauss_newton.adjust`` timed alone, one BLAS thread (the
+  builds them), one call of ``pipeline.core.block.gauss_newton.adjust`` timed alone, one BLAS thread (the
   precision, covariances and outputs the stage computes afterwards are not timed: Ceres computes none);
 * Ceres: :func:`bench.ceres_selfcal.ceres_selfcal` (COLMAP's OPENCV camera, all eight intrinsics
   refined), ``solve()`` timed, one thread, each of DENSE_SCHUR and SPARSE_SCHUR; the faster is compared.
@@ -45,11 +45,12 @@ import scipy.stats
 import threadpoolctl
 
 from pipeline import simulate
-from pipeline.core import block as blocks
-from pipeline.core import calibration, geometry, intersection, normals
-from pipeline.core.datum import choose_minimal_datum
-from pipeline.core.distortion import TERMS, correction, term_scales
-from pipeline.core.gauss_newton import Options, adjust
+from pipeline.core.block import adjustment as blocks
+from pipeline.core.block import calibration, intersection, normals
+from pipeline.core.camera import geometry
+from pipeline.core.block.datum import choose_minimal_datum
+from pipeline.core.camera.distortion import TERMS, correction, term_scales
+from pipeline.core.block.gauss_newton import Options, adjust
 from pipeline.io import blocks as block_io
 from pipeline.io.paths import BuildPaths
 from pipeline.io.settings import load_settings
@@ -121,7 +122,7 @@ def make_project(spec: simulate.SurveySpec, folder: Path, build: Path, in_proces
 
 def prepare(folder: Path, build: Path) -> dict:
     """The calibrate stage's block, model, start values, topology and datum (untimed), built as
-    ``pipeline.stages.calibrate.run`` and ``pipeline.core.block.adjust_block``'s one round build them."""
+    ``pipeline.stages.calibrate.run`` and ``pipeline.core.block.adjustment.adjust_block``'s one round build them."""
     settings = load_settings(Path(folder) / "project.toml")
     if settings.calibration.interior != "per-camera" or settings.adjustment.reject_blunders:
         raise ValueError("the comparison needs interior = 'per-camera' and reject_blunders = false")

@@ -23,11 +23,12 @@ import numpy as np
 import threadpoolctl
 
 from pipeline import simulate
-from pipeline.core import block as blocks
-from pipeline.core import geometry, normals
-from pipeline.core.datum import choose_minimal_datum
-from pipeline.core.gauss_newton import Options, adjust
-from pipeline.core.initial import approximate
+from pipeline.core.block import adjustment as blocks
+from pipeline.core.camera import geometry
+from pipeline.core.block import normals
+from pipeline.core.block.datum import choose_minimal_datum
+from pipeline.core.block.gauss_newton import Options, adjust
+from pipeline.core.block.initial import approximate
 from pipeline.io.blocks import load_block
 from pipeline.stages import import_ as import_survey
 

@@ -8,7 +8,7 @@ station) and the points (3 each).  Nothing in ``pipeline/`` uses this module.
 How the two models differ (the comparison must be read with these in mind)
 ---------------------------------------------------------------------------
 
-1. **Direction of the distortion.**  Ours (eq. 3.1, ``pipeline.core.distortion``) *corrects the
+1. **Direction of the distortion.**  Ours (eq. 3.1, ``pipeline.core.camera.distortion``) *corrects the
    measured* plate coordinates: ``x_measured + d(x_measured) = x_projective``, ``d`` a polynomial in
    mm about the principal point.  COLMAP's ``OPENCV`` model *distorts the ideal* normalised
    coordinates ``(X/Z, Y/Z)`` of the camera frame: ``x_measured = f D(x_ideal) + c``.  One is the
@@ -65,7 +65,7 @@ import time
 import numpy as np
 import scipy.optimize
 
-from pipeline.core import distortion
+from pipeline.core.camera import distortion
 
 from .baselines import PIXELS_PER_MM, _check_indices, _pose_to_colmap, add_tracks, poses_and_points, set_solver
 
@@ -147,8 +147,8 @@ def eq31_measured_cost(xy, sigma, station_index, point_index, a_mm, X, c, xp, yp
     """Our solution in COLMAP's metric: ``0.5 sum(((x_measured - x_predicted) / sigma)^2)`` where
     ``x_predicted`` is the measured coordinate our model predicts, the projective point of the DLT
     ``a_mm`` (m, 11; mm / m) with the correction of eq. 3.1 inverted exactly
-    (:func:`pipeline.core.distortion.distort`).  ``c`` is not used by eq. 3.1 (it is in the DLT)."""
-    from pipeline.core import dlt
+    (:func:`pipeline.core.camera.distortion.distort`).  ``c`` is not used by eq. 3.1 (it is in the DLT)."""
+    from pipeline.core.block import dlt
 
     del c
     xy = np.asarray(xy, float)

@@ -2,10 +2,10 @@
 code-deps``, for Make).
 
 A stage's outputs are stale when any module it imports changed, however deep the import. The Makefile
-does not list modules by hand (a list kept by hand missed ``core/kernels.py``, and the fit then stayed up
+does not list modules by hand (a list kept by hand missed ``core/block/kernels.py``, and the fit then stayed up
 to date when its kernels changed): it includes a fragment this module writes, one variable per stage,
 
-    CODE_fit := pipeline/__main__.py pipeline/stages/fit.py pipeline/core/hyperboloid.py ...
+    CODE_fit := pipeline/__main__.py pipeline/stages/fit.py pipeline/core/shell/hyperboloid.py ...
 
 the closure of the package-internal imports (``import pipeline.x``, ``from .x import y``, ``from ..core
 import a, b``; inside functions too, where a stage imports lazily) of the stage's module and of the command

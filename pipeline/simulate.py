@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .core import distortion, geometry
+from .core.camera import distortion, geometry
 from .progress import progress
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bench import baselines as B
-from pipeline.core import geometry
+from pipeline.core.camera import geometry
 from pipeline import simulate
 
 try:

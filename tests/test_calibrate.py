@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.core import calibration
+from pipeline.core.block import calibration
 from pipeline.stages import calibrate
 
 from pipeline import simulate

@@ -20,7 +20,7 @@ pytest.importorskip("pycolmap")
 
 from bench import bench_selfcal as B  # noqa: E402
 from bench import ceres_selfcal as cs  # noqa: E402
-from pipeline.core import block as blocks  # noqa: E402
+from pipeline.core.block import adjustment as blocks  # noqa: E402
 
 N_POINTS = 2000
 SCALE = 0.1

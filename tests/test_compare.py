@@ -193,7 +193,7 @@ def test_a_small_block_keeps_most_of_its_shape_beside_the_modes(tmp_path, monkey
     """Asked for more modes than a block has room for, at most a quarter of its shape's dimensions are
     given (a small block's 60 modes would leave nothing per target), and what is left per target is still
     a covariance."""
-    from pipeline.core import block, datum
+    from pipeline.core.block import adjustment as block, datum
     from conftest import imported
     from pipeline.stages import calibrate, triangulate
 

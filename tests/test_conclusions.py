@@ -22,11 +22,11 @@ from test_local import PROJECT_TOML, calibrated, run_fit
 from test_report import built  # noqa: F401  (the cet-iasi pipeline fixture)
 
 from pipeline import simulate
-from pipeline.core import hyperboloid as hb
+from pipeline.core.shell import hyperboloid as hb
 from pipeline.errors import PipelineError
 from pipeline.io.results import Comparison
 from pipeline.io.settings import Conclusions, load_settings
-from pipeline.core import shell_zones
+from pipeline.core.shell import zones as shell_zones
 from pipeline.assess import findings as assessment
 from pipeline.assess import rules
 from pipeline.render import conclusions, document, large, pdf

@@ -1,4 +1,4 @@
-"""The congruence test of two epochs (pipeline.core.congruence) on simulated target fields with known
+"""The congruence test of two epochs (pipeline.core.epochs.congruence) on simulated target fields with known
 truth: the false-alarm rate of the global test is its alpha, moved targets are found and the rest kept as
 the datum, and the displacements' sigmas are honest."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.stats
 
-from pipeline.core import congruence
+from pipeline.core.epochs import congruence
 
 
 def hyperboloid_targets(rng, n_meridians=24, n_rings=10, r=25.0, c=56.0):

@@ -1,4 +1,4 @@
-"""What the block's datum and scale add to its shape covariance (pipeline.core.datum.datum_part), and what the
+"""What the block's datum and scale add to its shape covariance (pipeline.core.block.datum.datum_part), and what the
 scale rests on: on cet-iasi as a free network (scale from its two distances between 2-ray targets) and with its
 five control points in the levelled site frame."""
 
@@ -94,7 +94,7 @@ def test_control_gives_the_vertical_and_the_scale(builds):
 def test_one_distance_is_a_warning_naming_it():
     """The scale from one distance only is unchecked: a warning naming it, whatever its ends; two distances
     between well-intersected targets are none."""
-    from pipeline.core import datum
+    from pipeline.core.block import datum
 
     X = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 20.0, 0.0], [20.0, 20.0, 0.0]])
     cov = np.broadcast_to(np.eye(3) * 1e-4, (4, 3, 3))

@@ -14,8 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from conftest import FILM_PROJECT, design_toml
 from pipeline import simulate
-from pipeline.core import hyperboloid as hb
-from pipeline.core import shell_frame
+from pipeline.core.shell import hyperboloid as hb
+from pipeline.core.shell import frame as shell_frame
 from pipeline.errors import PipelineError
 from pipeline.io.csvfiles import read_meridian_table
 from pipeline.io.settings import load_settings
@@ -70,7 +70,7 @@ def true_xyz(survey):
 
 def test_deviations_match_the_truth_within_their_sigmas(survey, settings):
     """RMS(deviation - true deviation) <= 1.2 RMS(sigma_deviation), three seeds; the truth is the same estimator
-    (the reference fit outside the zones, pipeline.core.shell_reference) on the true points with the same
+    (the reference fit outside the zones, pipeline.core.shell.reference) on the true points with the same
     weights, and the true deviation the true point's distance from it."""
     P, names = true_xyz(survey)
     diffs, sigmas = [], []
@@ -315,7 +315,7 @@ def test_points_that_are_no_tower_are_a_one_line_error(survey, settings):
 def test_exceedance_with_its_uncertainty():
     """Beyond tolerance only where the tolerance is exceeded at the confidence (one-sided, k = 1.645 at 95 %),
     possibly beyond where the tolerance lies within the deviation's interval."""
-    from pipeline.core.shell_fit import exceedance
+    from pipeline.core.shell.fit import exceedance
 
     tol = 70.0
     d = np.array([65.0, -110.0, 71.0, 20.0, -71.0])  # 5 below (sigma 15); 40 above (sigma 5); ...

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core import distortion, geometry
+from pipeline.core.camera import distortion, geometry
 
 
 def random_camera(rng):
@@ -65,7 +65,7 @@ def test_px_mm_round_trip():
 
 def test_intersection_of_no_rays_is_empty_not_a_crash():
     """A block grown from a wrong pair can lose every usable ray: nothing intersected, no exception."""
-    from pipeline.core.orientation.resection import triangulate_rays
+    from pipeline.core.block.orientation.resection import triangulate_rays
 
     X, ok = triangulate_rays(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), 4)
     assert X.shape == (4, 3) and np.isnan(X).all() and not ok.any()

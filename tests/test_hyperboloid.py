@@ -1,4 +1,4 @@
-"""The hyperboloid of section 4 (pipeline/core/hyperboloid.py): derivatives, starting values, the
+"""The hyperboloid of section 4 (pipeline/core/shell/hyperboloid.py): derivatives, starting values, the
 Gauss-Helmert fit against truth, invariance under rigid motions, distances, convergence reports."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.core import hyperboloid as hb
+from pipeline.core.shell import hyperboloid as hb
 from pipeline import simulate
 
 SIGMA = 0.005  # m, per coordinate

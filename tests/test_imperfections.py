@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 
 from conftest import REPO
-from pipeline.core import shell_field as sf
+from pipeline.core.shell import field as sf
 from pipeline.errors import PipelineError
 from pipeline.io.tables import StageOutputs, provenance
 from pipeline.stages import imperfections as imp

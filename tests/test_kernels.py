@@ -1,4 +1,4 @@
-"""The compiled kernels (``pipeline.core.kernels``) against the numpy reference implementations they
+"""The compiled kernels (``pipeline.core.block.kernels``) against the numpy reference implementations they
 replace: the same residuals and Jacobians to rounding, in every mode of the self-calibrating model
 (adjusted or measured coordinates, per-camera or per-station interior, two cameras, a subset of the
 terms), with correlated whitening, and with image points where Newton's method for the adjusted
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core import dlt, normals
+from pipeline.core.block import dlt, normals
 from test_selfcal_model import _block
 
 

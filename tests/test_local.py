@@ -1,4 +1,4 @@
-"""Local imperfections (pipeline/core/shell_local.py, the fit stage's fit/local.parquet): a simulated dent of
+"""Local imperfections (pipeline/core/shell/local.py, the fit stage's fit/local.parquet): a simulated dent of
 known depth and width recovered at its centre within 2 sigma and in its place within one target spacing, a
 perfect shell within its sigmas of zero, edges and gaps not determinable, bad settings refused.
 
@@ -18,7 +18,7 @@ import pytest
 
 from conftest import FILM_PROJECT, design_toml
 from pipeline import simulate
-from pipeline.core import shell_local as sl
+from pipeline.core.shell import local as sl
 from pipeline.errors import PipelineError
 from pipeline.io.settings import load_settings
 from pipeline.io.tables import StageOutputs, provenance

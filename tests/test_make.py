@@ -167,9 +167,9 @@ def test_every_module_a_stage_loads_is_its_prerequisite():
     from pipeline.codedeps import stage_code
 
     code = stage_code(STAGES)
-    assert REPO / "pipeline" / "core" / "kernels.py" in code["triangulate"]
-    assert REPO / "pipeline" / "core" / "fit_kernels.py" in code["fit"]
-    assert REPO / "pipeline" / "core" / "correlated.py" in code["fit"]
+    assert REPO / "pipeline" / "core" / "block" / "kernels.py" in code["triangulate"]
+    assert REPO / "pipeline" / "core" / "shell" / "fit_kernels.py" in code["fit"]
+    assert REPO / "pipeline" / "core" / "shell" / "correlated.py" in code["fit"]
     assert REPO / "pipeline" / "simulate.py" not in code["import"]  # the simulate command's, not a stage's
     for stage, module in STAGES.items():
         probe = ("import importlib, json, sys; import pipeline.__main__; importlib.import_module(sys.argv[1]); "
@@ -182,7 +182,7 @@ def test_every_module_a_stage_loads_is_its_prerequisite():
 
 
 def test_a_module_only_the_imports_name_reruns_its_stage(tmp_path):
-    """Touching core/correlated.py (imported by the fit through shell_precision, in no list kept by hand) makes
+    """Touching core/shell/correlated.py (imported by the fit through shell_precision, in no list kept by hand) makes
     the fit stale and leaves the calibration as it is."""
     project = tmp_path / "survey"
     shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
@@ -190,7 +190,7 @@ def test_a_module_only_the_imports_name_reruns_its_stage(tmp_path):
     make("fit", *args)
     assert make("-q", "fit", *args, check=False).returncode == 0
     time.sleep(0.05)
-    (REPO / "pipeline" / "core" / "correlated.py").touch()
+    (REPO / "pipeline" / "core" / "shell" / "correlated.py").touch()
     assert make("-q", "fit", *args, check=False).returncode == 1
     assert make("-q", "calibrate", *args, check=False).returncode == 0  # the adjustment does not import it
 

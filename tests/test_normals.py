@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core import normals
+from pipeline.core.block import normals
 
 
 def _random_block(seed, g, n_reduced):

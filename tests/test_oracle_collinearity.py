@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
-from pipeline.core import geometry
+from pipeline.core.camera import geometry
 
 from pipeline import simulate
 

@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.core import geometry
+from pipeline.core.camera import geometry
 
 from pipeline import simulate
 

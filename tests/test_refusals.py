@@ -172,8 +172,8 @@ def test_a_photograph_of_one_meridian_is_a_warning_with_its_centre_sigma(tmp_pat
 def test_a_numerical_breakdown_is_a_diagnosis(tmp_path):
     """k = 1e14 (refused at load; set here behind the settings' back) makes the normal equations indefinite:
     the adjustment says so in one message naming the round, not in a traceback."""
-    from pipeline.core import block as blocks
-    from pipeline.core.initial import approximate
+    from pipeline.core.block import adjustment as blocks
+    from pipeline.core.block.initial import approximate
     from pipeline.io import blocks as block_io
     from pipeline.io.paths import BuildPaths
     from pipeline.io.settings import load_settings
@@ -261,7 +261,7 @@ def test_a_principal_distance_ten_times_wrong_is_named_as_the_interior_orientati
 def test_starts_stopping_at_different_stations_name_the_block_and_at_one_that_station():
     """Which error a block that no start orients gets: the decision itself, on made-up attempts (the case
     above reaches either branch depending on the rounding of the normal equations)."""
-    from pipeline.core.orientation.network import _orientation_failure
+    from pipeline.core.block.orientation.network import _orientation_failure
 
     def attempt(station, n_oriented):
         return {"order": list(range(n_oriented)), "error": PipelineError(

@@ -175,7 +175,7 @@ def test_the_figures_draw_a_field(large_report):
 
 
 def test_the_grid_is_scipys_linear_interpolation():
-    """The maps' grid is the package's one deviation field (core/shell_field) at the grid's nodes: scipy's linear
+    """The maps' grid is the package's one deviation field (core/shell/field) at the grid's nodes: scipy's linear
     interpolation on the targets repeated at -/+ 360 deg, NaN beyond them, 360 the same as 0."""
     rng = np.random.default_rng(3)
     az, h = rng.uniform(0, 360, 400), rng.uniform(-5, 5, 400)

@@ -107,7 +107,7 @@ def test_the_shape_against_the_samples_truth(built, name):
     e = np.array(tilt["lean_vector_mm_per_m"]) - lean
     assert e @ np.linalg.solve(np.array(tilt["lean_covariance"]), e) < 2.5 ** 2 * 2  # about 2.5 sigma in 2-D
     assert tilt["sigma_tilt_mm_per_m"] < 0.5
-    from pipeline.core import hyperboloid as hb
+    from pipeline.core.shell import hyperboloid as hb
     points = pd.read_parquet(build / "calibrate" / "points.parquet").set_index("point")
     used = dev.index[dev["in_reference"].to_numpy()]
     cov = np.broadcast_to(np.eye(3) * 1e-4, (len(used), 3, 3))

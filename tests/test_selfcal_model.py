@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core import distortion, geometry
+from pipeline.core.camera import distortion, geometry
 
-from pipeline.core import normals
+from pipeline.core.block import normals
 
-from pipeline.core import selfcal
-from pipeline.core.dlt import jacobians as dlt_jacobians
+from pipeline.core.block import selfcal
+from pipeline.core.block.dlt import jacobians as dlt_jacobians
 
 
 def _block(per_camera, seed=3, adjusted=True):

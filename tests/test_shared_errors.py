@@ -1,4 +1,4 @@
-"""The shape's sigmas with what the targets share (pipeline.core.correlated, shell_precision): Monte Carlo.
+"""The shape's sigmas with what the targets share (pipeline.core.shell.correlated, shell_precision): Monte Carlo.
 
 A small tower (24 meridians x 12 rings, a 150 mm bulge that the reference leaves out, the lean of cet-iasi) in a
 levelled control frame; the targets' errors are drawn from a known covariance of the kind a block has: each
@@ -20,7 +20,7 @@ import pytest
 
 from conftest import FILM_PROJECT, design_toml
 from pipeline import simulate
-from pipeline.core.correlated import TargetCovariance
+from pipeline.core.shell.correlated import TargetCovariance
 from pipeline.stages import fit
 from test_fit import FIT_TOML, settings_from
 
@@ -145,7 +145,7 @@ def test_every_design_deviation_within_its_sigma(monte_carlo):
 def test_the_propagation_is_the_dense_one():
     """Propagation's variances and covariance and the gain's covariance against the dense product
     W L Sigma L' W' on a small random case (own blocks, modes of both signs, a rank-one gain per target)."""
-    from pipeline.core import correlated as co
+    from pipeline.core.shell import correlated as co
 
     rng = np.random.default_rng(4)
     n, q, m = 30, 7, 5

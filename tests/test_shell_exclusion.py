@@ -5,7 +5,7 @@ the whole photogrammetric pipeline with 5 um plate noise (triangulate, calibrate
 of a real network), and as target coordinates with noise drawn from known covariances (as
 tests/test_fit.py does). The reference deviations are the true displacements along the normal: the bulge and
 the dent on the design shell, the surface the reference fit (the shell outside its zones,
-pipeline.core.shell_reference) should recover; tolerances come from the noise.
+pipeline.core.shell.reference) should recover; tolerances come from the noise.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import pytest
 
 from conftest import survey_tables
 from pipeline import simulate
-from pipeline.core import hyperboloid as hb
-from pipeline.core import shell_fit, shell_reference, shell_zones
+from pipeline.core.shell import hyperboloid as hb
+from pipeline.core.shell import fit as shell_fit, reference as shell_reference, zones as shell_zones
 from pipeline.stages import calibrate, fit, triangulate
 from conftest import FILM_PROJECT, design_toml
 from test_fit import FIT_TOML, inputs_from, settings_from, with_table

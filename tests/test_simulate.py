@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.core import distortion, geometry
+from pipeline.core.camera import distortion, geometry
 
 
 from pipeline import simulate

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.core import dlt
+from pipeline.core.block import dlt
 
 from pipeline import simulate
 

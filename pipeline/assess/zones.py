@@ -6,7 +6,7 @@ Four kinds:
   (``fit/deviations.parquet`` ``exceeds_tolerance``, ``possibly_beyond_tolerance``), in the zones the fit judged
   with the errors their targets share (``tolerance_zone``); a zone is *beyond* when a target of it is;
 * **local** (``L1``, ...): local imperfections above or possibly above their limit (``fit/local.parquet``), grouped
-  by :func:`pipeline.core.shell_zones.flagged_groups` on the fit's neighbours (``fit/neighbours.parquet``: two
+  by :func:`pipeline.core.shell.zones.flagged_groups` on the fit's neighbours (``fit/neighbours.parquet``: two
   flagged targets of one sign are in one zone when one is among the other's 8 nearest on the shell), per
   quantity (meridian gauge, ring template, slope change);
 * **deformation** (``Z1``, ...): the zones of deformation of ``fit/shape.json`` as the fit wrote them;
@@ -15,7 +15,7 @@ Four kinds:
 
 Each is described by :func:`describe_groups` (the shortest azimuth arc, the height ranges from the throat and
 above the base, the extent in metres, the number of targets, the peak with its sigma and its ratio to the limit),
-through the zones' own description, :func:`pipeline.core.shell_zones.zone_records`.  A "possibly" flag counts
+through the zones' own description, :func:`pipeline.core.shell.zones.zone_records`.  A "possibly" flag counts
 only where the survey resolves the limit (``k`` times the median sigma below it) and the value is significant at
 3 sigma (the zones of deformation's level); the other targets possibly beyond are counted as in no zone.
 """
@@ -25,8 +25,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..core import hyperboloid as hb
-from ..core import shell_zones
+from ..core.shell import hyperboloid as hb
+from ..core.shell import zones as shell_zones
 
 LOCAL_QUANTITIES = {"meridian": ("mm", "limit_meridian_mm", "along the meridian gauge", "meridian"),
                     "ring": ("mm", "limit_ring_mm", "along the ring template", "ring"),
@@ -68,7 +68,7 @@ def describe_groups(groups: list[np.ndarray], value: np.ndarray, sigma: np.ndarr
 
     Parameters
     ----------
-    groups : list of int ndarrays, target indices into ``dev`` (:func:`pipeline.core.shell_zones.connected_groups`)
+    groups : list of int ndarrays, target indices into ``dev`` (:func:`pipeline.core.shell.zones.connected_groups`)
     value, sigma : (n,) ndarrays, the quantity judged and its sigma, in ``unit`` (mm or deg)
     dev : DataFrame, ``fit/deviations.parquet`` (``point``, ``azimuth_deg``, ``height_m``, ``height_above_base_m``)
     shape : dict, ``fit/shape.json`` (``r``, ``c``: the radius at a zone's centre height for its extent in m)
@@ -128,7 +128,7 @@ def _judged(value, sigma, above, possibly, resolved, dev, neighbours, shape, lim
     """The zones of one flagged quantity, above (``word``: "beyond", "above") first, then possibly, each by
     ``|peak| / limit``, and the number of targets possibly above that are in no zone.
 
-    The groups are :func:`pipeline.core.shell_zones.flagged_groups` (a target possibly above counts only where
+    The groups are :func:`pipeline.core.shell.zones.flagged_groups` (a target possibly above counts only where
     the limit is resolved and its value is significant at 3 sigma; one such target alone is no zone), or
     ``groups`` as the fit judged them (the tolerance's, tested with the errors their targets share)."""
     keep = ~dev["excluded"].to_numpy(bool)

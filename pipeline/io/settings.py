@@ -23,7 +23,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from ..core.distortion import TERMS as DISTORTION_TERMS
+from ..core.camera.distortion import TERMS as DISTORTION_TERMS
 from ..errors import PipelineError
 
 REQUIRED = dataclasses.MISSING

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..core.correlated import TargetCovariance
+from ..core.shell.correlated import TargetCovariance
 from ..errors import PipelineError
 from .blocks import shape_modes_matrix
 from .paths import BlockFolder
@@ -16,7 +16,7 @@ from .tables import point_covariance_matrices, read_parquet
 
 
 def read_target_covariance(folder: BlockFolder, points: pd.DataFrame, summary: dict) -> TargetCovariance:
-    """The targets' whole covariance (:class:`pipeline.core.correlated.TargetCovariance`) from an adjusted
+    """The targets' whole covariance (:class:`pipeline.core.shell.correlated.TargetCovariance`) from an adjusted
     block's tables: each target's 3x3 block of ``points``, and what the targets share, the shape modes and the
     signed datum modes beside it (calibrate only; without them the targets are taken as independent)."""
     blocks = point_covariance_matrices(points)

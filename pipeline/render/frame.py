@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import hyperboloid as hb
+from ..core.shell import hyperboloid as hb
 
 
 def clockwise(shape: dict) -> bool:
@@ -28,5 +28,5 @@ def azimuth_zero(shape: dict) -> np.ndarray:
 
 def shell_radius(shape: dict, z) -> np.ndarray:
     """Radius (m) of the best-fit hyperboloid of ``fit/shape.json`` at heights ``z`` (m from the throat), eq. 4.6
-    (:func:`pipeline.core.hyperboloid.radius_at`)."""
+    (:func:`pipeline.core.shell.hyperboloid.radius_at`)."""
     return hb.radius_at(np.asarray(z, float), float(shape["r"]), float(shape["c"]))

@@ -1,6 +1,6 @@
 """The gridded deviation field: azimuth x height, the interpolation the maps and the shell views show.
 
-The field between targets is the one deviation field of the package, :mod:`pipeline.core.shell_field`: linear on
+The field between targets is the one deviation field of the package, :mod:`pipeline.core.shell.field`: linear on
 the Delaunay triangulation of the targets in (azimuth, height), with the targets repeated at azimuth -/+ 360 so
 that the map has no seam at 0/360; outside the triangulation (beyond the targets' extent) it is NaN.  Here it is
 evaluated at the nodes of a regular grid (the FE export evaluates it at an FE model's nodes).
@@ -16,7 +16,7 @@ import pandas as pd
 import scipy.ndimage
 import scipy.spatial
 
-from ..core import shell_field
+from ..core.shell import field as shell_field
 from .frame import shell_radius
 
 GRID_AZIMUTH_STEP = 1.0  # deg

@@ -209,7 +209,7 @@ def ring_circle(azimuth_deg: np.ndarray, deviation_mm: np.ndarray, clockwise: bo
     """The least-squares circle of a ring and its n = 2 ovalization, with sigmas.
 
     ``d(theta) = dR + a cos theta + b sin theta + p cos 2 theta + q sin 2 theta`` by linear least squares
-    (the model of the fit stage's ring fits, ``pipeline.core.shell_frame.ring_fits``), ``theta`` the
+    (the model of the fit stage's ring fits, ``pipeline.core.shell.frame.ring_fits``), ``theta`` the
     azimuth: to first order in e / R the circle of radius ``R + dR`` centred ``e = (a, b)`` off the axis
     (towards azimuth ``atan2(b, a)``; the neglected term is e^2 / 2R, 2 um for 10 mm at 25 m), and the
     ellipse of semi-axes ``R + dR +- A``, ``A = sqrt(p^2 + q^2)``. Sigmas from the scatter of the residuals

@@ -31,7 +31,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
 
-from ..core.design import design_radius  # noqa: E402
+from ..core.shell.design import design_radius  # noqa: E402
 from .profiles import (MERIDIAN_BIN_M, MERIDIAN_HALF_WIDTH_DEG, RING_BIN_DEG, RING_HALF_HEIGHT_M,  # noqa: E402,F401
                        RING_MIN_TARGETS, RING_SAMPLES, RadiusOf, circle_at, meridian_profiles, ring_sections)
 

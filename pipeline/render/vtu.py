@@ -1,7 +1,7 @@
 """The deviation surface as a VTK unstructured grid (``render/deviation_surface.vtu``) for ParaView.
 
 Points: every target of ``fit/deviations.parquet``, in its row order, at its measured position in the
-Cartesian tower frame (m; :func:`pipeline.core.shell_field.tower_rotation`: origin at the throat centre,
+Cartesian tower frame (m; :func:`pipeline.core.shell.field.tower_rotation`: origin at the throat centre,
 Z up the fitted axis, X towards azimuth 0, Y = Z x X).  Cells: the triangles of the periodic Delaunay
 triangulation in (azimuth, height) of the targets used by the fit, the triangulation the maps interpolate
 on (each once, the seam at 0/360 closed), less the slivers along the survey's top and bottom edges that the
@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 import pyvista as pv
 
-from ..core import shell_field as sf
+from ..core.shell import field as sf
 
 POINT_ARRAYS = ("deviation_mm", "sigma_deviation_mm", "radial_deviation_mm", "design_deviation_mm",
                 "design_radial_deviation_mm", "azimuth_deg", "height_m", "exclusion_statistic")

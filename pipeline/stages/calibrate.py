@@ -9,8 +9,8 @@ default).  ``interior = "per-camera"`` ties all stations of a camera to one
 c, xp, yp (F3..F5 of each station hold them, weight k).  The normal equations
 are reduced to the (5 + 11m) system of eq. 3.7 over the 3x3 point blocks,
 back-substituted (eq. 3.8); sigma0 from eq. 3.9.  A-priori knowledge enters as
-observations (eq. 3.3).  Model: :mod:`pipeline.core.selfcal`; setup and results:
-:mod:`pipeline.core.calibration`; rounds: :mod:`pipeline.core.block`.
+observations (eq. 3.3).  Model: :mod:`pipeline.core.block.selfcal`; setup and results:
+:mod:`pipeline.core.block.calibration`; rounds: :mod:`pipeline.core.block.adjustment`.
 
 Reads ``<build>/import/``, ``<build>/triangulate/`` and the ``[adjustment]``,
 ``[calibration]`` and ``[camera.*]`` settings; writes ``<build>/calibrate/``:
@@ -27,10 +27,11 @@ import numpy as np
 import pandas as pd
 import threadpoolctl
 
-from ..core import block as blocks
-from ..core import calibration, intersection
-from ..core.datum import SHAPE_MODES
-from ..core.distortion import TERMS
+from ..core.block import adjustment as blocks
+from ..core.block import quality
+from ..core.block import calibration, intersection
+from ..core.block.datum import SHAPE_MODES
+from ..core.camera.distortion import TERMS
 from ..io import blocks as block_io
 from ..io.paths import BuildPaths
 from ..io.settings import Settings, load_settings
@@ -117,7 +118,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     tables = block_io.read_import(paths.import_)
     out = run(tables, block_io.read_block(paths.triangulate), settings)
-    block_io.check_scale(out["summary"])
+    quality.check_scale(out["summary"])
     block_io.write_block(paths.calibrate, out, tables["inputs"])
     s = out["summary"]
     block_io.warn_if_not_converged("calibrate", s, log)

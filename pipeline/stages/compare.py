@@ -2,7 +2,7 @@
 
 Reads ``<build>/calibrate/`` of this epoch and ``calibrate/`` and ``fit/`` of the previous one (built
 beside this build folder, in the folder bearing the previous project folder's name: CONTRACT.md), and the
-``[monitoring]`` settings; the congruence test is :mod:`pipeline.core.congruence`.  Writes
+``[monitoring]`` settings; the congruence test is :mod:`pipeline.core.epochs.congruence`.  Writes
 ``<build>/compare/``: displacements.parquet (one row per target measured in both epochs), summary.json
 (the tests) and history.parquet (every target's movement since the first epoch of the chain of
 previous epochs, carried on from the earlier epoch's own comparison).  Conventions: displacements are
@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..core import congruence, hyperboloid as hb
+from ..core.epochs import congruence
+from ..core.shell import hyperboloid as hb
 from ..errors import PipelineError
 from ..io.epochs import epoch_chain, previous_folder
 from ..io.paths import BuildPaths

@@ -6,19 +6,19 @@ design meridian table when the design is one); writes ``<build>/fit/shape.json``
 ``<build>/fit/local.parquet``, ``<build>/fit/neighbours.parquet`` (every target's nearest on the shell, which
 the zones are grouped on) and ``<build>/fit/deviations.parquet``.  The numerics are in :mod:`pipeline.core`:
 
-1. :func:`pipeline.core.shell_fit.robust_fit`: the Gauss-Helmert adjustment of eq. 4.6-4.13
-   (:mod:`pipeline.core.hyperboloid`), each point weighted by the inverse of its covariance, in
+1. :func:`pipeline.core.shell.fit.robust_fit`: the Gauss-Helmert adjustment of eq. 4.6-4.13
+   (:mod:`pipeline.core.shell.hyperboloid`), each point weighted by the inverse of its covariance, in
    rounds that exclude isolated points off the shell: those that disagree with their neighbours
-   (:mod:`pipeline.core.shell_zones`; ``[fit] outlier_k`` is the test's sigma level).
-2. :func:`pipeline.core.shell_fit.point_deviations`: radial, linearised and eq. 4.14 deviations
-   beside the exact orthogonal distance; the design (:func:`pipeline.core.design.design_radius`)
+   (:mod:`pipeline.core.shell.zones`; ``[fit] outlier_k`` is the test's sigma level).
+2. :func:`pipeline.core.shell.fit.point_deviations`: radial, linearised and eq. 4.14 deviations
+   beside the exact orthogonal distance; the design (:func:`pipeline.core.shell.design.design_radius`)
    placed on the fitted throat and axis, and the tolerance.
-3. :mod:`pipeline.core.shell_frame`: azimuths (the reference is published in ``shape.json``), the
+3. :mod:`pipeline.core.shell.frame`: azimuths (the reference is published in ``shape.json``), the
    tilt of the axis and circles fitted ring by ring.
-4. :func:`pipeline.core.shell_zones.deformation_zones`: connected groups of neighbouring targets
+4. :func:`pipeline.core.shell.zones.deformation_zones`: connected groups of neighbouring targets
    deviating beyond 3 sigma with one sign (``shape.json`` ``deformation_zones``, the ``zone``
    column).
-5. :func:`pipeline.core.shell_local.local_imperfections`: every target's deviation from a straight gauge along
+5. :func:`pipeline.core.shell.local.local_imperfections`: every target's deviation from a straight gauge along
    the meridian and from a circular template along the ring, and the change of the meridian slope, with
    their sigmas (``fit/local.parquet``, ``shape.json`` ``local``).
 
@@ -36,9 +36,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..core import hyperboloid as hb
-from ..core import shell_fit, shell_frame, shell_local, shell_precision, shell_reference, shell_zones
-from ..core.correlated import Propagation, TargetCovariance
+from ..core.shell import hyperboloid as hb
+from ..core.shell import (fit as shell_fit, frame as shell_frame, local as shell_local, precision as shell_precision,
+                          reference as shell_reference, zones as shell_zones)
+from ..core.shell.correlated import Propagation, TargetCovariance
 from ..errors import PipelineError
 from ..io.csvfiles import read_meridian_table
 from ..io.paths import BuildPaths
@@ -188,7 +189,7 @@ def _shape_record(points: pd.DataFrame, robust: shell_fit.RobustFit, dev: shell_
 def _zones(ref: shell_reference.Reference, robust: shell_fit.RobustFit, az: np.ndarray, names: np.ndarray,
            throat_height):
     """The zones of deformation (the reference's confirmed features,
-    :func:`pipeline.core.shell_zones.deformation_zones`) with their tests against the shared errors, their
+    :func:`pipeline.core.shell.zones.deformation_zones`) with their tests against the shared errors, their
     heights also above the base where the design's throat height is given (else None)."""
     zone, zones = shell_zones.deformation_zones(ref.zones, robust.d, robust.sigma, az, robust.z, names)
     for group, test in zip(ref.zones, ref.zone_tests):
@@ -279,7 +280,7 @@ def _local_largest(names, az, z, value, sigma, throat_height, scale: float) -> l
 
 def _local(points: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_reference.Reference, sigma: TargetCovariance,
            az: np.ndarray, settings, throat_height) -> tuple[pd.DataFrame, dict]:
-    """fit/local.parquet (one row per target) and shape.json ``local`` (:mod:`pipeline.core.shell_local`), the
+    """fit/local.parquet (one row per target) and shape.json ``local`` (:mod:`pipeline.core.shell.local`), the
     sigmas with the targets' shared errors."""
     params = robust.fit.params
     block = _local_gauges(settings, params, robust.z)
@@ -351,10 +352,10 @@ def _reference_record(ref: shell_reference.Reference, names: np.ndarray, on_shel
 
 def _tolerance_zones(deviations: pd.DataFrame, robust: shell_fit.RobustFit, judged: Propagation, tol: float,
                      k: float) -> tuple[np.ndarray, list, list]:
-    """The groups of targets beyond or possibly beyond the tolerance (:func:`pipeline.core.shell_zones.flagged_groups`),
+    """The groups of targets beyond or possibly beyond the tolerance (:func:`pipeline.core.shell.zones.flagged_groups`),
     each judged with the errors its targets share: a group with a target beyond is a zone (one such target alone
     is an isolated one, marked so); a group of possibly-beyond targets only is a zone where it has two or more and
-    its mean deviation exceeds :data:`pipeline.core.shell_reference.ZONE_TEST_SIGMA` of its sigma, else it is a
+    its mean deviation exceeds :data:`pipeline.core.shell.reference.ZONE_TEST_SIGMA` of its sigma, else it is a
     pattern of the network's errors, or one target to check (``rejected``).  Returns each target's zone (-1
     none; numbered by decreasing peak), the zones' tests and the rejected groups' tests."""
     design = deviations["design_deviation_mm"].astype(float).to_numpy()
@@ -420,7 +421,7 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
 
     ``inputs``: ``points`` (calibrate/points.parquet), ``stations``, ``datum_kind``, ``settings``
     (:class:`pipeline.io.settings.Settings`), ``design_table`` (height_m, radius_m, or None), ``covariance``
-    (:class:`pipeline.core.correlated.TargetCovariance`; absent: the targets' blocks taken as independent) and
+    (:class:`pipeline.core.shell.correlated.TargetCovariance`; absent: the targets' blocks taken as independent) and
     ``datum_covariance`` (calibrate's summary record of the scale, or None).
     Returns ``{"shape": dict, "deviations": DataFrame, "local": DataFrame, "neighbours": DataFrame}``
     (``fit/local.parquet``: the local imperfections, :func:`_local`; ``fit/neighbours.parquet``:
@@ -494,7 +495,7 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
 def neighbour_table(names: np.ndarray, neighbours: np.ndarray) -> pd.DataFrame:
     """``fit/neighbours.parquet``: per target (``point``, the rows of ``deviations.parquet``) the row numbers of its
     nearest targets on the shell, itself first (``n0``, ``n1``, ...): the neighbours every zone of the fit and of
-    the assess stage is grouped on (:func:`pipeline.core.shell_zones.shell_neighbours`)."""
+    the assess stage is grouped on (:func:`pipeline.core.shell.zones.shell_neighbours`)."""
     table = pd.DataFrame(np.asarray(neighbours), columns=[f"n{j}" for j in range(np.shape(neighbours)[1])])
     return pd.concat([pd.DataFrame({"point": np.asarray(names).astype(str)}), table], axis=1)
 

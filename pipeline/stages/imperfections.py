@@ -2,7 +2,7 @@
 field at an FE model's nodes").
 
 Reads ``<build>/fit/shape.json`` and ``fit/deviations.parquet`` and the engineer's nodes (a CSV of ``node, X,
-Y, Z``: integer node numbers, metres in the Cartesian tower frame of :mod:`pipeline.core.shell_field`);
+Y, Z``: integer node numbers, metres in the Cartesian tower frame of :mod:`pipeline.core.shell.field`);
 writes ``<build>/imperfections/nodes.csv`` (per node: the imperfection vector, the normal deviation, its
 sigma, where the node is and its status), ``imperfection.inp`` (an Abaqus ``*IMPERFECTION`` option with the
 vectors in metres) and ``summary.json`` (last: the counts, the nodes outside the surveyed area by name, the
@@ -13,7 +13,7 @@ A node is given a value only inside the surveyed area; the others are named (a w
 
 - ``off_shell``: more than ``max_offset_m`` from the best-fit surface (the wrong frame or unit);
 - ``outside``: beyond the targets' triangulation in (azimuth, height) (above the top ring, below the lowest);
-- ``gap``: farther than :data:`pipeline.core.shell_field.GAP_FACTOR` target spacings from every target;
+- ``gap``: farther than :data:`pipeline.core.shell.field.GAP_FACTOR` target spacings from every target;
 - ``no_value``: (``field="design"``) a target of its triangle has no design deviation.
 """
 
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..core import shell_field as sf
+from ..core.shell import field as sf
 from ..errors import PipelineError
 from ..io.csvfiles import first_bad, read_csv_strict, shown
 from ..io.paths import BuildPaths

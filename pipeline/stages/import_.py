@@ -3,7 +3,7 @@
 Reads ``project.toml``, ``observations.csv`` and, where present,
 ``distances.csv`` and ``control.csv`` from the project folder; checks every
 cell; converts pixel measurements to plate millimetres (x right, y up, origin
-at the image centre: :func:`pipeline.core.geometry.px_to_mm`); and writes to
+at the image centre: :func:`pipeline.core.camera.geometry.px_to_mm`); and writes to
 ``<build>/import/``:
 
 * ``observations.parquet``: station, point, camera, x, y, sigma_x, sigma_y (mm),
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..core import geometry
+from ..core.camera import geometry
 from ..io.settings import Settings, load_settings
 from ..io.csvfiles import first_bad, is_in, read_csv_strict, require_positive, require_text
 from ..errors import PipelineError

@@ -4,9 +4,9 @@ Unknowns: the eleven projective parameters of eq. 2.2 per station and X, Y, Z
 per target.  Observation equations 2.6; the five constraints 2.4 per station as
 pseudo-observations of weight k (eq. 2.7, 2.10) holding the nominal interior
 orientation; normal equations 2.11 reduced to the 11m x 11m station system
-2.12 and back-substituted point by point (:mod:`pipeline.core.normals`).
-Initial values from the images alone (:mod:`pipeline.core.initial`); datum,
-convergence, precision and blunder rounds: :mod:`pipeline.core.block`.
+2.12 and back-substituted point by point (:mod:`pipeline.core.block.normals`).
+Initial values from the images alone (:mod:`pipeline.core.block.initial`); datum,
+convergence, precision and blunder rounds: :mod:`pipeline.core.block.adjustment`.
 
 Reads ``<build>/import/`` and the ``[adjustment]`` settings; writes
 ``<build>/triangulate/``: points.parquet, stations.parquet,
@@ -21,8 +21,9 @@ from pathlib import Path
 
 import threadpoolctl
 
-from ..core import block as blocks
-from ..core.initial import approximate
+from ..core.block import adjustment as blocks
+from ..core.block import quality
+from ..core.block.initial import approximate
 from ..io import blocks as block_io
 from ..io.paths import BuildPaths
 from ..io.settings import Settings, load_settings
@@ -54,7 +55,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     tables = block_io.read_import(paths.import_)
     out = run(tables, settings)
-    block_io.check_scale(out["summary"])
+    quality.check_scale(out["summary"])
     block_io.write_block(paths.triangulate, out, tables["inputs"])
     s = out["summary"]
     block_io.warn_if_not_converged("triangulate", s, log)

@@ -1,0 +1,351 @@
+"""Local imperfections of the shell: chord and template deviations over a gauge, and the change of the
+meridian slope (``docs/fit.md``, "Local imperfections").
+
+The measurement of EN 1993-1-6:2007, 8.4.4 (dimple tolerance) done on the targets: a straight gauge of length
+``l_gx`` along the meridian and a circular template of length ``l_gtheta`` along the ring, centred on a target;
+the local imperfection is the target's deviation from the gauge.  Both work on the deviations from the best-fit
+surface (outward positive), so the gauge follows the fitted meridian and the template has the fitted ring's
+radius: the shell's own curvature (56 mm of sagitta over 7.5 m of cet-iasi's meridian at the throat) is not an
+imperfection.
+
+Along one line of targets (a meridian or a ring, :func:`line_keys`) the surface is the polyline through the
+targets' deviations (linear interpolation, as on the maps); the gauge centred on target i has its ends at
+``u_i -+ l/2`` (meridian arc length, ring arc at the target's radius); the value at each end is interpolated
+between the two targets of the line that bracket it, never extrapolated; the chord's value at the centre is the
+mean of the two ends' and
+
+    delta_i = d_i - (d(u_i - l/2) + d(u_i + l/2)) / 2.                                   (L.1)
+
+Every result is a linear combination of at most five deviations (:func:`propagate`), so its variance is
+``sum w_j^2 sigma_j^2`` over the targets' own (point) variances plus ``J C J'`` for the seven shape parameters
+(``J = sum w_j dd_j/dp``, ``C`` their covariance): the parameters' part, which every target shares, is carried
+with its correlation, and nearly cancels (the weights sum to zero).  The targets' coordinates are taken as
+uncorrelated with each other (``calibrate/points.parquet`` gives a 3x3 covariance per target).
+
+Arrays in, arrays out: no files, no tables.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import hyperboloid as hb
+
+
+MERIDIAN_GAUGE_FACTOR = 4.0  # l_gx = 4 sqrt(r t), EN 1993-1-6:2007 8.4.4 (2)
+RING_GAUGE_FACTOR = 2.3  # l_gtheta = 2.3 (l^2 r t)^(1/4), at most r, EN 1993-1-6:2007 8.4.4 (2)
+U0_MAX = {"A": 0.006, "B": 0.010, "C": 0.016}  # dimple tolerance parameter, EN 1993-1-6:2007 Table 8.4
+THICKNESS_OF_DIAMETER = 1.0 / 600.0  # without a design wall thickness: t = D / 600 (DOMAIN.md)
+LINE_GAP = 1.0 / 8.0  # a new meridian (ring) where the azimuths (heights) of sorted targets jump by l_gx/8 ...
+LINE_WIDTH = 1.0 / 4.0  # ... and no meridian (ring) wider than l_gx/4 (the meridian gauge for both)
+LISTED = 10  # largest values listed in shape.json, per quantity
+
+REASONS = {
+    "excluded": "excluded from the fit (off the shell)",
+    "edge": "a gauge end lies beyond the last target of its {line} (never extrapolated)",
+    "gap": "a gauge end lies in a gap between targets of its {line} longer than the gauge",
+    "short": "the gauge is longer than half the ring",
+    "sparse": "targets too sparse for the slope: fewer than one target in each half of the gauge or more than "
+              "half a gauge between the targets at a gauge end",
+}
+
+
+@dataclass(frozen=True)
+class LineGauge:
+    """The gauge of every target along one family of lines (meridians or rings).
+
+    Attributes
+    ----------
+    idx : (n, 5) int ndarray, the targets of eq. L.1: the centre, the two bracketing the lower end, the two
+        bracketing the upper end (the centre itself with weight 0 where not determinable)
+    t : (n, 2) ndarray, where each end lies between its two targets (0 at the first, 1 at the second)
+    span_m : (n, 2) ndarray, m, the distance between the two targets bracketing each end
+    inside : (n, 2) bool ndarray, a target other than the centre within each half of the gauge
+    reason : (n,) object ndarray, why the value is not determinable (None where it is)
+    half_m : (n,) ndarray, m, half the gauge
+    """
+
+    idx: np.ndarray
+    t: np.ndarray
+    span_m: np.ndarray
+    inside: np.ndarray
+    reason: np.ndarray
+    half_m: np.ndarray
+
+    @property
+    def determinable(self) -> np.ndarray:
+        return np.array([r is None for r in self.reason], bool)
+
+    def chord_weights(self) -> np.ndarray:
+        """(n, 5) weights of eq. L.1 (zero where not determinable)."""
+        tl, tu = self.t[:, 0], self.t[:, 1]
+        w = np.column_stack([np.ones(len(tl)), -(1 - tl) / 2, -tl / 2, -(1 - tu) / 2, -tu / 2])
+        return np.where(self.determinable[:, None], w, 0.0)
+
+
+def default_gauges(radius_m: float, thickness_m: float, meridian_length_m: float) -> tuple[float, float]:
+    """The gauges of EN 1993-1-6:2007, 8.4.4 (2): meridional ``l_gx = 4 sqrt(r t)`` and circumferential
+    ``l_gtheta = 2.3 (l^2 r t)^(1/4)``, at most ``r`` (``l`` the meridional length of the shell), m."""
+    rt = float(radius_m) * float(thickness_m)
+    meridian = MERIDIAN_GAUGE_FACTOR * np.sqrt(rt)
+    ring = min(RING_GAUGE_FACTOR * (float(meridian_length_m) ** 2 * rt) ** 0.25, float(radius_m))
+    return float(meridian), float(ring)
+
+
+def meridian_arc(z: np.ndarray, r: float, c: float, step_m: float = 0.05) -> np.ndarray:
+    """Arc length (m) along the meridian ``rho = r sqrt(1 + z^2/c^2)`` (eq. 4.6) from the throat to height ``z``
+    (m, (n,)), by the trapezoidal rule in steps of at most ``step_m``; negative below the throat."""
+    z = np.asarray(z, float)
+    lo, hi = min(float(np.min(z, initial=0.0)), 0.0), max(float(np.max(z, initial=0.0)), 0.0)
+    grid = np.linspace(lo, hi, max(int(np.ceil((hi - lo) / step_m)) + 1, 2))
+    slope = r * grid / (c * c * np.sqrt(1.0 + (grid / c) ** 2))  # d rho / dz
+    ds = np.sqrt(1.0 + slope ** 2)
+    s = np.concatenate([[0.0], np.cumsum((ds[1:] + ds[:-1]) / 2 * np.diff(grid))])
+    return np.interp(z, grid, s - np.interp(0.0, grid, s))
+
+
+def line_keys(coord: np.ndarray, gap: float, width: float, period: float | None = None) -> np.ndarray:
+    """Which line every target is on: targets sorted by ``coord`` (azimuth or height) start a new line where
+    the coordinate jumps by more than ``gap``, and a line wider than ``width`` is cut into strips of ``width``.
+
+    On a survey of meridians and rings each line is one meridian (ring); on a dense survey without them,
+    a strip.  ``period`` (360 for azimuths): the lines wrap, the first starting after the largest gap.
+
+    Returns
+    -------
+    (n,) int ndarray, the line of every target (0, 1, ...)
+    """
+    coord = np.asarray(coord, float)
+    n = len(coord)
+    if n == 0:
+        return np.zeros(0, int)
+    order = np.argsort(coord, kind="stable")
+    v = coord[order]
+    if period is not None and n > 1:
+        gaps = np.diff(v)
+        k = int(np.argmax(gaps))
+        if gaps[k] > v[0] + period - v[-1]:  # start the first line after the largest gap
+            roll = np.roll(np.arange(n), -(k + 1))
+            v = np.where(np.arange(n) <= k, v + period, v)[roll]
+            order = order[roll]
+    new = np.concatenate([[True], np.diff(v) > gap])
+    group = np.cumsum(new) - 1
+    strip = np.floor((v - v[new][group]) / width).astype(np.int64)
+    _, sorted_keys = np.unique(group * (int(strip.max()) + 1) + strip, return_inverse=True)
+    keys = np.empty(n, int)
+    keys[order] = sorted_keys
+    return keys
+
+
+def _sorted_line(key: np.ndarray, u: np.ndarray, period: float | None, reach: float):
+    """The targets sorted by line, then by ``u`` (a closed line repeated at -+ ``period``), for
+    :func:`_brackets`; ``reach``: how far beyond the targets' ``u`` a gauge end can lie."""
+    n = len(u)
+    if period is None:
+        ke, ue, ie = key, u, np.arange(n)
+    else:
+        ke, ue, ie = np.tile(key, 3), np.concatenate([u - period, u, u + period]), np.tile(np.arange(n), 3)
+    lo = float(ue.min()) - reach
+    span = float(ue.max() + reach - lo) + 1.0
+    combined = ke * span + (ue - lo)
+    order = np.argsort(combined, kind="stable")
+    return combined[order], ke[order], ue[order], ie[order], lo, span
+
+
+def _brackets(line, key: np.ndarray, ends: np.ndarray):
+    """For every target i the two targets of its line bracketing ``ends[i]`` (largest u <= end, smallest
+    u > end), ``line`` from :func:`_sorted_line`.  Returns (below, above) original indices (-1 where there is
+    none) and their u (extended)."""
+    cs, ks, us, is_, lo, span = line
+    query = key * span + (ends - lo)
+    order = np.argsort(query)  # sorted queries: a binary search each, over a cached stretch (5x faster at 1e6)
+    pos = np.empty(len(query), np.int64)
+    pos[order] = np.searchsorted(cs, query[order], side="right")
+    below, above = np.clip(pos - 1, 0, len(cs) - 1), np.clip(pos, 0, len(cs) - 1)
+    ok_b = (pos >= 1) & (ks[below] == key)
+    ok_a = (pos < len(cs)) & (ks[above] == key)
+    return (np.where(ok_b, is_[below], -1), np.where(ok_a, is_[above], -1),
+            np.where(ok_b, us[below], np.nan), np.where(ok_a, us[above], np.nan))
+
+
+def gauge_along_lines(key: np.ndarray, u: np.ndarray, half: np.ndarray, metres_per_unit: np.ndarray,
+                      usable: np.ndarray, line: str, period: float | None = None) -> LineGauge:
+    """The gauge of every target along its line (eq. L.1): the targets bracketing both ends.
+
+    Parameters
+    ----------
+    key : (n,) int ndarray, :func:`line_keys`
+    u : (n,) ndarray, the coordinate along the line (m along a meridian, deg along a ring)
+    half : (n,) ndarray, half the gauge in the units of ``u``
+    metres_per_unit : (n,) ndarray, m per unit of ``u`` at each target (1; or its radius in m/deg)
+    usable : (n,) bool ndarray, the targets on the shell (not excluded from the fit)
+    line : "meridian" or "ring" (for the reasons)
+    period : 360 for a ring (closed), None for a meridian
+
+    Returns
+    -------
+    LineGauge
+    """
+    n = len(u)
+    idx = np.tile(np.arange(n)[:, None], (1, 5))
+    t, span, inside = np.zeros((n, 2)), np.full((n, 2), np.nan), np.zeros((n, 2), bool)
+    reason = np.array([REASONS["excluded"]] * n, dtype=object)
+    on = np.flatnonzero(usable)
+    if len(on):
+        k, uu, hh = key[on], u[on], half[on]
+        ok = np.ones(len(on), bool)
+        gap_too_long = np.zeros(len(on), bool)
+        line_order = _sorted_line(k, uu, period, float(np.nanmax(hh, initial=0.0)))
+        for side, sign in ((0, -1.0), (1, 1.0)):
+            below, above, u_below, u_above = _brackets(line_order, k, uu + sign * hh)
+            found = (below >= 0) & (above >= 0)
+            width = np.where(found, u_above - u_below, np.inf)
+            t[on, side] = np.where(found, (uu + sign * hh - u_below) / np.where(found, width, 1.0), 0.0)
+            span[on, side] = width * metres_per_unit[on]
+            idx[on, 1 + 2 * side] = on[np.where(found, below, 0)]
+            idx[on, 2 + 2 * side] = on[np.where(found, above, 0)]
+            inside[on, side] = found & ((u_above < uu) if side == 0 else (u_below > uu))
+            ok &= found
+            gap_too_long |= found & (span[on, side] > 2 * hh * metres_per_unit[on])
+        text = np.where(~ok, REASONS["edge"].format(line=line),
+                        np.where(gap_too_long, REASONS["gap"].format(line=line), None))
+        if period is not None:
+            text = np.where(hh >= period / 4, REASONS["short"], text)
+        reason[on] = text
+    gauge = LineGauge(idx=idx, t=t, span_m=span, inside=inside, reason=reason,
+                      half_m=np.asarray(half * metres_per_unit, float))
+    keep = gauge.determinable
+    gauge.idx[~keep, 1:] = np.arange(n)[~keep, None]
+    return gauge
+
+
+def propagate(idx: np.ndarray, w: np.ndarray, d: np.ndarray, variance_of):
+    """``sum_j w_j d_j`` per row and its sigma.
+
+    Parameters
+    ----------
+    idx, w : (n, k) targets and weights
+    d : (n,) values (m)
+    variance_of : callable, the sparse (n, len(d)) weights -> (n,) variances (m^2)
+        (:meth:`pipeline.core.shell.correlated.Propagation.variances`)
+
+    Returns
+    -------
+    value, sigma : (n,) ndarrays
+    """
+    n, k = idx.shape
+    # one sparse row of weights per target: a target twice in a row (the centre at a gauge end) has its
+    # weights added (the duplicates summed), so that its sigma enters once with the sum
+    W = sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), k), idx.ravel())), shape=(n, len(d)))
+    W.sum_duplicates()
+    return W @ d, np.sqrt(np.clip(variance_of(W), 0.0, None))
+
+
+@dataclass(frozen=True)
+class LocalImperfections:
+    """Every target's local imperfections (m, rad) and their sigmas; NaN where not determinable.
+
+    Attributes
+    ----------
+    meridian, sigma_meridian : (n,) ndarrays, m, eq. L.1 along the meridian (straight gauge)
+    ring, sigma_ring : (n,) ndarrays, m, eq. L.1 along the ring (circular template)
+    slope_change, sigma_slope_change : (n,) ndarrays, rad, eq. L.2, where the targets are dense enough
+    meridian_reason, ring_reason, slope_reason : (n,) object ndarrays, why not determinable (None where it is)
+    meridian_key, ring_key : (n,) int ndarrays, the line of every target (:func:`line_keys`)
+    """
+
+    meridian: np.ndarray
+    sigma_meridian: np.ndarray
+    ring: np.ndarray
+    sigma_ring: np.ndarray
+    slope_change: np.ndarray
+    sigma_slope_change: np.ndarray
+    meridian_reason: np.ndarray
+    ring_reason: np.ndarray
+    slope_reason: np.ndarray
+    meridian_key: np.ndarray
+    ring_key: np.ndarray
+
+
+def slope_weights(gauge: LineGauge, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The change of the meridian slope at every target (eq. L.2) and the weights of its linearisation.
+
+    ``phi_below = atan((d_i - d(u_i - l/2)) / (l/2))``, ``phi_above = atan((d(u_i + l/2) - d_i) / (l/2))`` and
+
+        delta_phi_i = phi_above - phi_below                                                  (L.2)
+
+    (rad; positive where the meridian turns outward going up, as at the bottom of a dent; the fitted meridian's
+    own curvature is not in it).  Determinable where the targets are dense enough: eq. L.1 is, a target of the
+    meridian lies within each half of the gauge, and the two targets at each gauge end are at most half a
+    gauge apart, so that each half's slope is measured by a target within it and the gauge is sampled at
+    least twice.
+
+    Returns
+    -------
+    value : (n,) ndarray, rad (NaN where not determinable); w : (n, 5) weights (zero there); reason : (n,)
+    """
+    idx, t, h = gauge.idx, gauge.t, gauge.half_m
+    ends = [(1 - t[:, s]) * d[idx[:, 1 + 2 * s]] + t[:, s] * d[idx[:, 2 + 2 * s]] for s in (0, 1)]
+    slope_below, slope_above = (d - ends[0]) / h, (ends[1] - d) / h
+    dense = gauge.determinable & gauge.inside.all(axis=1) & np.all(gauge.span_m <= h[:, None] + 1e-9, axis=1)
+    value = np.where(dense, np.arctan(slope_above) - np.arctan(slope_below), np.nan)
+    cb, ca = 1.0 / (1.0 + slope_below ** 2) / h, 1.0 / (1.0 + slope_above ** 2) / h
+    w = np.column_stack([-(ca + cb), cb * (1 - t[:, 0]), cb * t[:, 0], ca * (1 - t[:, 1]), ca * t[:, 1]])
+    reason = np.where(dense, None, np.where(gauge.determinable, REASONS["sparse"], gauge.reason))
+    return value, np.where(dense[:, None], w, 0.0), reason
+
+
+def local_imperfections(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.ndarray, usable: np.ndarray,
+                        r: float, c: float, meridian_gauge_m: float, ring_gauge_m: float, variance_of
+                        ) -> LocalImperfections:
+    """Eq. L.1 along meridians and rings and eq. L.2 along meridians, for every target.
+
+    Parameters
+    ----------
+    azimuth_deg, height_m : (n,) ndarrays, the tower frame (deg; m along the axis from the throat)
+    d_m : (n,) ndarray, m, deviation from the best-fit surface, outward positive
+    usable : (n,) bool ndarray, targets on the shell (not excluded from the fit): only they are gauged
+    r, c : float, m, the fitted throat radius and imaginary semi-axis (eq. 4.6)
+    meridian_gauge_m, ring_gauge_m : float, m, the gauges
+    variance_of : callable, the variance of weighted sums of the deviations (:func:`propagate`)
+
+    Returns
+    -------
+    LocalImperfections
+    """
+    az, z = np.asarray(azimuth_deg, float), np.asarray(height_m, float)
+    d, usable = np.asarray(d_m, float), np.asarray(usable, bool)
+    n = len(az)
+    rho = hb.radius_at(z, r, c)  # radius of the fitted surface at each target
+    lm, lr = float(meridian_gauge_m), float(ring_gauge_m)
+    m_key = line_keys(az, np.degrees(LINE_GAP * lm / r), np.degrees(LINE_WIDTH * lm / r), period=360.0)
+    r_key = line_keys(z, LINE_GAP * lm, LINE_WIDTH * lm)  # across a line the shell's local scale: the meridian gauge
+    s = meridian_arc(z, r, c)
+    merid = gauge_along_lines(m_key, s, np.full(n, lm / 2), np.ones(n), usable, "meridian")
+    metres_per_deg = np.radians(1.0) * rho
+    ring = gauge_along_lines(r_key, az, lr / 2 / metres_per_deg, metres_per_deg, usable, "ring", period=360.0)
+    mv, ms = propagate(merid.idx, merid.chord_weights(), d, variance_of)
+    rv, rs = propagate(ring.idx, ring.chord_weights(), d, variance_of)
+    slope, w, slope_reason = slope_weights(merid, d)
+    _, ss = propagate(merid.idx, w, d, variance_of)
+    nan = lambda v, ok: np.where(ok, v, np.nan)  # noqa: E731
+    dense = np.isfinite(slope)
+    return LocalImperfections(meridian=nan(mv, merid.determinable), sigma_meridian=nan(ms, merid.determinable),
+                              ring=nan(rv, ring.determinable), sigma_ring=nan(rs, ring.determinable),
+                              slope_change=slope, sigma_slope_change=nan(ss, dense),
+                              meridian_reason=merid.reason, ring_reason=ring.reason, slope_reason=slope_reason,
+                              meridian_key=m_key, ring_key=r_key)
+
+
+def largest(values: np.ndarray, sigmas: np.ndarray, count: int = LISTED) -> np.ndarray:
+    """Indices of the ``count`` largest finite ``|values|``, largest first (ties: the smaller sigma first)."""
+    ok = np.flatnonzero(np.isfinite(values))
+    size = np.abs(values[ok])
+    if len(ok) > count:  # only the candidates: every value at least the count-th largest
+        ok = ok[size >= np.partition(size, len(size) - count)[len(size) - count]]
+        size = np.abs(values[ok])
+    order = np.lexsort((sigmas[ok], -size))
+    return ok[order[:count]]
