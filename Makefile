@@ -79,10 +79,11 @@ endif
 settings = $(addprefix $(SETTINGS_DIR)/,$(addsuffix .json,$(1)))
 ALL_SETTINGS := $(call settings,$(SETTINGS_report))
 
-# [monitoring] previous: the earlier epoch, built beside this build folder under its folder's name (CONTRACT.md)
-PREVIOUS := $(if $(wildcard $(SETTINGS_DIR)/monitoring.json),$(shell $(PY) -c 'import json,sys; print(json.load(open(sys.argv[1])).get("previous") or "")' $(SETTINGS_DIR)/monitoring.json))
-PREV_DIR := $(if $(PREVIOUS),$(abspath $(if $(filter /%,$(PREVIOUS)),$(PREVIOUS),$(PROJECT_DIR)/$(PREVIOUS))))
-PREV_BUILD := $(if $(PREVIOUS),$(abspath $(BUILD_DIR)/..)/$(notdir $(PREV_DIR)))
+# [monitoring] previous: the earlier epoch, built beside this build folder under its folder's name (CONTRACT.md),
+# PREV_DIR and PREV_BUILD as the settings split resolved them (on the file system, through links where a path has
+# a space: pipeline/io/epochs.py), both empty without one
+-include $(SETTINGS_DIR)/previous.mk
+PREVIOUS := $(PREV_DIR)
 
 PKG := $(ROOT)/pipeline
 

@@ -68,11 +68,14 @@ def main(argv=None) -> int:
             print(schema_as_markdown())
             return 0
         if args.command == "settings":
-            from .io.epochs import epoch_chain
+            from .io.epochs import epoch_chain, previous_make_fragment
             from .io.settings import load_settings, write_table_records
+            from .io.tables import replace_if_changed
             settings = load_settings(args.project_dir / "project.toml")
             epoch_chain(args.project_dir)  # before any make runs (a cycle would recurse without end) and any file
             write_table_records(settings, args.out)
+            replace_if_changed(args.out / "previous.mk",
+                               previous_make_fragment(args.project_dir, args.out.resolve().parent).encode())
             return 0
         if args.command == "code-deps":
             from .codedeps import make_fragment

@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from .core.camera import distortion, geometry
+from .core.shell import hyperboloid as hb
 from .progress import progress
 
 
@@ -45,7 +46,7 @@ class Tower:
 
     def radius(self, height):
         """Design radius (m) at ``height`` (m above the base)."""
-        return self.throat_radius * np.sqrt(1.0 + ((np.asarray(height, float) - self.throat_height) / self.c) ** 2)
+        return hb.radius_at(np.asarray(height, float) - self.throat_height, self.throat_radius, self.c)
 
     def normal(self, azimuth_rad, height):
         """Outward unit normal (site frame) of the design surface, (n, 3)."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -94,3 +95,28 @@ def test_a_truncated_file_of_an_earlier_build_is_named(tmp_path):
     (tmp_path / "summary.json").write_text('{"sigma0": 1.0, "iter')
     with pytest.raises(PipelineError, match="summary.json: is not readable"):
         read_json(tmp_path / "summary.json")
+
+
+def test_an_earlier_epoch_whose_path_has_a_space_is_built_through_a_link(tmp_path):
+    """``previous = "../cet iasi"`` from a survey whose own folder has spaces (reached through build/.links): the
+    earlier folder is resolved on the file system (a link's ``..`` is its target's parent, not the links' folder)
+    and named to Make through a link too; ``make -n report`` plans the earlier epoch's stages and the comparison."""
+    import shutil
+
+    root = tmp_path / "my towers"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", root / "cet iasi")
+    later = root / "cet iasi 1985"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi-1985", later)
+    toml = (later / "project.toml").read_text()
+    (later / "project.toml").write_text(toml.replace('previous = "../cet-iasi"', 'previous = "../cet iasi"'))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
+    out = tmp_path / "out put"
+    proc = subprocess.run(["make", "--no-print-directory", "-C", str(REPO), "-n", "report", f"PROJECT_DIR={later}",
+                           f"BUILD_DIR={out / 'cet iasi 1985'}"], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-1500:]
+    fragment = (out / "cet iasi 1985" / "settings" / "previous.mk").read_text()
+    prev_dir, prev_build = (line.split(":= ")[1] for line in fragment.splitlines()[1:])
+    assert Path(prev_dir).resolve() == (root / "cet iasi").resolve() and " " not in prev_dir
+    assert Path(prev_build).resolve() == (out / "cet iasi").resolve() and " " not in prev_build
+    assert f"-m pipeline import {prev_dir} --build {prev_build}" in proc.stdout
+    assert "-m pipeline compare" in proc.stdout

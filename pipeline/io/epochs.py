@@ -10,6 +10,8 @@ dated before the survey that names it (a comparison needs time to pass: rates di
 from __future__ import annotations
 
 import datetime
+import os
+import zlib
 from pathlib import Path
 
 from ..errors import PipelineError
@@ -53,3 +55,41 @@ def epoch_chain(project_dir: Path) -> list[tuple[Path, str]]:
         seen.append(folder)
         epoch = earlier
     return chain
+
+
+# characters Make cannot have in a target's path; such a folder is reached through a link (build/.links/)
+MAKE_UNSAFE = frozenset(" \t:#%$;|*?[]\\=")
+LINKS = Path(__file__).resolve().parents[2] / "build" / ".links"  # as tools/linked-make.sh names them
+
+
+def make_safe(folder: Path, kind: str, links: Path = LINKS) -> str:
+    """``folder`` as Make can name it: itself, or where its path holds a space or another character Make cannot
+    have in a target, a link to it under ``links`` named by ``kind`` and the path's checksum (made, or replaced
+    atomically, here; the folder itself is made when it is missing, as the link's target must be one)."""
+    text = str(folder)
+    if not MAKE_UNSAFE & set(text):
+        return text
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    links.mkdir(parents=True, exist_ok=True)
+    link = links / f"{kind}-{zlib.crc32(text.encode())}"
+    if not (link.is_symlink() and os.readlink(link) == text):
+        temporary = link.with_name(f".{link.name}.{os.getpid()}")
+        temporary.unlink(missing_ok=True)
+        os.symlink(text, temporary)
+        os.replace(temporary, link)
+    return str(link)
+
+
+def previous_make_fragment(project_dir: Path, build_dir: Path) -> str:
+    """``settings/previous.mk``: ``PREV_DIR`` (the earlier epoch's project folder) and ``PREV_BUILD`` (its build
+    folder, beside this one under the earlier folder's name: CONTRACT.md), resolved on the file system (a link's
+    ``..`` is its target's parent) and through links where a path has a space; both empty without
+    ``[monitoring] previous``.  Call it after :func:`epoch_chain` has checked the chain."""
+    previous = load_settings(Path(project_dir) / "project.toml", ("monitoring",)).monitoring.previous
+    lines = ["# written by python -m pipeline settings: the earlier epoch, as Make can name it (pipeline/io/epochs.py)"]
+    if previous is None:
+        return "\n".join(lines + ["PREV_DIR :=", "PREV_BUILD :="]) + "\n"
+    folder = previous_folder(Path(project_dir), previous)
+    build = Path(build_dir).resolve().parent / folder.name
+    return "\n".join(lines + [f"PREV_DIR := {make_safe(folder, 'project')}",
+                               f"PREV_BUILD := {make_safe(build, 'build')}"]) + "\n"
