@@ -101,7 +101,8 @@ IMPORT_ALSO := $(addprefix $(BUILD_DIR)/import/,stations.parquet cameras.parquet
 block_also = $(addprefix $(BUILD_DIR)/$(1)/,stations.parquet station_covariance.parquet residuals.parquet summary.json)
 FIT_ALSO := $(addprefix $(BUILD_DIR)/fit/,shape.json local.parquet neighbours.parquet)
 RENDER_ALSO := $(addprefix $(BUILD_DIR)/render/,deviation_grid.csv deviation_surface.vtu profiles.dxf)
-REPORT_ALSO := $(addprefix $(BUILD_DIR)/,targets.csv deviation_grid.csv deviation_surface.vtu profiles.dxf)
+REPORT_ALSO := $(addprefix $(BUILD_DIR)/,targets.csv deviation_grid.csv deviation_surface.vtu profiles.dxf) \
+               $(if $(PREVIOUS),$(BUILD_DIR)/displacements.csv)
 IMPORT_ALL := $(IMPORT_OUT) $(IMPORT_ALSO)
 TRIANGULATE_ALL := $(TRIANGULATE_OUT) $(call block_also,triangulate)
 CALIBRATE_ALL := $(CALIBRATE_OUT) $(call block_also,calibrate) $(addprefix $(BUILD_DIR)/calibrate/,shape_modes.parquet datum_modes.parquet)

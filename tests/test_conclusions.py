@@ -241,10 +241,13 @@ def test_a_movement_zone_from_the_comparison(tower):
                          "sigma_displacement_normal_mm": 10.0, "significant": moved,
                          "rate_normal_mm_per_year": np.where(moved, 20.0, 0.2), "mdd_mm": 37.0,
                          "test_statistic": np.where(moved, 100.0, 0.01), "dX_mm": 0.0, "dY_mm": 0.0, "dZ_mm": 0.0,
-                         "azimuth_deg": dev["azimuth_deg"], "height_m": dev["height_m"], "datum": ~moved})
+                         "azimuth_deg": dev["azimuth_deg"], "height_m": dev["height_m"], "datum": ~moved,
+                         "sigma_rate_normal_mm_per_year": 2.0}
+                        | {f"{kind}displacement_{c}_mm": 0.0 for kind in ("", "sigma_")
+                           for c in ("radial", "vertical", "circumferential")})
     summary = {"previous_epoch": "1974-06-14", "epoch": "1979-06-14", "years": 5.0, "n_compared": len(dev),
                "n_significant": int(moved.sum()), "datum_points": int((~moved).sum()), "alpha0": 0.001,
-               "power": 0.8, "tilt_change": None,
+               "power": 0.8, "tilt_change": None, "targets_new": [], "targets_lost": [],
                "global_test": {"statistic": 9.0, "critical_value": 1.2, "alpha": 0.05, "congruent": False}}
     history = pd.DataFrame({"epoch": ["1974-06-14"]})
     out = section_of(dev, shape, tower["neighbours"], tower["local"], Comparison(disp, summary, history))

@@ -55,6 +55,34 @@ def test_the_simulated_change_is_recovered(built):
     assert significant[np.abs(true) < 5.0].mean() <= 0.02
 
 
+def test_displacements_csv_has_the_movement_in_the_tower_frame_as_the_truth(built):
+    """displacements.csv beside the report: every compared target, the columns of compare/displacements.parquet;
+    the radial (horizontal, from the true axis at the target's true place) and vertical (the truth frame's Z, the
+    levelled site frame of the control) components agree with the truth within their sigmas (RMS of the errors
+    over their sigmas between 0.8 and 1.25, the bound of the normal displacement's test above); the three tower
+    components are a rotation of dX, dY, dZ."""
+    root, build = built
+    csv = pd.read_csv(build / "displacements.csv", dtype={"point": str}).set_index("point")
+    table = pd.read_parquet(build / "compare" / "displacements.parquet").set_index("point")
+    assert sorted(csv.index) == sorted(table.index)
+    for column in csv.columns:
+        a, b = csv[column], table.loc[csv.index, column]
+        assert (a.astype(float) - b.astype(float)).abs().max() < 1e-3 if a.dtype != bool else (a == b).all(), column
+    truth = pd.read_csv(root / "surveys" / "cet-iasi-1985" / "truth" / "displacements.csv").set_index("point")
+    where = pd.read_csv(root / "surveys" / "cet-iasi" / "truth" / "points.csv").set_index("point")
+    truth, where = truth.reindex(csv.index), where.reindex(csv.index)
+    outward = np.column_stack([where["X"], where["Y"]])
+    outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+    true = {"radial": truth["dX_mm"] * outward[:, 0] + truth["dY_mm"] * outward[:, 1], "vertical": truth["dZ_mm"]}
+    for name, value in true.items():
+        error = (csv[f"displacement_{name}_mm"] - value) / csv[f"sigma_displacement_{name}_mm"]
+        assert 0.8 <= np.sqrt(np.mean(error ** 2)) <= 1.25, (name, np.sqrt(np.mean(error ** 2)))
+    tower = csv[[f"displacement_{c}_mm" for c in ("radial", "vertical", "circumferential")]].to_numpy()
+    np.testing.assert_allclose(np.linalg.norm(tower, axis=1),
+                               np.linalg.norm(csv[["dX_mm", "dY_mm", "dZ_mm"]].to_numpy(), axis=1), atol=1e-3)
+    assert (csv["sigma_rate_normal_mm_per_year"] > 0).all()
+
+
 def test_the_report_states_the_test_and_the_verdict(built):
     _, build = built
     text = pdf_text(build / "report.pdf")

@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ..core.shell.frame import TOWER_COMPONENTS
+
 MOVEMENTS_LISTED = 40  # the largest significant movements listed (all in compare/displacements.parquet)
 THROAT_ZONE_M = 10.0  # the throat zone of the statistics: within this height of the throat
 SECTOR_DEG = 45.0  # the sectors of the statistics, centred on azimuth 0, 45, ...
@@ -131,7 +133,9 @@ def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFra
              "height_m": float(r.height_m), "rate_mm_per_year": float(r.rate_normal_mm_per_year),
              "height_label_m": float(r.height_above_base_m if above_base else r.height_m),
              "statistic": float(r.test_statistic), "mdd_mm": float(r.mdd_mm),
-             "dX_mm": float(r.dX_mm), "dY_mm": float(r.dY_mm), "dZ_mm": float(r.dZ_mm)}
+             "sigma_rate_mm_per_year": float(r.sigma_rate_normal_mm_per_year),
+             **{f"{c}_mm": float(getattr(r, f"displacement_{c}_mm")) for c in TOWER_COMPONENTS},
+             **{f"sigma_{c}_mm": float(getattr(r, f"sigma_displacement_{c}_mm")) for c in TOWER_COMPONENTS}}
             for r in sig.head(MOVEMENTS_LISTED).itertuples()]  # all in compare/displacements.parquet
     z = (d["displacement_normal_mm"] / d["sigma_displacement_normal_mm"]).to_numpy(float)
     return {
@@ -146,6 +150,7 @@ def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFra
         "normalised_rms": float(np.sqrt(np.mean(z[d["datum"].to_numpy(bool)] ** 2))) if "datum" in d else None,
         "alpha0": summary["alpha0"], "power": summary["power"], "covariances": summary.get("covariances", ""),
         "tilt_change": summary["tilt_change"],
+        "targets_new": summary["targets_new"], "targets_lost": summary["targets_lost"],
         "datum": summary.get("datum", ""),
         "history": _history_rows(history) if history is not None and history["epoch"].nunique() >= 3 else None,
     }

@@ -104,7 +104,8 @@ RenderFolder = stage_folder("RenderFolder", "render", "figures.json",
                             profiles_dxf="profiles.dxf")
 ReportFolder = stage_folder("ReportFolder", "report", "report.pdf",
                             "The report stage writes into the build folder itself.", pdf="report.pdf",
-                            targets_csv="targets.csv", deviation_grid_csv="deviation_grid.csv",
+                            targets_csv="targets.csv", displacements_csv="displacements.csv",
+                            deviation_grid_csv="deviation_grid.csv",
                             deviation_surface_vtu="deviation_surface.vtu", profiles_dxf="profiles.dxf")
 ImperfectionsFolder = stage_folder("ImperfectionsFolder", "imperfections", "summary.json",
                                    "The deviation field at an FE model's nodes (make imperfections NODES=...).",

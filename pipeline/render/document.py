@@ -31,7 +31,8 @@ def targets_table(results: Results) -> pd.DataFrame:
     ``deviation_mm``, ``sigma_deviation_mm``, ``radial_deviation_mm``, ``design_deviation_mm``,
     ``sigma_design_deviation_mm`` (with the shared errors); ``in_reference`` (in the reference fit: not in a zone);
     the flags ``excluded_from_fit``, ``beyond_tolerance`` and ``checked`` (by the blunder test in every
-    direction, calibrate/points.parquet).
+    direction, calibrate/points.parquet); with a comparison, the movement since the previous epoch
+    (``displacement_normal_mm``, ``sigma_displacement_normal_mm``, ``moved_significantly``).
     """
     dev = results.deviations
     pts = results.points.set_index("point").loc[dev["point"]]
@@ -52,7 +53,37 @@ def targets_table(results: Results) -> pd.DataFrame:
         "possibly_beyond_tolerance": (dev["possibly_beyond_tolerance"].to_numpy() if "possibly_beyond_tolerance" in dev
                                       else np.zeros(len(dev), bool)),
         "checked": pts["checked"].to_numpy() if "checked" in pts else np.ones(len(dev), bool),
-    })
+    } | _movement_columns(results, dev))
+
+
+def _movement_columns(results: Results, dev: pd.DataFrame) -> dict:
+    """With a comparison: every target's movement since the previous epoch (along the normal, with its sigma, and
+    whether it is significant; NaN and False for a target not in both epochs)."""
+    if results.comparison is None:
+        return {}
+    disp = results.comparison.displacements.set_index("point").reindex(dev["point"].astype(str))
+    return {"displacement_normal_mm": disp["displacement_normal_mm"].to_numpy(float),
+            "sigma_displacement_normal_mm": disp["sigma_displacement_normal_mm"].to_numpy(float),
+            "moved_significantly": disp["significant"].astype("boolean").fillna(False).to_numpy(bool)}
+
+
+DISPLACEMENT_COLUMNS = (  # displacements.csv: the target, then and now, the movement in the tower frame, the test
+    "point", "azimuth_deg", "height_m", "height_above_base_m", "deviation_previous_mm", "deviation_mm",
+    "displacement_normal_mm", "sigma_displacement_normal_mm", "displacement_radial_mm",
+    "sigma_displacement_radial_mm", "displacement_vertical_mm", "sigma_displacement_vertical_mm",
+    "displacement_circumferential_mm", "sigma_displacement_circumferential_mm", "rate_normal_mm_per_year",
+    "sigma_rate_normal_mm_per_year", "test_statistic", "mdd_mm", "significant", "datum", "dX_mm", "dY_mm", "dZ_mm")
+
+
+def displacements_table(results: Results) -> pd.DataFrame:
+    """``displacements.csv`` beside the report: one row per target of both epochs, in the order of
+    :data:`DISPLACEMENT_COLUMNS` (``compare/displacements.parquet``'s columns: the deviations then and now as the
+    tolerance is judged, the movement along the normal and in the tower frame, radial, vertical and
+    circumferential, each with its sigma, the rate, the test, the minimal detectable displacement, whether it is
+    significant and whether it is in the datum; last the object-frame components), by azimuth then height."""
+    disp = results.comparison.displacements
+    table = disp[[c for c in DISPLACEMENT_COLUMNS if c in disp]]
+    return table.sort_values(["azimuth_deg", "height_m"], kind="stable").reset_index(drop=True)
 
 
 def versions() -> dict:
@@ -135,6 +166,13 @@ def variance_components(calibrate: dict) -> dict:
                        "observation is tested against its photograph's"}
 
 
+def _targets_not_compared(changes: dict | None) -> dict:
+    """The targets of one epoch only (new, lost), named up to :data:`pipeline.render.large.NAMES_LISTED` each."""
+    if changes is None:
+        return {}
+    return {key: large.capped(changes.get(key, []), large.NAMES_LISTED) for key in ("targets_new", "targets_lost")}
+
+
 def processed_at() -> dt.datetime:
     """The report's "Processed" time (UTC): ``SOURCE_DATE_EPOCH`` (seconds) when set, else now."""
     epoch = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
@@ -181,6 +219,7 @@ def context(results: Results, cfg: dict, figures: list[dict], findings: dict, re
         "local": results.shape.get("local"),  # the local imperfections (fit/shape.json local), None before them
         "significant_more": (max(int(stats["changes"]["n_significant"]) - int(stats["changes"]["listed"]), 0)
                              if "changes" in stats else 0),
+        "changes_targets": _targets_not_compared(stats.get("changes")),
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
         "conclusions": conclusions.section(findings, results.shape),
     }

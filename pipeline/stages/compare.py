@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from ..core.epochs import congruence
+from ..core.shell import frame as shell_frame
 from ..core.shell import hyperboloid as hb
 from ..errors import PipelineError
 from ..io.epochs import epoch_chain, previous_folder
@@ -70,7 +71,7 @@ def covariance_prefix(*points: pd.DataFrame) -> str:
 
 
 def read_inputs(project_dir: Path, build_dir: Path) -> dict:
-    """Both epochs' calibrated targets and summaries, the previous fit, and the settings."""
+    """Both epochs' calibrated targets, summaries and fits, and the settings."""
     settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
     previous = settings.monitoring.previous
     if previous is None:
@@ -86,7 +87,7 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
             "previous_points": read_parquet(there.calibrate.require().points),
             "previous_summary": read_json(there.calibrate.summary),
             "previous_shape": read_json(there.fit.require().shape), "shape": read_json(here.fit.require().shape),
-            "previous_deviations": read_parquet(there.fit.deviations),
+            "previous_deviations": read_parquet(there.fit.deviations), "deviations": read_parquet(here.fit.deviations),
             "previous_history": _history_of(there, previous_settings),
             "inputs": read_provenance(here.calibrate.points)["inputs"]}
 
@@ -149,6 +150,14 @@ def tilt_change(before: dict | None, after: dict | None, years: float) -> dict:
             "frame": "object X, Y of the control frame (both epochs')"}
 
 
+def judged_deviation(deviations: pd.DataFrame, points) -> np.ndarray:
+    """Each of ``points``' deviation in ``deviations`` (mm, one epoch's ``fit/deviations.parquet``) as its tolerance
+    is judged: from the design where the epoch has one, else from its best fit; NaN where the epoch has none."""
+    rows = deviations.set_index("point").reindex(points)
+    design = rows["design_deviation_mm"].astype(float)
+    return (design if design.notna().any() else rows["deviation_mm"].astype(float)).to_numpy(float)
+
+
 def _years(epoch: str, previous: str) -> float:
     days = (datetime.date.fromisoformat(epoch) - datetime.date.fromisoformat(previous)).days
     return days / 365.25
@@ -183,15 +192,23 @@ def run(inputs: dict) -> dict:
                                 zones=zones_of(azimuth, height))
     dn, sigma_n, mdd = congruence.normal_components(result, normals, mon.alpha0, mon.power)
     years = _years(inputs["settings"].project.epoch, inputs["previous_settings"].project.epoch)
+    shape = inputs["previous_shape"]
+    tower, tower_sigma = shell_frame.tower_components(early.X, result.d * 1e3, result.cov * 1e6, params[0:3],
+                                                      hb.axis_direction(params[5], params[6]),
+                                                      bool(shape["azimuth_clockwise"]))
     table = pd.DataFrame({
         "point": np.asarray(common, dtype=object),
         "dX_mm": result.d[:, 0] * 1e3, "dY_mm": result.d[:, 1] * 1e3, "dZ_mm": result.d[:, 2] * 1e3,
         "displacement_normal_mm": dn * 1e3, "sigma_displacement_normal_mm": sigma_n * 1e3,
         "test_statistic": result.statistic, "significant": result.significant, "mdd_mm": mdd * 1e3,
         "azimuth_deg": azimuth, "height_m": height,
-        "rate_normal_mm_per_year": dn * 1e3 / years if years > 0 else np.nan,
+        "rate_normal_mm_per_year": dn * 1e3 / years, "sigma_rate_normal_mm_per_year": sigma_n * 1e3 / years,
+        **{f"displacement_{name}_mm": tower[:, k] for k, name in enumerate(shell_frame.TOWER_COMPONENTS)},
+        **{f"sigma_displacement_{name}_mm": tower_sigma[:, k] for k, name in enumerate(shell_frame.TOWER_COMPONENTS)},
         "height_above_base_m": (where["height_above_base_m"].to_numpy(float) if "height_above_base_m" in where
                                 else np.full(len(common), np.nan)),
+        "deviation_previous_mm": judged_deviation(inputs["previous_deviations"], common),
+        "deviation_mm": judged_deviation(inputs["deviations"], common),
         "datum": result.datum,
     })
     summary = {
@@ -207,6 +224,8 @@ def run(inputs: dict) -> dict:
                   "the targets found stable by the test itself") +
                  " (S-transformation: shifts, rotations and scale, with both epochs' shape modes)",
         "moved_out_of_datum": [str(common[k]) for k in result.removed],
+        "targets_new": sorted(str(p) for p in late_pts.index.difference(early_pts.index)),
+        "targets_lost": sorted(str(p) for p in early_pts.index.difference(late_pts.index)),
         "sigma0_pooled": result.s0_pooled, "redundancy_pooled": result.dof,
         "alpha0": mon.alpha0, "power": mon.power,
         "covariances": (f"shape covariances of both blocks (their datum and scale removed), with their "

@@ -4,7 +4,8 @@ and beside it the per-target table and the gridded deviation field as CSV.
 Reads the outputs of every earlier stage (:mod:`pipeline.io.results`), the assess stage's findings (every
 verdict it prints), the render stage's figures and the settings of ``project.toml`` (printed as read, defaults
 filled in); writes
-``<build>/targets.csv``, ``<build>/deviation_grid.csv``, ``<build>/deviation_surface.vtu`` and
+``<build>/targets.csv``, with ``[monitoring] previous`` ``<build>/displacements.csv`` (every compared target's
+movement in the tower frame, :func:`pipeline.render.document.displacements_table`), ``<build>/deviation_grid.csv``, ``<build>/deviation_surface.vtu`` and
 ``<build>/profiles.dxf`` (the render stage's, copied) and, last (the Make target),
 ``<build>/report.pdf``, all or none through :func:`pipeline.io.tables.write_all_atomically`
 (the temporaries first, then the renames, the PDF last).  The PDF is reproducible: the figures
@@ -45,8 +46,11 @@ def run(results: Results, settings: Settings, figures: list[dict], findings: dic
     ctx = document.context(results, settings.table_records(), figures, findings, Path(render_dir).resolve())
     ctx["render_dir"] = pdf.FIGURES_URL  # the images by name, not by the build folder's path
     targets = document.targets_table(results).to_csv(index=False, float_format="%.4f")
-    return {"targets.csv": targets.encode(), "report.pdf": pdf.pdf_bytes(pdf.render_html(ctx), render_dir),
-            "context": ctx}
+    out = {"targets.csv": targets.encode(), "report.pdf": pdf.pdf_bytes(pdf.render_html(ctx), render_dir),
+           "context": ctx}
+    if results.comparison is not None:
+        out["displacements.csv"] = document.displacements_table(results).to_csv(index=False, float_format="%.4f").encode()
+    return out
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:
@@ -57,11 +61,15 @@ def main(project_dir: Path, build_dir: Path) -> dict:
     results = read_results(paths, with_comparison=settings.monitoring.previous is not None)
     out = run(results, settings, figures, findings, paths.render.folder)
     files = paths.report
-    write_all_atomically({files.targets_csv: out["targets.csv"],
-                          files.deviation_grid_csv: paths.render.deviation_grid.read_bytes(),
-                          files.deviation_surface_vtu: paths.render.deviation_surface.read_bytes(),
-                          files.profiles_dxf: paths.render.profiles_dxf.read_bytes(),
-                          files.pdf: out["report.pdf"]})  # the Make target, last
+    written = {files.targets_csv: out["targets.csv"]}
+    if "displacements.csv" in out:
+        written[files.displacements_csv] = out["displacements.csv"]
+    write_all_atomically(written | {files.deviation_grid_csv: paths.render.deviation_grid.read_bytes(),
+                                    files.deviation_surface_vtu: paths.render.deviation_surface.read_bytes(),
+                                    files.profiles_dxf: paths.render.profiles_dxf.read_bytes(),
+                                    files.pdf: out["report.pdf"]})  # the Make target, last
+    if "displacements.csv" not in out:
+        files.displacements_csv.unlink(missing_ok=True)  # a comparison no longer asked for ([monitoring] removed)
     listed = out["context"]["listed"]
     log.info("report: %s (%d figures, %d targets, %s) in %.1f s", files.pdf, len(figures), len(results.deviations),
              f"{len(listed['rows'])} that matter listed" if listed["large"] else "all listed",

@@ -7,7 +7,8 @@ the published reference (``azimuth_zero_direction``, ``azimuth_clockwise`` in
 ``fit/shape.json``) and can call :func:`azimuths` with it.
 
 Global form: the tilt of the axis against the object frame's Z (:func:`axis_tilt`) and circles
-with ovalization fitted ring by ring (:func:`ring_fits`).
+with ovalization fitted ring by ring (:func:`ring_fits`).  Vectors at the targets (a displacement) in the tower
+frame's radial, vertical and circumferential components: :func:`tower_components`.
 """
 
 from __future__ import annotations
@@ -90,6 +91,36 @@ def azimuths(X: np.ndarray, centre: np.ndarray, axis: np.ndarray, u: np.ndarray,
     if clockwise:
         ang = -ang
     return np.mod(ang, 360.0)
+
+
+TOWER_COMPONENTS = ("radial", "vertical", "circumferential")
+
+
+def tower_components(X: np.ndarray, d: np.ndarray, cov: np.ndarray, centre: np.ndarray, axis: np.ndarray,
+                     clockwise: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Vectors at the targets in the tower frame: radial (horizontal, away from the axis: outward), vertical
+    (along the axis, up) and circumferential (along the ring, towards increasing azimuth), with their sigmas.
+
+    Parameters
+    ----------
+    X : (n, 3) ndarray, m, where the vectors are (the targets, object frame)
+    d : (n, 3) ndarray, any unit, the vectors in the object frame (a displacement)
+    cov : (n, 3, 3) ndarray, their covariances (the unit squared)
+    centre, axis : (3,) ndarrays, a point of the axis and its unit direction towards the top
+    clockwise : bool, azimuths increase clockwise seen from above (``fit/shape.json`` ``azimuth_clockwise``)
+
+    Returns
+    -------
+    (n, 3) components and (n, 3) sigmas, in the order of :data:`TOWER_COMPONENTS`
+    """
+    S = np.asarray(X, float) - centre
+    horizontal = S - np.outer(S @ axis, axis)
+    radial = horizontal / np.linalg.norm(horizontal, axis=1, keepdims=True)
+    ring = np.cross(axis, radial) * (-1.0 if clockwise else 1.0)  # anticlockwise seen from above: axis x radial
+    E = np.stack([radial, np.broadcast_to(axis, radial.shape), ring], axis=1)  # (n, 3 components, 3)
+    values = np.einsum("nki,ni->nk", E, d)
+    sigmas = np.sqrt(np.einsum("nki,nij,nkj->nk", E, cov, E))
+    return values, sigmas
 
 
 def lean_per_metre(params: np.ndarray) -> np.ndarray:
