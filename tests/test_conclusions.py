@@ -242,7 +242,7 @@ def test_a_movement_zone_from_the_comparison(tower):
                          "rate_normal_mm_per_year": np.where(moved, 20.0, 0.2), "mdd_mm": 37.0,
                          "test_statistic": np.where(moved, 100.0, 0.01), "dX_mm": 0.0, "dY_mm": 0.0, "dZ_mm": 0.0,
                          "azimuth_deg": dev["azimuth_deg"], "height_m": dev["height_m"], "datum": ~moved,
-                         "sigma_rate_normal_mm_per_year": 2.0}
+                         "sigma_rate_normal_mm_per_year": 2.0, "deviation_previous_mm": 0.0}
                         | {f"{kind}displacement_{c}_mm": 0.0 for kind in ("", "sigma_")
                            for c in ("radial", "vertical", "circumferential")})
     summary = {"previous_epoch": "1974-06-14", "epoch": "1979-06-14", "years": 5.0, "n_compared": len(dev),
@@ -339,3 +339,39 @@ def test_the_report_caps_the_conclusions(report, monkeypatch):
     zones = next(c for c in ctx["conclusions"]["categories"] if c["key"] == "deformation")
     assert zones["total"] > 1
     assert f"… and {zones['total'] - 1} more, all in fit/shape.json (deformation_zones" in html
+
+
+def test_a_group_with_two_peaks_is_split_and_a_noisy_one_is_not():
+    """Two dents 14 spacings apart on a grid whose ridge between them stays beyond the grouping level (2 sigma)
+    are one connected group but two peaks: split_at_peaks makes them two, in every noise draw; one dent with the
+    same noise (sigma 1) stays one group: its noise peaks do not stand 3 sigma above their saddles."""
+    from scipy.spatial import cKDTree
+
+    x, y = np.meshgrid(np.arange(60.0), np.arange(20.0))
+    P = np.column_stack([x.ravel(), y.ravel()])
+    neighbours = cKDTree(P).query(P, 9)[1]
+    sigma = np.ones(len(P))
+    rng = np.random.default_rng(1)
+
+    def dent(at):
+        return -10 * np.exp(-((P[:, 0] - at) ** 2 + (P[:, 1] - 10) ** 2) / 30)
+
+    for field, expected in ((dent(20) + dent(34), 2), (dent(20), 1)):
+        for _ in range(10):
+            v = field + rng.normal(0, 1, len(P))
+            labels = shell_zones.group_labels(np.abs(v) > 2, np.sign(v), neighbours)
+            large = [g for g in shell_zones.split_groups(labels) if (np.abs(v[g]) > 3).sum() >= 3]
+            assert len(large) == 1
+            split = shell_zones.split_groups(shell_zones.split_at_peaks(labels, v, sigma, neighbours))
+            split = [g for g in split if (np.abs(v[g]) > 3).sum() >= 3]
+            assert len(split) == expected
+            if expected == 2:
+                assert sorted(round(P[g[np.argmax(np.abs(v[g]))], 0]) for g in split) == [pytest.approx(20, abs=3),
+                                                                                          pytest.approx(34, abs=3)]
+
+
+def test_one_target_that_moved_alone_is_a_check_not_a_movement_of_the_shell():
+    out = rules.recommend(NOTHING | {"moved_isolated": 1, "previous_epoch": "1975-05-01"}, INTERVALS, "1979-06-14")
+    assert out["level"] == "closer-survey" and out["concern"]
+    assert len(out["actions"]) == 1 and out["actions"][0].startswith("A check of the 1 target that moved")
+    assert "1 isolated target moved alone" in out["headline"] and "significant movement" not in out["headline"]

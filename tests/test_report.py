@@ -50,9 +50,11 @@ def test_summary_figures_equal_the_stage_outputs(built):
     shape = json.loads((build / "fit" / "shape.json").read_text())
     cal = json.loads((build / "calibrate" / "summary.json").read_text())
     used = dev[~dev["excluded"]]
-    top, low = used.loc[used["deviation_mm"].idxmax()], used.loc[used["deviation_mm"].idxmin()]
-    assert f"{top['deviation_mm']:.1f} mm ± {top['sigma_deviation_mm']:.1f} mm at target {top['point']}" in text
-    assert f"{low['deviation_mm']:.1f} mm ± {low['sigma_deviation_mm']:.1f} mm at target {low['point']}" in text
+    # the largest deviations as the tolerance is judged (from the design), the best fit's value there beside them
+    design = used["design_deviation_mm"].astype(float)
+    for row in (used.loc[design.idxmax()], used.loc[design.idxmin()]):
+        assert (f"{row['design_deviation_mm']:.1f} mm ± {row['sigma_design_deviation_mm']:.1f} mm (from the best fit "
+                f"there {row['deviation_mm']:.1f} mm) at target {row['point']}") in text
     rms = np.sqrt(np.mean(used["deviation_mm"] ** 2))
     assert f"{rms:.1f} mm over {len(used)} targets" in text
     beyond = int(dev["exceeds_tolerance"].sum())

@@ -4,7 +4,8 @@
 :func:`assess` takes the fit's and the comparison's outputs and the ``[conclusions]`` intervals and returns the
 findings: the statistics with the tolerance verdict (:mod:`pipeline.assess.statistics`), the zones of concern
 (:mod:`pipeline.assess.zones`), the recommendation with its level and the next survey date
-(:mod:`pipeline.assess.rules`), what the survey cannot decide and the adjustments that did not converge
+(:mod:`pipeline.assess.rules`), the features of the shell one row each (:mod:`pipeline.assess.features`), what the
+survey cannot decide and the adjustments that did not converge
 (:mod:`pipeline.assess.limits`).  The report, the fleet index and the dashboard print these and judge nothing
 themselves.  The layout is in the README ("assess/findings.json").
 """
@@ -14,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from . import limits, rules, statistics, zones
+from . import features, limits, rules, statistics, zones
 
 KINDS = ("tolerance", "local", "deformation", "movement")  # the zones' kinds, in the order the report lists them
 
@@ -52,7 +53,8 @@ def assess(dev: pd.DataFrame, shape: dict, calibrate: dict, triangulate: dict, i
 
     Returns
     -------
-    dict: ``verdict`` (the one line: the recommendation's headline), ``level``, ``tolerance_verdict``,
+    dict: ``verdict`` (the one line: the recommendation's headline), ``level``, ``features`` (one row per feature
+    of the shell: :func:`pipeline.assess.features.features`), ``tolerance_verdict``,
     ``recommendation`` (:func:`pipeline.assess.rules.recommend`), ``counts`` (its input), ``zones`` (kind -> the
     zone records, their targets by name; ``movement`` None without a comparison), ``tolerance``, ``local``,
     ``movement`` (what each kind's judgement found besides its zones), ``in_no_zone``, ``intervals``, ``rules``,
@@ -71,7 +73,8 @@ def assess(dev: pd.DataFrame, shape: dict, calibrate: dict, triangulate: dict, i
     counts = {"beyond": count(tolerance["zones"], True), "possibly": count(tolerance["zones"], False),
               "local_above": count(loc["zones"], True), "local_possibly": count(loc["zones"], False),
               "isolated": sum(1 for g in shape.get("tolerance_groups_not_zones", []) if g["targets"] == 1),
-              "moved": len(movement["zones"]) if movement else 0,
+              "moved": sum(1 for z in movement["zones"] if not z["isolated"]) if movement else 0,
+              "moved_isolated": sum(1 for z in movement["zones"] if z["isolated"]) if movement else 0,
               "changed_as_a_whole": bool(movement and movement["changed_as_a_whole"]),
               "previous_epoch": movement["previous_epoch"] if movement else None,
               "deformation_zones": len(deformation)}
@@ -84,8 +87,10 @@ def assess(dev: pd.DataFrame, shape: dict, calibrate: dict, triangulate: dict, i
     points = dev["point"].astype(str).to_numpy()
     found = {"tolerance": tolerance["zones"], "local": loc["zones"], "deformation": deformation,
              "movement": movement["zones"] if movement else None}
+    shell_features = features.features(dev, deformation, movement["zones"] if movement else None,
+                                       comparison.displacements if comparison is not None else None)
     return {
-        "verdict": recommendation["headline"], "level": recommendation["level"],
+        "verdict": recommendation["headline"], "level": recommendation["level"], "features": shell_features,
         "tolerance_verdict": stats["verdict"], "recommendation": recommendation, "counts": counts,
         "zones": {kind: None if z is None else [_json_zone(r, points) for r in z] for kind, z in found.items()},
         "tolerance": {k: v for k, v in tolerance.items() if k != "zones"},

@@ -42,11 +42,12 @@ def _headline(findings: dict, date: str) -> str:
     if fe:
         return (f"Zones of concern: {fe}. The settings imply an FE re-check of the shell with the measured "
                 f"imperfection field; next survey by {date}.")
-    isolated = findings.get("isolated", 0)
-    if possibly or isolated:
+    isolated, moved_alone = findings.get("isolated", 0), findings.get("moved_isolated", 0)
+    if possibly or isolated or moved_alone:
         what = [f"{count_of(possibly, 'zone')} possibly beyond (the limit within their uncertainty)" if possibly else "",
                 f"{count_of(isolated, 'isolated target')} possibly beyond the tolerance (one target alone is no "
-                "zone: check it)" if isolated else ""]
+                "zone: check it)" if isolated else "",
+                f"{count_of(moved_alone, 'isolated target')} moved alone (check it)" if moved_alone else ""]
         return (f"No zone shown beyond a limit; {'; '.join(w for w in what if w)}. The settings imply a closer survey "
                 f"of {'those zones' if possibly else 'those targets'} before a decision; next survey by {date}.")
     if moved:
@@ -62,7 +63,8 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
     Parameters
     ----------
     findings : dict of counts of zones: ``beyond`` (tolerance), ``possibly`` (possibly beyond, the limit
-        resolved), ``local_above``, ``local_possibly``, ``moved`` (zones of significant movement),
+        resolved), ``local_above``, ``local_possibly``, ``isolated`` (targets possibly beyond alone), ``moved``
+        (zones of significant movement of two or more targets), ``moved_isolated`` (targets that moved alone),
         ``changed_as_a_whole`` (the global test found a change no target shows), ``previous_epoch`` (None
         without a comparison)
     intervals : dict ``regular_years``, ``concern_years``, ``source`` (``[conclusions]``; an empty source is
@@ -76,7 +78,8 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
     ``next_survey`` (``date``, ``interval_years``, ``reason``, ``source``)
     """
     fe = findings["beyond"] + findings["local_above"] > 0
-    closer = findings["possibly"] + findings["local_possibly"] + findings.get("isolated", 0) > 0
+    closer = (findings["possibly"] + findings["local_possibly"] + findings.get("isolated", 0)
+              + findings.get("moved_isolated", 0)) > 0
     moved = findings["moved"] > 0 or bool(findings["changed_as_a_whole"])
     concern = fe or closer or moved
     years = float(intervals["concern_years"] if concern else intervals["regular_years"])
@@ -92,6 +95,10 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
         actions.append(f"A check of the {count_of(findings['isolated'], 'isolated target')} possibly beyond the "
                        "tolerance: their image measurements and their place on the shell (one target alone may be a "
                        "faulty target or a feature smaller than the target spacing).")
+    if findings.get("moved_isolated", 0):
+        actions.append(f"A check of the {count_of(findings['moved_isolated'], 'target')} that moved significantly "
+                       "alone, none of its neighbours with it: its marking (a replaced or damaged target moves alone) "
+                       "and its image measurements, before it is read as a movement of the shell.")
     if moved:
         what = (f"{count_of(findings['moved'], 'zone')} of significant movement" if findings["moved"] else
                 "a change of the shell significant as a whole but at no single target")
@@ -107,7 +114,8 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
 
 
 RULES = ("beyond a limit (the tolerance, a local limit): an FE re-check",
-         "only possibly beyond (the limit within the value ± k sigma): a closer survey before a decision",
-         "significant movement since the previous epoch: the next survey sooner",
+         "only possibly beyond (the limit within the value ± k sigma), or one target alone possibly beyond or moved: "
+         "a closer survey, or a check of that target, before a decision",
+         "significant movement of a zone since the previous epoch: the next survey sooner",
          "any of these is a concern: the next survey after survey_interval_concern_years, else after "
          "survey_interval_years")

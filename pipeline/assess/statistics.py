@@ -24,10 +24,13 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
     """
     used = dev[~dev["excluded"]]
     d = used["deviation_mm"].to_numpy()
-    i_out = int(np.argmax(dev["deviation_mm"].where(~dev["excluded"], -np.inf)))
-    i_in = int(np.argmin(dev["deviation_mm"].where(~dev["excluded"], np.inf)))
     design = dev["design_deviation_mm"].astype(float)
     has_design = bool(design.notna().any())
+    judged = design if has_design else dev["deviation_mm"].astype(float)  # what the tolerance applies to
+    i_out = int(np.argmax(judged.where(~dev["excluded"], -np.inf).fillna(-np.inf)))
+    i_in = int(np.argmin(judged.where(~dev["excluded"], np.inf).fillna(np.inf)))
+    b_out = int(np.argmax(dev["deviation_mm"].where(~dev["excluded"], -np.inf)))
+    b_in = int(np.argmin(dev["deviation_mm"].where(~dev["excluded"], np.inf)))
     beyond = int(dev["exceeds_tolerance"].sum())
     possibly = int(dev["possibly_beyond_tolerance"].sum()) if "possibly_beyond_tolerance" in dev else 0
     tol = float(shape["tolerance_mm"])
@@ -38,7 +41,8 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
     sigma_judged = float(np.sqrt(np.nanmean(judged.to_numpy(float) ** 2)))
     accuracy_goal = 0.2 * tol
     stats = {
-        "largest_outward": _target(dev.iloc[i_out]), "largest_inward": _target(dev.iloc[i_in]),
+        "largest_outward": _target(dev.iloc[i_out], has_design), "largest_inward": _target(dev.iloc[i_in], has_design),
+        "largest_from_best_fit": {"outward": _target(dev.iloc[b_out], False), "inward": _target(dev.iloc[b_in], False)},
         "rms_deviation_mm": float(np.sqrt(np.mean(d ** 2))), "sigma_deviation_rms_mm": sigma_rms,
         "mean_deviation_mm": float(d.mean()), "sd_deviation_mm": float(d.std(ddof=1)),
         "percentiles_mm": {str(q): float(np.percentile(d, q)) for q in (1, 5, 25, 50, 75, 95, 99)},
@@ -62,11 +66,15 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
     return stats
 
 
-def _target(row: pd.Series) -> dict:
-    """Where a target is and its deviation (mm), for the summary's largest deviations."""
-    return {"point": str(row["point"]), "deviation_mm": float(row["deviation_mm"]),
-            "sigma_mm": float(row["sigma_deviation_mm"]), "azimuth_deg": float(row["azimuth_deg"]),
-            "height_m": float(row["height_m"]),
+def _target(row: pd.Series, from_design: bool) -> dict:
+    """Where a target is and its deviation (mm) with its sigma: from the design (``from_design``, what the
+    tolerance applies to) or from the best fit; the best fit's value beside it either way."""
+    design = from_design and not pd.isna(row["design_deviation_mm"])
+    value = row["design_deviation_mm"] if design else row["deviation_mm"]
+    sigma = row["sigma_design_deviation_mm"] if design and "sigma_design_deviation_mm" in row else row["sigma_deviation_mm"]
+    return {"point": str(row["point"]), "deviation_mm": float(value), "sigma_mm": float(sigma),
+            "against": "design" if design else "best fit", "best_fit_mm": float(row["deviation_mm"]),
+            "azimuth_deg": float(row["azimuth_deg"]), "height_m": float(row["height_m"]),
             "height_above_base_m": None if pd.isna(row["height_above_base_m"]) else float(row["height_above_base_m"])}
 
 

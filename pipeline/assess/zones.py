@@ -11,7 +11,8 @@ Four kinds:
   quantity (meridian gauge, ring template, slope change);
 * **deformation** (``Z1``, ...): the zones of deformation of ``fit/shape.json`` as the fit wrote them;
 * **movement** (``M1``, ...): targets that moved significantly since the previous epoch
-  (``compare/displacements.parquet``), grouped the same way.
+  (``compare/displacements.parquet``), grouped the same way and split at separate peaks of the displacement
+  (:func:`pipeline.core.shell.zones.split_at_peaks`: a new dent beside one that deepened is its own zone).
 
 Each is described by :func:`describe_groups` (the shortest azimuth arc, the height ranges from the throat and
 above the base, the extent in metres, the number of targets, the peak with its sigma and its ratio to the limit),
@@ -261,12 +262,14 @@ def movement_zones(displacements: pd.DataFrame | None, summary: dict | None, dev
     sigma = disp["sigma_displacement_normal_mm"].to_numpy(float)
     moved = _flag(disp["significant"])
     rate = disp["rate_normal_mm_per_year"].to_numpy(float)
-    groups = shell_zones.connected_groups(moved, np.sign(np.nan_to_num(value)), neighbours)
+    labels = shell_zones.group_labels(moved, np.sign(np.nan_to_num(value)), neighbours)
+    groups = shell_zones.split_groups(shell_zones.split_at_peaks(labels, value, sigma, neighbours))
     zones = describe_groups(groups, np.nan_to_num(value), np.nan_to_num(sigma), dev, shape, None, "mm")
     points = dev["point"].astype(str).to_numpy()
     for i, z in enumerate(zones, 1):
         peak = z["members"][points[z["members"]] == z["peak_point"]][0]
-        z |= {"id": f"M{i}", "status": "outward" if z["peak_value"] > 0 else "inward",
+        z |= {"id": f"M{i}", "status": ("outward" if z["peak_value"] > 0 else "inward") + (
+                  " (one target: isolated, check it)" if z["targets"] == 1 else ""), "isolated": z["targets"] == 1,
               "targets_text": str(z["targets"]),
               "limit_text": "–", "rate_mm_per_year": float(rate[peak]),
               "note": f"{rate[peak]:+.1f} mm/year"}

@@ -222,4 +222,5 @@ def context(results: Results, cfg: dict, figures: list[dict], findings: dict, re
         "changes_targets": _targets_not_compared(stats.get("changes")),
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
         "conclusions": conclusions.section(findings, results.shape),
+        "features": large.capped(findings["features"]),
     }

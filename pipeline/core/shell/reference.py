@@ -134,11 +134,13 @@ def global_form(basis: np.ndarray | None, d: np.ndarray, use: np.ndarray) -> np.
 
 
 def features(residual: np.ndarray, sigma: np.ndarray, neighbours: np.ndarray, use: np.ndarray) -> list[np.ndarray]:
-    """Connected groups of one sign beyond :data:`GROW_SIGMA` sigma holding at least
+    """Connected groups of one sign beyond :data:`GROW_SIGMA` sigma, split at separate peaks
+    (:func:`pipeline.core.shell.zones.split_at_peaks`), holding at least
     :data:`pipeline.core.shell.zones.ZONE_MIN_TARGETS` targets beyond :data:`SEED_SIGMA` sigma."""
     with np.errstate(invalid="ignore"):
         t = np.abs(residual) / sigma
     labels = shell_zones.group_labels(use & (t > GROW_SIGMA), np.sign(residual), neighbours)
+    labels = shell_zones.split_at_peaks(labels, residual, sigma, neighbours)  # one feature per peak
     seeds = np.bincount(labels[(labels >= 0) & (t > SEED_SIGMA)], minlength=labels.max() + 1)
     return shell_zones.split_groups(labels, seeds >= shell_zones.ZONE_MIN_TARGETS)
 

@@ -40,6 +40,7 @@ COHERENT_FRACTION = 1.0 / 3.0  # a neighbour deviates the same way: same sign, a
 COHERENT_NEIGHBOURS = 3  # that many such neighbours make a target part of a coherent group
 ZONE_SIGMA = 3.0  # |d| beyond 3 sigma_d makes a target part of a zone
 ZONE_MIN_TARGETS = 3  # at least this many connected targets make a zone
+PEAK_PROMINENCE_SIGMA = 3.0  # a peak standing above its saddle by more than this (of the difference) is its own zone
 QUERY_CHUNK = 65_536  # targets per k-d tree query
 
 
@@ -270,6 +271,77 @@ def group_labels(member: np.ndarray, sign: np.ndarray, neighbours: np.ndarray) -
     graph = csr_matrix((np.ones(len(rows), np.int8), (rows, local[nb[link]])), shape=(len(index), len(index)))
     _, labels[index] = connected_components(graph, directed=False)
     return labels
+
+
+def split_at_peaks(labels: np.ndarray, value: np.ndarray, sigma: np.ndarray, neighbours: np.ndarray,
+                   prominence_sigma: float = PEAK_PROMINENCE_SIGMA) -> np.ndarray:
+    """The groups of :func:`group_labels` split where they hold separate peaks: two dents joined by a ridge above
+    the grouping level are two features, not one.
+
+    Every target climbs to its neighbour of the group with the largest ``|value|`` until none is larger: its peak
+    (steepest ascent on the neighbour graph). Basins whose peaks are joined by a saddle (the largest of the
+    smaller ``|value|`` of two neighbouring targets of different basins) are merged, the highest saddles first,
+    unless the lower peak stands above the saddle by more than ``prominence_sigma`` times ``sqrt(2)`` times its
+    sigma (the difference of two values): a peak that does not stand out from its saddle is the noise on one
+    feature's flank.
+
+    Parameters
+    ----------
+    labels : (n,) int ndarray, the groups (-1: in none), :func:`group_labels`
+    value, sigma : (n,) ndarrays, the value grouped (a deviation, a displacement) and its sigma, one unit
+    neighbours : (n, m) int ndarray, :func:`shell_neighbours`
+
+    Returns
+    -------
+    (n,) int ndarray: the groups after the split (-1 kept), numbered 0, 1, ...
+    """
+    index = np.flatnonzero(labels >= 0)
+    out = np.full(len(labels), -1, np.int64)
+    if not len(index):
+        return out
+    a = np.abs(np.nan_to_num(np.asarray(value, float)))
+    nb = neighbours[index]
+    same = (labels[nb] == labels[index][:, None]) & (nb != index[:, None])
+    score = np.where(same, a[nb], -np.inf)
+    best = nb[np.arange(len(index)), np.argmax(score, axis=1)]
+    parent = np.arange(len(labels))
+    climbs = score.max(axis=1) > a[index]
+    parent[index[climbs]] = best[climbs]
+    while True:  # pointer jumping to every target's peak
+        nxt = parent[parent]
+        if np.array_equal(nxt, parent):
+            break
+        parent = nxt
+    root = parent[index]
+    # the saddle of every pair of neighbouring basins: the largest of the smaller |value| across their border
+    i, j = np.nonzero(same)
+    ri, rj = root[i], parent[nb[i, j]]
+    border = ri != rj
+    pairs = np.column_stack([np.minimum(ri, rj), np.maximum(ri, rj)])[border]
+    saddle = np.minimum(a[index[i]], a[nb[i, j]])[border]
+    order = np.lexsort((-saddle, pairs[:, 1], pairs[:, 0]))
+    pairs, saddle = pairs[order], saddle[order]
+    first = np.r_[True, np.any(pairs[1:] != pairs[:-1], axis=1)] if len(pairs) else np.zeros(0, bool)
+    pairs, saddle = pairs[first], saddle[first]
+    top = {int(r): int(r) for r in np.unique(root)}  # union-find: basin -> its merged feature's basin
+
+    def find(r):
+        while top[r] != r:
+            top[r] = top[top[r]]
+            r = top[r]
+        return r
+
+    highest = np.argsort(-saddle, kind="stable")
+    for (p, q), height in zip(pairs[highest], saddle[highest]):
+        p, q = find(int(p)), find(int(q))
+        if p == q:
+            continue
+        high, low = (p, q) if a[p] >= a[q] else (q, p)
+        if a[low] - height <= prominence_sigma * np.sqrt(2.0) * sigma[low]:
+            top[low] = high
+    feature = np.array([find(int(r)) for r in root])
+    _, out[index] = np.unique(feature, return_inverse=True)
+    return out
 
 
 def split_groups(labels: np.ndarray, keep: np.ndarray | None = None) -> list[np.ndarray]:
