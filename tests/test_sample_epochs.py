@@ -144,6 +144,19 @@ def test_the_shape_against_the_samples_truth(built, name):
     assert len(points) == len(dev)
 
 
+def test_every_map_of_the_tower_has_one_colour_scale(built):
+    """The deviation maps (best fit, design), the shell views and the change map are coloured to twice the
+    tolerance, whatever the data: the same scale at every epoch of a tower (both epochs judge against 70 mm)."""
+    root, build = built
+    tolerances = {json.loads((root / "build" / name / "fit" / "shape.json").read_text())["tolerance_mm"]
+                  for name in ("cet-iasi", "cet-iasi-1985")}
+    assert len(tolerances) == 1
+    tolerance = tolerances.pop()
+    figures = {f["file"]: f for f in json.loads((build / "render" / "figures.json").read_text())["figures"]}
+    for name in ("map_best_fit.png", "map_design.png", "shell_views.png", "map_changes.png"):
+        assert figures[name]["range"]["colour_limit_mm"] == 2 * tolerance, name
+
+
 def _ran(root, build, stages):
     """``make report`` of the later epoch again: the stages of the later epoch that ran (its earlier epoch's make
     runs first, as a step that always runs, and here finds its own build up to date)."""

@@ -10,8 +10,9 @@ import pyvista as pv
 import scipy.stats
 
 from .grid import deviation_grid
+from .frame import base_offset
 from .maps import unrolled_frame
-from .plotting import CONTOUR_MM, WIDTH, chart, plotter, save, symmetric_limit
+from .plotting import WIDTH, chart, plotter, save, tolerance_scale
 
 
 def significance_level(summary: dict) -> float:
@@ -29,10 +30,12 @@ def displacement_grids(disp: pd.DataFrame):
     return deviation_grid(az[ok], h[ok], d), deviation_grid(az[ok], h[ok], z)
 
 
-def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level: float, dense: bool = False):
+def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level: float, tolerance_mm: float,
+                     dense: bool = False):
     """Azimuth against height, the interpolated displacement along the normal where it is significant
     (|d| / sigma above ``level``), grey elsewhere; targets as dots, the significant ones ringed.
 
+    ``tolerance_mm``: the colour scale is the deviation maps' (:func:`pipeline.render.plotting.tolerance_scale`);
     ``dense`` (a large survey): the targets are not drawn one by one, only the significant ones.
 
     Returns
@@ -41,7 +44,7 @@ def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level
     """
     (ga, gh, D), (_, _, Z) = displacement_grids(disp)
     values = disp["displacement_normal_mm"].to_numpy(float)
-    limit = symmetric_limit(values)
+    limit, step = tolerance_scale(tolerance_mm)
     yscale = 360.0 / 3.0 / max(np.ptp(gh), 1e-9)
     A, H = np.meshgrid(ga, gh)
     mesh = pv.StructuredGrid(A, H * yscale, np.zeros_like(A))
@@ -53,7 +56,7 @@ def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level
     if quiet.n_cells:
         p.add_mesh(quiet, color="#d0d0d0")
     moved = mesh.threshold(value=(level, 1e9), scalars="ratio")
-    bar = dict(title="displacement (mm)", n_labels=int(round(2 * limit / CONTOUR_MM / 2)) + 1, fmt="%.0f",
+    bar = dict(title="displacement (mm)", n_labels=int(round(2 * limit / step)) + 1, fmt="%.0f",
                vertical=True, position_x=0.87, position_y=0.2, height=0.6, width=0.035, title_font_size=24,
                label_font_size=22)
     if moved.n_cells:
@@ -67,7 +70,7 @@ def displacement_map(path, disp: pd.DataFrame, reference: str, sense: str, level
     if sig.any():
         p.add_mesh(pv.PolyData(np.column_stack([az[sig], h[sig] * yscale, np.full(sig.sum(), 0.3)])),
                    color="magenta", point_size=10, render_points_as_spheres=True)
-    unrolled_frame(p, gh, yscale, reference, sense)
+    unrolled_frame(p, gh, yscale, reference, sense, base_offset(disp))
     img = save(p, path)
     return img, {"values_mm": [float(np.nanmin(values)), float(np.nanmax(values))], "colour_limit_mm": float(limit),
                  "significance_level": level, "significant_targets": int(sig.sum())}

@@ -21,8 +21,9 @@ import pandas as pd
 
 from ..io.results import Results
 from . import changes, histograms, large, local, maps, network, sections
+from .frame import base_offset
 from .grid import SMOOTH_M, coverage, grid_table, smoothed, used_grid
-from .plotting import CONTOUR_MM
+from .plotting import tolerance_scale
 
 
 class FigureList:
@@ -77,11 +78,12 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
         _design_map(figs, dev, results.shape, design, dense)
     figs.add("shell_views.png", "The shell coloured by its deviation",
              "The fitted surface coloured by the interpolated deviation from the best fit (the field of Figure 1), "
-             "seen horizontally from four azimuths; grey where no targets are.",
+             f"seen horizontally from four azimuths; grey where no targets are; "
+             f"{_scale_text(results.shape, contours=False)}.",
              maps.shell_views, dev["deviation_mm"].to_numpy(), results.shape, drawn)
     section_data = _sections(figs, dev, results.shape, sections.design_radius_of(design, design_table), dense)
     if local_table is not None:
-        local.add_figures(figs, local_table, results.shape, dense)
+        local.add_figures(figs, local_table, results.shape, dense, base_offset(dev))
     if results.comparison is not None:
         _changes(figs, results.comparison, results.shape, dense)
     return {"figures": figs.records, "large_survey": {"large": dense, "threshold": large.LARGE_SURVEY_TARGETS},
@@ -93,15 +95,26 @@ def _best_fit_map(figs: FigureList, dev: pd.DataFrame, shape: dict, grid, cover:
     targets = "black dots: targets" if cover is None else _dense_targets(len(dev), cover)
     excluded = "" if cover is None else "; black: excluded from the fit"
     smooth = "" if cover is None else f", smoothed by a Gaussian of sigma {SMOOTH_M:g} m on the shell"
+    judged_here = not dev["design_deviation_mm"].astype(float).notna().any()  # no design: the tolerance's map
     figs.add("map_best_fit.png", "Unrolled deviation map, best-fit hyperboloid",
              f"Signed normal deviation from the best-fitting hyperboloid (outward positive), developed "
-             f"cylindrically: azimuth against height along the axis from the throat. Linear interpolation on the "
+             f"cylindrically: azimuth against height along the axis (above the base where the design gives the throat's height, else from the throat). Linear interpolation on the "
              f"Delaunay triangulation of the targets (periodic in azimuth){smooth}, nothing painted beyond the "
-             f"targets; contours every {CONTOUR_MM:.0f} mm; {targets}; yellow: beyond the "
+             f"targets; {_scale_text(shape, judged_here)}; {targets}; yellow: beyond the "
              f"{float(shape['tolerance_mm']):.0f} mm tolerance at {100 * shape.get('tolerance_confidence', 0.95):.0f} % "
              f"confidence, orange: possibly beyond (the tolerance within the deviation's uncertainty){excluded}. "
              f"Azimuth 0 = {reference}, increasing {sense}.",
-             maps.unrolled_map, dev, "deviation_mm", reference, sense, grid, None if cover is None else cover["gaps"])
+             maps.unrolled_map, dev, "deviation_mm", reference, sense, grid, float(shape["tolerance_mm"]),
+             None if cover is None else cover["gaps"], judged_here)
+
+
+def _scale_text(shape: dict, outlined: bool = False, contours: bool = True) -> str:
+    """The colour scale (and contours) of a deviation or change map, as its caption says them."""
+    limit, step = tolerance_scale(shape["tolerance_mm"])
+    bold = f", thick at -/+ the {float(shape['tolerance_mm']):.0f} mm tolerance (the outline of the areas beyond it)"
+    scale = (f"colours to -/+ {limit:.0f} mm, twice the tolerance, on every map of this tower at every epoch "
+             "(beyond it the end colour)")
+    return scale + (f"; contours every {step:g} mm{bold if outlined else ''}" if contours else "")
 
 
 def _dense_targets(n: int, cover: dict) -> str:
@@ -149,9 +162,11 @@ def _design_map(figs: FigureList, dev: pd.DataFrame, shape: dict, design, dense:
     grid = used_grid(dev, "design_deviation_mm")
     figs.add("map_design.png", "Unrolled deviation map, design shape",
              f"Deviation from the design shape ({design.shape}, throat on the fitted throat centre, axis "
-             f"on the fitted axis), along the design normal, outward positive; otherwise as Figure 1.",
+             f"on the fitted axis), along the design normal, outward positive: the deviation the tolerance applies "
+             f"to; {_scale_text(shape, True)}; otherwise as Figure 1.",
              maps.unrolled_map, dev, "design_deviation_mm", shape["azimuth_reference"], shape["azimuth_sense"],
-             smoothed(grid, shape) if dense else grid, coverage(dev, grid, shape)["gaps"] if dense else None)
+             smoothed(grid, shape) if dense else grid, float(shape["tolerance_mm"]),
+             coverage(dev, grid, shape)["gaps"] if dense else None, True)
 
 
 def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of, dense: bool) -> dict:
@@ -176,10 +191,11 @@ def _changes(figs: FigureList, comparison, shape: dict, dense: bool):
              f"outward positive) after the datum of the {summary['datum_points']} targets the comparison found "
              f"stable, developed as Figure 1; coloured where it exceeds {level:.2f} times its sigma (the normal "
              f"component's share of the per-target test at alpha0 = {summary['alpha0']:g}), grey where it does not; "
-             f"{'the targets are not drawn one by one; ' if dense else ''}"
+             f"{'the targets are not drawn one by one; ' if dense else ''}{_scale_text(shape, False)}; "
              f"magenta: the targets whose movement is significant (3-D test). Azimuth 0 = "
              f"{shape['azimuth_reference']}, increasing {shape['azimuth_sense']}.",
-             changes.displacement_map, disp, shape["azimuth_reference"], shape["azimuth_sense"], level, dense)
+             changes.displacement_map, disp, shape["azimuth_reference"], shape["azimuth_sense"], level,
+             float(shape["tolerance_mm"]), dense)
     figs.add("histogram_changes.png", "Displacements over their sigmas",
              "Displacement along the normal divided by its sigma: blue, the targets of the datum (stable by the "
              "test), which should follow the standard normal curve (black) if the sigmas are right; orange, "

@@ -30,3 +30,12 @@ def shell_radius(shape: dict, z) -> np.ndarray:
     """Radius (m) of the best-fit hyperboloid of ``fit/shape.json`` at heights ``z`` (m from the throat), eq. 4.6
     (:func:`pipeline.core.shell.hyperboloid.radius_at`)."""
     return hb.radius_at(np.asarray(z, float), float(shape["r"]), float(shape["c"]))
+
+
+def base_offset(table) -> float | None:
+    """The design throat's height above the base (m) from a table with ``height_m`` (from the throat) and
+    ``height_above_base_m`` (a fit's deviations, a comparison's displacements), None without the latter."""
+    if "height_above_base_m" not in table:
+        return None
+    offset = (table["height_above_base_m"].astype(float) - table["height_m"].astype(float)).dropna()
+    return float(offset.median()) if len(offset) else None

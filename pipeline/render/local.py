@@ -48,7 +48,7 @@ def _marks(p: pv.Plotter, frame: pd.DataFrame, which: np.ndarray, yscale: float,
         p.add_mesh(pv.PolyData(points), color=colour, point_size=size, render_points_as_spheres=True)
 
 
-def local_map(path, local: pd.DataFrame, name: str, shape: dict, dense: bool):
+def local_map(path, local: pd.DataFrame, name: str, shape: dict, dense: bool, base_offset: float | None = None):
     """One unrolled map of the local imperfection ``name`` (``meridian`` or ``ring``), mm.
 
     Parameters
@@ -93,7 +93,7 @@ def local_map(path, local: pd.DataFrame, name: str, shape: dict, dense: bool):
         _marks(p, frame, ~ok, yscale, "#8c8c8c", 6, 0.2)
     _marks(p, frame, ok & frame["possibly"].to_numpy(), yscale, "orange", 10 * size, 0.3)
     _marks(p, frame, ok & frame["above"].to_numpy(), yscale, "yellow", 14 * size, 0.4)
-    unrolled_frame(p, heights, yscale, shape["azimuth_reference"], shape["azimuth_sense"])
+    unrolled_frame(p, heights, yscale, shape["azimuth_reference"], shape["azimuth_sense"], base_offset)
     img = save(p, path)
     finite = values[ok]
     return img, {"x": [0.0, 360.0], "y_m": [float(heights[0]), float(heights[1])],
@@ -119,7 +119,7 @@ def caption(name: str, block: dict, dense: bool) -> str:
             f"({counts['possibly_above_limit']}). Determinable at {counts['determinable']} targets.")
 
 
-def add_figures(figs, local: pd.DataFrame, shape: dict, dense: bool):
+def add_figures(figs, local: pd.DataFrame, shape: dict, dense: bool, base_offset: float | None = None):
     """The two maps as the next figures of ``figs`` (:class:`pipeline.render.figures.FigureList`), when the fit
     has written its local block (``shape.json`` ``local``) and some value is determinable."""
     block = shape.get("local")
@@ -128,4 +128,4 @@ def add_figures(figs, local: pd.DataFrame, shape: dict, dense: bool):
     for name in QUANTITIES:
         if block["counts"][name]["determinable"] >= 3:
             figs.add(f"local_{name}.png", f"Local imperfection along the {name}s", caption(name, block, dense),
-                     local_map, local, name, shape, dense)
+                     local_map, local, name, shape, dense, base_offset)

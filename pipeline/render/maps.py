@@ -6,13 +6,14 @@ import numpy as np
 import pandas as pd
 import pyvista as pv
 
-from .frame import sense_sign, shell_radius
-from .plotting import CONTOUR_MM, WIDTH, plotter, save, symmetric_limit
+from .frame import base_offset, sense_sign, shell_radius
+from .plotting import WIDTH, plotter, save, tolerance_scale
 
 DENSE_MARKS = 0.6  # a large survey's marks of the targets that matter, relative to a small survey's
 
 
-def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: str, grid, gaps=None):
+def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: str, grid, tolerance_mm: float,
+                 gaps=None, outline: bool = False):
     """Azimuth against height, the interpolated deviation, labelled contours, targets, exceedances.
 
     With ``gaps`` (a large survey, :mod:`pipeline.render.large`) the targets are not drawn one by one:
@@ -27,8 +28,10 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
     column : the deviation shown (``deviation_mm`` or ``design_deviation_mm``)
     reference, sense : what azimuth 0 is and which way it increases (printed on the map)
     grid : (azimuths (na,) deg, heights (nh,) m, field (nh, na) mm), :func:`pipeline.render.grid.deviation_grid`
+    tolerance_mm : the tolerance: the colour scale and the contours (:func:`pipeline.render.plotting.tolerance_scale`)
     gaps : (nh, na) bool ndarray, the nodes of ``grid`` in a gap (:func:`pipeline.render.grid.coverage`), or
         None: every target drawn as a dot
+    outline : draw the contours at -/+ the tolerance thick (the map of the deviation the tolerance applies to)
 
     Returns
     -------
@@ -38,7 +41,7 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
     ok = np.isfinite(values) & ~dev["excluded"].to_numpy()
     az, h = dev["azimuth_deg"].to_numpy()[ok], dev["height_m"].to_numpy()[ok]
     ga, gh, G = grid
-    limit = symmetric_limit(values[ok])
+    limit, step = tolerance_scale(tolerance_mm)
     # x = azimuth (deg), y = height (m); the view stretches the height so that the map is about 3:1
     yscale = 360.0 / 3.0 / max(np.ptp(gh), 1e-9)
     A, H = np.meshgrid(ga, gh)
@@ -46,11 +49,11 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
     mesh.point_data["deviation"] = G.ravel(order="F")
     mesh = mesh.threshold(value=(-1e9, 1e9), scalars="deviation")  # drop the cells beyond the targets
     p = plotter(size=(WIDTH, 760))
-    bar = dict(title="deviation (mm)", n_labels=int(round(2 * limit / CONTOUR_MM / 2)) + 1, fmt="%.0f",
+    bar = dict(title="deviation (mm)", n_labels=int(round(2 * limit / step)) + 1, fmt="%.0f",
                vertical=True, position_x=0.87, position_y=0.2, height=0.6, width=0.035, title_font_size=24,
                label_font_size=22)
     p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
-    contour_lines(p, mesh, np.arange(-limit, limit + 1e-9, CONTOUR_MM))
+    contour_lines(p, mesh, np.arange(-limit, limit + 1e-9, step), bold=(-tolerance_mm, tolerance_mm) if outline else ())
     if gaps is None:
         targets = pv.PolyData(np.column_stack([az, h * yscale, np.full(len(az), 0.2)]))
         p.add_mesh(targets, color="black", point_size=4, render_points_as_spheres=True)
@@ -74,7 +77,7 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
         o = pv.PolyData(np.column_stack([dev["azimuth_deg"].to_numpy()[over], dev["height_m"].to_numpy()[over] * yscale,
                                          np.full(over.sum(), 0.4 if gaps is not None else 0.3)]))
         p.add_mesh(o, color="yellow", point_size=14 * size, render_points_as_spheres=True)
-    unrolled_frame(p, gh, yscale, reference, sense)
+    unrolled_frame(p, gh, yscale, reference, sense, base_offset(dev))
     img = save(p, path)
     return img, {"x": [0.0, 360.0], "y_m": [float(gh.min()), float(gh.max())],
                  "values_mm": [float(np.nanmin(values[ok])), float(np.nanmax(values[ok]))],
@@ -92,12 +95,23 @@ def gap_cells(p: pv.Plotter, x: np.ndarray, y: np.ndarray, gaps: np.ndarray):
         p.add_mesh(cells, color="#b0b0b0", show_scalar_bar=False)
 
 
-def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference: str, sense: str):
-    """The axes of an unrolled map (azimuth 0-360 deg across, ``heights`` (m) up, drawn ``yscale`` times),
-    the azimuth convention printed, the camera set on the map."""
-    p.show_bounds(bounds=[0, 360, heights.min() * yscale, heights.max() * yscale, 0, 0],
-                  axes_ranges=[0, 360, heights.min(), heights.max(), 0, 0], xtitle="azimuth (deg)",
-                  ytitle="height from the throat (m)", n_xlabels=13, n_ylabels=6, fmt="%.0f",
+HEIGHT_TICK_M = 10.0  # the height ticks of the unrolled maps: every 10 m, at round heights
+
+
+def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference: str, sense: str,
+                   base_offset: float | None = None):
+    """The axes of an unrolled map (azimuth 0-360 deg across, ``heights`` (m from the throat) up, drawn ``yscale``
+    times), the azimuth convention printed, the camera set on the map.  With ``base_offset`` (m: the throat's
+    height above the base, :func:`pipeline.render.frame.base_offset`) the heights are labelled above the base, the
+    report's one height reference; the ticks are at round heights, every :data:`HEIGHT_TICK_M`."""
+    offset = 0.0 if base_offset is None else float(base_offset)
+    low = np.floor((float(np.min(heights)) + offset) / HEIGHT_TICK_M) * HEIGHT_TICK_M
+    high = np.ceil((float(np.max(heights)) + offset) / HEIGHT_TICK_M) * HEIGHT_TICK_M
+    ticks = int(round((high - low) / HEIGHT_TICK_M)) + 1
+    p.show_bounds(bounds=[0, 360, (low - offset) * yscale, (high - offset) * yscale, 0, 0],
+                  axes_ranges=[0, 360, low, high, 0, 0], xtitle="azimuth (deg)",
+                  ytitle="height above the base (m)" if base_offset is not None else "height from the throat (m)",
+                  n_xlabels=13, n_ylabels=ticks if ticks <= 12 else int(round((high - low) / 20.0)) + 1, fmt="%.0f",
                   font_size=25, location="outer", use_2d=True, grid=False)  # tick labels >= 7 pt at 88 % of the page
     p.add_text(f"azimuth 0 = {reference}, increasing {sense} -->", position="lower_left", font_size=16)
     p.view_xy()
@@ -105,13 +119,17 @@ def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference:
     p.camera.zoom(1.55)
 
 
-def contour_lines(p: pv.Plotter, mesh, levels: np.ndarray):
+def contour_lines(p: pv.Plotter, mesh, levels: np.ndarray, bold=()):
     """Contour lines of the mesh's ``deviation`` at ``levels`` (mm), each labelled once, near the middle
-    of its points."""
+    of its points; those at ``bold`` (the tolerance) drawn thick: the outline of the areas beyond it."""
     lines = mesh.contour(isosurfaces=levels, scalars="deviation")
     if not lines.n_points:
         return
     p.add_mesh(lines, color="black", line_width=1.2)
+    for level in bold:
+        edge = mesh.contour(isosurfaces=[level], scalars="deviation")
+        if edge.n_points:
+            p.add_mesh(edge, color="black", line_width=4.0)
     pts = lines.points
     vals = lines.point_data["deviation"]
     label_pts, labels = [], []
@@ -149,7 +167,7 @@ def shell_views(path, deviation_mm: np.ndarray, shape: dict, grid):
     mesh = pv.StructuredGrid(R * np.cos(A), s * R * np.sin(A), H)
     mesh.point_data["deviation"] = G.ravel(order="F")
     mesh = mesh.threshold(value=(-1e9, 1e9), scalars="deviation")
-    limit = symmetric_limit(deviation_mm)
+    limit, _ = tolerance_scale(shape["tolerance_mm"])
     p = plotter(shape=(1, 4), size=(WIDTH, 620))
     for k, view_az in enumerate((0, 90, 180, 270)):
         p.subplot(0, k)

@@ -45,6 +45,18 @@ def save(p: pv.Plotter, path, margin: int = 12) -> np.ndarray:
     return img
 
 
+COLOUR_SPAN_TOLERANCES = 2.0  # the deviation and change maps' colour scales run to twice the tolerance
+CONTOURS_PER_TOLERANCE = 2  # their contour lines every half tolerance
+
+
+def tolerance_scale(tolerance_mm: float) -> tuple[float, float]:
+    """The colour limit and the contour interval (mm) of every deviation and change map: twice the tolerance and
+    half of it, fixed by the tolerance alone, so that every map of a tower, at every epoch, has the same scale (a
+    value beyond the limit keeps the end colour; the contour lines go on)."""
+    tolerance_mm = float(tolerance_mm)
+    return COLOUR_SPAN_TOLERANCES * tolerance_mm, tolerance_mm / CONTOURS_PER_TOLERANCE
+
+
 def symmetric_limit(values: np.ndarray) -> float:
     """The colour limit (mm): the next multiple of :data:`CONTOUR_MM` above the largest finite |value|."""
     m = float(np.nanmax(np.abs(values))) if np.isfinite(values).any() else 1.0
