@@ -164,3 +164,22 @@ def test_an_unconverged_shape_fit_is_stated(built, tmp_path):
     assert first < text.index("Largest outward")  # the summary page
     assert text.index("5 The fitted shape", first) < text.rindex(line) < text.index("6 Deviation maps", first)
     assert "calibrate adjustment" not in text
+
+
+def test_every_page_is_a_third_full_and_no_text_overlaps(built, tmp_path):
+    """Every page but the last holds content down to a third of its height at least, and no two words of the
+    text overlap; the two checks catch a near-empty page and overlapping words in a PDF made to have them."""
+    import weasyprint
+
+    from pdfpages import overlapping_words, page_fill
+
+    build, _ = built
+    fill = page_fill(build / "report.pdf")
+    assert all(f >= 1 / 3 for f in fill[:-1]), [(i + 1, round(f, 2)) for i, f in enumerate(fill) if f < 1 / 3]
+    assert overlapping_words(build / "report.pdf") == []
+    bad = tmp_path / "bad.pdf"
+    weasyprint.HTML(string='<p style="position:absolute; top:10mm">overlapping words</p>'
+                           '<p style="position:absolute; top:11mm; left:2mm">overlapping words</p>'
+                           '<p style="page-break-before: always">nearly empty</p><p style="page-break-before: always">'
+                           + "<br>" * 60 + 'last</p>').write_pdf(bad)
+    assert overlapping_words(bad) and page_fill(bad)[1] < 1 / 3

@@ -157,6 +157,15 @@ def test_every_map_of_the_tower_has_one_colour_scale(built):
         assert figures[name]["range"]["colour_limit_mm"] == 2 * tolerance, name
 
 
+def test_every_page_of_the_second_epoch_is_a_third_full(built):
+    from pdfpages import overlapping_words, page_fill
+
+    _, build = built
+    fill = page_fill(build / "report.pdf")
+    assert all(f >= 1 / 3 for f in fill[:-1]), [(i + 1, round(f, 2)) for i, f in enumerate(fill) if f < 1 / 3]
+    assert overlapping_words(build / "report.pdf") == []
+
+
 def _ran(root, build, stages):
     """``make report`` of the later epoch again: the stages of the later epoch that ran (its earlier epoch's make
     runs first, as a step that always runs, and here finds its own build up to date)."""

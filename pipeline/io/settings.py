@@ -62,6 +62,9 @@ class ProjectInfo:
     tower: str = key("", kind="str", doc="tower identifier at the site")
     simulated: bool = key(False, kind="bool", doc="true for a simulated survey (stated on the report)")
     description: str = key("", kind="str", doc="free text: method, conditions, weather, operating state")
+    weather: str = key("", kind="str", doc="the weather during the photography (wind, temperature; on the cover)")
+    sun: str = key("", kind="str", doc="the sun on the shell during the photography (a heated side bends it)")
+    operating_state: str = key("", kind="str", doc="the tower's state: in service, shut down, since when (cover)")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -244,6 +247,8 @@ class FitSettings:
                                                   doc="azimuth 0 as a bearing in the object frame")
     azimuth_sense: str = key("clockwise", kind="str", choices=("clockwise", "anticlockwise"),
                              doc="sense of increasing azimuth, seen from above")
+    north_azimuth_deg: float | None = key(None, kind="float", unit="deg", low=0.0, high=360.0, high_open=True,
+                                          doc="the azimuth (in this convention) of north, drawn on the plan")
     outlier_k: float = key(5.0, kind="float", doc="isolated targets off the shell, excluded from the fit: sigma "
                            "level of the test of a target's deviation against the median of its 8 neighbours' "
                            "(docs/fit.md)", low=2.0, high=100.0)

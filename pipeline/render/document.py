@@ -20,6 +20,7 @@ from .. import __version__
 from ..io.results import Results
 from . import conclusions, large
 
+CONDITIONS = (("weather", "weather"), ("sun", "sun"), ("operating_state", "operating state"))  # [project], cover
 PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "pyvista", "vtk", "jinja2", "weasyprint")
 
 
@@ -121,10 +122,19 @@ def excluded_targets(dev: pd.DataFrame) -> list[dict]:
                 ].to_dict("records")
 
 
+def by_meridian(table: pd.DataFrame) -> pd.DataFrame:
+    """The targets meridian by meridian (azimuth to 0.1 deg, in [0, 360): 359.96 is 0.0, on the meridian at 0),
+    each from the bottom up; the azimuth printed as it is sorted."""
+    azimuth = np.round(table["azimuth_deg"].to_numpy(float), 1) % 360.0
+    out = table.assign(azimuth_deg=azimuth)
+    return out.iloc[np.lexsort((out["height_m"].to_numpy(float), azimuth))].reset_index(drop=True)
+
+
 def listed_targets(results: Results, table: pd.DataFrame) -> dict:
     """The targets the report's Appendix A lists.
 
-    Up to :data:`pipeline.render.large.LARGE_SURVEY_TARGETS` targets: every one, in the fit's order.  Above:
+    Up to :data:`pipeline.render.large.LARGE_SURVEY_TARGETS` targets: every one, meridian by meridian
+    (:func:`by_meridian`).  Above:
     the targets that matter (:func:`pipeline.render.large.targets_that_matter`), most important first, at most
     :data:`pipeline.render.large.TARGETS_LISTED`; the full table is ``targets.csv``.
 
@@ -135,7 +145,7 @@ def listed_targets(results: Results, table: pd.DataFrame) -> dict:
     (one phrase per reason: "178 beyond tolerance") and ``moved_listed`` (whether there is a comparison)
     """
     if not large.is_large(len(table)):
-        return {"large": False, "rows": table.to_dict("records"), "total": len(table), "more": 0,
+        return {"large": False, "rows": by_meridian(table).to_dict("records"), "total": len(table), "more": 0,
                 "threshold": large.LARGE_SURVEY_TARGETS, "limit": len(table), "counts": [], "moved_listed": False}
     dev = results.deviations
     if "exclusion_statistic" in dev:
@@ -223,4 +233,5 @@ def context(results: Results, cfg: dict, figures: list[dict], findings: dict, re
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
         "conclusions": conclusions.section(findings, results.shape),
         "features": large.capped(findings["features"]),
+        "conditions": "; ".join(f"{label}: {cfg['project'][key]}" for key, label in CONDITIONS if cfg["project"][key]),
     }

@@ -117,6 +117,13 @@ def _scale_text(shape: dict, outlined: bool = False, contours: bool = True) -> s
     return scale + (f"; contours every {step:g} mm{bold if outlined else ''}" if contours else "")
 
 
+def _north_text(shape: dict) -> str:
+    """Where north is on the plan, or that the project does not say (``[fit] north_azimuth_deg``)."""
+    north = shape.get("north_azimuth_deg")
+    return ("; north is not given ([fit] north_azimuth_deg)" if north is None else
+            f"; N: north, at azimuth {float(north):.0f} deg")
+
+
 def _dense_targets(n: int, cover: dict) -> str:
     """How a large survey's map shows its targets (for the caption)."""
     return (f"the {_count(n)} targets are not drawn one by one (one per {cover['area_per_target_m2']:.2g} m² of "
@@ -135,8 +142,9 @@ def _network_and_residuals(figs: FigureList, results: Results, observations: pd.
                f"each cell")
     mean = "" if not dense else " (the mean over the cell's targets)"
     figs.add("network.png", "The photogrammetric network",
-             f"Plan view in the tower frame: camera sites (red) with the viewing direction of every plate, {targets} "
-             f"coloured by the number of photographs that measure them{mean}.",
+             f"Plan view in the tower frame, seen from above with azimuth 0 up (as the ring sections): camera sites "
+             f"(red) with the viewing direction of every plate, {targets} coloured by the number of photographs that "
+             f"measure them{mean}{_north_text(results.shape)}.",
              network.network_plan, results.stations, results.points, results.deviations, results.shape, dense)
     on_plates = network.residuals_on_plates(results.residuals, observations)
     busiest = int(on_plates[~on_plates["outlier"]].groupby("station").size().max())

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pyvista as pv
 
-from .frame import azimuth_zero, clockwise, sense_sign
+from .frame import azimuth_zero, clockwise
 from .plotting import WIDTH, plotter, save
 
 
@@ -35,13 +35,12 @@ def network_plan(path, stations: pd.DataFrame, points: pd.DataFrame, dev: pd.Dat
     """
     X0 = np.array([shape["X0"], shape["Y0"], shape["Z0"]])
     n = np.array(shape["axis_direction"])
-    u = azimuth_zero(shape)  # horizontal frame: u towards azimuth 0, w = n x u
+    u = azimuth_zero(shape)  # horizontal frame: u towards azimuth 0, w = n x u (90 deg anticlockwise from above)
     w = np.cross(n, u)
-    s = sense_sign(shape)
 
-    def plan(Q):
+    def plan(Q):  # seen from above, azimuth 0 up (as the ring sections): anticlockwise from up is to the left
         Q = Q - X0
-        return np.column_stack([Q @ u, s * (Q @ w), np.zeros(len(Q))])
+        return np.column_stack([-(Q @ w), Q @ u, np.zeros(len(Q))])
 
     p = plotter(size=(1200, 1200))
     rays = points.set_index("point").loc[dev["point"], "n_rays"].to_numpy()
@@ -68,14 +67,30 @@ def network_plan(path, stations: pd.DataFrame, points: pd.DataFrame, dev: pd.Dat
     sites = np.sort(first)
     p.add_point_labels(C[sites], [f"{stations['station'].iloc[i]} ({int((np.linalg.norm(C - C[i], axis=1) < 1.0).sum())} plates)"
                                   for i in sites], font_size=18, point_size=1, shape_opacity=0.3, always_visible=True)
-    p.add_text(f"azimuth 0 to the right, increasing {'clockwise' if clockwise(shape) else 'anticlockwise'}",
+    p.add_text(f"seen from above; azimuth 0 up, increasing {'clockwise' if clockwise(shape) else 'anticlockwise'}",
                font_size=16, position="upper_left")
-    p.show_bounds(xtitle="towards azimuth 0 (m)", ytitle="towards azimuth 90 (m)", font_size=20, use_2d=True,
-                  location="outer", fmt="%.0f", grid=False)
+    _north(p, C, shape)
+    p.show_bounds(xtitle=f"towards azimuth {90 if clockwise(shape) else 270} (m)", ytitle="towards azimuth 0 (m)",
+                  font_size=20, use_2d=True, location="outer", fmt="%.0f", grid=False)
     p.view_xy()
     p.enable_parallel_projection()
     img = save(p, path)
     return img, {"stations": int(len(stations)), "rays": [int(rays.min()), int(rays.max())]} | extra
+
+
+def _north(p: pv.Plotter, C: np.ndarray, shape: dict):
+    """An arrow to north in the plan's upper right, where ``[fit] north_azimuth_deg`` names it
+    (``fit/shape.json`` ``north_azimuth_deg``)."""
+    north = shape.get("north_azimuth_deg")
+    if north is None:
+        return
+    angle = np.radians(float(north)) * (1.0 if clockwise(shape) else -1.0)  # from up, clockwise on the screen
+    direction = np.array([np.sin(angle), np.cos(angle), 0.0])
+    span = float(np.max(np.ptp(C[:, :2], axis=0)))
+    base = np.array([C[:, 0].max(), C[:, 1].max(), 0.0]) - 0.08 * span * np.array([1.0, 1.0, 0.0])
+    p.add_mesh(pv.Arrow(start=base - 0.04 * span * direction, direction=direction, scale=0.08 * span), color="black")
+    p.add_point_labels(base[None] + 0.06 * span * direction, ["N"], font_size=22, point_size=1, shape_opacity=0.0,
+                       always_visible=True, show_points=False)
 
 
 def _rays_in_cells(p: pv.Plotter, xy: np.ndarray, rays: np.ndarray, bar: dict) -> float:

@@ -89,6 +89,7 @@ def read_inputs(project_dir: Path, build_dir: Path) -> dict:
             "previous_shape": read_json(there.fit.require().shape), "shape": read_json(here.fit.require().shape),
             "previous_deviations": read_parquet(there.fit.deviations), "deviations": read_parquet(here.fit.deviations),
             "previous_history": _history_of(there, previous_settings),
+            "previous_inputs": read_provenance(there.calibrate.points)["inputs"],
             "inputs": read_provenance(here.calibrate.points)["inputs"]}
 
 
@@ -148,6 +149,28 @@ def tilt_change(before: dict | None, after: dict | None, years: float) -> dict:
             "tilt_before_mm_per_m": before["tilt_mm_per_m"], "tilt_after_mm_per_m": after["tilt_mm_per_m"],
             "rate_mm_per_m_per_year": size / years if years > 0 else None,
             "frame": "object X, Y of the control frame (both epochs')"}
+
+
+SIDE_BY_SIDE = ("r", "sigma_r", "c", "sigma_c", "X0", "Y0", "Z0", "sigma0", "points", "tolerance_mm",
+                "points_beyond_tolerance", "deviation_rms_mm")
+
+
+def epoch_record(shape: dict, deviations: pd.DataFrame) -> dict:
+    """What the report sets side by side of two epochs (``compare/summary.json`` ``side_by_side``): the fitted
+    parameters with their sigmas, the counts against the tolerance, the RMS deviation, the lean and the rings'
+    centre offsets and ovalization (from each epoch's ``fit/shape.json``), the rings' heights also above the base
+    (``above_base_from_m``, ``above_base_to_m``; None without the design's throat height)."""
+    tilt = shape.get("axis_tilt") or {}
+    offset = (deviations["height_above_base_m"].astype(float) - deviations["height_m"].astype(float)).median()
+    offset = None if pd.isna(offset) else float(offset)
+    rings = [{k: ring.get(k) for k in ("z_from_m", "z_to_m", "ovalization_mm", "sigma_ovalization_mm",
+                                       "centre_offset_mm", "sigma_centre_offset_mm")}
+             | {"above_base_from_m": None if offset is None else ring["z_from_m"] + offset,
+                "above_base_to_m": None if offset is None else ring["z_to_m"] + offset}
+             for ring in shape.get("rings", [])]
+    return {k: shape.get(k) for k in SIDE_BY_SIDE} | {
+        "lean_mm_per_m": tilt.get("tilt_mm_per_m"), "sigma_lean_mm_per_m": tilt.get("sigma_tilt_mm_per_m"),
+        "lean_azimuth_deg": tilt.get("lean_azimuth_deg"), "rings": rings}
 
 
 def judged_deviation(deviations: pd.DataFrame, points) -> np.ndarray:
@@ -236,6 +259,9 @@ def run(inputs: dict) -> dict:
                         "stay in every sigma, which is then on the safe side)"),
         "time_s": time.perf_counter() - start,
     }
+    summary["previous_inputs"] = inputs["previous_inputs"]  # the earlier epoch's provenance, for the report
+    summary["side_by_side"] = {"previous": epoch_record(inputs["previous_shape"], inputs["previous_deviations"]),
+                               "this": epoch_record(inputs["shape"], inputs["deviations"])}
     summary["tilt_change"] = tilt_change(inputs["previous_shape"].get("axis_tilt"), inputs["shape"].get("axis_tilt"),
                                          years)
     chain = history(inputs["previous_history"], table, (summary["previous_epoch"], summary["epoch"]), years)

@@ -174,6 +174,7 @@ def _shape_record(points: pd.DataFrame, robust: shell_fit.RobustFit, dev: shell_
         "azimuth_sense": "clockwise seen from above" if frame["clockwise"] else "anticlockwise seen from above",
         "azimuth_zero_direction": frame["u"].tolist(),
         "azimuth_clockwise": frame["clockwise"],
+        "north_azimuth_deg": frame.get("north"),
         "deviation_sign": "outward positive; deviation_mm along the fitted surface's normal (exact orthogonal "
                           "distance), radial_deviation_mm horizontal (perpendicular to the axis)",
         "linearisation_max_difference_mm": float(np.max(np.abs(dev.linearised - d)) * 1e3),
@@ -461,7 +462,8 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     confidence = settings.tolerance.confidence
     deviations = _deviation_table(points, X, robust, dev, az, design_radial, design_dev, design_sigma, tol[0],
                                   confidence, design.throat_height, zone, ref.used)
-    shape = _shape_record(points, robust, dev, k, {"u": u, "text": text, "clockwise": clockwise}, tol,
+    shape = _shape_record(points, robust, dev, k, {"u": u, "text": text, "clockwise": clockwise,
+                                                   "north": settings.fit.north_azimuth_deg}, tol,
                           design_dev is not None, ref.gain.cov)
     keep = ~robust.excluded
     radial = Propagation(shell_precision.radial_field(X, params), sigma, ref.gain)
