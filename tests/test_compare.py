@@ -210,3 +210,23 @@ def test_a_small_block_keeps_most_of_its_shape_beside_the_modes(tmp_path, monkey
     assert V.shape == (n, 3, (3 * n - 7) // 4)
     D = sol.shape_cov - np.einsum("nik,njk->nij", V, V)
     assert np.linalg.eigvalsh(D).min() > 0
+
+
+def test_the_datum_check_warns_of_a_broad_movement_a_small_or_a_clustered_datum():
+    """Without change the check warns in at most a few of 50 noise draws (8 sectors at 3 sigma: about 2 %); half
+    the shell moved +60 mm inside the datum, a datum of a third of the targets, or one on half the azimuths are each
+    one warning."""
+    from pipeline.core.epochs.datum_check import datum_check
+
+    rng = np.random.default_rng(5)
+    az = rng.uniform(0, 360, 900)
+    sigma = np.full(900, 10.0)
+    everyone = np.ones(900, bool)
+    false_alarms = sum(bool(datum_check(everyone, az, rng.normal(0, 10, 900), sigma)["warnings"]) for _ in range(50))
+    assert false_alarms <= 5
+    moved = datum_check(everyone, az, rng.normal(0, 10, 900) + 60.0 * (az < 180), sigma)
+    assert any("broad movement" in w for w in moved["warnings"])
+    third = datum_check(rng.uniform(size=900) < 0.33, az, rng.normal(0, 10, 900), sigma)
+    assert any("too small" in w for w in third["warnings"])
+    half = datum_check(az < 180, az, rng.normal(0, 10, 900), sigma)
+    assert any("clustered" in w for w in half["warnings"]) and half["largest_gap_deg"] > 170

@@ -247,7 +247,8 @@ def test_a_movement_zone_from_the_comparison(tower):
                            for c in ("radial", "vertical", "circumferential")})
     summary = {"previous_epoch": "1974-06-14", "epoch": "1979-06-14", "years": 5.0, "n_compared": len(dev),
                "n_significant": int(moved.sum()), "datum_points": int((~moved).sum()), "alpha0": 0.001,
-               "power": 0.8, "tilt_change": None, "targets_new": [], "targets_lost": [],
+               "power": 0.8, "tilt_change": None, "targets_new": [], "targets_lost": [], "previous_inputs": {},
+               "side_by_side": {"previous": {}, "this": {}}, "datum_check": {"warnings": []},
                "global_test": {"statistic": 9.0, "critical_value": 1.2, "alpha": 0.05, "congruent": False}}
     history = pd.DataFrame({"epoch": ["1974-06-14"]})
     out = section_of(dev, shape, tower["neighbours"], tower["local"], Comparison(disp, summary, history))

@@ -72,6 +72,7 @@ def survey_limits(stats: dict, shape: dict, tolerance: dict, local: dict, moveme
                    "is not judged there.")
     changes = stats.get("changes")
     if movement is not None and changes:
+        out += [f"The datum of the comparison may not be stable: {w}." for w in changes["datum_check"]["warnings"]]
         out.append("A movement smaller than the minimal detectable displacement (median "
                    f"{changes['mdd_median_mm']:.0f} mm at {100 * changes['power']:.0f} % power) may be present "
                    "without being found; a rigid shift or tilt of the whole tower and a uniform change of its scale "

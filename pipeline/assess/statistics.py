@@ -160,6 +160,7 @@ def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFra
         "tilt_change": summary["tilt_change"],
         "targets_new": summary["targets_new"], "targets_lost": summary["targets_lost"],
         "side_by_side": summary["side_by_side"], "previous_inputs": summary["previous_inputs"],
+        "datum_check": summary["datum_check"],
         "datum": summary.get("datum", ""),
         "history": _history_rows(history) if history is not None and history["epoch"].nunique() >= 3 else None,
     }

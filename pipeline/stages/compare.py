@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from ..core.epochs import congruence
+from ..core.epochs.datum_check import datum_check
 from ..core.shell import frame as shell_frame
 from ..core.shell import hyperboloid as hb
 from ..errors import PipelineError
@@ -173,6 +174,15 @@ def epoch_record(shape: dict, deviations: pd.DataFrame) -> dict:
         "lean_azimuth_deg": tilt.get("lean_azimuth_deg"), "rings": rings}
 
 
+def _epochs_record(inputs: dict, years: float) -> dict:
+    """The two epochs as the report sets them side by side, the earlier one's provenance, the change of the lean."""
+    return {"previous_inputs": inputs["previous_inputs"],
+            "side_by_side": {"previous": epoch_record(inputs["previous_shape"], inputs["previous_deviations"]),
+                             "this": epoch_record(inputs["shape"], inputs["deviations"])},
+            "tilt_change": tilt_change(inputs["previous_shape"].get("axis_tilt"), inputs["shape"].get("axis_tilt"),
+                                       years)}
+
+
 def judged_deviation(deviations: pd.DataFrame, points) -> np.ndarray:
     """Each of ``points``' deviation in ``deviations`` (mm, one epoch's ``fit/deviations.parquet``) as its tolerance
     is judged: from the design where the epoch has one, else from its best fit; NaN where the epoch has none."""
@@ -259,11 +269,8 @@ def run(inputs: dict) -> dict:
                         "stay in every sigma, which is then on the safe side)"),
         "time_s": time.perf_counter() - start,
     }
-    summary["previous_inputs"] = inputs["previous_inputs"]  # the earlier epoch's provenance, for the report
-    summary["side_by_side"] = {"previous": epoch_record(inputs["previous_shape"], inputs["previous_deviations"]),
-                               "this": epoch_record(inputs["shape"], inputs["deviations"])}
-    summary["tilt_change"] = tilt_change(inputs["previous_shape"].get("axis_tilt"), inputs["shape"].get("axis_tilt"),
-                                         years)
+    summary |= _epochs_record(inputs, years)
+    summary["datum_check"] = datum_check(result.datum, azimuth, dn * 1e3, sigma_n * 1e3)
     chain = history(inputs["previous_history"], table, (summary["previous_epoch"], summary["epoch"]), years)
     summary["history_epochs"] = sorted(chain["epoch"].unique().tolist())
     return {"displacements": table, "summary": summary, "history": chain}
