@@ -152,7 +152,7 @@ def test_captions_name_the_design_only_when_there_is_one():
     for design, dense in ((None, False), (None, True), (design_of(SHAPE), False)):
         data = sections.section_data(dev, SHAPE, design, dense)
         km = sections.meridian_factor(data["meridians"], SHAPE["tolerance_mm"])
-        kr, _ = sections.ring_factor(data["rings"])
+        kr, _ = sections.ring_factor(data["rings"], SHAPE["tolerance_mm"])
         meridian, ring = sections.captions(data["meridians"], data["rings"], km, kr, SHAPE, dense)
         if design is None:
             assert "design" not in (meridian + ring).lower()
@@ -212,3 +212,24 @@ def test_the_report_and_its_dxf(built):  # noqa: F811
         assert figures[name]["range"]["smallest_font_pt"] >= 7.0
     assert "profiles.dxf" in text and "RING_CIRCLE" in text
     assert "design (green, dashed)" in figures["meridians.png"]["caption"]
+
+
+def test_one_meridian_per_section_and_sections_through_the_zones():
+    """A section between two lines of targets (41.2 and 48.7 deg for the 45-deg section) takes the one line nearest
+    it, not both (a zig-zag); a zone of deformation's peak off the fixed sections gets a section of its own; the
+    magnification follows the tolerance, not the data, unless a deviation would leave the panel."""
+    from pipeline.render import profiles
+
+    az = np.repeat([31.0, 41.2, 48.7, 59.0], 5)  # two lines of targets within 5 deg of the 45-deg section
+    line = profiles.one_meridian(az, 45.0)
+    assert len(line) == 5 and set(az[line]) == {48.7}  # the nearer line (3.7 deg off, the other 3.8)
+    shape = {"deformation_zones": [{"peak_azimuth_deg": 250.2}, {"peak_azimuth_deg": 44.0},
+                                   {"peak_azimuth_deg": 252.0}]}
+    assert profiles.feature_azimuths(shape) == [250.0]  # 44 is the 45 section's, 252 the 250 one's
+    dev = synthetic_survey()
+    data = sections.section_data(dev, SHAPE, None, False)
+    small = dev.assign(radial_deviation_mm=dev["radial_deviation_mm"] * 0.1)
+    quiet = sections.section_data(small, SHAPE, None, False)
+    tol = SHAPE["tolerance_mm"]
+    assert sections.meridian_factor(data["meridians"], tol) == sections.meridian_factor(quiet["meridians"], tol)
+    assert sections.ring_factor(data["rings"], tol) == sections.ring_factor(quiet["rings"], tol)

@@ -182,7 +182,7 @@ def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of, dense
     scale, :func:`pipeline.render.sections.section_data`), which the DXF draws too."""
     data = sections.section_data(dev, shape, radius_of, dense)
     k_meridian = sections.meridian_factor(data["meridians"], float(shape["tolerance_mm"]))
-    k_ring, _ = sections.ring_factor(data["rings"])
+    k_ring, _ = sections.ring_factor(data["rings"], float(shape["tolerance_mm"]))
     meridian, ring = sections.captions(data["meridians"], data["rings"], k_meridian, k_ring, shape, dense)
     marked = dev if dense else None
     figs.add("meridians.png", "Meridian profiles", meridian, sections.meridian_figure, data["meridians"], k_meridian,

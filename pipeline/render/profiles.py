@@ -161,6 +161,32 @@ def meridian_slopes(z: np.ndarray, rho: np.ndarray, reference_at: Callable, min_
     return out
 
 
+MERIDIAN_LINE_DEG = 1.5  # the targets of one meridian line: within this of the one nearest the section
+
+
+def one_meridian(azimuth_deg: np.ndarray, az0: float) -> np.ndarray:
+    """The targets of the one meridian nearest ``az0`` (deg): of those within :data:`MERIDIAN_HALF_WIDTH_DEG`, the
+    ones within :data:`MERIDIAN_LINE_DEG` of the nearest (a section between two lines of targets took both, and
+    drew a zig-zag between them)."""
+    apart = angle_apart(azimuth_deg, az0)
+    near = np.flatnonzero(apart < MERIDIAN_HALF_WIDTH_DEG)
+    if not len(near):
+        return near
+    line = azimuth_deg[near[np.argmin(apart[near])]]
+    return near[angle_apart(azimuth_deg[near], line) < MERIDIAN_LINE_DEG]
+
+
+def feature_azimuths(shape: dict, fixed=MERIDIAN_AZIMUTHS_DEG) -> list[float]:
+    """The azimuths of the zones of deformation's peaks (``fit/shape.json``), each one not already within
+    :data:`MERIDIAN_HALF_WIDTH_DEG` of a fixed section or of another: the sections through what was found."""
+    out = []
+    for zone in shape.get("deformation_zones", []):
+        az = float(round(zone["peak_azimuth_deg"])) % 360.0
+        if all(angle_apart(np.array([az]), a)[0] >= MERIDIAN_HALF_WIDTH_DEG for a in (*fixed, *out)):
+            out.append(az)
+    return out
+
+
 def meridian_profiles(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None, dense: bool = False,
                       azimuths=MERIDIAN_AZIMUTHS_DEG) -> list[Meridian]:
     """The report's meridian sections.
@@ -188,7 +214,7 @@ def meridian_profiles(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None
     d_all = dev["radial_deviation_mm"].to_numpy(float)
     out = []
     for az0 in azimuths:
-        near = np.flatnonzero(angle_apart(dev["azimuth_deg"].to_numpy(float), az0) < MERIDIAN_HALF_WIDTH_DEG)
+        near = one_meridian(dev["azimuth_deg"].to_numpy(float), az0)
         near = near[np.argsort(z_all[near], kind="stable")]
         zz, dd = z_all[near], d_all[near]
         rho = shell_radius(shape, zz) + dd / 1e3

@@ -32,13 +32,15 @@ from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
 
 from ..core.shell.design import design_radius  # noqa: E402
-from .profiles import (MERIDIAN_BIN_M, MERIDIAN_HALF_WIDTH_DEG, RING_BIN_DEG, RING_HALF_HEIGHT_M,  # noqa: E402,F401
-                       RING_MIN_TARGETS, RING_SAMPLES, RadiusOf, circle_at, meridian_profiles, ring_sections)
+from .profiles import (MERIDIAN_AZIMUTHS_DEG, MERIDIAN_BIN_M, MERIDIAN_HALF_WIDTH_DEG,  # noqa: E402,F401
+                       RING_BIN_DEG, RING_HALF_HEIGHT_M, RING_MIN_TARGETS, RING_SAMPLES, RadiusOf, circle_at,
+                       feature_azimuths, meridian_profiles, ring_sections)
 
 PRINT_WIDTH_MM = 178.0  # A4 (210 mm) less the page's margins of 16 mm (templates/report.css): a figure's width
 MIN_FONT_PT = 7.5  # the smallest text of a section figure, printed (7 pt at least)
 WIDTH_PX = 1600  # the PNG's width
-ROW_MM = 94.0  # the height of a row of meridian profiles, printed
+ROW_MM = 94.0  # the height of a row of meridian profiles, printed ...
+MERIDIANS_MAX_MM = 225.0  # ... the rows lower when more would not leave room for the caption on the page
 DPI = WIDTH_PX / (PRINT_WIDTH_MM / 25.4)
 FONT = {"font.family": "DejaVu Sans", "font.size": 8.0, "axes.titlesize": 8.5, "axes.labelsize": 8.0,
         "xtick.labelsize": MIN_FONT_PT, "ytick.labelsize": MIN_FONT_PT, "legend.fontsize": 8.0}
@@ -144,12 +146,16 @@ def _mark_handles(dev: pd.DataFrame) -> list:
             for flag, colour, style, label in MARKS[::-1] if flag in dev and dev[flag].to_numpy(bool).any()]
 
 
+SCALE_TOLERANCES = 3.0  # the sections are magnified so that three tolerances draw at full size: one scale per tower
+
+
 def meridian_factor(meridians, tolerance_mm: float) -> float:
-    """The meridians' magnification: the largest of the deviations from the reference and the tolerance
-    draws as about 2 m (:func:`magnification`)."""
+    """The meridians' magnification: :data:`SCALE_TOLERANCES` times the tolerance draws as about 2 m
+    (:func:`magnification`), the same at every epoch of a tower; only a deviation from the reference beyond that
+    enlarges the scale (so that nothing is drawn off the panel)."""
     d = [1e3 * (m.measured_rho_m - m.reference_at(m.measured_z_m)) for m in meridians]
     d += [1e3 * (m.best_fit_m - m.reference_at(m.z_m)) for m in meridians]
-    return magnification(np.r_[np.concatenate(d), tolerance_mm])
+    return magnification(np.r_[np.concatenate(d), SCALE_TOLERANCES * tolerance_mm])
 
 
 def _meridian_panel(ax, m, k: float, dev: pd.DataFrame | None):
@@ -198,7 +204,7 @@ def meridian_figure(path, meridians, k: float, dev: pd.DataFrame | None = None):
     img : (h, w, 3) uint8 ndarray; range : dict (``radius_m`` drawn, fonts)
     """
     rows = int(np.ceil(len(meridians) / 4))
-    fig = figure(ROW_MM * rows + 16.0)
+    fig = figure(min(ROW_MM * rows + 16.0, MERIDIANS_MAX_MM))
     with plt.rc_context(FONT):
         axes = fig.subplots(rows, 4, sharex=True, sharey=True, squeeze=False)
         for ax, m in zip(axes.flat, meridians):
@@ -230,14 +236,15 @@ def meridian_figure(path, meridians, k: float, dev: pd.DataFrame | None = None):
     return img, {"radius_m": [float(lo), float(hi)], "magnification": k, **fonts}
 
 
-def ring_factor(rings) -> tuple[float, float]:
+def ring_factor(rings, tolerance_mm: float) -> tuple[float, float]:
     """The rings' magnification against the ring radius and the polar plots' radial limit (mm).
 
-    The limit is the largest |deviation| drawn (from the ring's circle: the targets, the hyperboloid's and the
-    design's circles) rounded up to 10 mm; the factor the 1-2-5 number at or below ``R_min / (2 limit)`` (the
-    zero line of the smallest ring at least 2 limits from the centre).
+    The limit is :data:`SCALE_TOLERANCES` times the tolerance, the same at every epoch of a tower, or the largest
+    |deviation| drawn (from the ring's circle: the targets, the hyperboloid's and the design's circles) where that
+    is larger (nothing clipped), rounded up to 10 mm; the factor the 1-2-5 number at or below ``R_min / (2
+    limit)`` (the zero line of the smallest ring at least 2 limits from the centre).
     """
-    drawn = [1.0]
+    drawn = [1.0, SCALE_TOLERANCES * float(tolerance_mm)]
     for r in rings:
         if r.circle is None:
             continue
@@ -327,7 +334,7 @@ def ring_figure(path, rings, shape: dict, dev: pd.DataFrame | None = None):
     -------
     img : (h, w, 3) uint8 ndarray; range : dict (targets per ring, magnification, the radial limit, fonts)
     """
-    k, limit = ring_factor(rings)
+    k, limit = ring_factor(rings, float(shape["tolerance_mm"]))
     clockwise = bool(shape["azimuth_clockwise"])
     n_rows = int(np.ceil(len(rings) / 3))
     row_mm = 88.0
@@ -365,8 +372,10 @@ def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, de
     has_design = meridians[0].design_m is not None
     ref = meridians[0].reference
     tol = float(shape["tolerance_mm"])
-    azimuths = ", ".join(f"{m.azimuth_deg:g}" for m in meridians)
-    within = (f"the targets within {MERIDIAN_HALF_WIDTH_DEG:g} deg of the azimuth (red)" if not dense else
+    through = {float(a) for a in feature_azimuths(shape)}
+    azimuths = ", ".join(f"{m.azimuth_deg:g}" + (" (through a zone of deformation)" if m.azimuth_deg in through else "")
+                         for m in meridians)
+    within = (f"the targets of the meridian line nearest the azimuth, within {MERIDIAN_HALF_WIDTH_DEG:g} deg (red)" if not dense else
               f"the median of the radial deviations of the targets within {MERIDIAN_HALF_WIDTH_DEG:g} deg of the "
               f"azimuth in {MERIDIAN_BIN_M:g} m of height (red)")
     marks = ("" if not dense else
@@ -400,5 +409,6 @@ def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, de
 
 def section_data(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None, dense: bool) -> dict:
     """The sections of the report (true scale, :mod:`pipeline.render.profiles`): ``meridians``, ``rings``."""
-    return {"meridians": meridian_profiles(dev, shape, radius_of, dense),
+    azimuths = (*MERIDIAN_AZIMUTHS_DEG, *feature_azimuths(shape))  # the fixed sections and those through the zones
+    return {"meridians": meridian_profiles(dev, shape, radius_of, dense, azimuths),
             "rings": ring_sections(dev, shape, section_heights(dev["height_m"].to_numpy(float)), radius_of, dense)}
