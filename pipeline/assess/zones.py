@@ -28,18 +28,11 @@ import pandas as pd
 
 from ..core.shell import hyperboloid as hb
 from ..core.shell import zones as shell_zones
+from ..core.shell.frame import throat_above_base
 
 LOCAL_QUANTITIES = {"meridian": ("mm", "limit_meridian_mm", "along the meridian gauge", "meridian"),
                     "ring": ("mm", "limit_ring_mm", "along the ring template", "ring"),
                     "slope_change": ("deg", "slope_change_limit_deg", "change of the meridian slope", "slope change")}
-
-
-def _throat_height(dev: pd.DataFrame) -> float | None:
-    """The design throat height above the base (``height_above_base_m - height_m``), None without one."""
-    if "height_above_base_m" not in dev:
-        return None
-    offset = (dev["height_above_base_m"].astype(float) - dev["height_m"].astype(float)).dropna()
-    return float(offset.median()) if len(offset) else None
 
 
 def place_and_size(rec: dict, throat_height: float | None) -> dict:
@@ -92,7 +85,8 @@ def describe_groups(groups: list[np.ndarray], value: np.ndarray, sigma: np.ndarr
     records = shell_zones.zone_records(  # the zones' own description: one shortest arc, one peak, one centre
         members, labels, np.asarray(value, float) / 1e3, np.asarray(sigma, float) / 1e3,
         dev["azimuth_deg"].to_numpy(float), dev["height_m"].to_numpy(float), dev["point"].astype(str).to_numpy())
-    throat = _throat_height(dev)
+    throat = (throat_above_base(dev["height_above_base_m"], dev["height_m"])
+              if "height_above_base_m" in dev else None)
     out = []
     for rec, idx in zip(records, ordered):
         rec = {k: v for k, v in rec.items() if not k.endswith("_mm")} | {

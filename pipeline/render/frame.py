@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.shell import hyperboloid as hb
+from ..core.shell.frame import throat_above_base
 
 
 def clockwise(shape: dict) -> bool:
@@ -33,9 +34,9 @@ def shell_radius(shape: dict, z) -> np.ndarray:
 
 
 def base_offset(table) -> float | None:
-    """The design throat's height above the base (m) from a table with ``height_m`` (from the throat) and
-    ``height_above_base_m`` (a fit's deviations, a comparison's displacements), None without the latter."""
+    """The design throat's height above the base (m) of a table with ``height_m`` (from the throat) and
+    ``height_above_base_m`` (a fit's deviations, a comparison's displacements), None without the latter
+    (:func:`pipeline.core.shell.frame.throat_above_base`)."""
     if "height_above_base_m" not in table:
         return None
-    offset = (table["height_above_base_m"].astype(float) - table["height_m"].astype(float)).dropna()
-    return float(offset.median()) if len(offset) else None
+    return throat_above_base(table["height_above_base_m"].astype(float), table["height_m"].astype(float))

@@ -162,8 +162,7 @@ def epoch_record(shape: dict, deviations: pd.DataFrame) -> dict:
     centre offsets and ovalization (from each epoch's ``fit/shape.json``), the rings' heights also above the base
     (``above_base_from_m``, ``above_base_to_m``; None without the design's throat height)."""
     tilt = shape.get("axis_tilt") or {}
-    offset = (deviations["height_above_base_m"].astype(float) - deviations["height_m"].astype(float)).median()
-    offset = None if pd.isna(offset) else float(offset)
+    offset = shell_frame.throat_above_base(deviations["height_above_base_m"], deviations["height_m"])
     rings = [{k: ring.get(k) for k in ("z_from_m", "z_to_m", "ovalization_mm", "sigma_ovalization_mm",
                                        "centre_offset_mm", "sigma_centre_offset_mm")}
              | {"above_base_from_m": None if offset is None else ring["z_from_m"] + offset,

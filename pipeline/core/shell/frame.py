@@ -93,6 +93,14 @@ def azimuths(X: np.ndarray, centre: np.ndarray, axis: np.ndarray, u: np.ndarray,
     return np.mod(ang, 360.0)
 
 
+def throat_above_base(height_above_base_m, height_m) -> float | None:
+    """The design throat's height above the base (m), from targets' heights above the base and from the throat
+    (the median of their differences), None where no target has a height above the base (no design)."""
+    offset = np.asarray(height_above_base_m, float) - np.asarray(height_m, float)
+    offset = offset[np.isfinite(offset)]
+    return float(np.median(offset)) if len(offset) else None
+
+
 TOWER_COMPONENTS = ("radial", "vertical", "circumferential")
 
 
