@@ -18,16 +18,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from .statistics import judged
+
 NEW_SIGMA = 3.0  # an earlier deviation within this many sigma of zero: the feature was not there
-
-
-def _judged(dev: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, str]:
-    """The deviation the tolerance is judged against, its sigma, and what it is from."""
-    design = dev["design_deviation_mm"].astype(float).to_numpy()
-    if np.isfinite(design).any():
-        sigma = dev["sigma_design_deviation_mm"].astype(float).to_numpy()
-        return design, sigma, "design"
-    return dev["deviation_mm"].to_numpy(float), dev["sigma_deviation_mm"].to_numpy(float), "best fit"
 
 
 def _tolerance_state(dev: pd.DataFrame, members: np.ndarray) -> str:
@@ -79,7 +72,7 @@ def features(dev: pd.DataFrame, deformation: list[dict], movement: list[dict] | 
     "possibly beyond", "within"), and after a comparison ``movement_mm``, ``sigma_movement_mm``,
     ``rate_mm_per_year``, ``sigma_rate_mm_per_year``, ``change``, ``movement_zone``
     """
-    value, sigma, against = _judged(dev)
+    value, sigma, against = judged(dev)
     points = dev["point"].astype(str).to_numpy()
     disp = None if displacements is None else displacements.set_index(displacements["point"].astype(str))
     moving = [z for z in (movement or []) if not z["isolated"]]

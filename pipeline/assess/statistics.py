@@ -13,6 +13,18 @@ THROAT_ZONE_M = 10.0  # the throat zone of the statistics: within this height of
 SECTOR_DEG = 45.0  # the sectors of the statistics, centred on azimuth 0, 45, ...
 
 
+def judged(dev: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, str]:
+    """The deviation the tolerance applies to, its sigma, and what it is from: from the design where the table has
+    one (``design_deviation_mm``, ``sigma_design_deviation_mm``: the scale and datum in it), else from the best
+    fit. ``dev``: a fit's deviations, or any rows of them."""
+    design = dev["design_deviation_mm"].astype(float).to_numpy()
+    if np.isfinite(design).any():
+        sigma = (dev["sigma_design_deviation_mm"].astype(float).to_numpy() if "sigma_design_deviation_mm" in dev
+                 else dev["sigma_deviation_mm"].to_numpy(float))
+        return design, sigma, "design"
+    return dev["deviation_mm"].to_numpy(float), dev["sigma_deviation_mm"].to_numpy(float), "best fit"
+
+
 def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
     """The summary numbers, from the stage outputs (the report prints these and nothing else).
 
@@ -25,10 +37,11 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
     used = dev[~dev["excluded"]]
     d = used["deviation_mm"].to_numpy()
     design = dev["design_deviation_mm"].astype(float)
-    has_design = bool(design.notna().any())
-    judged = design if has_design else dev["deviation_mm"].astype(float)  # what the tolerance applies to
-    i_out = int(np.argmax(judged.where(~dev["excluded"], -np.inf).fillna(-np.inf)))
-    i_in = int(np.argmin(judged.where(~dev["excluded"], np.inf).fillna(np.inf)))
+    value, value_sigma, against = judged(dev)  # what the tolerance applies to
+    has_design = against == "design"
+    excluded = dev["excluded"].to_numpy(bool)
+    i_out = int(np.argmax(np.where(excluded | ~np.isfinite(value), -np.inf, value)))
+    i_in = int(np.argmin(np.where(excluded | ~np.isfinite(value), np.inf, value)))
     b_out = int(np.argmax(dev["deviation_mm"].where(~dev["excluded"], -np.inf)))
     b_in = int(np.argmin(dev["deviation_mm"].where(~dev["excluded"], np.inf)))
     beyond = int(dev["exceeds_tolerance"].sum())
@@ -36,9 +49,7 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
     tol = float(shape["tolerance_mm"])
     sigma_rms = float(np.sqrt(np.mean(used["sigma_deviation_mm"] ** 2)))
     # the accuracy goal concerns the deviation the tolerance is judged against: from the design where there is one
-    judged = (used["sigma_design_deviation_mm"].astype(float) if has_design and "sigma_design_deviation_mm" in used
-              else used["sigma_deviation_mm"])
-    sigma_judged = float(np.sqrt(np.nanmean(judged.to_numpy(float) ** 2)))
+    sigma_judged = float(np.sqrt(np.nanmean(value_sigma[~excluded] ** 2)))
     accuracy_goal = 0.2 * tol
     stats = {
         "largest_outward": _target(dev.iloc[i_out], has_design), "largest_inward": _target(dev.iloc[i_in], has_design),

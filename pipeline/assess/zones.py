@@ -29,6 +29,7 @@ import pandas as pd
 from ..core.shell import hyperboloid as hb
 from ..core.shell import zones as shell_zones
 from ..core.shell.frame import throat_above_base
+from .statistics import judged
 
 LOCAL_QUANTITIES = {"meridian": ("mm", "limit_meridian_mm", "along the meridian gauge", "meridian"),
                     "ring": ("mm", "limit_ring_mm", "along the ring template", "ring"),
@@ -153,11 +154,7 @@ def tolerance_zones(dev: pd.DataFrame, shape: dict, neighbours: np.ndarray) -> d
     :func:`describe_groups` with ``status``, ``above``, ``possibly``, ``deformation_zones``), ``resolved`` and
     the counts of targets.
     """
-    design = dev["design_deviation_mm"].astype(float).to_numpy()
-    judged_design = bool(np.isfinite(design).any())
-    value = design if judged_design else dev["deviation_mm"].to_numpy(float)
-    sigma = (dev["sigma_design_deviation_mm"].astype(float).to_numpy()
-             if judged_design and "sigma_design_deviation_mm" in dev else dev["sigma_deviation_mm"].to_numpy(float))
+    value, sigma, _ = judged(dev)
     tol, k = float(shape["tolerance_mm"]), float(shape.get("tolerance_k") or 1.6448536269514722)
     used = ~dev["excluded"].to_numpy(bool)
     resolved = _resolves(sigma[used], k, tol)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..assess.statistics import judged
 from ..core.epochs import congruence
 from ..core.epochs.datum_check import datum_check
 from ..core.shell import frame as shell_frame
@@ -185,9 +186,7 @@ def _epochs_record(inputs: dict, years: float) -> dict:
 def judged_deviation(deviations: pd.DataFrame, points) -> np.ndarray:
     """Each of ``points``' deviation in ``deviations`` (mm, one epoch's ``fit/deviations.parquet``) as its tolerance
     is judged: from the design where the epoch has one, else from its best fit; NaN where the epoch has none."""
-    rows = deviations.set_index("point").reindex(points)
-    design = rows["design_deviation_mm"].astype(float)
-    return (design if design.notna().any() else rows["deviation_mm"].astype(float)).to_numpy(float)
+    return judged(deviations.set_index("point").reindex(points))[0]
 
 
 def _years(epoch: str, previous: str) -> float:
