@@ -303,3 +303,66 @@ def test_given_gauges_and_limit_and_the_fallback_thickness(tmp_path):
     assert "D/600" in block["gauge_meridian_source"]
     assert block["gauge_ring_m"] == 7.5 and "local_ring_gauge_m" in block["gauge_ring_source"]
     assert block["limit_meridian_mm"] == block["limit_ring_mm"] == 30.0 and block["limit_source"] == "client spec 7.3"
+
+
+def _gauged_truth(shape_of, az0, z0, rho0, lengths, along):
+    """Eq. L.1 (m) and L.2 (rad) laid on the continuous field ``shape_of(az, z)`` at (az0, z0) with each gauge:
+    the ends at -+ l/2 of meridian arc (``along="meridian"``) or ring arc at radius ``rho0``."""
+    zz = np.linspace(z0 - 40.0, z0 + 40.0, 8001)
+    s = sl.meridian_arc(zz, R, C) - sl.meridian_arc(np.array([z0]), R, C)[0]
+    chord, slope = [], []
+    for length in lengths:
+        h = length / 2
+        if along == "meridian":
+            ends = [shape_of(np.array([az0]), np.interp([u], s, zz), ) for u in (-h, h)]
+        else:
+            ends = [shape_of(np.array([az0 + np.degrees(u / rho0)]), np.array([z0])) for u in (-h, h)]
+        lo, hi = float(ends[0][0]), float(ends[1][0])
+        mid = float(shape_of(np.array([az0]), np.array([z0]))[0])
+        chord.append(mid - (lo + hi) / 2)
+        slope.append(np.arctan((hi - mid) / h) - np.arctan((mid - lo) / h))
+    return np.array(chord), np.array(slope)
+
+
+def test_a_wide_bulge_cannot_pass_a_short_gauge():
+    """A bulge of 195 mm and 8 m Gaussian radius (cet-iasi-1985's grown bulge) on cet-iasi's targets, 3 mm noise:
+    the standard meridian gauge (7.48 m) sees 20 mm of it and a slope change of 0.6 deg, under the 0.86 deg limit
+    (1.5 %); the gauges scaled to the feature reach its flanks, where the slope change is 1.2 deg, above the limit
+    by many sigmas.  At every gauge, over 100 seeds, the values' errors against the gauge laid on the continuous
+    bulge over their propagated sigmas have an RMS of 1 within 0.2 and a mean within 0.5 (the polyline between
+    targets)."""
+    az, z, rho = grid_targets()
+    centre = int(np.flatnonzero((az == 100.0) & (np.abs(z - z[12]) < 1e-9))[0])
+    shape_of = lambda a, h: dent(a, h, R * np.sqrt(1 + (h / C) ** 2), 0.195, 8.0, az[centre], z[centre])  # noqa
+    truth = shape_of(az, z)
+    noise = 0.003
+    members = np.flatnonzero(truth > 3 * noise)
+    loc = local_of(az, z, truth, np.full(len(az), noise))
+    limit = np.radians(np.degrees(np.arctan(0.015)))
+    errors, slopes = [], []
+    for seed in range(100):
+        d = truth + np.random.default_rng(seed).normal(0, noise, len(az))
+        g = sl.feature_gauges(az, z, d, np.ones(len(az), bool), R, C, centre, members, GAUGE_M, GAUGE_R,
+                              loc.meridian_key, loc.ring_key, independent_variance(np.full(len(az), noise)))
+        m_true, s_true = _gauged_truth(shape_of, az[centre], z[centre], rho[centre], g.meridian_length_m, "meridian")
+        r_true, _ = _gauged_truth(shape_of, az[centre], z[centre], rho[centre], g.ring_length_m, "ring")
+        errors.append(np.concatenate([(g.meridian - m_true) / g.sigma_meridian, (g.ring - r_true) / g.sigma_ring,
+                                      (g.slope_change - s_true) / g.sigma_slope_change]))
+        slopes.append(g.slope_change)
+    errors, slopes = np.array(errors), np.array(slopes)
+    assert np.all(np.isfinite(errors))
+    assert g.meridian_length_m[0] == pytest.approx(GAUGE_M) and g.meridian_length_m[-1] > 4 * GAUGE_M
+    assert abs(s_true[0]) < limit < np.max(np.abs(s_true))  # the truth: passes the standard gauge, not the feature's
+    assert np.mean(np.abs(slopes[:, 0]) - 1.645 * g.sigma_slope_change[0] > limit) < 0.05  # seldom above there
+    worst = int(np.argmax(np.abs(s_true)))
+    assert np.mean(np.abs(slopes[:, worst]) - 1.645 * g.sigma_slope_change[worst] > limit) > 0.99
+    assert np.sqrt(np.mean(errors ** 2)) == pytest.approx(1.0, abs=0.2)
+    assert abs(np.mean(errors)) < 0.5
+
+
+def test_a_feature_no_wider_than_the_gauge_is_gauged_once():
+    """A feature inside the standard gauge: one gauge, the standard one."""
+    assert list(sl.gauge_lengths(7.48, 5.0)) == [7.48]
+    lengths = sl.gauge_lengths(7.48, 30.0)
+    assert len(lengths) == sl.FEATURE_GAUGE_STEPS and lengths[0] == pytest.approx(7.48)
+    assert lengths[-1] == pytest.approx(30.0)

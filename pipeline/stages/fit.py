@@ -56,6 +56,12 @@ RING_BANDS = 12  # height bands of the ring-by-ring circle fits
 # a fitted throat radius this share off the design's is a wrong scale or design, not a deformation (towers in
 # service deviate by centimetres on radii of 25-60 m)
 DESIGN_RADIUS_SHARE = 0.1
+FEATURE_GAUGE_RULE = (
+    "each zone of deformation gauged at its peak target (its largest deviation from the best fit) with gauges from "
+    "the standard one up to its own span along the meridian and the ring (both ends beyond its farthest target "
+    "plus one target spacing; a ring template at most 45 % of the ring), in 8 geometric steps: the chord limits "
+    "scale with the gauge as EN 1993-1-6's dimple tolerance (U_0 times the gauge), the slope change's is the same "
+    "at every gauge")
 LOCAL_RULE = {
     "method": "deviation from the best-fit surface minus the chord between the deviations at the two ends of a "
               "gauge centred on the target (eq. L.1): a straight gauge along the fitted meridian, a circular "
@@ -279,10 +285,42 @@ def _local_largest(names, az, z, value, sigma, throat_height, scale: float) -> l
             for i in shell_local.largest(value, sigma)]
 
 
+def _feature_gauges(loc: shell_local.LocalImperfections, robust: shell_fit.RobustFit, ref: shell_reference.Reference,
+                    az: np.ndarray, block: dict, zone: np.ndarray, zones: list[dict], names: np.ndarray) -> list[dict]:
+    """shape.json ``local.features``: each zone of deformation gauged at its peak target with gauges from the
+    standard one to its own span (:func:`pipeline.core.shell.local.feature_gauges`); the chord limits scale with
+    the gauge as EN 1993-1-6's (``U_0 l_g``), the slope change's does not."""
+    params = robust.fit.params
+    lookup = {str(n): i for i, n in enumerate(names)}
+    out = []
+    for record in zones:
+        centre = lookup[str(record["peak_point"])]
+        g = shell_local.feature_gauges(az, robust.z, robust.d, ~robust.excluded, params[3], params[4], centre,
+                                       np.flatnonzero(zone == record["zone"]), block["gauge_meridian_m"],
+                                       block["gauge_ring_m"], loc.meridian_key, loc.ring_key,
+                                       ref.propagation.variances)
+        listed = lambda a, scale=1e3: [None if not np.isfinite(v) else float(v * scale) for v in a]  # noqa: E731
+        out.append({
+            "zone": int(record["zone"]), "peak_point": str(record["peak_point"]),
+            "meridian": {"gauge_m": listed(g.meridian_length_m, 1.0), "value_mm": listed(g.meridian),
+                         "sigma_mm": listed(g.sigma_meridian),
+                         "limit_mm": listed(g.meridian_length_m / block["gauge_meridian_m"]
+                                            * block["limit_meridian_mm"], 1.0)},
+            "ring": {"gauge_m": listed(g.ring_length_m, 1.0), "value_mm": listed(g.ring),
+                     "sigma_mm": listed(g.sigma_ring),
+                     "limit_mm": listed(g.ring_length_m / block["gauge_ring_m"] * block["limit_ring_mm"], 1.0)},
+            "slope_change": {"gauge_m": listed(g.meridian_length_m, 1.0),
+                             "value_deg": listed(g.slope_change, 180 / np.pi),
+                             "sigma_deg": listed(g.sigma_slope_change, 180 / np.pi),
+                             "limit_deg": [block["slope_change_limit_deg"]] * len(g.meridian_length_m)}})
+    return out
+
+
 def _local(points: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_reference.Reference, sigma: TargetCovariance,
-           az: np.ndarray, settings, throat_height) -> tuple[pd.DataFrame, dict]:
+           az: np.ndarray, settings, throat_height, zone: np.ndarray, zones: list[dict]) -> tuple[pd.DataFrame, dict]:
     """fit/local.parquet (one row per target) and shape.json ``local`` (:mod:`pipeline.core.shell.local`), the
-    sigmas with the targets' shared errors."""
+    sigmas with the targets' shared errors; ``local.features``: the zones of deformation ``zones`` (each target's
+    ``zone``) gauged to their size (:func:`_feature_gauges`)."""
     params = robust.fit.params
     block = _local_gauges(settings, params, robust.z)
     loc = shell_local.local_imperfections(az, robust.z, robust.d, ~robust.excluded, params[3], params[4],
@@ -313,6 +351,8 @@ def _local(points: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_referen
     for entry in listed["slope_change"]:
         entry["percent"] = float(100 * np.tan(np.radians(entry["value"])))
     block |= {"confidence": confidence, "k": k, "counts": counts, "largest": listed,
+              "features": _feature_gauges(loc, robust, ref, az, dict(block), zone, zones, names),
+              "feature_rule": FEATURE_GAUGE_RULE,
               "units": "meridian, ring: mm, outward positive (a dent is negative); slope_change: deg",
               "rule": LOCAL_RULE}
     return pd.DataFrame(columns), block
@@ -485,7 +525,7 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
     shape["design"] = ({"shape": design.shape, "placement": "design throat on the reference's throat centre X0, "
                         "design axis on its axis (the best fit outside the zones of deformation)"}
                        if design_dev is not None else None)
-    local, shape["local"] = _local(points, robust, ref, sigma, az, settings, design.throat_height)
+    local, shape["local"] = _local(points, robust, ref, sigma, az, settings, design.throat_height, zone, zones)
     _warn_unconverged(robust, dev)
     if ref.broke_down:
         log.warning("fit: the zones of deformation cover more than %.0f %% of the shell: the reference is the fit "

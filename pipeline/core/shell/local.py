@@ -349,3 +349,115 @@ def largest(values: np.ndarray, sigmas: np.ndarray, count: int = LISTED) -> np.n
         size = np.abs(values[ok])
     order = np.lexsort((sigmas[ok], -size))
     return ok[order[:count]]
+
+
+FEATURE_GAUGE_STEPS = 8  # gauge lengths tried per feature, geometric from the standard gauge to the feature's span
+RING_SHARE_MAX = 0.45  # the longest ring template tried on a feature, of the ring (half the ring gauges nothing)
+
+
+@dataclass(frozen=True)
+class FeatureGauge:
+    """One feature's local imperfection over gauges from the standard one up to its own span, at its peak target.
+
+    Attributes
+    ----------
+    meridian_length_m, ring_length_m : (k,) ndarrays, m, the gauges tried along the meridian and the ring
+    meridian, sigma_meridian : (k,) ndarrays, m, eq. L.1 along the meridian with each gauge (NaN: not determinable)
+    slope_change, sigma_slope_change : (k,) ndarrays, rad, eq. L.2 with each meridian gauge
+    ring, sigma_ring : (k,) ndarrays, m, eq. L.1 along the ring with each ring gauge
+    """
+
+    meridian_length_m: np.ndarray
+    meridian: np.ndarray
+    sigma_meridian: np.ndarray
+    slope_change: np.ndarray
+    sigma_slope_change: np.ndarray
+    ring_length_m: np.ndarray
+    ring: np.ndarray
+    sigma_ring: np.ndarray
+
+
+def gauge_lengths(standard_m: float, span_m: float, steps: int = FEATURE_GAUGE_STEPS) -> np.ndarray:
+    """Gauges from ``standard_m`` up to ``span_m`` (geometric, ``steps`` of them; the standard alone where the
+    feature is no longer than it), m."""
+    if not span_m > standard_m:
+        return np.array([float(standard_m)])
+    return np.geomspace(float(standard_m), float(span_m), steps)
+
+
+def _line_span(u_line: np.ndarray, u_members: np.ndarray, u_centre: float) -> float:
+    """The gauge that reaches past a feature on both sides of its peak along one line: twice the farthest member's
+    distance from the peak plus twice the line's median target spacing (both ends on the shell beyond the
+    feature), in the units of ``u``."""
+    spacing = float(np.median(np.diff(np.sort(u_line)))) if len(u_line) > 1 else 0.0
+    return 2.0 * float(np.max(np.abs(u_members - u_centre), initial=0.0)) + 2.0 * spacing
+
+
+def _at_centre(key, u, metres_per_unit, usable, centre, halves, line, period, d):
+    """Eq. L.1 and L.2 at target ``centre`` with each half-gauge of ``halves`` (units of ``u``), along the line of
+    ``centre`` only.  Returns idx (k, 5) into the targets, the chord weights (k, 5), the slope change (k,) and
+    its weights (k, 5) (zero rows where not determinable)."""
+    on = np.flatnonzero(key == key[centre])
+    at = int(np.flatnonzero(on == centre)[0])
+    idx, chord, slope, slope_w = [], [], [], []
+    for half in halves:
+        g = gauge_along_lines(np.zeros(len(on), int), u[on], np.full(len(on), half), metres_per_unit[on],
+                              usable[on], line, period)
+        value, w, _ = slope_weights(g, d[on])
+        idx.append(on[g.idx[at]])
+        chord.append(g.chord_weights()[at])
+        slope.append(value[at])
+        slope_w.append(w[at])
+    return np.array(idx), np.array(chord), np.array(slope), np.array(slope_w)
+
+
+def feature_gauges(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.ndarray, usable: np.ndarray, r: float,
+                   c: float, centre: int, members: np.ndarray, meridian_gauge_m: float, ring_gauge_m: float,
+                   meridian_key: np.ndarray, ring_key: np.ndarray, variance_of) -> FeatureGauge:
+    """A feature's local imperfection measured with gauges scaled to it (``docs/fit.md``, "Local imperfections").
+
+    The standard gauge (EN 1993-1-6's ``l_gx``, 7.5 m on cet-iasi) sees only the middle of a feature much wider
+    than itself: a bulge of 195 mm and 8 m Gaussian radius rises 20 mm over it and passes.  Here the gauge is
+    centred on the feature's peak target (``centre``) and lengthened, in :data:`FEATURE_GAUGE_STEPS` geometric
+    steps, from the standard gauge to the feature's span along that line (:func:`_line_span`: both ends beyond
+    its farthest target, on the shell around it); eq. L.1 along the meridian and the ring and eq. L.2 along the
+    meridian at each length, with their sigmas as in :func:`local_imperfections`.
+
+    Parameters
+    ----------
+    azimuth_deg, height_m, d_m, usable, r, c, variance_of : as :func:`local_imperfections`
+    centre : int, the feature's peak target
+    members : int ndarray, the feature's targets
+    meridian_gauge_m, ring_gauge_m : float, m, the standard gauges (the shortest tried)
+    meridian_key, ring_key : (n,) int ndarrays, the lines (:attr:`LocalImperfections.meridian_key`, ``ring_key``)
+
+    Returns
+    -------
+    FeatureGauge
+    """
+    az, z = np.asarray(azimuth_deg, float), np.asarray(height_m, float)
+    d, usable = np.asarray(d_m, float), np.asarray(usable, bool)
+    members = np.asarray(members, int)
+    s = meridian_arc(z, r, c)
+    line = meridian_key == meridian_key[centre]
+    span = _line_span(s[line & usable], s[members[line[members]]], s[centre])
+    merid_lengths = gauge_lengths(meridian_gauge_m, span)
+    m_idx, m_w, slope, s_w = _at_centre(meridian_key, s, np.ones(len(d)), usable, centre, merid_lengths / 2,
+                                         "meridian", None, d)
+    rho = hb.radius_at(z, r, c)
+    metres_per_deg = np.radians(1.0) * rho
+    around = (az - az[centre] + 180.0) % 360.0 - 180.0  # deg from the peak along the ring, in [-180, 180)
+    line = ring_key == ring_key[centre]
+    span_deg = _line_span(around[line & usable], around[members[line[members]]], 0.0)
+    longest = RING_SHARE_MAX * 2 * np.pi * rho[centre]  # a template shorter than half the ring (REASONS["short"])
+    ring_lengths = gauge_lengths(ring_gauge_m, min(span_deg * metres_per_deg[centre], longest))
+    r_idx, r_w, _, _ = _at_centre(ring_key, az, metres_per_deg, usable, centre,
+                                  ring_lengths / 2 / metres_per_deg[centre], "ring", 360.0, d)
+    mv, ms = propagate(m_idx, m_w, d, variance_of)
+    _, ss = propagate(m_idx, s_w, d, variance_of)
+    rv, rs = propagate(r_idx, r_w, d, variance_of)
+    m_ok, r_ok, s_ok = m_w.any(axis=1), r_w.any(axis=1), np.isfinite(slope)
+    nan = lambda v, ok: np.where(ok, v, np.nan)  # noqa: E731
+    return FeatureGauge(meridian_length_m=merid_lengths, meridian=nan(mv, m_ok), sigma_meridian=nan(ms, m_ok),
+                        slope_change=slope, sigma_slope_change=nan(ss, s_ok), ring_length_m=ring_lengths,
+                        ring=nan(rv, r_ok), sigma_ring=nan(rs, r_ok))
