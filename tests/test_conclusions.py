@@ -147,7 +147,7 @@ def tower(tmp_path_factory):
 def section_of(dev, shape, neighbours, local, comparison=None):
     """The assess stage's findings on a fit, and the conclusions section printing them."""
     found = assessment.assess(dev, shape, CALIBRATE, {}, SETTINGS, "1979-06-14", neighbours, local, comparison)
-    return conclusions.section(found, shape)
+    return conclusions.section(found, shape, document.section_numbers(comparison is not None))
 
 
 CALIBRATE = {"sigma0": 1.0, "iterations": 1, "rms_residual_um": 1.0, "redundancy": 100, "observations": 200,
@@ -292,9 +292,9 @@ def test_the_summary_verdict_agrees_with_the_conclusions(report):
     ctx = _context(build)
     conc = ctx["conclusions"]
     headline = conc["recommendation"]["headline"]
-    summary = text[:text.rindex("2 The survey and the network")]
-    section = text[text.rindex("7 Conclusions"):text.rindex("8 Method")]
-    assert f"{headline} (section 7)" in summary and headline in section
+    summary = text[:text.rindex("2 The fitted shape")]
+    section = text[text.rindex("4 Conclusions"):text.rindex("5 Method")]
+    assert f"{headline} (section 4)" in summary and headline in section
     # counts: the zones hold exactly the flagged targets of targets.csv and shape.json
     table = pd.read_csv(build / "targets.csv", dtype={"point": str})
     shape = json.loads((build / "fit" / "shape.json").read_text())

@@ -21,6 +21,45 @@ import pandas as pd
 from .statistics import judged
 
 NEW_SIGMA = 3.0  # an earlier deviation within this many sigma of zero: the feature was not there
+SCALED = (("meridian", "mm", "along the meridian"), ("ring", "mm", "along the ring"),
+          ("slope_change", "deg", "change of the meridian slope"))  # the local criteria at a feature's own size
+
+
+def at_its_size(gauged: dict | None, k: float) -> dict:
+    """A zone of deformation's local imperfection at its own size (``fit/shape.json`` ``local.features``, one
+    entry): per criterion the gauge where the value is most clearly above its limit (the largest
+    ``(|value| - k sigma) / limit``) when above at one, else the gauge where it comes closest (the largest
+    ``(|value| + k sigma) / limit``: possibly above where that exceeds 1), and the worst of the three.
+
+    Returns
+    -------
+    dict: ``status`` ("above", "possibly above", "within", "not determinable"), and where determinable
+    ``criterion``, ``words``, ``unit``, ``gauge_m``, ``value``, ``sigma``, ``limit``; ``criteria`` (each
+    criterion's record, the same keys)
+    """
+    if not gauged:
+        return {"status": "not determinable", "criteria": []}
+    criteria = []
+    for name, unit, words in SCALED:
+        block = gauged[name]
+        value = np.array([np.nan if v is None else v for v in block[f"value_{unit}"]], float)
+        sigma = np.array([np.nan if v is None else v for v in block[f"sigma_{unit}"]], float)
+        limit = np.array(block[f"limit_{unit}"], float)
+        ok = np.isfinite(value) & np.isfinite(sigma)
+        if not ok.any():
+            continue
+        low = np.where(ok, (np.abs(value) - k * sigma) / limit, -np.inf)  # above where > 1
+        high = np.where(ok, (np.abs(value) + k * sigma) / limit, -np.inf)  # possibly above where > 1
+        i = int(np.argmax(low)) if low.max() > 1 else int(np.argmax(high))
+        status = "above" if low[i] > 1 else "possibly above" if high[i] > 1 else "within"
+        criteria.append({"criterion": name, "words": words, "unit": unit, "gauge_m": float(block["gauge_m"][i]),
+                         "value": float(value[i]), "sigma": float(sigma[i]), "limit": float(limit[i]),
+                         "standard_gauge_m": float(block["gauge_m"][0]), "status": status})
+    if not criteria:
+        return {"status": "not determinable", "criteria": []}
+    order = {"above": 0, "possibly above": 1, "within": 2}
+    worst = min(criteria, key=lambda c: (order[c["status"]], -abs(c["value"]) / c["limit"]))
+    return worst | {"criteria": criteria}
 
 
 def _tolerance_state(dev: pd.DataFrame, members: np.ndarray) -> str:
@@ -54,7 +93,7 @@ def _change(rec: dict, overlap: dict | None, disp: pd.DataFrame, peak: str) -> d
 
 
 def features(dev: pd.DataFrame, deformation: list[dict], movement: list[dict] | None,
-             displacements: pd.DataFrame | None) -> list[dict]:
+             displacements: pd.DataFrame | None, local: dict | None = None) -> list[dict]:
     """One record per feature (module docstring), the largest judged peak first.
 
     Parameters
@@ -63,13 +102,15 @@ def features(dev: pd.DataFrame, deformation: list[dict], movement: list[dict] | 
     deformation : the zones of deformation (:func:`pipeline.assess.zones.deformation_concerns`, with ``members``)
     movement : the zones of significant movement (:func:`pipeline.assess.zones.movement_zones`), or None
     displacements : DataFrame, ``compare/displacements.parquet``, or None
+    local : dict, ``fit/shape.json`` ``local`` (its ``features``: each zone gauged at its own size), or None
 
     Returns
     -------
     list of dict: ``id``, ``kind``, ``place``, ``extent`` (and their short forms ``azimuth_text``,
     ``above_base_text``, ``throat_text``, ``extent_m_text``), ``targets``, ``peak_point``, ``peak_mm`` and
     ``sigma_peak_mm`` (as judged), ``judged_against``, ``best_fit_peak_mm``, ``tolerance`` ("beyond",
-    "possibly beyond", "within"), and after a comparison ``movement_mm``, ``sigma_movement_mm``,
+    "possibly beyond", "within"), ``local`` (a zone of deformation's local imperfection at its own size,
+    :func:`at_its_size`), and after a comparison ``movement_mm``, ``sigma_movement_mm``,
     ``rate_mm_per_year``, ``sigma_rate_mm_per_year``, ``change``, ``movement_zone``
     """
     value, sigma, against = judged(dev)
@@ -78,6 +119,8 @@ def features(dev: pd.DataFrame, deformation: list[dict], movement: list[dict] | 
     moving = [z for z in (movement or []) if not z["isolated"]]
     covered = set()
     out = []
+    gauged = {int(g["zone"]): g for g in (local or {}).get("features", [])}
+    k = float((local or {}).get("k", 1.645))
     for zone in deformation:
         members = zone["members"]
         at = members[np.nanargmax(np.abs(np.where(np.isfinite(value[members]), value[members], 0.0)))]
@@ -85,7 +128,8 @@ def features(dev: pd.DataFrame, deformation: list[dict], movement: list[dict] | 
                "targets": int(zone["targets"]), "peak_point": str(points[at]), "peak_mm": float(value[at]),
                "sigma_peak_mm": float(sigma[at]), "judged_against": against,
                "best_fit_peak_mm": float(zone["peak_deviation_mm"]), "peak_value": float(value[at]),
-               "tolerance": _tolerance_state(dev, members)}
+               "tolerance": _tolerance_state(dev, members),
+               "local": at_its_size(gauged.get(int(zone["zone"])), k)}
         if disp is not None:
             shared = [(len(np.intersect1d(members, m["members"])), m) for m in moving]
             best = max(shared, key=lambda t: t[0], default=(0, None))

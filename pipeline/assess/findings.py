@@ -69,9 +69,14 @@ def assess(dev: pd.DataFrame, shape: dict, calibrate: dict, triangulate: dict, i
     deformation = zones.deformation_concerns(shape, dev)
     movement = (zones.movement_zones(comparison.displacements, comparison.summary, dev, shape, neighbours)
                 if comparison is not None else None)
+    shell_features = features.features(dev, deformation, movement["zones"] if movement else None,
+                                       comparison.displacements if comparison is not None else None,
+                                       shape.get("local"))
+    at_size = [f["local"]["status"] for f in shell_features if "local" in f]
     count = lambda found, certain: sum(1 for z in found if z["certain"] == certain)  # noqa: E731
     counts = {"beyond": count(tolerance["zones"], True), "possibly": count(tolerance["zones"], False),
               "local_above": count(loc["zones"], True), "local_possibly": count(loc["zones"], False),
+              "features_above": at_size.count("above"), "features_possibly": at_size.count("possibly above"),
               "isolated": sum(1 for g in shape.get("tolerance_groups_not_zones", []) if g["targets"] == 1),
               "moved": sum(1 for z in movement["zones"] if not z["isolated"]) if movement else 0,
               "moved_isolated": sum(1 for z in movement["zones"] if z["isolated"]) if movement else 0,
@@ -87,8 +92,6 @@ def assess(dev: pd.DataFrame, shape: dict, calibrate: dict, triangulate: dict, i
     points = dev["point"].astype(str).to_numpy()
     found = {"tolerance": tolerance["zones"], "local": loc["zones"], "deformation": deformation,
              "movement": movement["zones"] if movement else None}
-    shell_features = features.features(dev, deformation, movement["zones"] if movement else None,
-                                       comparison.displacements if comparison is not None else None)
     return {
         "verdict": recommendation["headline"], "level": recommendation["level"], "features": shell_features,
         "tolerance_verdict": stats["verdict"], "recommendation": recommendation, "counts": counts,

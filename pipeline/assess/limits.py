@@ -7,17 +7,27 @@ from __future__ import annotations
 from .rules import count_of
 from .zones import LOCAL_QUANTITIES, limit_text
 
-def _local_limits(block: dict | None, local: dict, n_targets: int) -> list[str]:
+def _level_text(rec: dict) -> str:
+    """A detection level (:func:`pipeline.assess.statistics.detection_levels`) and what it means for its limit."""
+    fmt = "%.2f" if rec["unit"] == "deg" else "%.0f"
+    value = lambda v: f"{fmt % v} {rec['unit']}"  # noqa: E731
+    return (f"resolved to ±{value(rec['level'])} at a target (the detection level): a value is shown within the "
+            f"{value(rec['limit'])} limit below {value(rec['within_below'])} and beyond it only from "
+            f"{value(rec['beyond_from'])}")
+
+
+def _local_limits(block: dict | None, local: dict, n_targets: int, detection: dict) -> list[str]:
     """The sentences on the local limits the survey does not resolve and the targets without a local value."""
     if not local["available"]:
         return ["The local imperfections are not in this build (fit/local.parquet is missing): run the fit stage "
                 "again; the local limits are not judged."]
     out = []
     for name, count in local["undecided"].items():
-        unit, limit_key, words, _ = LOCAL_QUANTITIES[name]
-        out.append(f"Possibly above the local limit {words} ({limit_text(block[limit_key], unit)}) but in no zone: "
-                   f"{count_of(count, 'target')} with a value within 3 sigma of zero, which the survey tells neither "
-                   "from zero nor from the limit; only a more precise survey can.")
+        words = LOCAL_QUANTITIES[name][2]
+        level = f" is {_level_text(detection[name])}" if name in detection else ""
+        out.append(f"The local imperfection {words}{level}; {count_of(count, 'target')} between, in no zone, with "
+                   "values within 3 sigma of zero, are not findings (a single value in that band is the noise's as "
+                   "often as the shell's); only a more precise survey can decide them.")
     for name, count in local["unresolved"].items():
         unit, limit_key, words, _ = LOCAL_QUANTITIES[name]
         n = block["counts"][name]
@@ -48,27 +58,30 @@ def survey_limits(stats: dict, shape: dict, tolerance: dict, local: dict, moveme
                    f"of 20 % of the tolerance ({stats['accuracy_goal_mm']:.1f} mm; survey practice after "
                    f"DIN 18710): a target within ±{k:.2f} sigma of the {tol:.0f} mm tolerance is shown neither within "
                    f"nor beyond it; {tolerance['possibly']} targets are so (possibly beyond).")
+    detection = {rec["criterion"]: rec for rec in stats.get("detection", [])}
     if tolerance["resolved"] and tolerance["undecided"]:
         n = tolerance["undecided"]
-        out.append(f"Possibly beyond the tolerance but in no zone: {count_of(n, 'target')}: alone (isolated, to be "
+        level = f"The deviation is {_level_text(detection['tolerance'])}. " if "tolerance" in detection else ""
+        out.append(f"{level}Between, in no zone: {count_of(n, 'target')}, alone (isolated: listed above, to be "
                    "checked), in a group whose mean is within 3 sigma with the errors its targets share (a pattern of "
-                   "the network's errors), or with a deviation within 3 sigma of zero, which the survey tells neither "
-                   "from zero nor from the tolerance (fit/shape.json tolerance_groups_not_zones).")
+                   "the network's errors), or with a deviation within 3 sigma of zero; the others are not findings "
+                   "(fit/shape.json tolerance_groups_not_zones).")
     if not tolerance["resolved"]:
         out.append(f"The tolerance is not resolved: {k:.2f} times the median deviation sigma "
                    f"({tolerance['sigma_median']:.1f} mm) exceeds it; the {tolerance['possibly']} targets possibly "
                    "beyond are not listed as zones, and the survey cannot check the tolerance.")
-    out += _local_limits(shape.get("local"), local, int(shape.get("points", 0)) or int(stats.get("targets", 0)))
+    out += _local_limits(shape.get("local"), local, int(shape.get("points", 0)) or int(stats.get("targets", 0)),
+                         detection)
     excluded = len(shape.get("points_excluded", []))
     if excluded:
         beyond = tolerance["excluded_beyond"]
         of_them = f", {beyond} of them beyond the tolerance" if beyond else ""
-        out.append(f"{count_of(excluded, 'target')} excluded from the fit as isolated (off the shell; section 5) "
+        out.append(f"{count_of(excluded, 'target')} excluded from the fit as isolated (off the shell; see the fitted shape) "
                    f"{'is' if excluded == 1 else 'are'} in no zone{of_them}: "
                    "a platform, a surviving blunder, or a defect narrower than the target spacing, which one target "
                    "cannot tell apart; to be looked at.")
     if not_determinable:
-        out.append(f"{count_of(not_determinable, 'target')} not determinable (no coordinates; section 3): the shell "
+        out.append(f"{count_of(not_determinable, 'target')} not determinable (no coordinates; listed with the adjustment quality): the shell "
                    "is not judged there.")
     changes = stats.get("changes")
     if movement is not None and changes:

@@ -33,11 +33,13 @@ def _years(years: float) -> str:
 
 def _headline(findings: dict, date: str) -> str:
     """The one line of the summary page and of the conclusions."""
-    above = findings["local_above"]
+    above, sized = findings["local_above"], findings.get("features_above", 0)
     fe = [count_of(findings["beyond"], "zone") + " beyond the tolerance" if findings["beyond"] else "",
-          f"{count_of(above, 'local imperfection')} above {'its' if above == 1 else 'their'} limit" if above else ""]
-    fe = " and ".join(s for s in fe if s)
-    possibly = findings["possibly"] + findings["local_possibly"]
+          f"{count_of(above, 'local imperfection')} above {'its' if above == 1 else 'their'} limit" if above else "",
+          f"{count_of(sized, 'feature')} above a local limit at {'its' if sized == 1 else 'their'} own size"
+          if sized else ""]
+    fe = ", ".join(s for s in fe if s)
+    possibly = findings["possibly"] + findings["local_possibly"] + findings.get("features_possibly", 0)
     moved = findings["moved"] or findings["changed_as_a_whole"]
     if fe:
         return (f"Zones of concern: {fe}. The settings imply an FE re-check of the shell with the measured "
@@ -63,7 +65,8 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
     Parameters
     ----------
     findings : dict of counts of zones: ``beyond`` (tolerance), ``possibly`` (possibly beyond, the limit
-        resolved), ``local_above``, ``local_possibly``, ``isolated`` (targets possibly beyond alone), ``moved``
+        resolved), ``local_above``, ``local_possibly``, ``features_above`` and ``features_possibly`` (zones of
+        deformation above, possibly above a local limit at their own size), ``isolated`` (targets possibly beyond alone), ``moved``
         (zones of significant movement of two or more targets), ``moved_isolated`` (targets that moved alone),
         ``changed_as_a_whole`` (the global test found a change no target shows), ``previous_epoch`` (None
         without a comparison)
@@ -77,9 +80,9 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
     precedence), ``concern`` (bool), ``actions`` (sentences, every rule that applies), ``headline`` and
     ``next_survey`` (``date``, ``interval_years``, ``reason``, ``source``)
     """
-    fe = findings["beyond"] + findings["local_above"] > 0
-    closer = (findings["possibly"] + findings["local_possibly"] + findings.get("isolated", 0)
-              + findings.get("moved_isolated", 0)) > 0
+    fe = findings["beyond"] + findings["local_above"] + findings.get("features_above", 0) > 0
+    possibly = findings["possibly"] + findings["local_possibly"] + findings.get("features_possibly", 0)
+    closer = (possibly + findings.get("isolated", 0) + findings.get("moved_isolated", 0)) > 0
     moved = findings["moved"] > 0 or bool(findings["changed_as_a_whole"])
     concern = fe or closer or moved
     years = float(intervals["concern_years"] if concern else intervals["regular_years"])
@@ -88,7 +91,7 @@ def recommend(findings: dict, intervals: dict, epoch: str) -> dict:
     if fe:
         actions.append("An FE re-check of the shell with the measured imperfection field (the zones beyond a limit "
                        f"above, in their place and size). Deliverables: {DELIVERABLES}.")
-    if findings["possibly"] + findings["local_possibly"]:
+    if possibly:
         actions.append("A closer survey of the zones only possibly beyond a limit, more precise than this one (a "
                        "deviation sigma well below the margin to the limit), before a decision on them.")
     if findings.get("isolated", 0):

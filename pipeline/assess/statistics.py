@@ -72,9 +72,47 @@ def summary_stats(dev: pd.DataFrame, shape: dict, cal: dict) -> dict:
         "observations_rejected": cal["observations_rejected"], "points": cal["points"], "stations": cal["stations"],
         "point_sigma_mean_mm": cal["point_sigma_mean_mm"], "point_sigma_max_mm": cal["point_sigma_max_mm"],
     }
+    stats["detection"] = detection_levels(dev, shape)
     stats["by_zone"] = by_zone(used["height_m"].to_numpy(), d)
     stats["by_sector"] = by_sector(dev)
     return stats
+
+
+def detection_levels(dev: pd.DataFrame, shape: dict) -> list[dict]:
+    """What this survey can resolve, one record per criterion: its detection level at one target, ``k`` times the
+    median sigma of the value judged (``k`` of the tolerance's confidence, 1.645 at 95 %), and what follows for a
+    limit: a target's value is shown within it below ``limit - level`` and beyond (above) it only from
+    ``limit + level``; ``undecided`` targets lie between (the "possibly" flags, which the report does not list:
+    a value at one target in that band is not a finding, only a zone is).
+
+    Returns
+    -------
+    list of dict: ``criterion`` ("tolerance", "meridian", "ring", "slope_change"), ``words``, ``unit``, ``limit``,
+    ``level``, ``within_below``, ``beyond_from``, ``undecided``, ``resolves`` (``level < limit``)
+    """
+    k = float(shape.get("tolerance_k") or 1.645)
+    value, sigma, against = judged(dev)
+    on = ~dev["excluded"].to_numpy(bool) & np.isfinite(sigma)
+    tol = float(shape["tolerance_mm"])
+    out = [{"criterion": "tolerance", "words": f"deviation from the {against}", "unit": "mm", "limit": tol,
+            "level": k * float(np.median(sigma[on])) if on.any() else float("nan"),
+            "undecided": int(dev["possibly_beyond_tolerance"].sum()) if "possibly_beyond_tolerance" in dev else 0}]
+    local = shape.get("local") or {}
+    for name, words, unit, limit_key in (("meridian", "local imperfection along the meridian gauge", "mm",
+                                          "limit_meridian_mm"),
+                                         ("ring", "local imperfection along the ring template", "mm", "limit_ring_mm"),
+                                         ("slope_change", "change of the meridian slope", "deg",
+                                          "slope_change_limit_deg")):
+        counts = local.get("counts", {}).get(name)
+        if not counts or counts.get("sigma_median") is None:
+            continue
+        out.append({"criterion": name, "words": words, "unit": unit, "limit": float(local[limit_key]),
+                    "level": float(local.get("k", k)) * float(counts["sigma_median"]),
+                    "undecided": int(counts["possibly_above_limit"])})
+    for rec in out:
+        rec |= {"within_below": max(rec["limit"] - rec["level"], 0.0), "beyond_from": rec["limit"] + rec["level"],
+                "resolves": bool(rec["level"] < rec["limit"])}
+    return out
 
 
 def _target(row: pd.Series, from_design: bool) -> dict:
@@ -93,12 +131,13 @@ def _verdict(beyond: int, possibly: int, targets: int, tol: float, has_design: b
     """The summary's one-line verdict against the tolerance ``tol`` (mm), beyond at the ``confidence``."""
     against = "design" if has_design else "best-fit surface"
     at = f" at {100 * confidence:.0f} % confidence" if confidence else ""
-    maybe = f"; {possibly} possibly beyond (the tolerance within their uncertainty)" if possibly else ""
+    maybe = f"; {possibly} within the detection level of it (neither shown within nor beyond)" if possibly else ""
     if beyond == 0 and possibly == 0:
         return f"within tolerance: every target is within {tol:.0f} mm of the {against}{at}"
     if beyond == 0:
-        return (f"no target shown beyond the {tol:.0f} mm tolerance{at}, but {possibly} of {targets} possibly "
-                f"beyond (the tolerance within their uncertainty): see the maps")
+        return (f"no target shown beyond the {tol:.0f} mm tolerance{at}; {possibly} of {targets} within the "
+                f"detection level of it (neither shown within nor beyond): the features and isolated targets among "
+                f"them are listed, the others are not findings")
     return (f"{beyond} of {targets} targets ({100.0 * beyond / targets:.1f} %) are beyond the {tol:.0f} mm "
             f"tolerance{at}{maybe}: see the maps")
 
