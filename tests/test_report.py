@@ -64,10 +64,15 @@ def test_summary_figures_equal_the_stage_outputs(built):
     assert f"{cal['K1']:.3e}" in text and f"{cal['sigma_K1']:.1e}" in text
     assert f"{cal['redundancy']}" in text
     possibly = int(dev["possibly_beyond_tolerance"].sum())
-    verdict = "beyond the" if beyond else ("possibly beyond" if possibly else "within tolerance")
+    verdict = "beyond the" if beyond else ("within the detection level" if possibly else "within tolerance")
     assert verdict in text
     # beyond and possibly beyond with the deviation's uncertainty: the summary, shape.json and targets.csv agree
-    assert f"{possibly} possibly beyond" in text and "at 95 % confidence" in text
+    assert f"{possibly} within the detection level of it" in text and "at 95 % confidence" in text
+    # what the survey resolves, stated once: k times the median sigma of the deviation the tolerance applies to
+    level = shape["tolerance_k"] * np.median(used["sigma_design_deviation_mm"])
+    tol = shape["tolerance_mm"]
+    assert (f"deviation from the design ±{level:.0f} mm against {tol:.0f} mm (within below {tol - level:.0f}, "
+            f"beyond from {tol + level:.0f})") in text
     assert shape["points_beyond_tolerance"] == beyond and shape["points_possibly_beyond_tolerance"] == possibly
     table = pd.read_csv(build / "targets.csv")
     assert int(table["beyond_tolerance"].sum()) == beyond and int(table["possibly_beyond_tolerance"].sum()) == possibly
@@ -79,9 +84,13 @@ def test_summary_figures_equal_the_stage_outputs(built):
     assert sum(z["targets"] for z in stats["by_sector"]) == len(used)
     assert sum(z["targets"] for z in stats["by_zone"].values()) == len(used)
     assert "Deviations by sector" in text
-    for section in ("Summary for the engineer", "Adjustment quality", "Camera calibration", "The fitted shape",
-                    "Deviation maps and sections", "Method", "Appendix A: all targets", "Appendix B: provenance"):
-        assert section in text
+    # the engineer's sections first, the survey's adjustment and calibration in appendices, in this order
+    sections = ("1 Summary for the engineer", "2 The fitted shape", "3 Deviation maps and sections",
+                "3.1 Local imperfections", "4 Conclusions", "5 Method", "Glossary", "Appendix A: all targets",
+                "Appendix B: the survey and the network", "Appendix C: adjustment quality",
+                "Appendix D: camera calibration", "Appendix E: provenance")
+    body = text[text.index("Figure 1:"):]  # after the contents
+    assert [body.index(name) for name in sections] == sorted(body.index(name) for name in sections)
     assert "page 3 of" in text  # page numbers
     assert all(f"Figure {k}" in text for k in range(1, 9))
     # every target is in the appendix table
@@ -151,7 +160,8 @@ def test_an_unconverged_calibration_is_stated(built, tmp_path):
     assert text.count(line) == 2  # on the summary page and in the adjustment quality
     first = text.index(line)
     assert first < text.index("Largest outward")  # the summary page
-    assert text.index("3 Adjustment quality", first) < text.rindex(line) < text.index("4 Camera calibration", first)
+    quality = text.index("Appendix C: adjustment quality", first)
+    assert quality < text.rindex(line) < text.index("Appendix D: camera calibration", first)
     assert "shape fit (Gauss-Helmert" not in text and "triangulate adjustment" not in text
 
 
@@ -162,7 +172,7 @@ def test_an_unconverged_shape_fit_is_stated(built, tmp_path):
     assert text.count(line) == 2  # on the summary page and in the fitted shape
     first = text.index(line)
     assert first < text.index("Largest outward")  # the summary page
-    assert text.index("5 The fitted shape", first) < text.rindex(line) < text.index("6 Deviation maps", first)
+    assert text.index("2 The fitted shape", first) < text.rindex(line) < text.index("3 Deviation maps", first)
     assert "calibrate adjustment" not in text
 
 

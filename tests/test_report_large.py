@@ -99,7 +99,7 @@ def large_report(fitted, tmp_path_factory):
 def _appendix(text):
     """The text of Appendix A (after the contents' line of the same name) up to Appendix B."""
     start = text.rindex("Appendix A: the targets that matter")
-    return text[start:text.index("Appendix B: provenance", start)]
+    return text[start:text.index("Appendix B: the survey and the network", start)]
 
 
 def _expected_order(build, excluded):
@@ -123,7 +123,7 @@ def test_only_the_targets_that_matter_are_listed(large_report):
     assert f"and {len(order) - LISTED} more, all in targets.csv" in appendix
     assert f"the first {LISTED} of the {len(order)} are listed" in appendix
     # the summary says that this is the large-survey form
-    assert "Appendix A lists the targets that matter" in text[:text.rindex("2 The survey and the network")]
+    assert "Appendix A lists the targets that matter" in text[:text.rindex("2 The fitted shape")]
 
 
 def test_targets_csv_still_has_every_target(large_report):
@@ -149,13 +149,13 @@ def test_every_list_is_capped(large_report):
     assert len(zones) > ITEMS
     assert f"and {len(zones) - ITEMS} more, all in fit/shape.json" in text
     assert f"and {len(NOT_DETERMINABLE) - ITEMS} more, all in calibrate/summary.json" in text
-    section3 = text[text.rindex("3 Adjustment quality"):text.rindex("4 Camera calibration")]
+    section3 = text[text.rindex("Appendix C: adjustment quality"):text.rindex("Appendix D: camera calibration")]
     assert "ND0" in section3 and "ND1" not in section3 and "ND2" not in section3
     assert f"and {EXCLUDED - ITEMS} more, all in targets.csv (excluded_from_fit)" in text
-    section5 = text[text.rindex("5 The fitted shape"):text.rindex("6 Deviation maps")]
+    section5 = text[text.rindex("2 The fitted shape"):text.rindex("3 Deviation maps")]
     assert excluded[0] in section5 and not any(p in section5 for p in excluded[1:])  # largest statistic first
-    summary = text[:text.rindex("2 The survey and the network")]
-    assert f"{excluded[0]} and {EXCLUDED - NAMES} more (reasons in section 5)" in summary
+    summary = text[:text.rindex("2 The fitted shape")]
+    assert f"{excluded[0]} and {EXCLUDED - NAMES} more (reasons in section 2)" in summary
 
 
 def test_the_figures_draw_a_field(large_report):

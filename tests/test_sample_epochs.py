@@ -89,12 +89,12 @@ def test_the_report_states_the_test_and_the_verdict(built):
     stats = json.loads((build / "assess" / "findings.json").read_text())["statistics"]["changes"]
     summary = json.loads((build / "compare" / "summary.json").read_text())
     g = summary["global_test"]
-    assert "7 Changes since 1979-06-14" in text
+    assert "4 Changes since 1979-06-14" in text
     assert f"T = {g['statistic']:.3f} against {g['critical_value']:.3f}" in text
     assert not g["congruent"] and "not congruent:" in text
     verdict = stats["verdict"]
     assert (verdict[:1].upper() + verdict[1:]) in text
-    assert text.count(verdict[1:]) >= 2  # on the summary page and in section 7
+    assert text.count(verdict[1:]) >= 2  # on the summary page and in section 4
     assert f"{summary['n_significant']} of {summary['n_compared']} targets" in text
 
 
@@ -202,3 +202,30 @@ def test_the_earlier_epochs_date_and_the_monitoring_table_are_prerequisites(buil
         assert "Significant movement since" not in pdf_text(build / "report.pdf")
     finally:
         later.write_text(toml)
+
+
+def test_the_grown_bulge_cannot_pass_a_short_gauge(built):
+    """The 195 mm bulge of 8 m (Gaussian) radius: on the standard meridian gauge its slope change is under the
+    1.5 % limit (the truth: 2 atan(A (1 - exp(-h^2 / 2 s^2)) / h) at h = l/2 gives 0.62 deg against 0.86), so the
+    per-target criteria pass it; gauged at its own size the zone over it is above the limit, as the truth is
+    there (at the gauge the report names)."""
+    root, build = built
+    spec = json.loads((root / "surveys" / "cet-iasi-1985" / "truth" / "truth.json").read_text())["spec"]
+    bulge = next(b for b in spec["deformation"]["bulges"] if b["amplitude_mm"] > 150)
+    findings = json.loads((build / "assess" / "findings.json").read_text())
+    shape = json.loads((build / "fit" / "shape.json").read_text())
+    feature = next(f for f in findings["features"] if f["id"].startswith("Z") and f["peak_mm"] > 150)
+    local = feature["local"]
+    assert local["status"] == "above" and local["criterion"] == "slope_change", local
+
+    def truth_deg(gauge_m):
+        h, a, s = gauge_m / 2, bulge["amplitude_mm"] / 1e3, bulge["radius"]
+        return np.degrees(2 * np.arctan(a * (1 - np.exp(-h ** 2 / (2 * s ** 2))) / h))
+
+    limit = shape["local"]["slope_change_limit_deg"]
+    assert truth_deg(shape["local"]["gauge_meridian_m"]) < limit < truth_deg(local["gauge_m"])
+    gauged = next(g for g in shape["local"]["features"] if g["peak_point"] == feature["peak_point"]
+                  or int(g["zone"]) == int(feature["id"][1:]))["slope_change"]
+    standard = abs(gauged["value_deg"][0]) - shape["local"]["k"] * gauged["sigma_deg"][0]
+    assert standard < limit  # not shown above on the standard gauge
+    assert "at its own size" in pdf_text(build / "report.pdf")

@@ -33,7 +33,7 @@ def _isolated_text(shape: dict) -> str:
             "tolerance_groups_not_zones).")
 
 
-def _categories(shape: dict, findings: dict) -> list[dict]:
+def _categories(shape: dict, findings: dict, sec: dict) -> list[dict]:
     """The four lists of zones of concern with their introductions (the template prints them in turn)."""
     tolerance, local, movement, zones = (findings[k] for k in ("tolerance", "local", "movement", "zones"))
     tol, k, against = tolerance["limit"], tolerance["k"], shape.get("tolerance_against", "design")
@@ -46,12 +46,12 @@ def _categories(shape: dict, findings: dict) -> list[dict]:
                      "lies in." + _isolated_text(shape),
                      zones["tolerance"], f"No zone beyond the {tol:.0f} mm tolerance, nor possibly beyond it."),
            _category("local", "Local imperfections above or possibly above their limit",
-                     "Above the local limit or possibly above (section 6.1; the value beyond 3 sigma), in zones as "
+                     f"Above the local limit or possibly above (section {sec['local']}; the value beyond 3 sigma), in zones as "
                      "above, per gauge.",
                      zones["local"], "No local imperfection above its limit, nor possibly above with a value beyond "
                      "3 sigma (see below)." if local["available"] else "Not computed in this build."),
            _category("deformation", "Zones of deformation",
-                     "The zones of section 5 (neighbouring targets beyond 2 sigma from the best fit less its global "
+                     f"The zones of section {sec['shape']} (neighbouring targets beyond 2 sigma from the best fit less its global "
                      "form, 3 or more of them beyond 3 sigma, their mean beyond 3 of its sigma with the errors they "
                      "share): departures beyond the noise, left out of the reference surface, acted on only where a "
                      "limit is exceeded (above); peak / limit against the tolerance.",
@@ -61,17 +61,19 @@ def _categories(shape: dict, findings: dict) -> list[dict]:
             if movement["changed_as_a_whole"] else ""
         out.append(_category("movement", f"Significant movement since {movement['previous_epoch']}",
                              f"Moved significantly since {movement['previous_epoch']} (the per-target test of section "
-                             "7), in zones as above; peak: the displacement along the normal (mm), with its rate.",
+                             f"{sec.get('changes', '')}), in zones as above; peak: the displacement along the normal (mm), with its rate.",
                              zones["movement"],
                              "No target moved significantly." + whole))
     return out
 
 
-def section(findings: dict, shape: dict) -> dict:
+def section(findings: dict, shape: dict, sec: dict) -> dict:
     """What the conclusions section prints: ``recommendation``, ``intervals``, ``rules``, ``limits`` (what the
     survey cannot decide) and ``in_no_zone`` of ``findings``, and ``categories`` (the lists of zones of concern,
-    capped, with their introductions); ``shape`` is ``fit/shape.json`` (the tolerance's reference, the isolated
-    targets)."""
+    capped, with their introductions), ``isolated`` (the isolated targets to check, named, for the summary page);
+    ``shape`` is ``fit/shape.json`` (the tolerance's reference, the isolated
+    targets), ``sec`` the report's section numbers (:func:`pipeline.render.document.section_numbers`)."""
     return {"recommendation": findings["recommendation"], "intervals": findings["intervals"],
             "rules": findings["rules"], "limits": findings["cannot_decide"], "in_no_zone": findings["in_no_zone"],
-            "findings": findings["counts"], "categories": _categories(shape, findings)}
+            "findings": findings["counts"], "categories": _categories(shape, findings, sec),
+            "isolated": _isolated_text(shape).strip()}

@@ -189,6 +189,16 @@ def processed_at() -> dt.datetime:
     return dt.datetime.fromtimestamp(int(epoch), dt.timezone.utc) if epoch else dt.datetime.now(dt.timezone.utc)
 
 
+def section_numbers(compared: bool) -> dict[str, str]:
+    """The report's numbering, decided once (the template and the conclusions' sentences print it): the engineer's
+    sections first (``compared``: a changes section after the maps), the survey's own adjustment and calibration
+    in appendices after the targets, the provenance last."""
+    engineer = ["summary", "shape", "maps", *(["changes"] if compared else []), "conclusions", "method"]
+    numbers = {name: str(i) for i, name in enumerate(engineer, 1)} | {"local": "3.1"}
+    appendices = ("targets", "survey", "quality", "calibration", "provenance")
+    return numbers | {name: f"Appendix {letter}" for name, letter in zip(appendices, "ABCDE")}
+
+
 def context(results: Results, cfg: dict, figures: list[dict], findings: dict, render_dir: Path) -> dict:
     """Everything the template prints.
 
@@ -231,7 +241,8 @@ def context(results: Results, cfg: dict, figures: list[dict], findings: dict, re
                              if "changes" in stats else 0),
         "changes_targets": _targets_not_compared(stats.get("changes")),
         "correlation": np.array(cal["correlation"]), "shape_correlation": np.array(results.shape["correlation"]),
-        "conclusions": conclusions.section(findings, results.shape),
+        "sections": section_numbers(results.comparison is not None),
+        "conclusions": conclusions.section(findings, results.shape, section_numbers(results.comparison is not None)),
         "features": large.capped(findings["features"]),
         "conditions": "; ".join(f"{label}: {cfg['project'][key]}" for key, label in CONDITIONS if cfg["project"][key]),
     }

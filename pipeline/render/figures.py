@@ -67,13 +67,8 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
     grid = used_grid(dev, "deviation_mm")
     cover = coverage(dev, grid, results.shape) if dense else None
     drawn = grid if not dense else smoothed(grid, results.shape)  # the field the maps show
+    # numbered in the order the report shows them: the shell's first, the survey's (its appendices) last
     _best_fit_map(figs, dev, results.shape, drawn, cover)
-    _network_and_residuals(figs, results, observations, dense)
-    figs.add("histograms.png", "Distributions",
-             "Left: normalised residuals of the accepted image points (sqrt of the test statistic over sigma0) with "
-             "the expected chi distribution with 2 degrees of freedom (red). Right: deviations from the best fit with "
-             "the normal curve of their RMS sigma (black): wider means real deformation beyond the noise.",
-             histograms.histograms, results.residuals, dev)
     if dev["design_deviation_mm"].astype(float).notna().any():
         _design_map(figs, dev, results.shape, design, dense)
     figs.add("shell_views.png", "The shell coloured by its deviation",
@@ -86,6 +81,12 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
         local.add_figures(figs, local_table, results.shape, dense, base_offset(dev))
     if results.comparison is not None:
         _changes(figs, results.comparison, results.shape, dense)
+    _network_and_residuals(figs, results, observations, dense)
+    figs.add("histograms.png", "Distributions",
+             "Left: normalised residuals of the accepted image points (sqrt of the test statistic over sigma0) with "
+             "the expected chi distribution with 2 degrees of freedom (red). Right: deviations from the best fit with "
+             "the normal curve of their RMS sigma (black): wider means real deformation beyond the noise.",
+             histograms.histograms, results.residuals, dev)
     return {"figures": figs.records, "large_survey": {"large": dense, "threshold": large.LARGE_SURVEY_TARGETS},
             "time_s": time.perf_counter() - start, "grid": grid_table(grid), "sections": section_data}
 
@@ -183,11 +184,12 @@ def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of, dense
     data = sections.section_data(dev, shape, radius_of, dense)
     k_meridian = sections.meridian_factor(data["meridians"], float(shape["tolerance_mm"]))
     k_ring, _ = sections.ring_factor(data["rings"], float(shape["tolerance_mm"]))
-    meridian, ring = sections.captions(data["meridians"], data["rings"], k_meridian, k_ring, shape, dense)
+    offset = base_offset(dev)  # heights labelled above the base where the design gives the throat's height
+    meridian, ring = sections.captions(data["meridians"], data["rings"], k_meridian, k_ring, shape, dense, offset)
     marked = dev if dense else None
     figs.add("meridians.png", "Meridian profiles", meridian, sections.meridian_figure, data["meridians"], k_meridian,
-             marked)
-    figs.add("rings.png", "Ring sections", ring, sections.ring_figure, data["rings"], shape, marked)
+             marked, offset)
+    figs.add("rings.png", "Ring sections", ring, sections.ring_figure, data["rings"], shape, marked, offset)
     return data
 
 

@@ -4,8 +4,8 @@ draw the targets as a field, and the caps of every per-item list of the PDF.
 At or below :data:`LARGE_SURVEY_TARGETS` targets the report has the full per-target table (Appendix A) and
 the figures draw every target as a mark.  Above it (a digital survey of some 100 000 targets) Appendix A
 lists only the targets that matter (:func:`targets_that_matter`: beyond or possibly beyond tolerance,
-moved significantly, excluded from the fit; the targets not determinable are listed in section 3), at
-most :data:`TARGETS_LISTED` of them, most important first, and says that the full table is
+moved significantly, excluded from the fit; the targets not determinable are listed with the adjustment
+quality, Appendix C), at most :data:`TARGETS_LISTED` of them, most important first, and says that the full table is
 ``targets.csv``; the figures draw the field, a gridded density or binned profiles instead of one mark per
 target, and keep the targets that matter as marks.  Every other per-item list of the PDF (rejected
 observations, targets not determinable, zones of deformation, targets excluded, significant movements)

@@ -30,6 +30,7 @@ import pandas as pd  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
+from matplotlib.ticker import FuncFormatter, MultipleLocator  # noqa: E402
 
 from ..core.shell.design import design_radius  # noqa: E402
 from .profiles import (MERIDIAN_AZIMUTHS_DEG, MERIDIAN_BIN_M, MERIDIAN_HALF_WIDTH_DEG,  # noqa: E402,F401
@@ -188,7 +189,17 @@ def _meridian_panel(ax, m, k: float, dev: pd.DataFrame | None):
     ax.grid(True, lw=0.4, color="#dddddd")
 
 
-def meridian_figure(path, meridians, k: float, dev: pd.DataFrame | None = None):
+def height_axis(ax, base_offset: float | None, step_m: float = 10.0):
+    """Label a height axis (drawn in m from the throat) above the base where ``base_offset`` (the throat's height
+    above the base, m) is known, with round ticks every ``step_m`` there; else from the throat."""
+    if base_offset is None:
+        return "height from the throat (m)"
+    ax.yaxis.set_major_locator(MultipleLocator(step_m, offset=(-float(base_offset)) % step_m))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v + float(base_offset):.0f}"))
+    return "height above the base (m)"
+
+
+def meridian_figure(path, meridians, k: float, dev: pd.DataFrame | None = None, base_offset: float | None = None):
     """The meridian profiles, 4 across (:func:`_meridian_panel`); ``dev`` given (a large survey): the
     targets that matter marked instead of every target.
 
@@ -198,6 +209,7 @@ def meridian_figure(path, meridians, k: float, dev: pd.DataFrame | None = None):
     meridians : list of :class:`pipeline.render.profiles.Meridian`
     k : magnification of the distances from the reference meridian
     dev : the deviations table (flags :data:`MARKS`), for a large survey only
+    base_offset : m, the throat's height above the base (heights labelled above it), or None
 
     Returns
     -------
@@ -213,8 +225,9 @@ def meridian_figure(path, meridians, k: float, dev: pd.DataFrame | None = None):
             ax.set_visible(False)
         for ax in axes[-1]:
             ax.set_xlabel("radius (m)")
+        label = height_axis(axes.flat[0], base_offset)  # the axes share y: one locator for all
         for ax in axes[:, 0]:
-            ax.set_ylabel("height from the throat (m)")
+            ax.set_ylabel(label)
         m0 = meridians[0]
         handles = [Line2D([], [], color=COLOURS["best fit"], lw=1.4, label="best fit")]
         if m0.design_m is not None:
@@ -277,7 +290,8 @@ def _ring_text(r) -> str:
             f"d_max − d_min {c['range_mm']:.0f} mm, {c['points']} targets")
 
 
-def _ring_panel(ax, r, k: float, limit: float, clockwise: bool, dev: pd.DataFrame | None):
+def _ring_panel(ax, r, k: float, limit: float, clockwise: bool, dev: pd.DataFrame | None,
+                base_offset: float | None = None):
     """One ring section in the polar axes ``ax``: deviations (mm) from the ring's circle about ``-R / k``."""
     ax.set_theta_zero_location("N")
     ax.set_theta_direction(-1 if clockwise else 1)
@@ -292,7 +306,8 @@ def _ring_panel(ax, r, k: float, limit: float, clockwise: bool, dev: pd.DataFram
     ax.grid(True, lw=0.4, color="#cccccc")
     for spine in ax.spines.values():  # the plot's edges, not to be taken for the black zero line
         spine.set_color("#bbbbbb")
-    ax.set_title(f"{r.name}, z = {r.z_m:+.1f} m", pad=10)
+    ax.set_title(f"{r.name}, {r.z_m + base_offset:.1f} m above the base" if base_offset is not None else
+                 f"{r.name}, z = {r.z_m:+.1f} m", pad=10)
     t = np.radians(np.arange(RING_SAMPLES + 1))
     ax.text(0.5, -0.15, _ring_text(r), transform=ax.transAxes, ha="center", va="top", fontsize=MIN_FONT_PT,
             linespacing=1.25)
@@ -319,7 +334,7 @@ def _ring_panel(ax, r, k: float, limit: float, clockwise: bool, dev: pd.DataFram
                 xycoords="axes fraction", arrowprops={"arrowstyle": "-|>", "color": COLOURS["offset"], "lw": 1.2})
 
 
-def ring_figure(path, rings, shape: dict, dev: pd.DataFrame | None = None):
+def ring_figure(path, rings, shape: dict, dev: pd.DataFrame | None = None, base_offset: float | None = None):
     """The ring sections, 3 across (:func:`_ring_panel`); ``dev`` given (a large survey): the targets that
     matter marked instead of every target.
 
@@ -329,6 +344,7 @@ def ring_figure(path, rings, shape: dict, dev: pd.DataFrame | None = None):
     rings : list of :class:`pipeline.render.profiles.Ring`
     shape : dict, ``fit/shape.json`` (``azimuth_clockwise``, ``azimuth_reference``, ``azimuth_sense``)
     dev : the deviations table (flags :data:`MARKS`), for a large survey only
+    base_offset : m, the throat's height above the base (each ring's height printed above it), or None
 
     Returns
     -------
@@ -342,7 +358,7 @@ def ring_figure(path, rings, shape: dict, dev: pd.DataFrame | None = None):
     with plt.rc_context(FONT):
         for i, r in enumerate(rings):
             ax = fig.add_subplot(n_rows, 3, i + 1, projection="polar")
-            _ring_panel(ax, r, k, limit, clockwise, dev)
+            _ring_panel(ax, r, k, limit, clockwise, dev, base_offset)
         handles = [Line2D([], [], color=COLOURS["circle"], lw=1.0, label="ring's circle (zero)"),
                    Line2D([], [], color=COLOURS["measured"], marker="o" if dev is None else None, ms=3, lw=1.0,
                           label="measured" if dev is None else f"median in {RING_BIN_DEG:g}°"),
@@ -366,9 +382,11 @@ def ring_figure(path, rings, shape: dict, dev: pd.DataFrame | None = None):
                  "radial_limit_mm": limit, **fonts}
 
 
-def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, dense: bool) -> tuple[str, str]:
+def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, dense: bool,
+             base_offset: float | None = None) -> tuple[str, str]:
     """The captions of the meridian and the ring figures; colours as drawn, the design named only when the
-    project has one."""
+    project has one; heights above the base with ``base_offset`` (the throat's height above it, m)."""
+    heights = "height above the base" if base_offset is not None else "height from the throat"
     has_design = meridians[0].design_m is not None
     ref = meridians[0].reference
     tol = float(shape["tolerance_mm"])
@@ -382,7 +400,7 @@ def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, de
              "; marked one by one: targets beyond tolerance (black diamonds), possibly beyond (orange circles) and "
              "excluded from the fit (purple crosses)")
     design = "the design (green, dashed), " if has_design else ""
-    meridian = (f"Meridian profiles at azimuths {azimuths} deg: radius against height from the throat, the "
+    meridian = (f"Meridian profiles at azimuths {azimuths} deg: radius against {heights}, the "
                 f"{'best-fit' if ref == 'best fit' else ref} meridian at true scale and every distance from it "
                 f"magnified {k_meridian:g} times: {design}the "
                 f"best-fit hyperboloid (grey), the {tol:g} mm tolerance about the {ref} (blue band; the tolerance "
@@ -394,7 +412,7 @@ def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, de
                 f"the median of the targets within {RING_HALF_HEIGHT_M:g} m of the height in {RING_BIN_DEG:g} deg of "
                 f"azimuth (red)")
     d_circle = "; the design's circle (green, dashed)" if has_design else ""
-    ring = (f"Ring sections at {', '.join(r.name for r in rings)} (heights from the throat), polar plots seen from "
+    ring = (f"Ring sections at {', '.join(r.name for r in rings)} ({heights}s in the titles), polar plots seen from "
             f"above: the radial deviation from the ring's least-squares circle (black zero line; the circle and its "
             f"n = 2 ovalization fitted to the radial deviations of the {r_within}, each carried to the section's "
             f"height), magnified {k_ring:g} times against the ring's radius; the n = 2 ovalization (blue, dashed); "
