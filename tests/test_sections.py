@@ -166,7 +166,7 @@ def test_captions_name_the_design_only_when_there_is_one():
 
 def test_colours_are_the_captions_words():
     words = {"design": "green", "best fit": "grey", "measured": "red", "slope": "orange", "circle": "black",
-             "ovalization": "blue", "offset": "purple"}
+             "ovalization": "blue", "offset": "purple", "previous": "teal"}
     for key, word in words.items():
         rgb = np.array(colors.to_rgb(sections.COLOURS[key]))
         assert np.abs(rgb - colors.to_rgb(word if word != "orange" else "darkorange")).max() < 0.01, key
@@ -233,3 +233,57 @@ def test_one_meridian_per_section_and_sections_through_the_zones():
     tol = SHAPE["tolerance_mm"]
     assert sections.meridian_factor(data["meridians"], tol) == sections.meridian_factor(quiet["meridians"], tol)
     assert sections.ring_factor(data["rings"], tol) == sections.ring_factor(quiet["rings"], tol)
+
+
+def test_the_previous_epoch_and_the_sigmas_are_drawn_where_they_belong(tmp_path):
+    """After a comparison the sections carry the previous epoch at the targets compared: this epoch's radius less
+    the radial displacement since (a target not compared has none), the rings the same about this epoch's best
+    fit; the sigma bars are the normal sigma over the cosine of the meridian's slope; the captions say both, and
+    the figures draw with them."""
+    dev = synthetic_survey()
+    rng = np.random.default_rng(5)
+    shift = rng.normal(0, 20.0, len(dev))
+    shift[7] = np.nan  # a target new at this epoch
+    dev = dev.assign(previous_radial_shift_mm=shift, sigma_deviation_mm=rng.uniform(4, 12, len(dev)))
+    data = sections.section_data(dev, SHAPE, None, False)
+    z = dev["height_m"].to_numpy()
+    slope = SHAPE["r"] * z / (SHAPE["c"] ** 2 * np.sqrt(1 + (z / SHAPE["c"]) ** 2))
+    for m in data["meridians"]:
+        compared = np.isfinite(shift[m.rows])
+        assert np.allclose(m.previous_z_m, m.point_z_m[compared])
+        assert np.allclose(m.previous_rho_m, m.point_rho_m[compared] - shift[m.rows][compared] / 1e3)
+        expected = dev["sigma_deviation_mm"].to_numpy()[m.rows] * np.sqrt(1 + slope[m.rows] ** 2) / 1e3
+        assert np.allclose(m.point_sigma_m, expected)
+    for r in data["rings"]:
+        compared = np.isfinite(shift[r.rows])
+        assert np.allclose(r.previous_deviation_mm, r.deviation_mm[compared] - shift[r.rows][compared])
+    km = sections.meridian_factor(data["meridians"], SHAPE["tolerance_mm"])
+    kr, _ = sections.ring_factor(data["rings"], SHAPE["tolerance_mm"])
+    meridian, ring = sections.captions(data["meridians"], data["rings"], km, kr, SHAPE, False, 78.0, "1979-06-14")
+    assert "previous epoch, 1979-06-14" in meridian and "previous epoch, 1979-06-14" in ring
+    assert "one sigma either side" in meridian and "height above the base" in meridian
+    _, fonts = sections.meridian_figure(tmp_path / "m.png", data["meridians"], km, None, 78.0)
+    assert fonts["smallest_font_pt"] >= 7.0
+    _, fonts = sections.ring_figure(tmp_path / "r.png", data["rings"], SHAPE, None, 78.0)
+    assert fonts["smallest_font_pt"] >= 7.0
+    without = sections.section_data(dev.drop(columns="previous_radial_shift_mm"), SHAPE, None, False)
+    assert all(m.previous_rho_m is None for m in without["meridians"])
+
+
+def test_contour_labels_do_not_pile_up_on_a_small_zone():
+    """Nested contours of a small bulge (five levels within 12 deg) get one label where there is room, none on
+    top of another or on the map's edge; the tolerance's outline is labelled first."""
+    from pipeline.render.maps import LABEL_BOX, contour_labels
+    t = np.linspace(0, 2 * np.pi, 60)
+    rings = [np.column_stack([100 + 2.0 * k * np.cos(t), 50 + 2.0 * k * np.sin(t), np.zeros_like(t)])
+             for k in range(1, 6)]
+    border = np.column_stack([np.linspace(0, 360, 60), np.full(60, 0.0), np.zeros(60)])  # a line along the edge
+    frame = np.array([[0.0, 0.0, 0.0], [360.0, 120.0, 0.0]] * 4)  # the map's extent
+    points = np.vstack([*rings, border, frame])
+    values = np.concatenate([np.full(60, 35.0 * k) for k in range(1, 6)] + [np.full(60, -35.0), np.full(8, 999.0)])
+    placed, labels = contour_labels(points, values, [35.0 * k for k in range(1, 6)] + [-35.0], first=(70.0,))
+    assert labels[0] == "+70" and "-35" not in labels  # the outline first; the line on the edge unlabelled
+    xy = np.array(placed)[:, :2]
+    box = np.array([LABEL_BOX[0], LABEL_BOX[1] * 120.0])
+    apart = np.max(np.abs(xy[:, None] - xy[None]) / box, axis=2) + np.eye(len(xy)) * 9
+    assert apart.min() >= 1.0 and len(labels) < 5

@@ -76,7 +76,8 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
              f"seen horizontally from four azimuths; grey where no targets are; "
              f"{_scale_text(results.shape, contours=False)}.",
              maps.shell_views, dev["deviation_mm"].to_numpy(), results.shape, drawn)
-    section_data = _sections(figs, dev, results.shape, sections.design_radius_of(design, design_table), dense)
+    section_data = _sections(figs, dev, results.shape, sections.design_radius_of(design, design_table), dense,
+                             results.comparison)
     if local_table is not None:
         local.add_figures(figs, local_table, results.shape, dense, base_offset(dev))
     if results.comparison is not None:
@@ -178,14 +179,26 @@ def _design_map(figs: FigureList, dev: pd.DataFrame, shape: dict, design, dense:
              coverage(dev, grid, shape)["gaps"] if dense else None, True)
 
 
-def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of, dense: bool) -> dict:
-    """The meridian profiles and ring sections (:mod:`pipeline.render.sections`); returns their data (true
-    scale, :func:`pipeline.render.sections.section_data`), which the DXF draws too."""
-    data = sections.section_data(dev, shape, radius_of, dense)
+def with_previous(dev: pd.DataFrame, comparison) -> pd.DataFrame:
+    """``dev`` with ``previous_radial_shift_mm`` (the radial displacement since the previous epoch, NaN where not
+    compared) when there is a comparison, for the sections' overlay of the previous epoch."""
+    if comparison is None:
+        return dev
+    shift = comparison.displacements.set_index(comparison.displacements["point"].astype(str))["displacement_radial_mm"]
+    return dev.assign(previous_radial_shift_mm=shift.reindex(dev["point"].astype(str)).to_numpy(float))
+
+
+def _sections(figs: FigureList, dev: pd.DataFrame, shape: dict, radius_of, dense: bool, comparison=None) -> dict:
+    """The meridian profiles and ring sections (:mod:`pipeline.render.sections`), with the previous epoch after a
+    ``comparison``; returns their data (true scale, :func:`pipeline.render.sections.section_data`), which the DXF
+    draws too."""
+    data = sections.section_data(with_previous(dev, comparison), shape, radius_of, dense)
     k_meridian = sections.meridian_factor(data["meridians"], float(shape["tolerance_mm"]))
     k_ring, _ = sections.ring_factor(data["rings"], float(shape["tolerance_mm"]))
     offset = base_offset(dev)  # heights labelled above the base where the design gives the throat's height
-    meridian, ring = sections.captions(data["meridians"], data["rings"], k_meridian, k_ring, shape, dense, offset)
+    previous = None if comparison is None else comparison.summary.get("previous_epoch")
+    meridian, ring = sections.captions(data["meridians"], data["rings"], k_meridian, k_ring, shape, dense, offset,
+                                       previous)
     marked = dev if dense else None
     figs.add("meridians.png", "Meridian profiles", meridian, sections.meridian_figure, data["meridians"], k_meridian,
              marked, offset)

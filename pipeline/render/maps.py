@@ -119,6 +119,51 @@ def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference:
     p.camera.zoom(1.55)
 
 
+LABEL_BOX = (22.0, 0.07)  # a contour label's room on a map: deg of azimuth, share of the height range
+
+
+def contour_labels(points: np.ndarray, values: np.ndarray, levels, first=()) -> tuple[list, list]:
+    """Where the contour labels go: at most one per level, at the point of its line farthest from the labels
+    already placed, and none where every point of the line is within :data:`LABEL_BOX` of one (labels piled
+    up on a small zone's nested contours) or of the map's edge (cut there).  ``first``: the levels placed first
+    (the tolerance's outline).
+
+    Returns
+    -------
+    points : list of (3,) ndarrays (lifted above the map), labels : list of str
+    """
+    points = np.asarray(points, float)
+    finite = np.all(np.isfinite(points[:, :2]), axis=1) & np.isfinite(values)
+    points, values = points[finite], np.asarray(values, float)[finite]
+    if not len(points):
+        return [], []
+    low, high = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
+    box = np.array([LABEL_BOX[0], LABEL_BOX[1] * max(float(high[1] - low[1]), 1e-9)])
+    order = [lev for lev in levels if any(np.isclose(lev, f) for f in first)]
+    order += [lev for lev in levels if lev not in order]
+    placed, labels = [], []
+    for lev in order:
+        sel = np.flatnonzero(np.abs(values - lev) < 1e-6)
+        if len(sel) < 8:
+            continue
+        candidates = points[sel[:: max(len(sel) // 200, 1)]]
+        inside = np.all((candidates[:, :2] > low + box / 2) & (candidates[:, :2] < high - box / 2), axis=1)
+        if not inside.any():  # a label on the map's edge is cut: only a line reaching inside is labelled
+            continue
+        candidates = candidates[inside]
+        if placed:
+            taken = np.array(placed)[:, :2]
+            room = np.min(np.max(np.abs(candidates[:, None, :2] - taken[None]) / box, axis=2), axis=1)
+            best = int(np.argmax(room))
+            if room[best] < 1.0:
+                continue
+        else:
+            best = len(candidates) // 2
+        placed.append(candidates[best] + [0, 0, 0.1])
+        labels.append("0" if abs(lev) < 0.5 else f"{lev:+.0f}")
+    return placed, labels
+
+
 def contour_lines(p: pv.Plotter, mesh, levels: np.ndarray, bold=()):
     """Contour lines of the mesh's ``deviation`` at ``levels`` (mm), each labelled once, near the middle
     of its points; those at ``bold`` (the tolerance) drawn thick: the outline of the areas beyond it."""
@@ -130,16 +175,7 @@ def contour_lines(p: pv.Plotter, mesh, levels: np.ndarray, bold=()):
         edge = mesh.contour(isosurfaces=[level], scalars="deviation")
         if edge.n_points:
             p.add_mesh(edge, color="black", line_width=4.0)
-    pts = lines.points
-    vals = lines.point_data["deviation"]
-    label_pts, labels = [], []
-    for lev in levels:
-        sel = np.flatnonzero(np.abs(vals - lev) < 1e-6)
-        if len(sel) < 8:
-            continue
-        k = sel[len(sel) // 2]
-        label_pts.append(pts[k] + [0, 0, 0.1])
-        labels.append(f"{lev:+.0f}")
+    label_pts, labels = contour_labels(lines.points, lines.point_data["deviation"], levels, bold)
     if label_pts:
         p.add_point_labels(np.array(label_pts), labels, font_size=20, point_size=1, shape_opacity=0.6,
                            shape_color="white", always_visible=True, show_points=False)

@@ -67,6 +67,9 @@ class Meridian:
     measured_z_m: np.ndarray  # the measured polyline: heights ...
     measured_rho_m: np.ndarray  # ... and radii (in the plane of azimuth_deg)
     slope: dict | None  # the largest local slope against the reference (meridian_slopes), or None
+    point_sigma_m: np.ndarray | None = None  # the targets' sigmas, radially (of the deviation judged), or None
+    previous_z_m: np.ndarray | None = None  # the previous epoch's meridian: heights ...
+    previous_rho_m: np.ndarray | None = None  # ... and radii, in this epoch's frame (None without a comparison)
 
     @property
     def reference(self) -> str:
@@ -97,6 +100,9 @@ class Ring:
     measured_azimuth_deg: np.ndarray  # the measured polyline (closed): azimuths ...
     measured_rho_m: np.ndarray  # ... and radii at z_m
     circle: dict | None  # ring_circle(...), or None with fewer than RING_MIN_TARGETS targets
+    sigma_mm: np.ndarray | None = None  # the targets' sigmas, radially, or None
+    previous_azimuth_deg: np.ndarray | None = None  # the previous epoch's ring: azimuths ...
+    previous_deviation_mm: np.ndarray | None = None  # ... and radial deviations from this epoch's best fit
 
 
 def binned_median(key: np.ndarray, values: np.ndarray, step: float, lo: float, hi: float):
@@ -187,6 +193,32 @@ def feature_azimuths(shape: dict, fixed=MERIDIAN_AZIMUTHS_DEG) -> list[float]:
     return out
 
 
+def radial_sigma_mm(dev: pd.DataFrame, shape: dict, judged: bool) -> np.ndarray | None:
+    """Each target's sigma drawn horizontally on a section (mm): the normal deviation's sigma over the cosine of
+    the best-fit meridian's slope there; of the deviation the tolerance is judged on (``judged``: from the design
+    where there is one) or from the best fit.  None where the table has no sigmas."""
+    if "sigma_deviation_mm" not in dev:
+        return None
+    sigma = dev["sigma_deviation_mm"].to_numpy(float)
+    if judged and "sigma_design_deviation_mm" in dev:
+        design = dev["sigma_design_deviation_mm"].astype(float).to_numpy()
+        sigma = np.where(np.isfinite(design), design, sigma)
+    z = dev["height_m"].to_numpy(float)
+    r, c = float(shape["r"]), float(shape["c"])
+    slope = r * z / (c * c * np.sqrt(1.0 + (z / c) ** 2))  # d rho / dz of the best fit (eq. 4.6)
+    return sigma * np.sqrt(1.0 + slope ** 2)
+
+
+def previous_radial(dev: pd.DataFrame) -> np.ndarray | None:
+    """The previous epoch's radial deviation from this epoch's best fit at every target (mm; NaN where not
+    compared): this epoch's less the radial displacement since (``previous_radial_shift_mm``, the comparison's
+    ``displacement_radial_mm``, joined by the render stage), so that the earlier shell is drawn where it was in
+    this epoch's frame; None without a comparison."""
+    if "previous_radial_shift_mm" not in dev:
+        return None
+    return dev["radial_deviation_mm"].to_numpy(float) - dev["previous_radial_shift_mm"].to_numpy(float)
+
+
 def meridian_profiles(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None, dense: bool = False,
                       azimuths=MERIDIAN_AZIMUTHS_DEG) -> list[Meridian]:
     """The report's meridian sections.
@@ -194,7 +226,9 @@ def meridian_profiles(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None
     Parameters
     ----------
     dev : DataFrame, one row per target: ``point``, ``azimuth_deg``, ``height_m`` (m),
-        ``radial_deviation_mm`` (from the best fit)
+        ``radial_deviation_mm`` (from the best fit); optionally ``sigma_deviation_mm``,
+        ``sigma_design_deviation_mm`` (the sigma bars) and ``previous_radial_shift_mm`` (the previous epoch,
+        :func:`previous_radial`)
     shape : dict, ``fit/shape.json`` (``r``, ``c`` in m, ``tolerance_mm``)
     radius_of : the design meridian (heights m -> radii m), or None without a design
     dense : a large survey: the measured meridian is the median in :data:`MERIDIAN_BIN_M` of height
@@ -212,6 +246,8 @@ def meridian_profiles(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None
     slope = np.gradient(ref, z)
     tol = float(shape["tolerance_mm"]) / 1e3 * np.sqrt(1.0 + slope ** 2)  # normal tolerance, horizontally
     d_all = dev["radial_deviation_mm"].to_numpy(float)
+    sigma_all = radial_sigma_mm(dev, shape, judged=True)
+    before_all = previous_radial(dev)
     out = []
     for az0 in azimuths:
         near = one_meridian(dev["azimuth_deg"].to_numpy(float), az0)
@@ -224,8 +260,17 @@ def meridian_profiles(dev: pd.DataFrame, shape: dict, radius_of: RadiusOf | None
             mrho = shell_radius(shape, mz) + md / 1e3
         else:
             mz, mrho = zz, rho
+        previous = {}
+        if before_all is not None:
+            was = np.isfinite(before_all[near])
+            pz, pd_ = zz[was], before_all[near][was]
+            if dense and was.any():
+                _, pd_ = binned_median(pz, pd_, MERIDIAN_BIN_M, z[0], z[-1])
+                _, pz = binned_median(pz, pz, MERIDIAN_BIN_M, z[0], z[-1])
+            previous = {"previous_z_m": pz, "previous_rho_m": shell_radius(shape, pz) + pd_ / 1e3}
         partial = Meridian(float(az0), z, best, design, tol, near, dev["point"].to_numpy(str)[near], zz, rho,
-                           dev["azimuth_deg"].to_numpy(float)[near], mz, mrho, None)
+                           dev["azimuth_deg"].to_numpy(float)[near], mz, mrho, None,
+                           None if sigma_all is None else sigma_all[near] / 1e3, **previous)
         min_dz = 0.5 * MERIDIAN_BIN_M if dense else SLOPE_MIN_DZ_M
         out.append(Meridian(**{**partial.__dict__, "slope": meridian_slopes(mz, mrho, partial.reference_at, min_dz)}))
     return out
@@ -295,7 +340,8 @@ def ring_sections(dev: pd.DataFrame, shape: dict, heights: dict[str, float], rad
     Parameters
     ----------
     dev : DataFrame, one row per target: ``point``, ``azimuth_deg``, ``height_m``, ``radial_deviation_mm``,
-        optionally ``excluded`` (bool: left out of the circle fit)
+        optionally ``excluded`` (bool: left out of the circle fit), ``sigma_deviation_mm`` (the sigma bars) and
+        ``previous_radial_shift_mm`` (the previous epoch, :func:`previous_radial`)
     shape : dict, ``fit/shape.json`` (``r``, ``c``, ``azimuth_clockwise``)
     heights : section name -> height, m from the throat (:func:`pipeline.render.sections.section_heights`)
     radius_of : the design meridian, or None
@@ -309,6 +355,8 @@ def ring_sections(dev: pd.DataFrame, shape: dict, heights: dict[str, float], rad
     az_all = dev["azimuth_deg"].to_numpy(float) % 360.0
     d_all = dev["radial_deviation_mm"].to_numpy(float)
     keep_all = ~dev["excluded"].to_numpy(bool) if "excluded" in dev else np.ones(len(dev), bool)
+    sigma_all = radial_sigma_mm(dev, shape, judged=False)  # about the ring's own circle: the best fit's sigma
+    before_all = previous_radial(dev)
     out = []
     for name, z0 in heights.items():
         near = np.flatnonzero(np.abs(z_all - z0) < RING_HALF_HEIGHT_M)
@@ -322,8 +370,16 @@ def ring_sections(dev: pd.DataFrame, shape: dict, heights: dict[str, float], rad
         keep = keep_all[near]
         circle = ring_circle(az[keep], dd[keep], bool(shape["azimuth_clockwise"]))
         design = None if radius_of is None else float(np.asarray(radius_of(np.array([z0])), float)[0])
+        previous = {}
+        if before_all is not None:
+            was = np.isfinite(before_all[near])
+            paz, pd_ = az[was], before_all[near][was]
+            if dense and was.any():
+                paz, pd_ = binned_median(paz, pd_, RING_BIN_DEG, 0.0, 360.0)
+            previous = {"previous_azimuth_deg": paz, "previous_deviation_mm": pd_}
         out.append(Ring(name, float(z0), R, design, near, dev["point"].to_numpy(str)[near], az, z_all[near],
-                        shell_radius(shape, z_all[near]) + dd / 1e3, dd, maz, R + md / 1e3, circle))
+                        shell_radius(shape, z_all[near]) + dd / 1e3, dd, maz, R + md / 1e3, circle,
+                        None if sigma_all is None else sigma_all[near], **previous))
     return out
 
 

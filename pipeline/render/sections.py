@@ -46,7 +46,10 @@ DPI = WIDTH_PX / (PRINT_WIDTH_MM / 25.4)
 FONT = {"font.family": "DejaVu Sans", "font.size": 8.0, "axes.titlesize": 8.5, "axes.labelsize": 8.0,
         "xtick.labelsize": MIN_FONT_PT, "ytick.labelsize": MIN_FONT_PT, "legend.fontsize": 8.0}
 COLOURS = {"design": "green", "best fit": "grey", "tolerance": "#9ec9ea", "measured": "red", "slope": "darkorange",
-           "circle": "black", "ovalization": "blue", "offset": "purple"}
+           "circle": "black", "ovalization": "blue", "offset": "purple", "previous": "teal"}
+PREVIOUS_STYLE = (0, (4.0, 1.5))  # the previous epoch's line: dashed, under this epoch's
+RING_HEADROOM = 1.1  # the rings' radial limit a tenth beyond the largest deviation: a peak not drawn on the frame
+LEGEND_COLUMNS = 4  # the sections' legends in two lines at most: wider, they ran off the page
 # the targets that matter, marked one by one on a large survey's sections: flag, colour, marker, label
 # (drawn in this order: the most important last, on top)
 MARKS = (("excluded", "purple", "x", "excluded from the fit"),
@@ -156,6 +159,7 @@ def meridian_factor(meridians, tolerance_mm: float) -> float:
     enlarges the scale (so that nothing is drawn off the panel)."""
     d = [1e3 * (m.measured_rho_m - m.reference_at(m.measured_z_m)) for m in meridians]
     d += [1e3 * (m.best_fit_m - m.reference_at(m.z_m)) for m in meridians]
+    d += [1e3 * (m.previous_rho_m - m.reference_at(m.previous_z_m)) for m in meridians if m.previous_rho_m is not None]
     return magnification(np.r_[np.concatenate(d), SCALE_TOLERANCES * tolerance_mm])
 
 
@@ -171,10 +175,17 @@ def _meridian_panel(ax, m, k: float, dev: pd.DataFrame | None):
     if m.design_m is not None:
         ax.plot(m.design_m, m.z_m, color=COLOURS["design"], ls="--", lw=1.2)
     ax.plot(shown(m.z_m, m.best_fit_m), m.z_m, color=COLOURS["best fit"], lw=1.4)
+    if m.previous_rho_m is not None and len(m.previous_z_m):
+        ax.plot(shown(m.previous_z_m, m.previous_rho_m), m.previous_z_m, color=COLOURS["previous"], lw=1.0,
+                ls=PREVIOUS_STYLE)
     if len(m.measured_z_m):
         ax.plot(shown(m.measured_z_m, m.measured_rho_m), m.measured_z_m, color=COLOURS["measured"], lw=1.0)
     if dev is None:
-        ax.scatter(shown(m.point_z_m, m.point_rho_m), m.point_z_m, s=6, color=COLOURS["measured"], zorder=4)
+        x = shown(m.point_z_m, m.point_rho_m)
+        if m.point_sigma_m is not None:  # one sigma either side, magnified like the deviation
+            ax.errorbar(x, m.point_z_m, xerr=k * m.point_sigma_m, fmt="none", ecolor=COLOURS["measured"],
+                        elinewidth=0.6, capsize=1.2, alpha=0.8, zorder=3)
+        ax.scatter(x, m.point_z_m, s=6, color=COLOURS["measured"], zorder=4)
     else:
         _marks(ax, dev, m.rows, shown(m.point_z_m, m.point_rho_m), m.point_z_m)
     text = f"{len(m.points)} targets"
@@ -216,7 +227,8 @@ def meridian_figure(path, meridians, k: float, dev: pd.DataFrame | None = None, 
     img : (h, w, 3) uint8 ndarray; range : dict (``radius_m`` drawn, fonts)
     """
     rows = int(np.ceil(len(meridians) / 4))
-    fig = figure(min(ROW_MM * rows + 16.0, MERIDIANS_MAX_MM))
+    height = min(ROW_MM * rows + 22.0, MERIDIANS_MAX_MM)  # mm: the panels and two legend lines above them
+    fig = figure(height)
     with plt.rc_context(FONT):
         axes = fig.subplots(rows, 4, sharex=True, sharey=True, squeeze=False)
         for ax, m in zip(axes.flat, meridians):
@@ -234,15 +246,16 @@ def meridian_figure(path, meridians, k: float, dev: pd.DataFrame | None = None, 
             handles.insert(0, Line2D([], [], color=COLOURS["design"], ls="--", lw=1.2, label="design"))
         handles += [Patch(color=COLOURS["tolerance"], label=f"tolerance about the {m0.reference}"),
                     Line2D([], [], color=COLOURS["measured"], marker="o" if dev is None else None, ms=3, lw=1.0,
-                           label="measured" if dev is None else f"median in {MERIDIAN_BIN_M:g} m"),
+                           label="measured ± sigma" if dev is None else f"median in {MERIDIAN_BIN_M:g} m"),
                     Line2D([], [], color=COLOURS["slope"], lw=3.2, label="largest slope")]
+        if any(m.previous_rho_m is not None for m in meridians):
+            handles.append(Line2D([], [], color=COLOURS["previous"], ls=PREVIOUS_STYLE, lw=1.0, label="previous epoch"))
         handles += [] if dev is None else _mark_handles(dev)
-        height = ROW_MM * rows + 16.0
-        fig.legend(handles=handles, loc="upper center", ncol=min(len(handles), 6), frameon=False,
+        fig.legend(handles=handles, loc="upper center", ncol=LEGEND_COLUMNS, frameon=False,
                    bbox_to_anchor=(0.5, 1.0), columnspacing=1.2, handlelength=1.8)
-        fig.text(0.5, 1 - 8.0 / height, f"every distance from the {m0.reference} magnified {k:g} times", ha="center",
+        fig.text(0.5, 1 - 13.0 / height, f"every distance from the {m0.reference} magnified {k:g} times", ha="center",
                  va="top", fontsize=8.0)
-        fig.subplots_adjust(left=0.085, right=0.99, top=1 - 18.0 / height, bottom=11.0 / height, wspace=0.08,
+        fig.subplots_adjust(left=0.085, right=0.99, top=1 - 23.0 / height, bottom=11.0 / height, wspace=0.08,
                             hspace=0.16)
         lo, hi = axes.flat[0].get_xlim()
     img, fonts = save(fig, path)
@@ -254,7 +267,7 @@ def ring_factor(rings, tolerance_mm: float) -> tuple[float, float]:
 
     The limit is :data:`SCALE_TOLERANCES` times the tolerance, the same at every epoch of a tower, or the largest
     |deviation| drawn (from the ring's circle: the targets, the hyperboloid's and the design's circles) where that
-    is larger (nothing clipped), rounded up to 10 mm; the factor the 1-2-5 number at or below ``R_min / (2
+    is larger (nothing clipped; :data:`RING_HEADROOM` beyond it), rounded up to 10 mm; the factor the 1-2-5 number at or below ``R_min / (2
     limit)`` (the zero line of the smallest ring at least 2 limits from the centre).
     """
     drawn = [1.0, SCALE_TOLERANCES * float(tolerance_mm)]
@@ -262,11 +275,13 @@ def ring_factor(rings, tolerance_mm: float) -> tuple[float, float]:
         if r.circle is None:
             continue
         drawn += list(np.abs(r.deviation_mm - circle_at(r.circle, r.point_azimuth_deg)))
+        if r.previous_deviation_mm is not None and len(r.previous_deviation_mm):
+            drawn += list(np.abs(r.previous_deviation_mm - circle_at(r.circle, r.previous_azimuth_deg)))
         drawn.append(abs(r.circle["radius_change_mm"]) + r.circle["centre_offset_mm"])
         if r.design_radius_m is not None:
             drawn.append(abs(1e3 * (r.design_radius_m - r.best_fit_radius_m) - r.circle["radius_change_mm"])
                          + r.circle["centre_offset_mm"])
-    limit = 10.0 * np.ceil(max(drawn) / 10.0)
+    limit = 10.0 * np.ceil(RING_HEADROOM * max(drawn) / 10.0)
     r_min = min(r.best_fit_radius_m for r in rings) * 1e3
     return nice_below(r_min / (2.0 * limit)), float(limit)
 
@@ -324,8 +339,15 @@ def _ring_panel(ax, r, k: float, limit: float, clockwise: bool, dev: pd.DataFram
     shown = 1e3 * (r.measured_rho_m - r.best_fit_radius_m) - circle_at(c, r.measured_azimuth_deg)
     ta = np.radians(np.r_[r.measured_azimuth_deg, r.measured_azimuth_deg[:1]])
     ax.plot(ta, np.clip(np.r_[shown, shown[:1]], -limit, limit), color=COLOURS["measured"], lw=1.0)
+    if r.previous_deviation_mm is not None and len(r.previous_deviation_mm):
+        before = np.clip(r.previous_deviation_mm - circle_at(c, r.previous_azimuth_deg), -limit, limit)
+        tb = np.radians(np.r_[r.previous_azimuth_deg, r.previous_azimuth_deg[:1]])
+        ax.plot(tb, np.r_[before, before[:1]], color=COLOURS["previous"], lw=1.0, ls=PREVIOUS_STYLE)
     points = np.clip(r.deviation_mm - circle_at(c, r.point_azimuth_deg), -limit, limit)
     if dev is None:
+        if r.sigma_mm is not None:
+            ax.errorbar(np.radians(r.point_azimuth_deg), points, yerr=r.sigma_mm, fmt="none",
+                        ecolor=COLOURS["measured"], elinewidth=0.6, capsize=1.0, alpha=0.8, zorder=3)
         ax.scatter(np.radians(r.point_azimuth_deg), points, s=5, color=COLOURS["measured"], zorder=4)
     else:
         _marks(ax, dev, r.rows, np.radians(r.point_azimuth_deg), points)
@@ -354,28 +376,30 @@ def ring_figure(path, rings, shape: dict, dev: pd.DataFrame | None = None, base_
     clockwise = bool(shape["azimuth_clockwise"])
     n_rows = int(np.ceil(len(rings) / 3))
     row_mm = 88.0
-    fig = figure(row_mm * n_rows + 24.0)
+    fig = figure(row_mm * n_rows + 29.0)  # mm: the panels and two legend lines above them
     with plt.rc_context(FONT):
         for i, r in enumerate(rings):
             ax = fig.add_subplot(n_rows, 3, i + 1, projection="polar")
             _ring_panel(ax, r, k, limit, clockwise, dev, base_offset)
         handles = [Line2D([], [], color=COLOURS["circle"], lw=1.0, label="ring's circle (zero)"),
                    Line2D([], [], color=COLOURS["measured"], marker="o" if dev is None else None, ms=3, lw=1.0,
-                          label="measured" if dev is None else f"median in {RING_BIN_DEG:g}°"),
+                          label="measured ± sigma" if dev is None else f"median in {RING_BIN_DEG:g}°"),
                    Line2D([], [], color=COLOURS["ovalization"], ls="--", lw=1.1, label="n = 2"),
                    Line2D([], [], color=COLOURS["best fit"], ls="--", lw=1.1, label="best fit")]
         if any(r.design_radius_m is not None for r in rings):
             handles.append(Line2D([], [], color=COLOURS["design"], ls="--", lw=1.0, label="design"))
         handles.append(Line2D([], [], color=COLOURS["offset"], marker=">", ls="none", label="centre offset"))
+        if any(r.previous_deviation_mm is not None for r in rings):
+            handles.append(Line2D([], [], color=COLOURS["previous"], ls=PREVIOUS_STYLE, lw=1.0, label="previous"))
         handles += [] if dev is None else _mark_handles(dev)
-        fig.legend(handles=handles, loc="upper center", ncol=len(handles), frameon=False,
+        fig.legend(handles=handles, loc="upper center", ncol=LEGEND_COLUMNS, frameon=False,
                    bbox_to_anchor=(0.5, 1.0), columnspacing=1.2, handlelength=1.8)
-        height = row_mm * n_rows + 24.0
-        fig.text(0.5, 1 - 9.0 / height, f"plan views: azimuth 0 = {shape['azimuth_reference']} at the top, "
+        height = row_mm * n_rows + 29.0
+        fig.text(0.5, 1 - 14.0 / height, f"plan views: azimuth 0 = {shape['azimuth_reference']} at the top, "
                  f"increasing {shape['azimuth_sense']};\ndeviations from the ring's circle magnified {k:g} times "
                  f"against the ring's radius; grey circles {ring_step(limit):g} mm apart", ha="center", va="top",
                  fontsize=8.0, linespacing=1.3)
-        fig.subplots_adjust(left=0.05, right=0.95, top=1 - 32.0 / height, bottom=26.0 / height, wspace=0.35,
+        fig.subplots_adjust(left=0.05, right=0.95, top=1 - 37.0 / height, bottom=26.0 / height, wspace=0.35,
                             hspace=0.62)
     img, fonts = save(fig, path)
     return img, {"points_per_ring": {r.name: int(len(r.points)) for r in rings}, "magnification": k,
@@ -383,10 +407,15 @@ def ring_figure(path, rings, shape: dict, dev: pd.DataFrame | None = None, base_
 
 
 def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, dense: bool,
-             base_offset: float | None = None) -> tuple[str, str]:
+             base_offset: float | None = None, previous_epoch: str | None = None) -> tuple[str, str]:
     """The captions of the meridian and the ring figures; colours as drawn, the design named only when the
-    project has one; heights above the base with ``base_offset`` (the throat's height above it, m)."""
+    project has one; heights above the base with ``base_offset`` (the throat's height above it, m); the previous
+    epoch (its date) where the sections overlay it."""
     heights = "height above the base" if base_offset is not None else "height from the throat"
+    bars = "" if dense else ", with bars of one sigma either side (magnified like the deviation)"
+    before = ("" if previous_epoch is None else
+              f"; teal, dashed: the shell at the previous epoch, {previous_epoch}, at the targets compared (this "
+              f"epoch's positions less their radial displacement since, in this epoch's frame)")
     has_design = meridians[0].design_m is not None
     ref = meridians[0].reference
     tol = float(shape["tolerance_mm"])
@@ -404,7 +433,7 @@ def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, de
                 f"{'best-fit' if ref == 'best fit' else ref} meridian at true scale and every distance from it "
                 f"magnified {k_meridian:g} times: {design}the "
                 f"best-fit hyperboloid (grey), the {tol:g} mm tolerance about the {ref} (blue band; the tolerance "
-                f"is on the deviation along the normal, drawn horizontally), {within}{marks}. Orange: the segment "
+                f"is on the deviation along the normal, drawn horizontally), {within}{bars}{marks}{before}. Orange: the segment "
                 f"between consecutive measured points (at least 1 m apart in height) where the measured meridian's "
                 f"slope differs most from the {ref}'s, its value printed in % and degrees (the local slope change; "
                 f"Gould & Kraetzig limit it to 1.5 %).")
@@ -415,7 +444,7 @@ def captions(meridians, rings, k_meridian: float, k_ring: float, shape: dict, de
     ring = (f"Ring sections at {', '.join(r.name for r in rings)} ({heights}s in the titles), polar plots seen from "
             f"above: the radial deviation from the ring's least-squares circle (black zero line; the circle and its "
             f"n = 2 ovalization fitted to the radial deviations of the {r_within}, each carried to the section's "
-            f"height), magnified {k_ring:g} times against the ring's radius; the n = 2 ovalization (blue, dashed); "
+            f"height){bars}, magnified {k_ring:g} times against the ring's radius{before}; the n = 2 ovalization (blue, dashed); "
             f"the best-fit hyperboloid's circle at that height (grey, dashed){d_circle}; the purple arrow points "
             f"where the circle's centre lies off the axis{marks}. Printed under each: the circle's radius and its "
             f"difference from the best fit, its centre's offset and direction, the n = 2 amplitude with the "

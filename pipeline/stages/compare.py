@@ -253,7 +253,8 @@ def run(inputs: dict) -> dict:
                                                "critical_value": result.global_critical}},
         "datum": ("the given stable targets ([monitoring] stable)" if stable is not None else
                   "the targets found stable by the test itself") +
-                 " (S-transformation: shifts, rotations and scale, with both epochs' shape modes)",
+                 " (S-transformation: both surveys brought into one frame on those targets, by shifts, rotations and scale, "
+                 "with both epochs' shape modes)",
         "moved_out_of_datum": [str(common[k]) for k in result.removed],
         "targets_new": sorted(str(p) for p in late_pts.index.difference(early_pts.index)),
         "targets_lost": sorted(str(p) for p in early_pts.index.difference(late_pts.index)),

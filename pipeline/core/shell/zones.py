@@ -177,8 +177,8 @@ def local_test(d: np.ndarray, sigma: np.ndarray, neighbours: np.ndarray, keep: n
 def rule_text(k: float) -> str:
     """The exclusion rule in one sentence (``shape.json`` ``outlier_test.rule``), for the level ``k``."""
     return (f"isolated targets only: d - median of its {NEIGHBOURS} nearest neighbours' d on the shell beyond "
-            f"{k:g} sigma (its sigma_d and the median's) and beyond {GROSS_FLOOR:g} x 1.4826 x MAD of these "
-            f"local residuals, with fewer than {COHERENT_NEIGHBOURS} neighbours deviating the same way (same "
+            f"{k:g} sigma (its sigma_d and the median's) and beyond {GROSS_FLOOR:g} x 1.4826 x MAD (the median "
+            f"absolute deviation, a spread that outliers do not inflate) of these local residuals, with fewer than {COHERENT_NEIGHBOURS} neighbours deviating the same way (same "
             f"sign, at least {COHERENT_FRACTION:.2g} of its deviation); in rounds, the worst first")
 
 
