@@ -104,10 +104,11 @@ def _best_fit_map(figs: FigureList, dev: pd.DataFrame, shape: dict, grid, cover:
              f"Delaunay triangulation of the targets (periodic in azimuth){smooth}, nothing painted beyond the "
              f"targets; {_scale_text(shape, judged_here)}; {targets}; yellow: beyond the "
              f"{float(shape['tolerance_mm']):.0f} mm tolerance at {100 * shape.get('tolerance_confidence', 0.95):.0f} % "
-             f"confidence, orange: possibly beyond (the tolerance within the deviation's uncertainty){excluded}. "
+             f"confidence, orange: possibly beyond (the tolerance within the deviation's uncertainty){excluded}"
+             f"{'; Z1, ...: the zones of deformation (the features of the summary), beside their peak' if shape.get('deformation_zones') else ''}. "
              f"Azimuth 0 = {reference}, increasing {sense}.",
              maps.unrolled_map, dev, "deviation_mm", reference, sense, grid, float(shape["tolerance_mm"]),
-             None if cover is None else cover["gaps"], judged_here)
+             None if cover is None else cover["gaps"], judged_here, shape.get("deformation_zones", []))
 
 
 def _scale_text(shape: dict, outlined: bool = False, contours: bool = True) -> str:
@@ -176,7 +177,7 @@ def _design_map(figs: FigureList, dev: pd.DataFrame, shape: dict, design, dense:
              f"to; {_scale_text(shape, True)}; otherwise as Figure 1.",
              maps.unrolled_map, dev, "design_deviation_mm", shape["azimuth_reference"], shape["azimuth_sense"],
              smoothed(grid, shape) if dense else grid, float(shape["tolerance_mm"]),
-             coverage(dev, grid, shape)["gaps"] if dense else None, True)
+             coverage(dev, grid, shape)["gaps"] if dense else None, True, shape.get("deformation_zones", []))
 
 
 def with_previous(dev: pd.DataFrame, comparison) -> pd.DataFrame:

@@ -13,7 +13,7 @@ DENSE_MARKS = 0.6  # a large survey's marks of the targets that matter, relative
 
 
 def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: str, grid, tolerance_mm: float,
-                 gaps=None, outline: bool = False):
+                 gaps=None, outline: bool = False, zones=()):
     """Azimuth against height, the interpolated deviation, labelled contours, targets, exceedances.
 
     With ``gaps`` (a large survey, :mod:`pipeline.render.large`) the targets are not drawn one by one:
@@ -32,6 +32,7 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
     gaps : (nh, na) bool ndarray, the nodes of ``grid`` in a gap (:func:`pipeline.render.grid.coverage`), or
         None: every target drawn as a dot
     outline : draw the contours at -/+ the tolerance thick (the map of the deviation the tolerance applies to)
+    zones : the zones of deformation (``fit/shape.json`` ``deformation_zones``), labelled Z1, ... beside their peak
 
     Returns
     -------
@@ -53,7 +54,9 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
                vertical=True, position_x=0.87, position_y=0.2, height=0.6, width=0.035, title_font_size=24,
                label_font_size=22)
     p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
-    contour_lines(p, mesh, np.arange(-limit, limit + 1e-9, step), bold=(-tolerance_mm, tolerance_mm) if outline else ())
+    named = zone_names(p, zones, yscale)
+    contour_lines(p, mesh, np.arange(-limit, limit + 1e-9, step), bold=(-tolerance_mm, tolerance_mm) if outline else (),
+                  taken=named)
     if gaps is None:
         targets = pv.PolyData(np.column_stack([az, h * yscale, np.full(len(az), 0.2)]))
         p.add_mesh(targets, color="black", point_size=4, render_points_as_spheres=True)
@@ -122,11 +125,26 @@ def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference:
 LABEL_BOX = (22.0, 0.07)  # a contour label's room on a map: deg of azimuth, share of the height range
 
 
-def contour_labels(points: np.ndarray, values: np.ndarray, levels, first=()) -> tuple[list, list]:
+ZONE_LABEL_OFFSET_DEG = 9.0  # a zone's name beside its peak, not on the targets there
+
+
+def zone_names(p: pv.Plotter, zones, yscale: float) -> list:
+    """The zones of deformation named on a map (Z1, ... as the summary's features), beside each peak; returns
+    where the names are (for :func:`contour_labels` to keep clear of)."""
+    where = [np.array([float(z["peak_azimuth_deg"]) % 360.0 + ZONE_LABEL_OFFSET_DEG,
+                       float(z["peak_height_m"]) * yscale, 0.6]) for z in zones]
+    if where:
+        p.add_point_labels(np.array(where), [f"Z{z['zone']}" for z in zones], font_size=24, bold=True,
+                           point_size=1, shape_opacity=0.85, shape_color="white", text_color="black",
+                           always_visible=True, show_points=False)
+    return where
+
+
+def contour_labels(points: np.ndarray, values: np.ndarray, levels, first=(), taken=()) -> tuple[list, list]:
     """Where the contour labels go: at most one per level, at the point of its line farthest from the labels
     already placed, and none where every point of the line is within :data:`LABEL_BOX` of one (labels piled
     up on a small zone's nested contours) or of the map's edge (cut there).  ``first``: the levels placed first
-    (the tolerance's outline).
+    (the tolerance's outline); ``taken``: labels already on the map (the zones' names), kept clear of.
 
     Returns
     -------
@@ -142,6 +160,7 @@ def contour_labels(points: np.ndarray, values: np.ndarray, levels, first=()) -> 
     order = [lev for lev in levels if any(np.isclose(lev, f) for f in first)]
     order += [lev for lev in levels if lev not in order]
     placed, labels = [], []
+    clear = [np.asarray(t, float) for t in taken]
     for lev in order:
         sel = np.flatnonzero(np.abs(values - lev) < 1e-6)
         if len(sel) < 8:
@@ -151,9 +170,9 @@ def contour_labels(points: np.ndarray, values: np.ndarray, levels, first=()) -> 
         if not inside.any():  # a label on the map's edge is cut: only a line reaching inside is labelled
             continue
         candidates = candidates[inside]
-        if placed:
-            taken = np.array(placed)[:, :2]
-            room = np.min(np.max(np.abs(candidates[:, None, :2] - taken[None]) / box, axis=2), axis=1)
+        if placed or clear:
+            others = np.array(placed + clear)[:, :2]
+            room = np.min(np.max(np.abs(candidates[:, None, :2] - others[None]) / box, axis=2), axis=1)
             best = int(np.argmax(room))
             if room[best] < 1.0:
                 continue
@@ -164,7 +183,7 @@ def contour_labels(points: np.ndarray, values: np.ndarray, levels, first=()) -> 
     return placed, labels
 
 
-def contour_lines(p: pv.Plotter, mesh, levels: np.ndarray, bold=()):
+def contour_lines(p: pv.Plotter, mesh, levels: np.ndarray, bold=(), taken=()):
     """Contour lines of the mesh's ``deviation`` at ``levels`` (mm), each labelled once, near the middle
     of its points; those at ``bold`` (the tolerance) drawn thick: the outline of the areas beyond it."""
     lines = mesh.contour(isosurfaces=levels, scalars="deviation")
@@ -175,7 +194,7 @@ def contour_lines(p: pv.Plotter, mesh, levels: np.ndarray, bold=()):
         edge = mesh.contour(isosurfaces=[level], scalars="deviation")
         if edge.n_points:
             p.add_mesh(edge, color="black", line_width=4.0)
-    label_pts, labels = contour_labels(lines.points, lines.point_data["deviation"], levels, bold)
+    label_pts, labels = contour_labels(lines.points, lines.point_data["deviation"], levels, bold, taken)
     if label_pts:
         p.add_point_labels(np.array(label_pts), labels, font_size=20, point_size=1, shape_opacity=0.6,
                            shape_color="white", always_visible=True, show_points=False)
