@@ -1,8 +1,12 @@
-"""Shared helpers: small project folders written into a temporary directory."""
+"""Shared helpers: small project folders written into a temporary directory, and the cet-iasi sample built once
+per test session (``built``) for every module that reads its outputs."""
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 import textwrap
 from pathlib import Path
 
@@ -12,6 +16,33 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
 CET_IASI = REPO / "sample_projects" / "cet-iasi"
+ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"PYTHONPATH": str(REPO)}
+
+
+def run_stage(stage, project, build):
+    """One stage in a child process without DISPLAY."""
+    proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)],
+                          env=ENV, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def pdf_text(path):
+    """The PDF's text, whitespace collapsed to single spaces."""
+    text = subprocess.run(["pdftotext", "-layout", str(path), "-"], capture_output=True, text=True, check=True).stdout
+    return " ".join(text.split())
+
+
+@pytest.fixture(scope="session")
+def built(tmp_path_factory):
+    """The whole pipeline on a copy of cet-iasi, every stage in a child process without DISPLAY: once per test
+    session (the build is deterministic), read by the report, sections and conclusions tests alike; a test that
+    changes a file works on a copy of it."""
+    project = tmp_path_factory.mktemp("rep") / "cet-iasi"
+    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    build = project.parent / "build"
+    for stage in ("import", "triangulate", "calibrate", "fit", "assess", "render", "report"):
+        run_stage(stage, project, build)
+    return build, pdf_text(build / "report.pdf")
 
 MM_PROJECT = """
 [project]

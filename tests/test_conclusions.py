@@ -19,7 +19,6 @@ import pandas as pd
 import pytest
 
 from test_local import PROJECT_TOML, calibrated, run_fit
-from test_report import built  # noqa: F401  (the cet-iasi pipeline fixture)
 
 from pipeline import simulate
 from pipeline.core.shell import hyperboloid as hb

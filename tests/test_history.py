@@ -14,7 +14,7 @@ import pytest
 from pipeline import simulate
 from pipeline.__main__ import main as cli
 from test_compare import BASE
-from test_report import pdf_text
+from conftest import pdf_text
 
 GROWTH_MM = (0.0, 80.0, 160.0)  # the first bulge's growth since the first epoch, per epoch
 

@@ -4,44 +4,16 @@ shows its data, and nothing needs a display."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 from PIL import Image
 
-from conftest import REPO
+from conftest import pdf_text, run_stage  # the fixture ``built`` is conftest's (one build per session)
 
 
-ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"PYTHONPATH": str(REPO)}
-
-
-def run_stage(stage, project, build):
-    """One stage in a child process without DISPLAY."""
-    proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)],
-                          env=ENV, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-
-
-def pdf_text(path):
-    """The PDF's text, whitespace collapsed to single spaces."""
-    text = subprocess.run(["pdftotext", "-layout", str(path), "-"], capture_output=True, text=True, check=True).stdout
-    return " ".join(text.split())
-
-
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    """The whole pipeline on a copy of cet-iasi, every stage in a child process without DISPLAY."""
-    project = tmp_path_factory.mktemp("rep") / "cet-iasi"
-    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
-    build = project.parent / "build"
-    for stage in ("import", "triangulate", "calibrate", "fit", "assess", "render", "report"):
-        run_stage(stage, project, build)
-    return build, pdf_text(build / "report.pdf")
 
 
 def test_summary_figures_equal_the_stage_outputs(built):

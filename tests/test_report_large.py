@@ -19,7 +19,7 @@ import pytest
 import scipy.interpolate
 
 from conftest import REPO
-from test_report import pdf_text, run_stage
+from conftest import pdf_text, run_stage
 
 from pipeline.io.tables import METADATA_KEY
 from pipeline.render import grid, large, network

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 from conftest import REPO
-from test_report import pdf_text
+from conftest import pdf_text
 
 SAMPLES = REPO / "sample_projects"
 
@@ -199,7 +199,7 @@ def test_the_earlier_epochs_date_and_the_monitoring_table_are_prerequisites(buil
     try:
         later.write_text(toml.replace('[monitoring]\nprevious = "../cet-iasi"\n', ""))
         assert _ran(root, build, stages) == {"assess", "render", "report"}
-        assert "Significant movement since" not in pdf_text(build / "report.pdf")
+        assert "Changes since 1979-06-14" not in pdf_text(build / "report.pdf")  # no comparison section
     finally:
         later.write_text(toml)
 

@@ -16,7 +16,6 @@ from matplotlib import colors
 from PIL import Image
 
 from conftest import CET_IASI, REPO
-from test_report import built  # noqa: F401  (the fixture: cet-iasi through every stage)
 
 from pipeline.core.shell.design import design_radius
 from pipeline.io.settings import load_settings

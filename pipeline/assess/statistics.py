@@ -237,12 +237,17 @@ def _change_verdict(summary: dict, rows: list[dict], above_base: bool) -> str:
     """One line: no significant change, or significant movement at N targets with the largest."""
     g = summary["global_test"]
     since = f"since {summary['previous_epoch']}"
-    test = f"global test {g['statistic']:.2f} against {g['critical_value']:.2f} at alpha {g['alpha']:g}"
+    test = (f"the global congruence test, {g['statistic']:.2f} against its limit {g['critical_value']:.2f} at alpha "
+            f"{g['alpha']:g}")
     if not rows:
-        return (f"no significant change {since} ({test}; no target moved significantly)" if g["congruent"] else
-                f"a change {since} is significant as a whole ({test}) but at no single target")
+        return (f"the shell has not changed {since} beyond what the two surveys' noise explains ({test}); no target "
+                "moved significantly" if g["congruent"] else
+                f"the shell has changed {since} beyond what the two surveys' noise explains ({test}), but at no "
+                "single target significantly")
     top = rows[0]
-    return (f"significant movement {since} at {summary['n_significant']} of {summary['n_compared']} targets; "
-            f"largest {top['displacement_mm']:+.0f} ± {top['sigma_mm']:.0f} mm along the normal at {top['point']} "
-            f"(azimuth {top['azimuth_deg']:.0f} deg, {top['height_label_m']:.1f} m "
-            f"{'above the base' if above_base else 'from the throat'}); {test}")
+    changed = ("the shell has changed" if not g["congruent"] else
+               "the shell as a whole is within the noise, but some targets moved")
+    return (f"{changed} {since} ({test}): significant movement at {summary['n_significant']} of "
+            f"{summary['n_compared']} targets; largest {top['displacement_mm']:+.0f} ± {top['sigma_mm']:.0f} mm "
+            f"along the normal at {top['point']} (azimuth {top['azimuth_deg']:.0f} deg, {top['height_label_m']:.1f} m "
+            f"{'above the base' if above_base else 'from the throat'})")
