@@ -102,19 +102,32 @@ def _best_fit_map(figs: FigureList, dev: pd.DataFrame, shape: dict, grid, cover:
              f"Signed normal deviation from the best-fitting hyperboloid (outward positive), developed "
              f"cylindrically: azimuth against height along the axis (above the base where the design gives the throat's height, else from the throat). Linear interpolation on the "
              f"Delaunay triangulation of the targets (periodic in azimuth){smooth}, nothing painted beyond the "
-             f"targets; {_scale_text(shape, judged_here)}; {targets}; yellow: beyond the "
+             f"targets; {_scale_text(shape, judged_here, possibly=judged_here and cover is None)}; {targets}; "
+             f"yellow: beyond the "
              f"{float(shape['tolerance_mm']):.0f} mm tolerance at {100 * shape.get('tolerance_confidence', 0.95):.0f} % "
              f"confidence, orange: possibly beyond (the tolerance within the deviation's uncertainty){excluded}"
              f"{'; Z1, ...: the zones of deformation (the features of the summary), beside their peak' if shape.get('deformation_zones') else ''}. "
              f"Azimuth 0 = {reference}, increasing {sense}.",
              maps.unrolled_map, dev, "deviation_mm", reference, sense, grid, float(shape["tolerance_mm"]),
-             None if cover is None else cover["gaps"], judged_here, shape.get("deformation_zones", []))
+             None if cover is None else cover["gaps"], judged_here, shape.get("deformation_zones", []),
+             _possibly(dev, shape, "sigma_deviation_mm") if judged_here and cover is None else None)
 
 
-def _scale_text(shape: dict, outlined: bool = False, contours: bool = True) -> str:
-    """The colour scale (and contours) of a deviation or change map, as its caption says them."""
+def _possibly(dev: pd.DataFrame, shape: dict, sigma_column: str):
+    """(k, the gridded sigma) for the outline of the areas possibly beyond the tolerance
+    (:func:`pipeline.render.maps.unrolled_map`), on the grid of the deviations (the same targets)."""
+    return float(shape.get("tolerance_k") or 1.645), used_grid(dev, sigma_column)[2]
+
+
+def _scale_text(shape: dict, outlined: bool = False, contours: bool = True, possibly: bool = False) -> str:
+    """The colour scale (and contours) of a deviation or change map, as its caption says them; ``possibly``: the
+    edge of the areas possibly beyond the tolerance is drawn."""
     limit, step = tolerance_scale(shape["tolerance_mm"])
-    bold = f", thick at -/+ the {float(shape['tolerance_mm']):.0f} mm tolerance (the outline of the areas beyond it)"
+    k = float(shape.get("tolerance_k") or 1.645)
+    bold = (f", thick at -/+ the {float(shape['tolerance_mm']):.0f} mm tolerance (the outline of the areas beyond "
+            "it)" + (f"; orange line: the edge of the areas possibly beyond it (where |deviation| + {k:.3f} sigma "
+                     "reaches the tolerance, the field and its sigma interpolated between the targets)"
+                     if possibly else ""))
     scale = (f"colours to -/+ {limit:.0f} mm, twice the tolerance, on every map of this tower at every epoch "
              "(beyond it the end colour)")
     return scale + (f"; contours every {step:g} mm{bold if outlined else ''}" if contours else "")
@@ -174,10 +187,11 @@ def _design_map(figs: FigureList, dev: pd.DataFrame, shape: dict, design, dense:
     figs.add("map_design.png", "Unrolled deviation map, design shape",
              f"Deviation from the design shape ({design.shape}, throat on the fitted throat centre, axis "
              f"on the fitted axis), along the design normal, outward positive: the deviation the tolerance applies "
-             f"to; {_scale_text(shape, True)}; otherwise as Figure 1.",
+             f"to; {_scale_text(shape, True, possibly=not dense)}; otherwise as Figure 1.",
              maps.unrolled_map, dev, "design_deviation_mm", shape["azimuth_reference"], shape["azimuth_sense"],
              smoothed(grid, shape) if dense else grid, float(shape["tolerance_mm"]),
-             coverage(dev, grid, shape)["gaps"] if dense else None, True, shape.get("deformation_zones", []))
+             coverage(dev, grid, shape)["gaps"] if dense else None, True, shape.get("deformation_zones", []),
+             None if dense else _possibly(dev, shape, "sigma_design_deviation_mm"))
 
 
 def with_previous(dev: pd.DataFrame, comparison) -> pd.DataFrame:

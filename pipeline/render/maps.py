@@ -13,7 +13,7 @@ DENSE_MARKS = 0.6  # a large survey's marks of the targets that matter, relative
 
 
 def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: str, grid, tolerance_mm: float,
-                 gaps=None, outline: bool = False, zones=()):
+                 gaps=None, outline: bool = False, zones=(), possibly=None):
     """Azimuth against height, the interpolated deviation, labelled contours, targets, exceedances.
 
     With ``gaps`` (a large survey, :mod:`pipeline.render.large`) the targets are not drawn one by one:
@@ -33,6 +33,9 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
         None: every target drawn as a dot
     outline : draw the contours at -/+ the tolerance thick (the map of the deviation the tolerance applies to)
     zones : the zones of deformation (``fit/shape.json`` ``deformation_zones``), labelled Z1, ... beside their peak
+    possibly : (k, sigma grid (nh, na) mm on the nodes of ``grid``), or None: with ``outline``, the edge of the
+        areas possibly beyond the tolerance drawn in orange, where ``|deviation| + k sigma`` reaches it (the
+        per-target rule of ``possibly_beyond_tolerance`` on the interpolated field and sigma)
 
     Returns
     -------
@@ -54,6 +57,16 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
                vertical=True, position_x=0.87, position_y=0.2, height=0.6, width=0.035, title_font_size=24,
                label_font_size=22)
     p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
+    if outline and possibly is not None:
+        k, S = possibly
+        A2, H2 = np.meshgrid(ga, gh)
+        field = pv.StructuredGrid(A2, H2 * yscale, np.zeros_like(A2))
+        field.point_data["reach"] = (np.abs(G) + float(k) * np.asarray(S, float)).ravel(order="F")
+        field = field.threshold(value=(-1e9, 1e9), scalars="reach")
+        edge = field.contour(isosurfaces=[float(tolerance_mm)], scalars="reach")
+        if edge.n_points:
+            edge.points[:, 2] = 0.05
+            p.add_mesh(edge, color="darkorange", line_width=3.0)
     named = zone_names(p, zones, yscale)
     contour_lines(p, mesh, np.arange(-limit, limit + 1e-9, step), bold=(-tolerance_mm, tolerance_mm) if outline else (),
                   taken=named)
@@ -166,7 +179,8 @@ def contour_labels(points: np.ndarray, values: np.ndarray, levels, first=(), tak
         if len(sel) < 8:
             continue
         candidates = points[sel[:: max(len(sel) // 200, 1)]]
-        inside = np.all((candidates[:, :2] > low + box / 2) & (candidates[:, :2] < high - box / 2), axis=1)
+        # a label is drawn up and to the right of its point: room for it inside the map that way
+        inside = np.all((candidates[:, :2] > low + box / 4) & (candidates[:, :2] < high - box * [1.0, 1.5]), axis=1)
         if not inside.any():  # a label on the map's edge is cut: only a line reaching inside is labelled
             continue
         candidates = candidates[inside]
