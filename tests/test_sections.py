@@ -286,3 +286,33 @@ def test_contour_labels_do_not_pile_up_on_a_small_zone():
     box = np.array([LABEL_BOX[0], LABEL_BOX[1] * 120.0])
     apart = np.max(np.abs(xy[:, None] - xy[None]) / box, axis=2) + np.eye(len(xy)) * 9
     assert apart.min() >= 1.0 and len(labels) < 5
+
+
+def test_the_areas_possibly_beyond_are_outlined_on_the_judged_map(tmp_path):
+    """A patch whose deviation is below the 70 mm tolerance but within 1.645 sigma of it: the judged map draws
+    its edge in orange (the per-target rule on the field); a map without ``possibly`` draws no orange line, and
+    a patch far from the tolerance none either."""
+    from pipeline.render import maps
+    from pipeline.render.grid import used_grid
+
+    dev = synthetic_survey(noise_mm=0.0)
+    az, z = dev["azimuth_deg"].to_numpy(), dev["height_m"].to_numpy()
+    patch = np.exp(-((az - 200) ** 2 / 300 + (z + 30) ** 2 / 60))
+    dev = dev.assign(deviation_mm=60.0 * patch, sigma_deviation_mm=10.0, exceeds_tolerance=False,
+                     possibly_beyond_tolerance=60.0 * patch + 1.645 * 10.0 > 70.0)
+    grid = used_grid(dev, "deviation_mm")
+    sigma = used_grid(dev, "sigma_deviation_mm")[2]
+
+    def orange_pixels(possibly, scale=1.0):
+        d = dev.assign(deviation_mm=dev["deviation_mm"] * scale)
+        g = used_grid(d, "deviation_mm")
+        img, _ = maps.unrolled_map(tmp_path / "m.png", d.assign(possibly_beyond_tolerance=False), "deviation_mm",
+                                   "target M01R13", "clockwise", g, 70.0, None, True, (), possibly)
+        rgb = np.asarray(img, int)[..., :3]
+        return int(np.sum((rgb[..., 0] > 200) & (np.abs(rgb[..., 1] - 140) < 30) & (rgb[..., 2] < 60)))
+
+    assert grid[2].shape == sigma.shape
+    drawn = orange_pixels((1.645, sigma))
+    assert drawn > 50
+    assert orange_pixels(None) < drawn / 10
+    assert orange_pixels((1.645, sigma), scale=0.5) < drawn / 10  # 30 mm + 16 mm: far from the tolerance
