@@ -58,15 +58,7 @@ def unrolled_map(path, dev: pd.DataFrame, column: str, reference: str, sense: st
                label_font_size=22)
     p.add_mesh(mesh, scalars="deviation", cmap="RdBu_r", clim=(-limit, limit), scalar_bar_args=bar)
     if outline and possibly is not None:
-        k, S = possibly
-        A2, H2 = np.meshgrid(ga, gh)
-        field = pv.StructuredGrid(A2, H2 * yscale, np.zeros_like(A2))
-        field.point_data["reach"] = (np.abs(G) + float(k) * np.asarray(S, float)).ravel(order="F")
-        field = field.threshold(value=(-1e9, 1e9), scalars="reach")
-        edge = field.contour(isosurfaces=[float(tolerance_mm)], scalars="reach")
-        if edge.n_points:
-            edge.points[:, 2] = 0.05
-            p.add_mesh(edge, color="darkorange", line_width=3.0)
+        possibly_edge(p, (ga, gh, G), possibly, tolerance_mm, yscale)
     named = zone_names(p, zones, yscale)
     contour_lines(p, mesh, np.arange(-limit, limit + 1e-9, step), bold=(-tolerance_mm, tolerance_mm) if outline else (),
                   taken=named)
@@ -136,6 +128,21 @@ def unrolled_frame(p: pv.Plotter, heights: np.ndarray, yscale: float, reference:
 
 
 LABEL_BOX = (22.0, 0.07)  # a contour label's room on a map: deg of azimuth, share of the height range
+
+
+def possibly_edge(p: pv.Plotter, grid, possibly, tolerance_mm: float, yscale: float):
+    """The edge of the areas possibly beyond the tolerance, in orange: where ``|deviation| + k sigma`` of the
+    gridded field reaches it (``possibly`` = (k, the sigma on the nodes of ``grid``))."""
+    ga, gh, G = grid
+    k, S = possibly
+    A, H = np.meshgrid(ga, gh)
+    field = pv.StructuredGrid(A, H * yscale, np.zeros_like(A))
+    field.point_data["reach"] = (np.abs(G) + float(k) * np.asarray(S, float)).ravel(order="F")
+    field = field.threshold(value=(-1e9, 1e9), scalars="reach")
+    edge = field.contour(isosurfaces=[float(tolerance_mm)], scalars="reach")
+    if edge.n_points:
+        edge.points[:, 2] = 0.05
+        p.add_mesh(edge, color="darkorange", line_width=3.0)
 
 
 ZONE_LABEL_OFFSET_DEG = 9.0  # a zone's name beside its peak, not on the targets there
