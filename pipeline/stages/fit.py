@@ -288,17 +288,17 @@ def _local_largest(names, az, z, value, sigma, throat_height, scale: float) -> l
 def _feature_gauges(loc: shell_local.LocalImperfections, robust: shell_fit.RobustFit, ref: shell_reference.Reference,
                     az: np.ndarray, block: dict, zone: np.ndarray, zones: list[dict], names: np.ndarray) -> list[dict]:
     """shape.json ``local.features``: each zone of deformation gauged at its peak target with gauges from the
-    standard one to its own span (:func:`pipeline.core.shell.local.feature_gauges`); the chord limits scale with
+    standard one to its own span (:func:`pipeline.core.shell.local.features_gauged`); the chord limits scale with
     the gauge as EN 1993-1-6's (``U_0 l_g``), the slope change's does not."""
     params = robust.fit.params
     lookup = {str(n): i for i, n in enumerate(names)}
+    centres = [lookup[str(record["peak_point"])] for record in zones]
+    gauged = shell_local.features_gauged(az, robust.z, robust.d, ~robust.excluded, params[3], params[4], centres,
+                                         [np.flatnonzero(zone == record["zone"]) for record in zones],
+                                         block["gauge_meridian_m"], block["gauge_ring_m"], loc.meridian_key,
+                                         loc.ring_key, ref.propagation.variances)
     out = []
-    for record in zones:
-        centre = lookup[str(record["peak_point"])]
-        g = shell_local.feature_gauges(az, robust.z, robust.d, ~robust.excluded, params[3], params[4], centre,
-                                       np.flatnonzero(zone == record["zone"]), block["gauge_meridian_m"],
-                                       block["gauge_ring_m"], loc.meridian_key, loc.ring_key,
-                                       ref.propagation.variances)
+    for record, g in zip(zones, gauged):
         listed = lambda a, scale=1e3: [None if not np.isfinite(v) else float(v * scale) for v in a]  # noqa: E731
         out.append({
             "zone": int(record["zone"]), "peak_point": str(record["peak_point"]),

@@ -393,71 +393,146 @@ def _line_span(u_line: np.ndarray, u_members: np.ndarray, u_centre: float) -> fl
     return 2.0 * float(np.max(np.abs(u_members - u_centre), initial=0.0)) + 2.0 * spacing
 
 
-def _at_centre(key, u, metres_per_unit, usable, centre, halves, line, period, d):
-    """Eq. L.1 and L.2 at target ``centre`` with each half-gauge of ``halves`` (units of ``u``), along the line of
-    ``centre`` only.  Returns idx (k, 5) into the targets, the chord weights (k, 5), the slope change (k,) and
-    its weights (k, 5) (zero rows where not determinable)."""
-    on = np.flatnonzero(key == key[centre])
-    at = int(np.flatnonzero(on == centre)[0])
+def _centre_gauge(u_line: np.ndarray, on: np.ndarray, centre: int, u_c: float, half: float, mpu: float,
+                  period: float | None, line: str) -> LineGauge:
+    """The :class:`LineGauge` of the one target ``centre`` (a single row; idx into the targets), its ends'
+    brackets found by binary search among the line's usable targets ``on`` (sorted by ``u_line``): the same
+    brackets, spans and reasons as :func:`gauge_along_lines` gives that target, without gauging the whole line."""
+    u, ids = u_line, on
+    if period is not None:
+        u, ids = np.concatenate([u_line - period, u_line, u_line + period]), np.tile(on, 3)
+    t, span, inside, idx = np.zeros((1, 2)), np.full((1, 2), np.nan), np.zeros((1, 2), bool), [centre] * 5
+    ok, gap = True, False
+    for side, sign in ((0, -1.0), (1, 1.0)):
+        end = u_c + sign * half
+        pos = int(np.searchsorted(u, end, side="right"))
+        if pos < 1 or pos >= len(u):
+            ok = False
+            continue
+        below, above = pos - 1, pos
+        width = u[above] - u[below]
+        t[0, side] = (end - u[below]) / width
+        span[0, side] = width * mpu
+        idx[1 + 2 * side], idx[2 + 2 * side] = int(ids[below]), int(ids[above])
+        inside[0, side] = (u[above] < u_c) if side == 0 else (u[below] > u_c)
+        gap |= span[0, side] > 2 * half * mpu
+    reason = (REASONS["edge"].format(line=line) if not ok else REASONS["gap"].format(line=line) if gap else None)
+    if period is not None and half >= period / 4:
+        reason = REASONS["short"]
+    if reason is not None:
+        idx = [centre] * 5
+    return LineGauge(idx=np.array([idx]), t=t, span_m=span, inside=inside, reason=np.array([reason], dtype=object),
+                     half_m=np.array([half * mpu]))
+
+
+def _at_centre(on, u, metres_per_unit, usable, centre, halves, line, period, d):
+    """Eq. L.1 and L.2 at target ``centre`` with each half-gauge of ``halves`` (units of ``u``), along its line
+    ``on`` (the line's targets).  Returns idx (k, 5) into the targets, the chord weights (k, 5), the slope change
+    (k,) and its weights (k, 5) (zero rows where not determinable)."""
+    used = on[usable[on]] if usable[centre] else on[:0]
+    order = np.argsort(u[used], kind="stable")
+    u_line, ids = u[used][order], used[order]
     idx, chord, slope, slope_w = [], [], [], []
     for half in halves:
-        g = gauge_along_lines(np.zeros(len(on), int), u[on], np.full(len(on), half), metres_per_unit[on],
-                              usable[on], line, period)
-        value, w, _ = slope_weights(g, d[on])
-        idx.append(on[g.idx[at]])
-        chord.append(g.chord_weights()[at])
-        slope.append(value[at])
-        slope_w.append(w[at])
+        if not len(ids):
+            g = LineGauge(idx=np.full((1, 5), centre), t=np.zeros((1, 2)), span_m=np.full((1, 2), np.nan),
+                          inside=np.zeros((1, 2), bool), reason=np.array([REASONS["excluded"]], dtype=object),
+                          half_m=np.array([half * metres_per_unit[centre]]))
+        else:
+            g = _centre_gauge(u_line, ids, centre, u[centre], half, metres_per_unit[centre], period, line)
+        local = LineGauge(idx=np.arange(5)[None], t=g.t, span_m=g.span_m, inside=g.inside, reason=g.reason,
+                          half_m=g.half_m)  # on the five deviations alone, the centre's first
+        value, w, _ = slope_weights(local, d[g.idx[0]])
+        idx.append(g.idx[0])
+        chord.append(g.chord_weights()[0])
+        slope.append(value[0])
+        slope_w.append(w[0])
     return np.array(idx), np.array(chord), np.array(slope), np.array(slope_w)
+
+
+def _lines_of(key: np.ndarray) -> dict:
+    """Every line's targets (ascending indices), by line key: one sort for all the features."""
+    order = np.argsort(key, kind="stable")
+    keys, start = np.unique(key[order], return_index=True)
+    return {int(k): order[a:b] for k, a, b in zip(keys, start, np.r_[start[1:], len(order)])}
 
 
 def feature_gauges(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.ndarray, usable: np.ndarray, r: float,
                    c: float, centre: int, members: np.ndarray, meridian_gauge_m: float, ring_gauge_m: float,
                    meridian_key: np.ndarray, ring_key: np.ndarray, variance_of) -> FeatureGauge:
-    """A feature's local imperfection measured with gauges scaled to it (``docs/fit.md``, "Local imperfections").
+    """One feature's local imperfection at its own size: :func:`features_gauged` for one feature."""
+    return features_gauged(azimuth_deg, height_m, d_m, usable, r, c, [centre], [members], meridian_gauge_m,
+                           ring_gauge_m, meridian_key, ring_key, variance_of)[0]
+
+
+def features_gauged(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.ndarray, usable: np.ndarray, r: float,
+                    c: float, centres, members, meridian_gauge_m: float, ring_gauge_m: float,
+                    meridian_key: np.ndarray, ring_key: np.ndarray, variance_of) -> list[FeatureGauge]:
+    """Features' local imperfections measured with gauges scaled to them (``docs/fit.md``, "Local imperfections").
 
     The standard gauge (EN 1993-1-6's ``l_gx``, 7.5 m on cet-iasi) sees only the middle of a feature much wider
     than itself: a bulge of 195 mm and 8 m Gaussian radius rises 20 mm over it and passes.  Here the gauge is
-    centred on the feature's peak target (``centre``) and lengthened, in :data:`FEATURE_GAUGE_STEPS` geometric
-    steps, from the standard gauge to the feature's span along that line (:func:`_line_span`: both ends beyond
-    its farthest target, on the shell around it); eq. L.1 along the meridian and the ring and eq. L.2 along the
-    meridian at each length, with their sigmas as in :func:`local_imperfections`.
+    centred on each feature's peak target and lengthened, in :data:`FEATURE_GAUGE_STEPS` geometric steps, from the
+    standard gauge to the feature's span along that line (:func:`_line_span`: both ends beyond its farthest
+    target, on the shell around it); eq. L.1 along the meridian and the ring and eq. L.2 along the meridian at
+    each length, with their sigmas as in :func:`local_imperfections`.  The work per feature is on its two lines
+    only, and the sigmas of all features are propagated together (three calls of ``variance_of``): 102 features
+    of a million-target survey cost about a second.
 
     Parameters
     ----------
     azimuth_deg, height_m, d_m, usable, r, c, variance_of : as :func:`local_imperfections`
-    centre : int, the feature's peak target
-    members : int ndarray, the feature's targets
+    centres : sequence of int, each feature's peak target
+    members : sequence of int ndarrays, each feature's targets
     meridian_gauge_m, ring_gauge_m : float, m, the standard gauges (the shortest tried)
     meridian_key, ring_key : (n,) int ndarrays, the lines (:attr:`LocalImperfections.meridian_key`, ``ring_key``)
 
     Returns
     -------
-    FeatureGauge
+    list of FeatureGauge, one per feature
     """
+    if not len(centres):
+        return []
     az, z = np.asarray(azimuth_deg, float), np.asarray(height_m, float)
     d, usable = np.asarray(d_m, float), np.asarray(usable, bool)
-    members = np.asarray(members, int)
     s = meridian_arc(z, r, c)
-    line = meridian_key == meridian_key[centre]
-    span = _line_span(s[line & usable], s[members[line[members]]], s[centre])
-    merid_lengths = gauge_lengths(meridian_gauge_m, span)
-    m_idx, m_w, slope, s_w = _at_centre(meridian_key, s, np.ones(len(d)), usable, centre, merid_lengths / 2,
-                                         "meridian", None, d)
     rho = hb.radius_at(z, r, c)
     metres_per_deg = np.radians(1.0) * rho
-    around = (az - az[centre] + 180.0) % 360.0 - 180.0  # deg from the peak along the ring, in [-180, 180)
-    line = ring_key == ring_key[centre]
-    span_deg = _line_span(around[line & usable], around[members[line[members]]], 0.0)
-    longest = RING_SHARE_MAX * 2 * np.pi * rho[centre]  # a template shorter than half the ring (REASONS["short"])
-    ring_lengths = gauge_lengths(ring_gauge_m, min(span_deg * metres_per_deg[centre], longest))
-    r_idx, r_w, _, _ = _at_centre(ring_key, az, metres_per_deg, usable, centre,
-                                  ring_lengths / 2 / metres_per_deg[centre], "ring", 360.0, d)
-    mv, ms = propagate(m_idx, m_w, d, variance_of)
-    _, ss = propagate(m_idx, s_w, d, variance_of)
-    rv, rs = propagate(r_idx, r_w, d, variance_of)
-    m_ok, r_ok, s_ok = m_w.any(axis=1), r_w.any(axis=1), np.isfinite(slope)
+    meridians, rings = _lines_of(meridian_key), _lines_of(ring_key)
+    rows = {"m_idx": [], "m_w": [], "slope": [], "s_w": [], "r_idx": [], "r_w": []}
+    lengths = []
+    for centre, group in zip(centres, members):
+        group = np.asarray(group, int)
+        on = meridians[int(meridian_key[centre])]
+        line = on[usable[on]]
+        merid_lengths = gauge_lengths(meridian_gauge_m, _line_span(
+            s[line], s[group[meridian_key[group] == meridian_key[centre]]], s[centre]))
+        m_idx, m_w, slope, s_w = _at_centre(on, s, np.ones(len(d)), usable, centre, merid_lengths / 2,
+                                             "meridian", None, d)
+        ring = rings[int(ring_key[centre])]
+        around = (az[ring] - az[centre] + 180.0) % 360.0 - 180.0  # deg from the peak along the ring
+        inside = group[ring_key[group] == ring_key[centre]]
+        span_deg = _line_span(around[usable[ring]], (az[inside] - az[centre] + 180.0) % 360.0 - 180.0, 0.0)
+        longest = RING_SHARE_MAX * 2 * np.pi * rho[centre]  # a template shorter than half the ring (REASONS["short"])
+        ring_lengths = gauge_lengths(ring_gauge_m, min(span_deg * metres_per_deg[centre], longest))
+        r_idx, r_w, _, _ = _at_centre(ring, az, metres_per_deg, usable, centre,
+                                      ring_lengths / 2 / metres_per_deg[centre], "ring", 360.0, d)
+        for name, value in zip(rows, (m_idx, m_w, slope, s_w, r_idx, r_w)):
+            rows[name].append(value)
+        lengths.append((merid_lengths, ring_lengths))
+    stack = {name: np.concatenate(v) for name, v in rows.items()}
+    mv, ms = propagate(stack["m_idx"], stack["m_w"], d, variance_of)
+    _, ss = propagate(stack["m_idx"], stack["s_w"], d, variance_of)
+    rv, rs = propagate(stack["r_idx"], stack["r_w"], d, variance_of)
     nan = lambda v, ok: np.where(ok, v, np.nan)  # noqa: E731
-    return FeatureGauge(meridian_length_m=merid_lengths, meridian=nan(mv, m_ok), sigma_meridian=nan(ms, m_ok),
-                        slope_change=slope, sigma_slope_change=nan(ss, s_ok), ring_length_m=ring_lengths,
-                        ring=nan(rv, r_ok), sigma_ring=nan(rs, r_ok))
+    out, m0, r0 = [], 0, 0
+    for merid_lengths, ring_lengths in lengths:
+        m, rr = slice(m0, m0 + len(merid_lengths)), slice(r0, r0 + len(ring_lengths))
+        m_ok, r_ok = stack["m_w"][m].any(axis=1), stack["r_w"][rr].any(axis=1)
+        slope = stack["slope"][m]
+        out.append(FeatureGauge(meridian_length_m=merid_lengths, meridian=nan(mv[m], m_ok),
+                                sigma_meridian=nan(ms[m], m_ok), slope_change=slope,
+                                sigma_slope_change=nan(ss[m], np.isfinite(slope)), ring_length_m=ring_lengths,
+                                ring=nan(rv[rr], r_ok), sigma_ring=nan(rs[rr], r_ok)))
+        m0, r0 = m0 + len(merid_lengths), r0 + len(ring_lengths)
+    return out
