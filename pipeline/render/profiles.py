@@ -33,6 +33,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
+from ..core.shell.hyperboloid import meridian_slope
 from .frame import shell_radius
 
 RadiusOf = Callable[[np.ndarray], np.ndarray]  # heights (n,) m from the throat -> radii (n,) m
@@ -205,8 +206,7 @@ def radial_sigma_mm(dev: pd.DataFrame, shape: dict, judged: bool) -> np.ndarray 
         sigma = np.where(np.isfinite(design), design, sigma)
     z = dev["height_m"].to_numpy(float)
     r, c = float(shape["r"]), float(shape["c"])
-    slope = r * z / (c * c * np.sqrt(1.0 + (z / c) ** 2))  # d rho / dz of the best fit (eq. 4.6)
-    return sigma * np.sqrt(1.0 + slope ** 2)
+    return sigma * np.sqrt(1.0 + meridian_slope(z, r, c) ** 2)
 
 
 def previous_radial(dev: pd.DataFrame) -> np.ndarray | None:

@@ -379,6 +379,12 @@ def radius_at(z, r: float, c: float):
     return r * np.sqrt(1.0 + (z / c) ** 2)
 
 
+def meridian_slope(z, r: float, c: float):
+    """The meridian's slope ``d rho / dz = r z / (c^2 sqrt(1 + (z / c)^2))`` (dimensionless) at heights ``z``
+    (m) from the throat: the derivative of :func:`radius_at` (eq. 4.6)."""
+    return r * z / (c * c * np.sqrt(1.0 + (z / c) ** 2))
+
+
 def orthogonal_distance(rho: np.ndarray, z: np.ndarray, r: float, c: float, iterations: int = 30):
     """Signed shortest distance from meridian points to the hyperbola ``rho^2 / r^2 - z^2 / c^2 = 1``.
 

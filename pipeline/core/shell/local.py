@@ -101,8 +101,7 @@ def meridian_arc(z: np.ndarray, r: float, c: float, step_m: float = 0.05) -> np.
     z = np.asarray(z, float)
     lo, hi = min(float(np.min(z, initial=0.0)), 0.0), max(float(np.max(z, initial=0.0)), 0.0)
     grid = np.linspace(lo, hi, max(int(np.ceil((hi - lo) / step_m)) + 1, 2))
-    slope = r * grid / (c * c * np.sqrt(1.0 + (grid / c) ** 2))  # d rho / dz
-    ds = np.sqrt(1.0 + slope ** 2)
+    ds = np.sqrt(1.0 + hb.meridian_slope(grid, r, c) ** 2)
     s = np.concatenate([[0.0], np.cumsum((ds[1:] + ds[:-1]) / 2 * np.diff(grid))])
     return np.interp(z, grid, s - np.interp(0.0, grid, s))
 
