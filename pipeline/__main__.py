@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
         if args.command == "settings":
             from .io.epochs import epoch_chain, previous_make_fragment
             from .io.settings import load_settings, write_table_records
-            from .io.tables import replace_if_changed
+            from .io.files import replace_if_changed
             settings = load_settings(args.project_dir / "project.toml")
             epoch_chain(args.project_dir)  # before any make runs (a cycle would recurse without end) and any file
             write_table_records(settings, args.out)
@@ -79,9 +80,10 @@ def main(argv=None) -> int:
             return 0
         if args.command == "code-deps":
             from .codedeps import make_fragment
-            from .io.tables import replace_if_changed
+            from .io.files import replace_if_changed
             args.out.parent.mkdir(parents=True, exist_ok=True)
             replace_if_changed(args.out, make_fragment(STAGES).encode())
+            os.utime(args.out)  # checked now: the Makefile runs this again only when a module is newer
             return 0
         if args.command == "simulate":
             from . import simulate

@@ -21,6 +21,7 @@ and no other; the Makefile makes the stage depend on exactly those ``settings/<t
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent
@@ -38,13 +39,27 @@ def _module_file(name: str) -> Path | None:
     return path.with_suffix(".py") if path.with_suffix(".py").is_file() else None
 
 
-def _imports(path: Path, top_level_only: bool = False) -> set[str]:
+def _statements(body: list) -> list:
+    """Every statement of ``body`` and, in turn, of the blocks inside it (functions, classes, if, try, with,
+    loops, match): where an import can stand, without the expressions ast.walk would visit too."""
+    out, todo = [], list(body)
+    while todo:
+        node = todo.pop()
+        out.append(node)
+        for field in ("body", "orelse", "finalbody", "handlers", "cases"):
+            todo += [child for child in getattr(node, field, ()) if isinstance(child, ast.AST)]
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _imports(path: Path, top_level_only: bool = False) -> frozenset[str]:
     """The package-internal modules ``path`` imports (absolute names; ``from .x import y`` also names ``.x.y``,
-    which is a module when y is one); with ``top_level_only``, those of the module's own body only."""
+    which is a module when y is one); with ``top_level_only``, those of the module's own body only.  Each file is
+    parsed once per process (every stage's closure reads the shared modules again)."""
     package = ".".join(path.relative_to(ROOT).parent.parts)  # the module's package (a package's own, for __init__)
     out = set()
     tree = ast.parse(path.read_text(), str(path))
-    for node in (tree.body if top_level_only else ast.walk(tree)):
+    for node in (tree.body if top_level_only else _statements(tree.body)):
         if isinstance(node, ast.Import):
             out |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom):
@@ -54,7 +69,7 @@ def _imports(path: Path, top_level_only: bool = False) -> set[str]:
                 base = ".".join(anchor + ([base] if base else []))
             out.add(base)
             out |= {f"{base}.{alias.name}" for alias in node.names}
-    return out
+    return frozenset(out)
 
 
 def closure(*modules: str, shallow: tuple = ()) -> list[Path]:

@@ -45,7 +45,7 @@ from pathlib import Path
 
 from .errors import PipelineError
 from .io.settings import load_settings
-from .io.tables import replace_if_changed, write_atomically
+from .io.files import replace_if_changed, write_atomically
 
 REPO = Path(__file__).resolve().parents[1]
 LOCK_WAIT_S = 4 * 3600.0  # default wait for another run's lock (s): longer than any one survey's build

@@ -573,7 +573,7 @@ def write_table_records(settings: Settings, folder: Path) -> list[str]:
     """
     import json
 
-    from .tables import replace_if_changed
+    from .files import replace_if_changed
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

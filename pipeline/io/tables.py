@@ -15,14 +15,11 @@ any older than a day (a reused pid).  A concurrent run's temporaries are kept.
 
 from __future__ import annotations
 
-import glob
 import hashlib
 import json
 import os
-import re
 import shutil
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +29,11 @@ import pyarrow.parquet as pq
 
 from .. import __version__
 from ..errors import PipelineError
+# the file writing (no pandas: Make's settings split imports it too), here for the stages as before
+from .files import (STALE_AFTER_S, STALE_LIVE_S, remove_stale, replace_if_changed, temp_prefix,  # noqa: F401
+                    write_all_atomically, write_atomically)
 
 METADATA_KEY = b"tower_inspect"
-STALE_AFTER_S = 300  # a temporary without a pid in its name is stale after this (s)
-STALE_LIVE_S = 86400  # a temporary whose pid is alive is stale after this (s): the pid was reused
 
 
 def sha256_of(path: Path) -> str:
@@ -50,103 +48,6 @@ def sha256_of(path: Path) -> str:
 def provenance(stage: str, inputs: dict[str, str]) -> dict:
     """The provenance record stored with every output of ``stage``."""
     return {"stage": stage, "package": "tower-inspect", "version": __version__, "inputs": inputs}
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
-
-
-def _temp_prefix(name: str) -> str:
-    """The prefix of this process's temporaries for ``name``: ``.<name>.tmp-<pid>-``."""
-    return f".{name}.tmp-{os.getpid()}-"
-
-
-def remove_stale(folder: Path, name: str) -> list[Path]:
-    """Remove the temporaries ``.<name>.tmp-*`` in ``folder`` a killed writer left behind; return them.
-
-    Stale: the pid in the name is not a running process, or the name has no pid and is older
-    than :data:`STALE_AFTER_S`, or it is older than :data:`STALE_LIVE_S` whatever its pid.
-    """
-    folder = Path(folder)
-    pid_re = re.compile(rf"^\.{re.escape(name)}\.tmp-(\d+)-")
-    removed = []
-    now = time.time()
-    for tmp in folder.glob(f".{glob.escape(name)}.tmp-*"):
-        try:
-            age = now - tmp.lstat().st_mtime
-        except FileNotFoundError:
-            continue
-        m = pid_re.match(tmp.name)
-        stale = age > STALE_LIVE_S or (not _pid_alive(int(m.group(1))) if m else age > STALE_AFTER_S)
-        if not stale:
-            continue
-        if tmp.is_dir() and not tmp.is_symlink():
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            tmp.unlink(missing_ok=True)
-        removed.append(tmp)
-    return removed
-
-
-def _write_temp(path: Path, data: bytes) -> Path:
-    """``data`` in a new temporary beside ``path`` (stale ones of ``path`` removed first)."""
-    remove_stale(path.parent, path.name)
-    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path.name), dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a published file has the usual mode
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return Path(tmp)
-
-
-def write_atomically(path: Path, data: bytes):
-    """Write ``data`` to ``path`` through a temporary file beside it and a rename: all or nothing."""
-    write_all_atomically({path: data})
-
-
-def write_all_atomically(files: dict[Path, bytes]):
-    """Write several files all or none: every temporary first, then the renames in order (the Make target last).
-
-    If writing any temporary fails, none is renamed and all are removed.  Each rename is atomic;
-    the set is published when the last one (the Make target) is.
-    """
-    temps: list[tuple[Path, Path]] = []
-    try:
-        for path, data in files.items():
-            temps.append((_write_temp(Path(path), data), Path(path)))
-        for tmp, path in temps:
-            os.replace(tmp, path)
-    except BaseException:
-        for tmp, _ in temps:
-            tmp.unlink(missing_ok=True)
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def replace_if_changed(path: Path, data: bytes) -> bool:
-    """Write ``data`` atomically unless ``path`` already holds exactly it (its time then stays, for Make).
-
-    Returns whether the file was written.
-    """
-    path = Path(path)
-    if path.is_file() and path.read_bytes() == data:
-        return False
-    write_atomically(path, data)
-    return True
 
 
 UNREADABLE = ("is not readable ({reason}): an earlier build was cut short or the file was damaged; delete it and "
@@ -194,7 +95,7 @@ class StageOutputs:
     def __enter__(self):
         self.folder.parent.mkdir(parents=True, exist_ok=True)
         remove_stale(self.folder.parent, self.folder.name)  # what a killed run of this stage left
-        self._tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(self.folder.name), dir=self.folder.parent))
+        self._tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(self.folder.name), dir=self.folder.parent))
         return self
 
     @property
