@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Checks the system libraries that WeasyPrint (Pango, HarfBuzz, fonts) and off-screen VTK
+# Checks the system libraries that WeasyPrint (Pango, HarfBuzz and its font subsetter, fonts) and off-screen VTK
 # (EGL with Mesa's drivers; OSMesa as the fallback) need, and the PDF rasteriser the report
 # tests use (poppler-utils), and installs the missing ones with apt-get (needs root).
 set -euo pipefail
-packages=(libpango-1.0-0 libpangoft2-1.0-0 libharfbuzz0b libfontconfig1 fonts-dejavu-core
+packages=(libpango-1.0-0 libpangoft2-1.0-0 libharfbuzz0b libharfbuzz-subset0 libfontconfig1 fonts-dejavu-core
           libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libxrender1 poppler-utils)
 missing=()
 for p in "${packages[@]}"; do
