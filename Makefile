@@ -69,9 +69,14 @@ SETTINGS_ERROR := $(shell PYTHONPATH=$(ROOT) $(PY) -m pipeline settings $(PROJEC
 ifneq ($(SETTINGS_ERROR),)
 $(error $(SETTINGS_ERROR))
 endif
+# (only when a module of the package is newer than the fragment, which is touched whenever it is written or checked:
+# a second or so saved on every call of make)
+CODE_DEPS_STALE := $(if $(wildcard $(CODE_DEPS)),$(shell find $(ROOT)/pipeline -name '*.py' -newer $(CODE_DEPS) -print -quit),yes)
+ifneq ($(CODE_DEPS_STALE),)
 CODE_DEPS_ERROR := $(shell PYTHONPATH=$(ROOT) $(PY) -m pipeline code-deps --out $(CODE_DEPS) 2>&1 >/dev/null | tail -1)
 ifneq ($(CODE_DEPS_ERROR),)
 $(error $(CODE_DEPS_ERROR))
+endif
 endif
 endif
 endif
@@ -112,7 +117,7 @@ ASSESS_ALL := $(ASSESS_OUT) $(BUILD_DIR)/assess/zones.parquet
 RENDER_ALL := $(RENDER_OUT) $(RENDER_ALSO)
 REPORT_ALL := $(REPORT_OUT) $(REPORT_ALSO)
 
-.PHONY: help import triangulate calibrate fit compare epoch previous-epoch assess render report imperfections reports test bench clean venv sysdeps
+.PHONY: help import triangulate calibrate fit compare epoch previous-epoch assess render report imperfections reports test test-fast bench clean venv sysdeps
 .DEFAULT_GOAL := help
 
 help: ## list the targets and variables
@@ -219,8 +224,16 @@ $(SYSDEPS_STAMP): $(ROOT)/tools/sysdeps.sh | $(VENV_STAMP)
 	$(ROOT)/tools/sysdeps.sh
 	touch $@
 
-test: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## run the whole test suite
-	cd $(ROOT) && PYTHONPATH=$(ROOT) $(PY) -m pytest -q tests
+# the suite on every core (pytest-xdist): each module, or each group of modules that share a build, on one
+# worker, the longest groups first (tests/conftest.py, docs/testing.md); TEST_WORKERS=0 runs it in this process
+TEST_WORKERS ?= auto
+PYTEST := cd $(ROOT) && PYTHONPATH=$(ROOT) $(PY) -m pytest -q \
+          -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
+test: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## run the whole test suite (what CI runs)
+	$(PYTEST) tests
+
+test-fast: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## the unit tests only, under a minute: the edit-test loop
+	$(PYTEST) -m "not slow" tests
 
 BENCH_STAMP := $(VENV)/.bench-requirements-stamp
 

@@ -1,5 +1,6 @@
-"""Shared helpers: small project folders written into a temporary directory, and the cet-iasi sample built once
-per test session (``built``) for every module that reads its outputs."""
+"""Shared helpers: small project folders written into a temporary directory, the cet-iasi sample built once
+per test session (``sample_build``, ``built``) for every module that reads its outputs, and how the suite is
+spread over the cores (:func:`pytest_collection_modifyitems`, docs/testing.md)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,14 +19,59 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
 CET_IASI = REPO / "sample_projects" / "cet-iasi"
-ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"PYTHONPATH": str(REPO)}
+# the report's "Processed" time, fixed: the same PDF bytes from every build of the same inputs
+SOURCE_DATE_EPOCH = "1700000000"
+ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {
+    "PYTHONPATH": str(REPO), "SOURCE_DATE_EPOCH": SOURCE_DATE_EPOCH}
+STAGES = ("import", "triangulate", "calibrate", "fit", "assess", "render", "report")
+
+# The suite on every core (pytest-xdist, `--dist loadgroup`): each module is one group, run by one worker, so
+# that its module fixtures are built once; modules that share more than that name one group in their
+# ``pytestmark``: SAMPLE_GROUP (they read ``sample_build``, built once per worker) and MAKE_GROUP (they run
+# make in this repository, whose build graph reads the code's modification times, and some touch a module:
+# one at a time).  The groups go out longest first, as measured (docs/testing.md), so that no long group
+# starts last while the other worker idles.
+SAMPLE_GROUP, MAKE_GROUP = "cet-iasi-sample", "make"
+LONGEST_FIRST = (MAKE_GROUP, SAMPLE_GROUP, "test_robust", "test_history", "test_compare", "test_calibrate",
+                 "test_report_large", "test_conclusions", "test_oracle_selfcal", "test_refusals", "test_fuzz")
 
 
-def run_stage(stage, project, build):
-    """One stage in a child process without DISPLAY."""
+# `make test-fast` (-m "not slow"): the tests of these modules, and every test that reads the session's sample
+# build, are marked slow: they build projects through several stages, run make, or adjust real or large blocks
+# (each module more than about 5 s; docs/testing.md)
+SLOW_MODULES = ("test_make", "test_sample_epochs", "test_fleet", "test_epochs", "test_imperfections", "test_kill",
+                "test_report", "test_history", "test_report_large", "test_robust", "test_compare", "test_calibrate",
+                "test_oracle_selfcal", "test_refusals", "test_fuzz", "test_triangulate", "test_scale",
+                "test_shell_exclusion")
+SLOW_FIXTURES = ("sample_build", "built")
+
+
+def group_of(item) -> str:
+    """The xdist group of a test: its module's ``pytestmark`` group, else its module's name."""
+    mark = item.get_closest_marker("xdist_group")
+    return mark.args[0] if mark else item.module.__name__
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test in its group (:func:`group_of`), the slow ones marked (:data:`SLOW_MODULES`), and the groups
+    in :data:`LONGEST_FIRST` order (the rest after them, as collected); a test keeps its place within its
+    group."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(group_of(item)))
+        if item.module.__name__ in SLOW_MODULES or set(SLOW_FIXTURES) & set(item.fixturenames):
+            item.add_marker(pytest.mark.slow)
+    items.sort(key=lambda item: rank.get(group_of(item), len(rank)))  # stable: collection order within
+
+
+def run_stage(stage, project, build) -> float:
+    """One stage in a child process without DISPLAY; returns its wall time (s)."""
+    start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)],
                           env=ENV, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    return time.perf_counter() - start
 
 
 def pdf_text(path):
@@ -32,17 +80,32 @@ def pdf_text(path):
     return " ".join(text.split())
 
 
+@dataclass(frozen=True)
+class SampleBuild:
+    """The cet-iasi sample through every stage: its project folder (a copy), its build folder, the PDF's text
+    and each stage's wall time (s)."""
+    project: Path
+    build: Path
+    text: str
+    seconds: dict
+
+
 @pytest.fixture(scope="session")
-def built(tmp_path_factory):
-    """The whole pipeline on a copy of cet-iasi, every stage in a child process without DISPLAY: once per test
-    session (the build is deterministic), read by the report, sections and conclusions tests alike; a test that
-    changes a file works on a copy of it."""
+def sample_build(tmp_path_factory) -> SampleBuild:
+    """The whole pipeline on a copy of cet-iasi, every stage in a child process without DISPLAY (ENV): once per
+    test session and worker (the build is deterministic), read by the report, sections, conclusions,
+    reproducibility and kill tests alike (SAMPLE_GROUP); a test that changes a file works on a copy of it."""
     project = tmp_path_factory.mktemp("rep") / "cet-iasi"
-    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
+    shutil.copytree(CET_IASI, project)
     build = project.parent / "build"
-    for stage in ("import", "triangulate", "calibrate", "fit", "assess", "render", "report"):
-        run_stage(stage, project, build)
-    return build, pdf_text(build / "report.pdf")
+    seconds = {stage: run_stage(stage, project, build) for stage in STAGES}
+    return SampleBuild(project, build, pdf_text(build / "report.pdf"), seconds)
+
+
+@pytest.fixture(scope="session")
+def built(sample_build):
+    """The sample's build folder and its PDF's text (:func:`sample_build`)."""
+    return sample_build.build, sample_build.text
 
 MM_PROJECT = """
 [project]

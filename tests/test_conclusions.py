@@ -29,6 +29,10 @@ from pipeline.core.shell import zones as shell_zones
 from pipeline.assess import findings as assessment
 from pipeline.assess import rules
 from pipeline.render import conclusions, document, large, pdf
+from conftest import SAMPLE_GROUP
+
+# with the other readers of the session's sample build, on one worker (conftest.py)
+pytestmark = pytest.mark.xdist_group(SAMPLE_GROUP)
 
 INTERVALS = {"regular_years": 5.0, "concern_years": 1.0, "source": ""}
 NOTHING = {"beyond": 0, "possibly": 0, "local_above": 0, "local_possibly": 0, "moved": 0,

@@ -20,6 +20,10 @@ from pathlib import Path
 import pytest
 
 from pipeline import fleet, simulate
+from conftest import MAKE_GROUP
+
+# with the other tests that run make in this repository, one at a time (conftest.py)
+pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -182,6 +186,22 @@ def hold_lock(path: Path):
     return fh
 
 
+def wait_for_waiter(path: Path, timeout_s: float = 600.0):
+    """Until another process has the lock file ``path`` open (Linux's /proc): a run waiting for the lock this
+    process holds, however long its start took on a loaded machine."""
+    target, me = str(path.resolve()), str(os.getpid())
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for fd in Path("/proc").glob("[0-9]*/fd/*"):
+            try:
+                if fd.parts[2] != me and os.readlink(fd) == target:
+                    return
+            except OSError:  # the process or its descriptor is gone
+                pass
+        time.sleep(0.2)
+    raise AssertionError(f"no run opened {path} within {timeout_s:g} s")
+
+
 def test_a_run_waits_for_a_lock_another_run_holds(fleet_run):
     build = fleet_run["build"] / "tower-a"
     before = mtimes(fleet_run["build"])
@@ -190,7 +210,8 @@ def test_a_run_waits_for_a_lock_another_run_holds(fleet_run):
     lock = hold_lock(build / "1979" / ".lock")
     try:
         proc = make_reports(fleet_run["surveys"] / "tower-a", build, wait=False)
-        time.sleep(4.0)
+        wait_for_waiter(build / "1979" / ".lock")
+        time.sleep(1.5)  # so that the log says it waited (a wait of a second or more)
         assert proc.poll() is None  # waiting
         assert log.stat().st_mtime_ns == log_time  # the held survey untouched
     finally:

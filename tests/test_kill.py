@@ -1,11 +1,11 @@
 """SIGKILL at a random moment in every stage, then the stage again: what the killed run left is whole or
 absent (never a torn Parquet, JSON or PDF), the rerun leaves no temporaries, and its outputs are
-byte-identical to those of an undisturbed run in another build folder (report.pdf included)."""
+byte-identical to those of an undisturbed run in another build folder (the session's sample build,
+report.pdf included)."""
 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -15,28 +15,34 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import CET_IASI, REPO
+from conftest import ENV, SAMPLE_GROUP, STAGES
 
-STAGES = ("import", "triangulate", "calibrate", "fit", "assess", "render", "report")
-ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {
-    "PYTHONPATH": str(REPO), "SOURCE_DATE_EPOCH": "1700000000"}
+# with the other readers of the session's sample build, on one worker (conftest.py)
+pytestmark = pytest.mark.xdist_group(SAMPLE_GROUP)
+
+# a kill that came after the stage had ended is tried again this much sooner, at most KILL_TRIES times: the kill
+# hits a running stage however loaded the machine is
+SOONER, KILL_TRIES = 0.5, 12
 
 
-def command(stage, build):
-    return [sys.executable, "-m", "pipeline", stage, str(CET_IASI), "--build", str(build)]
+def command(stage, project, build):
+    return [sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)]
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """The undisturbed chain, with each stage's duration."""
-    build = tmp_path_factory.mktemp("kill") / "reference"
-    durations = {}
-    for stage in STAGES:
-        start = time.perf_counter()
-        proc = subprocess.run(command(stage, build), env=ENV, capture_output=True, text=True)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        durations[stage] = time.perf_counter() - start
-    return build, durations
+def killed_while_running(stage, project, build, delay_s) -> bool:
+    """Start the stage, SIGKILL it after ``delay_s``; tried again sooner (:data:`SOONER`) while the stage had
+    already ended.  True when a kill hit it running."""
+    for _ in range(KILL_TRIES):
+        proc = subprocess.Popen(command(stage, project, build), env=ENV, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        time.sleep(delay_s)
+        running = proc.poll() is None
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        if running:
+            return True
+        delay_s *= SOONER
+    return False
 
 
 def stage_files(build, stage):
@@ -71,19 +77,15 @@ def without_timings(value):
     return value
 
 
-def test_a_killed_stage_leaves_nothing_torn_and_its_rerun_is_identical(reference, tmp_path):
-    ref_build, durations = reference
+def test_a_killed_stage_leaves_nothing_torn_and_its_rerun_is_identical(sample_build, tmp_path):
+    ref_build, project = sample_build.build, sample_build.project
     build = tmp_path / "killed"
     rng = np.random.default_rng(20261216)
-    killed_running = 0
     for stage in STAGES:
-        proc = subprocess.Popen(command(stage, build), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(rng.uniform(0.1, 0.95) * durations[stage])
-        killed_running += proc.poll() is None
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        delay = rng.uniform(0.1, 0.95) * sample_build.seconds[stage]
+        assert killed_while_running(stage, project, build, delay), stage
         assert_whole(stage_files(build, stage))
-        rerun = subprocess.run(command(stage, build), env=ENV, capture_output=True, text=True)
+        rerun = subprocess.run(command(stage, project, build), env=ENV, capture_output=True, text=True)
         assert rerun.returncode == 0, rerun.stderr[-2000:]
         ours, theirs = stage_files(build, stage), stage_files(ref_build, stage)
         assert sorted(ours) == sorted(theirs), stage
@@ -93,6 +95,5 @@ def test_a_killed_stage_leaves_nothing_torn_and_its_rerun_is_identical(reference
                 assert without_timings(mine) == without_timings(ref), (stage, name)
             else:
                 assert path.read_bytes() == theirs[name].read_bytes(), (stage, name)
-    assert killed_running >= 4, killed_running  # the kills hit running stages, not finished ones
     leftovers = [str(p) for p in build.rglob(".*tmp*")]
     assert not leftovers, leftovers

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -10,7 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO
+from conftest import CET_IASI, MAKE_GROUP, REPO
+
+# with the other tests that run make in this repository, one at a time (conftest.py)
+pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
 
 
 def make(*args, check=True):
@@ -20,6 +24,40 @@ def make(*args, check=True):
     if check:
         assert proc.returncode == 0, proc.stderr
     return proc
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """A copy of cet-iasi through ``make report``, once for the module: (project folder, build folder).  A test
+    that changes a file works on :func:`copy_of` it; one that touches a file of the repository puts its time
+    back (:func:`touched`)."""
+    root = tmp_path_factory.mktemp("made")
+    project, build = root / "survey", root / "out"
+    shutil.copytree(CET_IASI, project)
+    make("report", f"PROJECT_DIR={project}", f"BUILD_DIR={build}")
+    return project, build
+
+
+def copy_of(made, tmp_path):
+    """The made project and build folders copied into ``tmp_path``, every file's time kept (so that the copy is
+    up to date as the original is); returns the copy's project folder and make's arguments for it."""
+    project, build = tmp_path / "survey", tmp_path / "out"
+    shutil.copytree(made[0], project)
+    shutil.copytree(made[1], build)
+    return project, (f"PROJECT_DIR={project}", f"BUILD_DIR={build}")
+
+
+@contextlib.contextmanager
+def touched(path: Path):
+    """``path`` touched (its time now) for the block, its time put back after: the build graph of every other
+    test reads the repository's times."""
+    before = path.stat()
+    time.sleep(0.05)
+    path.touch()
+    try:
+        yield
+    finally:
+        os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
 
 
 def test_import_is_a_file_target_outside_the_repo(tmp_path):
@@ -56,19 +94,18 @@ def test_paths_with_spaces_and_non_ascii_letters_work(tmp_path):
     assert proc.returncode != 0 and "the project folder does not exist" in proc.stderr
 
 
-def test_report_is_the_end_of_a_chain_of_file_targets(tmp_path):
-    project = tmp_path / "survey"
-    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
-    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
-    make("report", *args)
+def test_report_is_the_end_of_a_chain_of_file_targets(made, tmp_path):
+    project, build = made
+    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={build}")
     for name in ("report.pdf", "targets.csv", "deviation_grid.csv", "fit/deviations.parquet",
                  "render/figures.json"):
-        assert (tmp_path / "out" / name).is_file(), name
+        assert (build / name).is_file(), name
     assert make("-q", "report", *args, check=False).returncode == 0  # up to date: nothing to do
-    time.sleep(0.05)
-    (REPO / "templates" / "report.css").touch()  # the report depends on its templates, and only it
-    assert make("-q", "report", *args, check=False).returncode == 1
-    assert make("-q", "render", *args, check=False).returncode == 0
+    _, copied = copy_of(made, tmp_path)
+    assert make("-q", "report", *copied, check=False).returncode == 0  # and so is a copy with its times
+    with touched(REPO / "templates" / "report.css"):  # the report depends on its templates, and only it
+        assert make("-q", "report", *args, check=False).returncode == 1
+        assert make("-q", "render", *args, check=False).returncode == 0
 
 
 def test_bad_input_fails_with_one_line_and_no_output(tmp_path):
@@ -89,12 +126,9 @@ def test_help_lists_targets_and_variables():
         assert word in out
 
 
-def test_a_fit_setting_reruns_fit_and_what_follows_only(tmp_path):
+def test_a_fit_setting_reruns_fit_and_what_follows_only(made, tmp_path):
     """project.toml is split into one file per table: a [fit] key leaves the adjustments up to date."""
-    project = tmp_path / "survey"
-    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
-    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
-    make("calibrate", *args)
+    project, args = copy_of(made, tmp_path)
     for stage in ("import", "triangulate", "calibrate"):
         assert make("-q", stage, *args, check=False).returncode == 0, stage
     time.sleep(0.05)
@@ -122,12 +156,9 @@ def test_an_invalid_setting_stops_make_with_the_one_line_message(tmp_path):
     assert not (tmp_path / "out" / "import").exists()
 
 
-def test_a_deleted_output_is_rebuilt(tmp_path):
+def test_a_deleted_output_is_rebuilt(made, tmp_path):
     """Every file a stage writes is a target of its rule: deleting one makes the stage stale."""
-    project = tmp_path / "survey"
-    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
-    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
-    make("fit", *args)
+    _, args = copy_of(made, tmp_path)
     shape = tmp_path / "out" / "fit" / "shape.json"
     shape.unlink()
     assert make("-q", "fit", *args, check=False).returncode == 1
@@ -181,18 +212,14 @@ def test_every_module_a_stage_loads_is_its_prerequisite():
         assert loaded <= set(code[stage]), (stage, sorted(str(f) for f in loaded - set(code[stage])))
 
 
-def test_a_module_only_the_imports_name_reruns_its_stage(tmp_path):
+def test_a_module_only_the_imports_name_reruns_its_stage(made):
     """Touching core/shell/correlated.py (imported by the fit through shell_precision, in no list kept by hand) makes
     the fit stale and leaves the calibration as it is."""
-    project = tmp_path / "survey"
-    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
-    args = (f"PROJECT_DIR={project}", f"BUILD_DIR={tmp_path / 'out'}")
-    make("fit", *args)
+    args = (f"PROJECT_DIR={made[0]}", f"BUILD_DIR={made[1]}")
     assert make("-q", "fit", *args, check=False).returncode == 0
-    time.sleep(0.05)
-    (REPO / "pipeline" / "core" / "shell" / "correlated.py").touch()
-    assert make("-q", "fit", *args, check=False).returncode == 1
-    assert make("-q", "calibrate", *args, check=False).returncode == 0  # the adjustment does not import it
+    with touched(REPO / "pipeline" / "core" / "shell" / "correlated.py"):
+        assert make("-q", "fit", *args, check=False).returncode == 1
+        assert make("-q", "calibrate", *args, check=False).returncode == 0  # the adjustment does not import it
 
 
 def test_each_stage_reads_only_the_settings_it_declares(tmp_path):

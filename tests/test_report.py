@@ -11,7 +11,10 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from conftest import pdf_text, run_stage  # the fixture ``built`` is conftest's (one build per session)
+from conftest import SAMPLE_GROUP, pdf_text, run_stage  # the fixture ``built`` is conftest's (one build per session)
+
+# with the other readers of the session's sample build, on one worker (conftest.py)
+pytestmark = pytest.mark.xdist_group(SAMPLE_GROUP)
 
 
 

@@ -13,19 +13,12 @@ import zlib
 
 import pytest
 
-from conftest import REPO
+from conftest import SAMPLE_GROUP, SOURCE_DATE_EPOCH
 from pipeline.io import tables
 from pipeline.stages import report
 
-PROJECT = REPO / "sample_projects" / "cet-iasi"
-ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")} | {"PYTHONPATH": str(REPO)}
-
-
-def run_stage(stage, build):
-    """One stage's main in a child process without DISPLAY (render draws off screen)."""
-    proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(PROJECT), "--build", str(build)],
-                          env=ENV, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+# with the other readers of the session's sample build, on one worker (conftest.py)
+pytestmark = pytest.mark.xdist_group(SAMPLE_GROUP)
 
 
 def pdf_text_bytes(data: bytes) -> bytes:
@@ -39,37 +32,29 @@ def pdf_text_bytes(data: bytes) -> bytes:
     return b"".join(parts)
 
 
-@pytest.fixture(scope="module")
-def rendered(tmp_path_factory):
-    """cet-iasi up to render (and assess), once."""
-    build = tmp_path_factory.mktemp("repro") / "build"
-    for stage in ("import", "triangulate", "calibrate", "fit", "assess", "render"):
-        run_stage(stage, build)
-    return build
-
-
 def dead_pid() -> int:
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
     proc.wait()
     return proc.pid
 
 
-def test_the_pdf_is_byte_identical_in_two_build_folders(rendered, tmp_path, monkeypatch):
-    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
-    first, second = tmp_path / "a", tmp_path / "another-build-folder"
-    shutil.copytree(rendered, first)
-    shutil.copytree(rendered, second)
-    report.main(PROJECT, first)
-    time.sleep(1.1)  # a clock-based field would now differ
-    report.main(PROJECT, second)
+def test_the_pdf_is_byte_identical_in_two_build_folders(sample_build, tmp_path, monkeypatch):
+    """The session's sample report (a child process, its own build folder, some minutes ago) and the report
+    stage run again here, in this process, into a copy of that build folder under another name: the same
+    bytes, and neither build folder's path in the PDF."""
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", SOURCE_DATE_EPOCH)  # as the sample build's (conftest.ENV)
+    first, second = sample_build.build, tmp_path / "another-build-folder"
+    shutil.copytree(first, second)
+    (second / "report.pdf").unlink()
+    report.main(sample_build.project, second)
     one, two = (first / "report.pdf").read_bytes(), (second / "report.pdf").read_bytes()
     assert one == two
     for build in (first, second):
         assert str(build).encode() not in pdf_text_bytes(one)
-    text = subprocess.run(["pdftotext", str(first / "report.pdf"), "-"], capture_output=True, check=True).stdout
+    text = subprocess.run(["pdftotext", str(second / "report.pdf"), "-"], capture_output=True, check=True).stdout
     assert b"2023-11-14 22:13 UTC" in text  # SOURCE_DATE_EPOCH
     assert (first / "targets.csv").read_bytes() == (second / "targets.csv").read_bytes()
-    assert not list(first.glob(".*.tmp-*"))
+    assert not list(second.glob(".*.tmp-*"))
 
 
 def test_stale_temporaries_of_a_dead_writer_are_removed(tmp_path):

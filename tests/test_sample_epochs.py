@@ -13,8 +13,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import REPO
-from conftest import pdf_text
+from conftest import MAKE_GROUP, REPO, pdf_text
+
+# with the other tests that run make in this repository, one at a time (conftest.py)
+pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
 
 SAMPLES = REPO / "sample_projects"
 

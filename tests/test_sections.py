@@ -15,11 +15,14 @@ import pytest
 from matplotlib import colors
 from PIL import Image
 
-from conftest import CET_IASI, REPO
+from conftest import CET_IASI, REPO, SAMPLE_GROUP
 
 from pipeline.core.shell.design import design_radius
 from pipeline.io.settings import load_settings
 from pipeline.render import dxf, profiles, sections
+
+# with the other readers of the session's sample build, on one worker (conftest.py)
+pytestmark = pytest.mark.xdist_group(SAMPLE_GROUP)
 
 SHAPE = {"r": 25.0, "c": 56.0, "tolerance_mm": 70.0, "azimuth_clockwise": True, "azimuth_reference": "target M01R13",
          "azimuth_sense": "clockwise seen from above"}
