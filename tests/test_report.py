@@ -3,7 +3,9 @@ shows its data, and nothing needs a display."""
 
 from __future__ import annotations
 
+import html as htmllib
 import json
+import re
 import shutil
 
 import numpy as np
@@ -11,12 +13,11 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from conftest import SAMPLE_GROUP, pdf_text, run_stage  # the fixture ``built`` is conftest's (one build per session)
+from pipeline.stages import report
+from conftest import SAMPLE_GROUP, run_stage  # the fixture ``built`` is conftest's (one build per session)
 
 # with the other readers of the session's sample build, on one worker (conftest.py)
 pytestmark = pytest.mark.xdist_group(SAMPLE_GROUP)
-
-
 
 
 def test_summary_figures_equal_the_stage_outputs(built):
@@ -110,16 +111,25 @@ def test_tables_beside_the_pdf(built):
 NOT_FINAL = "stopped at its iteration limit without converging"
 
 
+def html_text(html: str) -> str:
+    """The text of the report's HTML as the PDF prints it: without the head, the tags and the entities,
+    whitespace collapsed to single spaces (as :func:`conftest.pdf_text`)."""
+    body = re.sub(r"<(head|style)\b.*?</\1>", " ", html, flags=re.S)
+    return " ".join(htmllib.unescape(re.sub(r"<[^>]+>", " ", body)).split())
+
+
 def _report_after_editing(built, tmp_path, file, changes):
-    """The assess and report stages on a copy of the build whose ``file`` (JSON) has ``changes``: its PDF text."""
+    """The assess stage on a copy of the build whose ``file`` (JSON) has ``changes``, then the report's HTML of
+    it (what the report stage prints to the PDF, without the printing): its text."""
     build, _ = built
     copy = tmp_path / "build"
     shutil.copytree(build, copy)
     record = json.loads((copy / file).read_text())
     (copy / file).write_text(json.dumps(record | changes))
-    for stage in ("assess", "report"):
-        run_stage(stage, build.parent / "cet-iasi", copy)
-    return pdf_text(copy / "report.pdf")
+    project = build.parent / "cet-iasi"
+    run_stage("assess", project, copy)
+    html, _ = report.report_html(*report.read_inputs(project, copy))
+    return html_text(html)
 
 
 def test_a_converged_build_says_nothing_about_iteration_limits(built):

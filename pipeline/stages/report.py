@@ -34,6 +34,15 @@ SETTINGS = ("project", "camera", "stations", "calibration", "adjustment", "desig
             "conclusions")
 
 
+def report_html(results: Results, settings: Settings, figures: list[dict], findings: dict,
+                render_dir: Path) -> tuple[str, dict]:
+    """The report's HTML, as it is printed to the PDF, and the context the template printed (arguments as
+    :func:`run`)."""
+    ctx = document.context(results, settings.table_records(), figures, findings, Path(render_dir).resolve())
+    ctx["render_dir"] = pdf.FIGURES_URL  # the images by name, not by the build folder's path
+    return pdf.render_html(ctx), ctx
+
+
 def run(results: Results, settings: Settings, figures: list[dict], findings: dict, render_dir: Path) -> dict:
     """The report's files as bytes (``targets.csv``, ``report.pdf``) and the context the template printed.
 
@@ -43,23 +52,27 @@ def run(results: Results, settings: Settings, figures: list[dict], findings: dic
     figures : the render stage's ``figures.json`` records; findings : ``assess/findings.json``
     render_dir : the folder of the figures' PNG files
     """
-    ctx = document.context(results, settings.table_records(), figures, findings, Path(render_dir).resolve())
-    ctx["render_dir"] = pdf.FIGURES_URL  # the images by name, not by the build folder's path
+    html, ctx = report_html(results, settings, figures, findings, render_dir)
     targets = document.targets_table(results).to_csv(index=False, float_format="%.4f")
-    out = {"targets.csv": targets.encode(), "report.pdf": pdf.pdf_bytes(pdf.render_html(ctx), render_dir),
-           "context": ctx}
+    out = {"targets.csv": targets.encode(), "report.pdf": pdf.pdf_bytes(html, render_dir), "context": ctx}
     if results.comparison is not None:
         out["displacements.csv"] = document.displacements_table(results).to_csv(index=False, float_format="%.4f").encode()
     return out
 
 
+def read_inputs(project_dir: Path, build_dir: Path) -> tuple:
+    """What the report reads, as :func:`run` takes it: results, settings, figures, findings, render folder."""
+    paths = BuildPaths(build_dir)
+    settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
+    results = read_results(paths, with_comparison=settings.monitoring.previous is not None)
+    return results, settings, read_figures(paths), read_findings(paths), paths.render.folder
+
+
 def main(project_dir: Path, build_dir: Path) -> dict:
     start = time.perf_counter()
     paths = BuildPaths(build_dir)
-    figures, findings = read_figures(paths), read_findings(paths)
-    settings = load_settings(Path(project_dir) / "project.toml", SETTINGS)
-    results = read_results(paths, with_comparison=settings.monitoring.previous is not None)
-    out = run(results, settings, figures, findings, paths.render.folder)
+    results, settings, figures, findings, render_dir = read_inputs(project_dir, build_dir)
+    out = run(results, settings, figures, findings, render_dir)
     files = paths.report
     written = {files.targets_csv: out["targets.csv"]}
     if "displacements.csv" in out:
