@@ -31,6 +31,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import hyperboloid as hb
+from . import zone_kernels
 
 NEIGHBOURS = 8  # the ring of targets around one on a grid of meridians and rings
 MAD_TO_SIGMA = 1.4826
@@ -323,23 +324,13 @@ def split_at_peaks(labels: np.ndarray, value: np.ndarray, sigma: np.ndarray, nei
     pairs, saddle = pairs[order], saddle[order]
     first = np.r_[True, np.any(pairs[1:] != pairs[:-1], axis=1)] if len(pairs) else np.zeros(0, bool)
     pairs, saddle = pairs[first], saddle[first]
-    top = {int(r): int(r) for r in np.unique(root)}  # union-find: basin -> its merged feature's basin
-
-    def find(r):
-        while top[r] != r:
-            top[r] = top[top[r]]
-            r = top[r]
-        return r
-
+    top = np.arange(len(labels), dtype=np.int64)  # union-find: basin (its peak's index) -> its merged feature's
     highest = np.argsort(-saddle, kind="stable")
-    for (p, q), height in zip(pairs[highest], saddle[highest]):
-        p, q = find(int(p)), find(int(q))
-        if p == q:
-            continue
-        high, low = (p, q) if a[p] >= a[q] else (q, p)
-        if a[low] - height <= prominence_sigma * np.sqrt(2.0) * sigma[low]:
-            top[low] = high
-    feature = np.array([find(int(r)) for r in root])
+    limit = prominence_sigma * np.sqrt(2.0) * np.asarray(sigma, float)
+    zone_kernels.merge_at_saddles(top, pairs[highest, 0].astype(np.int64), pairs[highest, 1].astype(np.int64),
+                                  saddle[highest].astype(float), a, limit)
+    basins, basin_of = np.unique(root, return_inverse=True)  # one find per basin, not per target
+    feature = zone_kernels.features_of(top, basins.astype(np.int64))[basin_of]
     _, out[index] = np.unique(feature, return_inverse=True)
     return out
 
