@@ -313,17 +313,19 @@ def split_at_peaks(labels: np.ndarray, value: np.ndarray, sigma: np.ndarray, nei
         if np.array_equal(nxt, parent):
             break
         parent = nxt
-    root = parent[index]
-    # the saddle of every pair of neighbouring basins: the largest of the smaller |value| across their border
-    i, j = np.nonzero(same)
-    ri, rj = root[i], parent[nb[i, j]]
-    border = ri != rj
-    pairs = np.column_stack([np.minimum(ri, rj), np.maximum(ri, rj)])[border]
-    saddle = np.minimum(a[index[i]], a[nb[i, j]])[border]
-    order = np.lexsort((-saddle, pairs[:, 1], pairs[:, 0]))
-    pairs, saddle = pairs[order], saddle[order]
-    first = np.r_[True, np.any(pairs[1:] != pairs[:-1], axis=1)] if len(pairs) else np.zeros(0, bool)
-    pairs, saddle = pairs[first], saddle[first]
+    root, neighbour_root = parent[index], parent[nb]
+    # the saddle of every pair of neighbouring basins: the largest of the smaller |value| across their border,
+    # pairs in the order of (lower basin, higher basin), each named by one integer key for the sort
+    i, j = np.nonzero(same & (neighbour_root != root[:, None]))
+    ri, rj = root[i], neighbour_root[i, j]
+    n = len(labels)
+    key = np.minimum(ri, rj).astype(np.int64) * n + np.maximum(ri, rj)
+    across = np.minimum(a[index[i]], a[nb[i, j]])
+    order = np.argsort(key, kind="stable")
+    key, across = key[order], across[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.zeros(0, np.int64)
+    saddle = np.maximum.reduceat(across, starts) if len(key) else np.zeros(0)
+    pairs = np.column_stack([key[starts] // n, key[starts] % n])
     top = np.arange(len(labels), dtype=np.int64)  # union-find: basin (its peak's index) -> its merged feature's
     highest = np.argsort(-saddle, kind="stable")
     limit = prominence_sigma * np.sqrt(2.0) * np.asarray(sigma, float)
