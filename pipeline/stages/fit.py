@@ -291,8 +291,8 @@ def _feature_gauges(loc: shell_local.LocalImperfections, robust: shell_fit.Robus
     standard one to its own span (:func:`pipeline.core.shell.local.features_gauged`); the chord limits scale with
     the gauge as EN 1993-1-6's (``U_0 l_g``), the slope change's does not."""
     params = robust.fit.params
-    lookup = {str(n): i for i, n in enumerate(names)}
-    centres = [lookup[str(record["peak_point"])] for record in zones]
+    peaks = [str(record["peak_point"]) for record in zones]
+    centres = pd.Index(np.asarray(names).astype(str)).get_indexer(peaks).tolist()  # a hash lookup, not 10^6 dict items
     gauged = shell_local.features_gauged(az, robust.z, robust.d, ~robust.excluded, params[3], params[4], centres,
                                          [np.flatnonzero(zone == record["zone"]) for record in zones],
                                          block["gauge_meridian_m"], block["gauge_ring_m"], loc.meridian_key,

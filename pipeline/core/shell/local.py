@@ -27,6 +27,7 @@ Arrays in, arrays out: no files, no tables.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,9 +76,10 @@ class LineGauge:
     reason: np.ndarray
     half_m: np.ndarray
 
-    @property
+    @functools.cached_property
     def determinable(self) -> np.ndarray:
-        return np.array([r is None for r in self.reason], bool)
+        """(n,) bool ndarray: no reason against the value (read often: worked out once)."""
+        return np.equal(self.reason, None).astype(bool)
 
     def chord_weights(self) -> np.ndarray:
         """(n, 5) weights of eq. L.1 (zero where not determinable)."""
