@@ -32,9 +32,8 @@ STAGES = ("import", "triangulate", "calibrate", "fit", "assess", "render", "repo
 # one at a time).  The groups go out longest first, as measured (docs/testing.md), so that no long group
 # starts last while the other worker idles.
 SAMPLE_GROUP, MAKE_GROUP = "cet-iasi-sample", "make"
-LONGEST_FIRST = (MAKE_GROUP, SAMPLE_GROUP, "test_robust", "test_history", "test_compare", "test_calibrate",
-                 "test_report_large", "test_conclusions", "test_oracle_selfcal", "test_refusals", "test_fuzz")
-
+LONGEST_FIRST = (MAKE_GROUP, SAMPLE_GROUP, "test_robust", "test_compare", "test_history", "test_calibrate",
+                 "test_triangulate", "test_oracle_selfcal", "test_report_large", "test_refusals", "test_fuzz")
 
 # `make test-fast` (-m "not slow"): the tests of these modules, and every test that reads the session's sample
 # build, are marked slow: they build projects through several stages, run make, or adjust real or large blocks
