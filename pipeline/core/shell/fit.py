@@ -16,7 +16,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.stats
+import scipy.special
 
 from ...errors import PipelineError
 from . import hyperboloid as hb
@@ -219,7 +219,7 @@ def exceedance(deviation_mm: np.ndarray, sigma_mm: np.ndarray, tolerance_mm: flo
     -------
     beyond, possibly : (n,) bool arrays; k : float
     """
-    k = float(scipy.stats.norm.ppf(confidence))
+    k = float(scipy.special.ndtri(confidence))  # the normal quantile (scipy.stats: 0.35 s more to import)
     size = np.abs(np.asarray(deviation_mm, float))
     sigma = np.asarray(sigma_mm, float)
     beyond = size - k * sigma > tolerance_mm
