@@ -64,11 +64,15 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(group_of(item), len(rank)))  # stable: collection order within
 
 
+def stage_command(stage, project, build) -> list[str]:
+    """The command line of one stage (run with :data:`ENV`)."""
+    return [sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)]
+
+
 def run_stage(stage, project, build) -> float:
     """One stage in a child process without DISPLAY; returns its wall time (s)."""
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)],
-                          env=ENV, capture_output=True, text=True)
+    proc = subprocess.run(stage_command(stage, project, build), env=ENV, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return time.perf_counter() - start
 

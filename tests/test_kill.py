@@ -8,14 +8,13 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import ENV, SAMPLE_GROUP, STAGES
+from conftest import ENV, SAMPLE_GROUP, STAGES, stage_command
 
 # with the other readers of the session's sample build, on one worker (conftest.py)
 pytestmark = pytest.mark.xdist_group(SAMPLE_GROUP)
@@ -25,15 +24,11 @@ pytestmark = pytest.mark.xdist_group(SAMPLE_GROUP)
 SOONER, KILL_TRIES = 0.5, 12
 
 
-def command(stage, project, build):
-    return [sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)]
-
-
 def killed_while_running(stage, project, build, delay_s) -> bool:
     """Start the stage, SIGKILL it after ``delay_s``; tried again sooner (:data:`SOONER`) while the stage had
     already ended.  True when a kill hit it running."""
     for _ in range(KILL_TRIES):
-        proc = subprocess.Popen(command(stage, project, build), env=ENV, stdout=subprocess.DEVNULL,
+        proc = subprocess.Popen(stage_command(stage, project, build), env=ENV, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
         time.sleep(delay_s)
         running = proc.poll() is None
@@ -85,7 +80,7 @@ def test_a_killed_stage_leaves_nothing_torn_and_its_rerun_is_identical(sample_bu
         delay = rng.uniform(0.1, 0.95) * sample_build.seconds[stage]
         assert killed_while_running(stage, project, build, delay), stage
         assert_whole(stage_files(build, stage))
-        rerun = subprocess.run(command(stage, project, build), env=ENV, capture_output=True, text=True)
+        rerun = subprocess.run(stage_command(stage, project, build), env=ENV, capture_output=True, text=True)
         assert rerun.returncode == 0, rerun.stderr[-2000:]
         ours, theirs = stage_files(build, stage), stage_files(ref_build, stage)
         assert sorted(ours) == sorted(theirs), stage

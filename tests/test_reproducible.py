@@ -14,7 +14,7 @@ import zlib
 import pytest
 
 from conftest import SAMPLE_GROUP, SOURCE_DATE_EPOCH
-from pipeline.io import tables
+from pipeline.io import files, tables
 from pipeline.stages import report
 
 # with the other readers of the session's sample build, on one worker (conftest.py)
@@ -67,7 +67,7 @@ def test_stale_temporaries_of_a_dead_writer_are_removed(tmp_path):
     for d in (stale_dir, live_dir, other_stage, old_unnamed):
         d.mkdir()
         (d / "part.parquet").write_bytes(b"x")
-    old = time.time() - tables.STALE_AFTER_S - 60
+    old = time.time() - files.STALE_AFTER_S - 60
     os.utime(old_unnamed, (old, old))
     with tables.StageOutputs(out, {}, last="summary.json") as outputs:
         assert outputs.scratch.name.startswith(f".render.tmp-{live}-")
@@ -81,7 +81,7 @@ def test_stale_temporaries_of_a_dead_writer_are_removed(tmp_path):
     other_file = tmp_path / f".targets.csv.tmp-{dead}-x3"
     for f in (stale_file, live_file, other_file):
         f.write_bytes(b"partial")
-    tables.write_atomically(pdf, b"%PDF")
+    files.write_atomically(pdf, b"%PDF")
     assert pdf.read_bytes() == b"%PDF"
     assert not stale_file.exists() and live_file.exists() and other_file.exists()
 
@@ -89,9 +89,9 @@ def test_stale_temporaries_of_a_dead_writer_are_removed(tmp_path):
 def test_the_report_files_are_published_all_or_none(tmp_path):
     first, last = tmp_path / "targets.csv", tmp_path / "report.pdf"
     with pytest.raises(TypeError):
-        tables.write_all_atomically({first: b"a,b\n", tmp_path / "deviation_grid.csv": "not bytes", last: b"%PDF"})
+        files.write_all_atomically({first: b"a,b\n", tmp_path / "deviation_grid.csv": "not bytes", last: b"%PDF"})
     assert not first.exists() and not last.exists()
     assert not list(tmp_path.glob(".*.tmp-*"))
-    tables.write_all_atomically({first: b"a,b\n", last: b"%PDF"})
+    files.write_all_atomically({first: b"a,b\n", last: b"%PDF"})
     assert first.read_bytes() == b"a,b\n" and last.read_bytes() == b"%PDF"
     assert last.stat().st_mtime_ns >= first.stat().st_mtime_ns  # the Make target last

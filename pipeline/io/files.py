@@ -1,8 +1,8 @@
 """Files written all or none: through a temporary beside the target and a rename, the temporaries a killed
 writer left removed first (:func:`remove_stale`), a file rewritten only when its content changes
 (:func:`replace_if_changed`, so that Make sees its old time).  No pandas here: Make's settings split and the
-code-deps fragment, run at every call of make, write through it (:mod:`pipeline.io.tables` re-exports it for the
-stages)."""
+code-deps fragment, run at every call of make, write through it, as :class:`pipeline.io.tables.StageOutputs`
+does for the stages' folders."""
 
 from __future__ import annotations
 

@@ -8,8 +8,8 @@ place only when the stage has succeeded, the Make target last, so that a
 failing stage leaves no partial output behind.
 
 Temporary names carry the writer's process id, ``.<name>.tmp-<pid>-<random>``; the next
-writer of the same name removes those a killed run left behind (:func:`remove_stale`): those
-whose process is gone, those older than :data:`STALE_AFTER_S` without a pid in their name, and
+writer of the same name removes those a killed run left behind (:func:`pipeline.io.files.remove_stale`): those
+whose process is gone, those older than :data:`pipeline.io.files.STALE_AFTER_S` without a pid in their name, and
 any older than a day (a reused pid).  A concurrent run's temporaries are kept.
 """
 
@@ -29,9 +29,7 @@ import pyarrow.parquet as pq
 
 from .. import __version__
 from ..errors import PipelineError
-# the file writing (no pandas: Make's settings split imports it too), here for the stages as before
-from .files import (STALE_AFTER_S, STALE_LIVE_S, remove_stale, replace_if_changed, temp_prefix,  # noqa: F401
-                    write_all_atomically, write_atomically)
+from .files import remove_stale, temp_prefix
 
 METADATA_KEY = b"tower_inspect"
 

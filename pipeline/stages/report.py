@@ -7,7 +7,7 @@ filled in); writes
 ``<build>/targets.csv``, with ``[monitoring] previous`` ``<build>/displacements.csv`` (every compared target's
 movement in the tower frame, :func:`pipeline.render.document.displacements_table`), ``<build>/deviation_grid.csv``, ``<build>/deviation_surface.vtu`` and
 ``<build>/profiles.dxf`` (the render stage's, copied) and, last (the Make target),
-``<build>/report.pdf``, all or none through :func:`pipeline.io.tables.write_all_atomically`
+``<build>/report.pdf``, all or none through :func:`pipeline.io.files.write_all_atomically`
 (the temporaries first, then the renames, the PDF last).  The PDF is reproducible: the figures
 are named ``figures:/<file>`` in the HTML (no build path in the PDF), the "Processed" time is
 ``SOURCE_DATE_EPOCH`` when set (:func:`pipeline.render.document.processed_at`).
@@ -23,7 +23,7 @@ from pathlib import Path
 from ..io.paths import BuildPaths
 from ..io.results import Results, read_figures, read_findings, read_results
 from ..io.settings import Settings, load_settings
-from ..io.tables import write_all_atomically
+from ..io.files import write_all_atomically
 from ..render import document, pdf
 
 log = logging.getLogger("pipeline.report")

@@ -325,12 +325,11 @@ def split_at_peaks(labels: np.ndarray, value: np.ndarray, sigma: np.ndarray, nei
     key, across = key[order], across[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) else np.zeros(0, np.int64)
     saddle = np.maximum.reduceat(across, starts) if len(key) else np.zeros(0)
-    pairs = np.column_stack([key[starts] // n, key[starts] % n])
-    top = np.arange(len(labels), dtype=np.int64)  # union-find: basin (its peak's index) -> its merged feature's
+    lower, higher = key[starts] // n, key[starts] % n
     highest = np.argsort(-saddle, kind="stable")
+    top = np.arange(n, dtype=np.int64)  # union-find: basin (its peak's index) -> its merged feature's
     limit = prominence_sigma * np.sqrt(2.0) * np.asarray(sigma, float)
-    zone_kernels.merge_at_saddles(top, pairs[highest, 0].astype(np.int64), pairs[highest, 1].astype(np.int64),
-                                  saddle[highest].astype(float), a, limit)
+    zone_kernels.merge_at_saddles(top, lower[highest], higher[highest], saddle[highest], a, limit)
     basins, basin_of = np.unique(root, return_inverse=True)  # one find per basin, not per target
     feature = zone_kernels.features_of(top, basins.astype(np.int64))[basin_of]
     _, out[index] = np.unique(feature, return_inverse=True)
