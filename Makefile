@@ -34,7 +34,7 @@ PY := $(VENV)/bin/python
 VENV_STAMP := $(VENV)/.requirements-stamp
 SYSDEPS_STAMP := $(VENV)/.sysdeps-stamp
 RUN := PYTHONPATH=$(ROOT) $(PY) -m pipeline
-STAGE_GOALS := import triangulate calibrate fit compare epoch assess render report imperfections
+STAGE_GOALS := measure import triangulate calibrate fit compare epoch assess render report imperfections
 
 # The settings and the code's imports are read while this Makefile is read, with the venv's Python: on the first
 # call of a fresh clone there is none yet, so the venv is made first and the goals run again in a make that has it
@@ -51,7 +51,11 @@ $(MAKECMDGOALS):
 	@$(MAKE) --no-print-directory $@
 else
 
-INPUTS := $(PROJECT_DIR)/project.toml $(PROJECT_DIR)/observations.csv \
+# a project of photographs (images/, CONTRACT.md "Photographs") is imported from what the measure stage found in them
+HAS_IMAGES := $(wildcard $(PROJECT_DIR)/images)
+MEASURE_OUT := $(BUILD_DIR)/measure/observations.csv
+MEASURE_ALL := $(MEASURE_OUT) $(addprefix $(BUILD_DIR)/measure/,detections.parquet summary.json)
+INPUTS := $(PROJECT_DIR)/project.toml $(if $(HAS_IMAGES),$(MEASURE_OUT),$(PROJECT_DIR)/observations.csv) \
           $(wildcard $(PROJECT_DIR)/distances.csv $(PROJECT_DIR)/control.csv)
 
 # project.toml split into one file per table (build/<project>/settings/<table>.json), each rewritten only
@@ -117,7 +121,7 @@ ASSESS_ALL := $(ASSESS_OUT) $(BUILD_DIR)/assess/zones.parquet
 RENDER_ALL := $(RENDER_OUT) $(RENDER_ALSO)
 REPORT_ALL := $(REPORT_OUT) $(REPORT_ALSO)
 
-.PHONY: help import triangulate calibrate fit compare epoch previous-epoch assess render report imperfections reports test test-fast bench clean venv sysdeps
+.PHONY: help measure import triangulate calibrate fit compare epoch previous-epoch assess render report imperfections reports test test-fast bench clean venv sysdeps
 .DEFAULT_GOAL := help
 
 help: ## list the targets and variables
@@ -132,6 +136,7 @@ help: ## list the targets and variables
 	@echo "  NODES        imperfections: CSV of node, X, Y, Z (m, tower frame); FIELD=best-fit|design, MAX_OFFSET=1 (m)"
 	@echo "  PYTHON       the interpreter that creates .venv (default python3, 3.11 or newer)"
 
+measure: $(if $(HAS_IMAGES),$(MEASURE_ALL),measure-without-images) ## the targets found in the photographs of images/ (build/<project>/measure/)
 import: $(IMPORT_ALL) ## validate the project's measurements (build/<project>/import/)
 triangulate: $(TRIANGULATE_ALL) ## DLT block triangulation, eq. 2.2-2.12 (PROIECT5)
 calibrate: $(CALIBRATE_ALL) ## self-calibrating block adjustment, eq. 3.1-3.12 (ETALON)
@@ -163,6 +168,15 @@ reports: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## every project under SURVEYS (defaul
 
 $(ALL_SETTINGS): | $(VENV_STAMP)
 	$(RUN) settings $(PROJECT_DIR) --out $(SETTINGS_DIR)
+
+$(MEASURE_ALL) &: $(wildcard $(PROJECT_DIR)/images/*) $(wildcard $(PROJECT_DIR)/targets.csv $(PROJECT_DIR)/seeds.csv) \
+                $(call settings,$(SETTINGS_measure)) $(CODE_measure) | $(VENV_STAMP)
+	$(RUN) measure $(PROJECT_DIR) --build $(BUILD_DIR)
+
+# without images/ the stage says so (one line, exit 2)
+.PHONY: measure-without-images
+measure-without-images: | $(VENV_STAMP)
+	$(RUN) measure $(PROJECT_DIR) --build $(BUILD_DIR)
 
 $(IMPORT_ALL) &: $(filter-out $(PROJECT_DIR)/project.toml,$(INPUTS)) $(call settings,$(SETTINGS_import)) \
                $(CODE_import) | $(VENV_STAMP)

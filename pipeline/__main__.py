@@ -19,6 +19,7 @@ from .runtime import no_huge_pages
 
 # stage name -> module implementing main(project_dir, build_dir)
 STAGES = {
+    "measure": "pipeline.stages.measure",
     "import": "pipeline.stages.import_",
     "triangulate": "pipeline.stages.triangulate",
     "calibrate": "pipeline.stages.calibrate",
@@ -70,7 +71,8 @@ def main(argv=None) -> int:
             return 0
         if args.command == "settings":
             from .io.epochs import epoch_chain, previous_make_fragment
-            from .io.settings import load_settings, write_table_records
+            from .io.settings import load_settings
+            from .io.settings_records import write_table_records
             from .io.files import replace_if_changed
             settings = load_settings(args.project_dir / "project.toml")
             epoch_chain(args.project_dir)  # before any make runs (a cycle would recurse without end) and any file

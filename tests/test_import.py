@@ -366,11 +366,12 @@ def test_design_top_must_lie_above_its_bottom(make_project):
 
 
 def test_settings_split_rewrites_only_the_tables_that_changed(make_project, tmp_path):
-    from pipeline.io.settings import load_settings, write_table_records
+    from pipeline.io.settings import load_settings
+    from pipeline.io.settings_records import write_table_records
 
     folder = make_project()
     out = tmp_path / "settings"
-    assert len(write_table_records(load_settings(folder / "project.toml"), out)) == 10
+    assert len(write_table_records(load_settings(folder / "project.toml"), out)) == 11
     before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
     (folder / "project.toml").write_text(MM_PROJECT + "\n[fit]\noutlier_k = 6.0\n")
     assert write_table_records(load_settings(folder / "project.toml"), out) == ["fit"]

@@ -11,9 +11,9 @@ from pathlib import Path
 from conftest import REPO
 
 PACKAGE = REPO / "pipeline"
-CORE_FOLDERS = ("camera", "block", "shell", "epochs")
+CORE_FOLDERS = ("camera", "measure", "block", "shell", "epochs")
 # what each folder of core/ may import besides itself and core's common modules (convergence, covariance, compiled)
-CORE_BELOW = {"camera": set(), "block": {"camera"}, "shell": {"camera"}, "epochs": {"camera", "shell"}}
+CORE_BELOW = {"camera": set(), "measure": {"camera"}, "block": {"camera"}, "shell": {"camera"}, "epochs": {"camera", "shell"}}
 MAX_MODULE_LINES = 600
 MAX_FUNCTION_LINES = 80
 

@@ -86,6 +86,9 @@ def stage_folder(name: str, stage: str, target: str, doc: str, **files: str) -> 
     return type(name, (StageFolder,), namespace)
 
 
+MeasureFolder = stage_folder("MeasureFolder", "measure", "observations.csv",
+                             "The image coordinates measured in the photographs (CONTRACT.md, \"Photographs\").",
+                             observations="observations.csv", detections="detections.parquet")
 FitFolder = stage_folder("FitFolder", "fit", "deviations.parquet",
                          "The best-fit hyperboloid and every target's deviation (CONTRACT.md).",
                          shape="shape.json", deviations="deviations.parquet", local="local.parquet",
@@ -113,12 +116,13 @@ ImperfectionsFolder = stage_folder("ImperfectionsFolder", "imperfections", "summ
 
 
 class BuildPaths:
-    """The build folder of one project: ``import``, ``triangulate``, ``calibrate``, ``fit``, ``compare``,
+    """The build folder of one project: ``measure``, ``import``, ``triangulate``, ``calibrate``, ``fit``, ``compare``,
     ``assess``, ``render``,
     ``report`` (the folder itself) and ``settings`` (one JSON file per project.toml table)."""
 
     def __init__(self, build_dir: Path):
         self.root = Path(build_dir)
+        self.measure = MeasureFolder(self.root / "measure")
         self.import_ = ImportFolder(self.root / "import")
         self.triangulate = BlockFolder(self.root / "triangulate", "triangulate")
         self.calibrate = BlockFolder(self.root / "calibrate", "calibrate")

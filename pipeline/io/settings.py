@@ -285,11 +285,29 @@ class Conclusions:
     interval_source: str = key("", kind="str", doc="where the intervals come from (printed on the report)")
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class MeasureSettings:
+    """``[measure]``: the targets found in the photographs of ``images/`` (measure stage, docs/measure.md)."""
+
+    polarity: str = key("dark", kind="str", choices=("dark", "bright"),
+                        doc="dark targets on a light ground, or bright (retro-reflective) ones on a dark ground")
+    diameter: float | None = key(None, kind="float", unit="m", doc="target diameter where targets.csv has no "
+                                 "diameter column (for the perspective eccentricity of the centres)", **POSITIVE)
+    min_diameter_px: float = key(5.0, kind="float", unit="px", low=3.0, high=1000.0,
+                                 doc="smallest target image (its minor axis)")
+    max_diameter_px: float = key(100.0, kind="float", unit="px", low=5.0, high=2000.0,
+                                 doc="largest target image (its major axis)")
+    min_contrast: float = key(20.0, kind="float", unit="grey levels (of 255)", low=1.0, high=250.0,
+                              doc="contrast between a target and its ground, at least")
+    leave_out_unoriented: bool = key(False, kind="bool", doc="a photograph that its seeds cannot orient is left "
+                                     "out (listed in the summary and the report) instead of stopping the stage")
+
+
 # table name in project.toml -> its dataclass (``camera`` holds one Camera per name)
 TABLES: dict[str, type] = {"project": ProjectInfo, "camera": Camera, "stations": Stations,
                            "calibration": Calibration, "adjustment": Adjustment, "design": Design,
                            "tolerance": Tolerance, "fit": FitSettings, "monitoring": Monitoring,
-                           "conclusions": Conclusions}
+                           "conclusions": Conclusions, "measure": MeasureSettings}
 REQUIRED_TABLES = ("project", "camera", "stations")
 
 
@@ -307,6 +325,7 @@ class Settings:
     fit: FitSettings
     monitoring: Monitoring = dataclasses.field(default_factory=Monitoring)
     conclusions: Conclusions = dataclasses.field(default_factory=Conclusions)
+    measure: MeasureSettings = dataclasses.field(default_factory=MeasureSettings)
 
     def camera_of_station(self, station: str) -> str | None:
         """The camera name of a station ([stations] camera_of, else camera)."""
@@ -479,6 +498,9 @@ def _check_cross_keys(settings: Settings, file: str):
             and not design.top_height > design.bottom_height:
         raise PipelineError(f"the shell's top must lie above its bottom ({design.bottom_height:g} m)", file=file,
                             column="design.top_height", value=design.top_height)
+    if not settings.measure.max_diameter_px > settings.measure.min_diameter_px:
+        raise PipelineError(f"must exceed min_diameter_px ({settings.measure.min_diameter_px:g})", file=file,
+                            column="measure.max_diameter_px", value=settings.measure.max_diameter_px)
     intervals = settings.conclusions
     if intervals.survey_interval_concern_years > intervals.survey_interval_years:
         raise PipelineError(f"must not exceed survey_interval_years ({intervals.survey_interval_years:g})", file=file,
@@ -563,23 +585,3 @@ def load_settings(path: Path, only: tuple[str, ...] | None = None) -> Settings:
         settings = dataclasses.replace(settings, **{name: UndeclaredTable(name) for name in TABLES
                                                     if name not in only})
     return settings
-
-
-def write_table_records(settings: Settings, folder: Path) -> list[str]:
-    """Write ``<folder>/<table>.json`` for every table, leaving a file whose content is unchanged untouched.
-
-    Make compares the files' times: a stage that depends only on ``adjustment.json`` is not re-run
-    when another table of project.toml changes.  Returns the names of the files rewritten.
-    """
-    import json
-
-    from .files import replace_if_changed
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    changed = []
-    for name, record in settings.table_records().items():
-        text = json.dumps(record, indent=2, sort_keys=True) + "\n"
-        if replace_if_changed(folder / f"{name}.json", text.encode()):
-            changed.append(name)
-    return changed

@@ -32,6 +32,7 @@ from ..io.settings import Settings, load_settings
 from ..io.csvfiles import first_bad, is_in, read_csv_strict, require_positive, require_text
 from ..errors import PipelineError
 from ..io.paths import BuildPaths
+from ..io.photographs import IMAGES, uses_photographs
 from ..io.tables import StageOutputs, provenance, sha256_of
 
 log = logging.getLogger("pipeline.import")
@@ -50,10 +51,17 @@ DISTANCES = "distances.csv"
 CONTROL = "control.csv"
 
 
-def input_files(project_dir: Path) -> dict[str, Path]:
-    """The project's input files that exist (project.toml and observations.csv always listed)."""
+def input_files(project_dir: Path, build_dir: Path | None = None) -> dict[str, Path]:
+    """The project's input files that exist (project.toml and observations.csv always listed): the project's
+    own observations.csv, or the measure stage's for a project of photographs (``images/``)."""
     project_dir = Path(project_dir)
-    files = {"project.toml": project_dir / "project.toml", OBSERVATIONS: project_dir / OBSERVATIONS}
+    observations = project_dir / OBSERVATIONS
+    if uses_photographs(project_dir):
+        if build_dir is None:
+            raise PipelineError(f"a project of photographs ({IMAGES}/) is imported from its build folder's "
+                                "measure stage", file=project_dir)
+        observations = BuildPaths(build_dir).measure.require().observations
+    files = {"project.toml": project_dir / "project.toml", OBSERVATIONS: observations}
     for name in (DISTANCES, CONTROL):
         if (project_dir / name).is_file():
             files[name] = project_dir / name
@@ -256,8 +264,10 @@ def settings_used(settings: Settings) -> dict:
     return {name: records[name] for name in ("camera", "stations")}
 
 
-def run(project_dir: Path) -> dict:
+def run(project_dir: Path, build_dir: Path | None = None) -> dict:
     """Validate a project folder; return the tables of the import stage.
+
+    ``build_dir``: where the measure stage wrote the observations of a project of photographs.
 
     Returns
     -------
@@ -268,7 +278,7 @@ def run(project_dir: Path) -> dict:
     project_dir = Path(project_dir)
     if not project_dir.is_dir():
         raise PipelineError("project folder does not exist", file=project_dir)
-    files = input_files(project_dir)
+    files = input_files(project_dir, build_dir)
     settings = load_settings(files["project.toml"], SETTINGS)
     observations = read_observations(files[OBSERVATIONS], settings)
     distances = read_distances(files[DISTANCES]) if DISTANCES in files else pd.DataFrame(
@@ -326,7 +336,7 @@ def run(project_dir: Path) -> dict:
 def main(project_dir: Path, build_dir: Path) -> dict:
     """Run the import stage and publish its outputs in ``<build_dir>/import/``."""
     start = time.perf_counter()
-    result = run(project_dir)
+    result = run(project_dir, build_dir)
     folder = BuildPaths(build_dir).import_
     record = provenance(folder.stage, result["inputs"])
     with StageOutputs(folder.folder, record, last=folder.target) as out:
