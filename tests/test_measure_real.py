@@ -158,19 +158,21 @@ def test_a_photograph_without_seeds(small):
     assert "images/P8250039.JPG" in message and "0 seed(s)" in message
 
 
-def test_a_seed_outside_its_photograph(small):
+def _refused_with_seed(small, row: int, column: str, value: str) -> str:
+    """The refusal of the project with one cell of seeds.csv changed (``row`` 0-based after the header)."""
     seeds = pd.read_csv(small / "seeds.csv", dtype=str)
-    seeds.loc[2, "x"] = "2400"
+    seeds.loc[row, column] = value
     seeds.to_csv(small / "seeds.csv", index=False)
-    message = _refused(small)
-    assert message.startswith("seeds.csv, line 4") and "outside photograph" in message
+    return _refused(small)
+
+
+def test_a_seed_outside_its_photograph(small):
+    message = _refused_with_seed(small, 2, "y", "1800")
+    assert message.startswith("seeds.csv, line 4, column y") and "outside photograph" in message
 
 
 def test_a_seed_of_an_unknown_point(small):
-    seeds = pd.read_csv(small / "seeds.csv", dtype=str)
-    seeds.loc[1, "point"] = "1005"
-    seeds.to_csv(small / "seeds.csv", index=False)
-    message = _refused(small)
+    message = _refused_with_seed(small, 1, "point", "1005")
     assert message.startswith("seeds.csv, line 3, column point: value '1005'") and "targets.csv" in message
 
 
@@ -183,9 +185,6 @@ def test_a_seed_of_a_station_without_a_photograph(small):
 def test_a_station_without_a_photograph(small):
     with open(small / "project.toml", "a") as fh:
         fh.write('\n[stations.camera_of]\nP8250099 = "c4040z"\n')
-    toml = (small / "project.toml").read_text().replace('[stations]\ncamera = "c4040z"',
-                                                          '[stations]\ncamera = "c4040z"')
-    (small / "project.toml").write_text(toml)
     message = _refused(small)
     assert "stations.camera_of.P8250099" in message and "no photograph" in message
 

@@ -143,12 +143,13 @@ def _check_seeds(seeds: pd.DataFrame, station: str, path: Path, interior: Interi
                             file=where)
     width, height = interior.image_size
     x, y = seeds["x"].to_numpy(), seeds["y"].to_numpy()
-    outside = (x < 0) | (x > width) | (y < 0) | (y > height)
-    if outside.any():
-        row = seeds[outside].iloc[0]
+    x_out, y_out = (x < 0) | (x > width), (y < 0) | (y > height)
+    if (x_out | y_out).any():
+        i = int(np.flatnonzero(x_out | y_out)[0])
+        row = seeds.iloc[i]
+        column = "x" if x_out[i] else "y"
         raise PipelineError(f"seed of point '{row['point']}' lies outside photograph {path.name} ({width} x {height} "
-                            "px)", file=SEEDS, line=int(row["line"]), column="x" if outside.any() else "y",
-                            value=f"{row['x']:g}, {row['y']:g}")
+                            "px)", file=SEEDS, line=int(row["line"]), column=column, value=f"{row[column]:g}")
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:

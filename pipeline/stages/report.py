@@ -31,7 +31,7 @@ log = logging.getLogger("pipeline.report")
 STAGE = "report"
 # the tables of project.toml this stage reads: every one (the report prints them all)
 SETTINGS = ("project", "camera", "stations", "calibration", "adjustment", "design", "tolerance", "fit", "monitoring",
-            "conclusions")
+            "conclusions", "measure")
 
 
 def report_html(results: Results, settings: Settings, figures: list[dict], findings: dict,

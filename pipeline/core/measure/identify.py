@@ -277,11 +277,11 @@ def eccentricity_offsets(orientation: Orientation, points: np.ndarray, normals: 
     A circle's perspective image is an ellipse whose centre is not the image of the circle's centre.  With
     the disc's plane through ``points`` with unit ``normals`` and the pose, the plane's homography
     ``H = [R u, R v, R X0 + t]`` (u, v a basis of the plane) maps the circle ``s^2 + t^2 = r^2`` to the conic
-    ``H^-T diag(1, 1, -r^2) H^-1``, whose centre is compared with ``H (0, 0, 1)``; the offset in normalised
-    image coordinates times the principal distance in pixels is the offset in the photograph (the lens
-    distortion's change of scale over a target, a few per cent of an offset of a tenth of a pixel, is
-    neglected).  The measured ellipse centre plus this offset is the image of the target's centre.
-    Rows with a NaN normal are NaN.
+    ``H^-T diag(1, 1, -r^2) H^-1``, whose centre is compared with ``H (0, 0, 1)``, both in normalised image
+    coordinates; each is then taken through the lens (the orientation's distortion and principal distance), so
+    that the offset is the one in the photograph, where the ellipse was measured (the lens scales it by up to a
+    few per cent near the corners).  The measured ellipse centre plus this offset is the image of the target's
+    centre.  Rows with a NaN normal or diameter are NaN.
     """
     R, _ = cv2.Rodrigues(orientation.rvec)
     t = orientation.tvec.reshape(3)
@@ -293,11 +293,18 @@ def eccentricity_offsets(orientation: Orientation, points: np.ndarray, normals: 
     H = np.stack([u @ R.T, v @ R.T, points @ R.T + t], axis=2)  # (n, 3, 3), columns R u, R v, R X0 + t
     r = np.asarray(diameters, float) / 2
     out = np.full((len(points), 2), np.nan)
-    ok = np.isfinite(n).all(axis=1) & np.isfinite(r)
-    for i in np.flatnonzero(ok):
+    ok = np.flatnonzero(np.isfinite(n).all(axis=1) & np.isfinite(r))
+    if not len(ok):
+        return out
+    centres = np.empty((len(ok), 2))
+    for k, i in enumerate(ok):
         Hi = np.linalg.inv(H[i])
         conic = Hi.T @ np.diag([1.0, 1.0, -r[i] ** 2]) @ Hi
-        centre = -np.linalg.solve(conic[:2, :2], conic[:2, 2])
-        projected = H[i][:2, 2] / H[i][2, 2]
-        out[i] = (projected - centre) * orientation.focal_px
+        centres[k] = -np.linalg.solve(conic[:2, :2], conic[:2, 2])
+    projected = H[ok][:, :2, 2] / H[ok][:, 2:, 2]
+    rays = np.concatenate([projected, centres])
+    rays = np.column_stack([rays, np.ones(len(rays))]).reshape(-1, 1, 3)
+    image, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), orientation.matrix(), orientation.distortion)
+    image = image.reshape(-1, 2)
+    out[ok] = image[:len(ok)] - image[len(ok):]
     return out
