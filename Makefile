@@ -169,7 +169,14 @@ reports: | $(VENV_STAMP) $(SYSDEPS_STAMP) ## every project under SURVEYS (defaul
 $(ALL_SETTINGS): | $(VENV_STAMP)
 	$(RUN) settings $(PROJECT_DIR) --out $(SETTINGS_DIR)
 
-$(MEASURE_ALL) &: $(wildcard $(PROJECT_DIR)/images/*) $(wildcard $(PROJECT_DIR)/targets.csv $(PROJECT_DIR)/seeds.csv) \
+# a simulated project of photographs (sample_projects/cet-iasi-photos) has the recipe of its photographs instead of
+# the photographs (tens of megabytes): they are rendered into its images/ first, the stamp written last
+RENDER_RECIPE := $(wildcard $(PROJECT_DIR)/truth/render.json)
+PHOTOS_STAMP := $(if $(RENDER_RECIPE),$(PROJECT_DIR)/images/.rendered)
+$(PHOTOS_STAMP): $(RENDER_RECIPE) $(addprefix $(PKG)/,simulate.py simulate_photographs.py core/measure/synthetic.py) | $(VENV_STAMP)
+	$(RUN) photographs $(PROJECT_DIR)
+
+$(MEASURE_ALL) &: $(PHOTOS_STAMP) $(wildcard $(PROJECT_DIR)/images/*) $(wildcard $(PROJECT_DIR)/targets.csv $(PROJECT_DIR)/seeds.csv) \
                 $(call settings,$(SETTINGS_measure)) $(CODE_measure) | $(VENV_STAMP)
 	$(RUN) measure $(PROJECT_DIR) --build $(BUILD_DIR)
 
@@ -215,11 +222,13 @@ $(ASSESS_ALL) &: $(FIT_ALL) $(CALIBRATE_ALL) $(COMPARE_IF) $(call settings,$(SET
                | $(VENV_STAMP)
 	$(RUN) assess $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(RENDER_ALL) &: $(FIT_ALL) $(COMPARE_IF) $(call settings,$(SETTINGS_render)) $(CODE_render) \
+# a survey measured from its photographs: the report shows what the measure stage found (and one photograph)
+MEASURE_IF := $(if $(HAS_IMAGES),$(MEASURE_ALL))
+$(RENDER_ALL) &: $(FIT_ALL) $(COMPARE_IF) $(MEASURE_IF) $(call settings,$(SETTINGS_render)) $(CODE_render) \
                | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) render $(PROJECT_DIR) --build $(BUILD_DIR)
 
-$(REPORT_ALL) &: $(RENDER_ALL) $(ASSESS_ALL) $(COMPARE_IF) $(ALL_SETTINGS) $(CODE_report) $(wildcard $(ROOT)/templates/*) \
+$(REPORT_ALL) &: $(RENDER_ALL) $(ASSESS_ALL) $(COMPARE_IF) $(MEASURE_IF) $(ALL_SETTINGS) $(CODE_report) $(wildcard $(ROOT)/templates/*) \
                | $(VENV_STAMP) $(SYSDEPS_STAMP)
 	$(RUN) report $(PROJECT_DIR) --build $(BUILD_DIR)
 

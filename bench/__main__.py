@@ -10,9 +10,10 @@ import sys
 
 from pipeline.runtime import no_huge_pages
 
-from . import bench_calibrate, bench_digital, bench_fit, bench_growth, bench_import, bench_report, bench_selfcal, bench_triangulate
+from . import (bench_calibrate, bench_digital, bench_fit, bench_growth, bench_import, bench_measure, bench_report,
+               bench_selfcal, bench_triangulate)
 
-BENCHMARKS = {"import": bench_import.run, "triangulate": bench_triangulate.run, "calibrate": bench_calibrate.run,
+BENCHMARKS = {"measure": bench_measure.run, "import": bench_import.run, "triangulate": bench_triangulate.run, "calibrate": bench_calibrate.run,
               "digital": bench_digital.run, "growth": bench_growth.run,
               "selfcal": bench_selfcal.run,
               "fit": bench_fit.run, "report": bench_report.run}

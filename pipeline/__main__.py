@@ -54,8 +54,11 @@ def _parser() -> argparse.ArgumentParser:
     deps = sub.add_parser("code-deps", help="write the Make fragment of the code each stage runs (its imports)")
     deps.add_argument("--out", type=Path, required=True, help="the fragment to write (rewritten only when it changes)")
     sim = sub.add_parser("simulate", help="write a simulated sample project")
-    sim.add_argument("scenario", help="scenario name (cet-iasi, cet-iasi-1985)")
+    sim.add_argument("scenario", help="scenario name (cet-iasi, cet-iasi-1985, cet-iasi-photos)")
     sim.add_argument("out", type=Path, help="project folder to write")
+    photos = sub.add_parser("photographs", help="render the photographs of a simulated project of photographs "
+                            "(its truth/render.json) into its images/")
+    photos.add_argument("project_dir", type=Path, help="project folder")
     return parser
 
 
@@ -88,8 +91,16 @@ def main(argv=None) -> int:
             os.utime(args.out)  # checked now: the Makefile runs this again only when a module is newer
             return 0
         if args.command == "simulate":
+            if args.scenario == "cet-iasi-photos":
+                from .simulate_photographs import write_photographs_project
+                write_photographs_project(args.out)
+                return 0
             from . import simulate
             simulate.write_scenario(args.scenario, args.out)
+            return 0
+        if args.command == "photographs":
+            from .simulate_photographs import render_photographs
+            render_photographs(args.project_dir)
             return 0
         extra = ({"nodes_csv": args.nodes, "max_offset_m": args.max_offset, "field": args.field}
                  if args.command == "imperfections" else {})

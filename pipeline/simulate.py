@@ -288,7 +288,7 @@ def _stations(spec: SurveySpec, rng) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _occluded(tower: Tower, centre, targets) -> np.ndarray:
+def occluded(tower: Tower, centre, targets) -> np.ndarray:
     """True where the segment camera -> target crosses the (design) shell before the target."""
     # work in a frame centred on the axis at the base; the lean is a few cm and ignored here
     C = np.asarray(centre, float)
@@ -327,7 +327,7 @@ def _observe(spec: SurveySpec, targets: pd.DataFrame, stations: pd.DataFrame) ->
         seen = ((den < 0) & (np.abs(xy[:, 0]) < half_w) & (np.abs(xy[:, 1]) < half_h)
                 & (np.sum(normals * to_cam, axis=1) > cos_max))
         idx = np.flatnonzero(seen)
-        idx = idx[~_occluded(tower, centre, X[idx])]
+        idx = idx[~occluded(tower, centre, X[idx])]
         chunks.append(pd.DataFrame({"station": s.station, "point": targets["point"].to_numpy()[idx],
                                     "x_ideal": xy[idx, 0], "y_ideal": xy[idx, 1]}))
     return pd.concat(chunks, ignore_index=True)
@@ -440,15 +440,16 @@ def _write_csv(frame: pd.DataFrame, path: Path):
     frame.to_csv(path, index=False, float_format="%.10g", lineterminator="\n")
 
 
-def write_project(survey: Survey, folder: Path, project: dict, extra_tables: dict | None = None):
-    """Write the project folder and ``truth/`` beside its inputs."""
+def write_project(survey: Survey, folder: Path, project: dict, extra_tables: dict | None = None, observations=True):
+    """Write the project folder and ``truth/`` beside its inputs (``observations`` false: a project of photographs)."""
     folder = Path(folder)
     (folder / "truth").mkdir(parents=True, exist_ok=True)
     (folder / "project.toml").write_text(project_toml(survey, project, extra_tables))
     obs = survey.observations.copy()
     obs["x"] = obs["x"].round(4 if survey.spec.camera.units == "px" else 5)
     obs["y"] = obs["y"].round(4 if survey.spec.camera.units == "px" else 5)
-    _write_csv(obs, folder / "observations.csv")
+    if observations:
+        _write_csv(obs, folder / "observations.csv")
     if len(survey.distances):
         d = survey.distances[["from", "to", "distance", "sigma"]].copy()
         d["distance"] = d["distance"].round(4)
@@ -552,6 +553,21 @@ def with_total_station_control(survey: Survey, names: tuple, sigma: float) -> Su
                                                                                   control_sigma=sigma))
 
 
+def sample_tables(tower: Tower) -> dict:
+    """The samples' project.toml tables beyond the camera: calibration, design, tolerance, fit."""
+    return {
+        # one camera, focused once (section 5): one interior orientation for all its photographs
+        "calibration": {"interior": "per-camera", "distortion": ["K1", "K2", "K3", "P1", "P2"]},
+        "design": {"shape": "hyperboloid", "throat_radius": tower.throat_radius, "c": tower.c,
+                   "throat_height": tower.throat_height, "bottom_height": tower.bottom_height,
+                   "top_height": tower.top_height, "wall_thickness": tower.wall_thickness},
+        "tolerance": {"deviation_mm": 70.0,
+                      "source": "half the mid-shell wall thickness (0.14 m), below 100 mm; "
+                                "Gould & Kraetzig, Cooling Tower Structures"},
+        "fit": {"azimuth_reference_target": AZIMUTH_REFERENCE, "azimuth_sense": "clockwise"},
+    }
+
+
 def write_scenario(name: str, folder: Path):
     """Write a named sample project (``cet-iasi``, ``cet-iasi-1985``) into ``folder``."""
     if name not in ("cet-iasi", "cet-iasi-1985"):
@@ -574,17 +590,7 @@ def write_scenario(name: str, folder: Path):
             "the shell since 1979: a bulge grown by 150 mm, a dent deepened by 120 mm, a new 120 mm dent, 0.05 mm/m "
             "more lean. Known "
             "truth in truth/ (truth/displacements.csv: the true movement since 1979).")}
-    extra = {
-        # one TELEMAR, focused once for 120 m (section 5): one interior orientation for all 48 plates
-        "calibration": {"interior": "per-camera", "distortion": ["K1", "K2", "K3", "P1", "P2"]},
-        "design": {"shape": "hyperboloid", "throat_radius": tower.throat_radius, "c": tower.c,
-                   "throat_height": tower.throat_height, "bottom_height": tower.bottom_height,
-                   "top_height": tower.top_height, "wall_thickness": tower.wall_thickness},
-        "tolerance": {"deviation_mm": 70.0,
-                      "source": "half the mid-shell wall thickness (0.14 m), below 100 mm; "
-                                "Gould & Kraetzig, Cooling Tower Structures"},
-        "fit": {"azimuth_reference_target": AZIMUTH_REFERENCE, "azimuth_sense": "clockwise"},
-    }
+    extra = sample_tables(tower)
     if name == "cet-iasi-1985":
         extra["monitoring"] = {"previous": "../cet-iasi"}
     write_project(survey, folder, project, extra)

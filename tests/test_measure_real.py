@@ -85,12 +85,6 @@ def test_clutter_is_not_taken_for_a_target(measured):
     assert summary["measured"] == 21 and summary["totals"]["identified"] == len(result["observations"])
 
 
-def test_each_photograph_takes_under_two_seconds(measured):
-    """2,272 x 1,704 px: well within the issue's 2 s per 24-megapixel photograph (0.4-0.6 s measured)."""
-    result, _ = measured
-    assert max(p["seconds"] for p in result["summary"]["per_photograph"].values()) < 2.0
-
-
 # ---------------------------------------------------------------------------------------------
 # bad input, each one located message, on three of the photographs
 

@@ -54,7 +54,8 @@ def find_photographs(folder: Path) -> dict[str, Path]:
 
 
 def read_photograph(path: Path) -> np.ndarray:
-    """A photograph's grey values, (H, W) float32 on the 0-255 scale; an unreadable file is a PipelineError."""
+    """A photograph's grey values, (H, W) on the 0-255 scale (uint8, or float32 from a 16-bit image); an
+    unreadable file is a PipelineError."""
     from PIL import Image, UnidentifiedImageError
 
     where = f"{IMAGES}/{Path(path).name}"
@@ -64,7 +65,7 @@ def read_photograph(path: Path) -> np.ndarray:
             if image.mode in ("I;16", "I;16B", "I;16L", "I"):
                 gray = np.asarray(image, dtype=np.float32) / 257.0
             else:
-                gray = np.asarray(image.convert("L"), dtype=np.float32)
+                gray = np.asarray(image.convert("L"), dtype=np.uint8)
     except UnidentifiedImageError:
         raise PipelineError("cannot be read as an image", file=where) from None
     except (OSError, SyntaxError, ValueError) as exc:

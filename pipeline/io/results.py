@@ -38,6 +38,7 @@ class Results:
     comparison : :class:`Comparison` with the previous epoch, or None (no ``[monitoring] previous``)
     local : DataFrame, ``fit/local.parquet`` (the local imperfections, one row per target), or None where the
         fit wrote none
+    measurement : dict, ``measure/summary.json`` of a project measured from its photographs, else None
     """
 
     deviations: pd.DataFrame
@@ -51,6 +52,7 @@ class Results:
     inputs: dict
     comparison: "Comparison | None" = None
     local: pd.DataFrame | None = None
+    measurement: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -85,7 +87,13 @@ def read_results(paths: BuildPaths, with_comparison: bool = False) -> Results:
         inputs=read_provenance(fit.deviations)["inputs"],
         comparison=comparison,
         local=read_parquet(fit.local) if fit.local.is_file() else None,
+        measurement=read_json(paths.measure.summary) if paths.measure.summary.is_file() else None,
     )
+
+
+def read_detections(paths: BuildPaths) -> pd.DataFrame:
+    """Every blob the measure stage found in the photographs (``measure/detections.parquet``)."""
+    return read_parquet(paths.measure.require().detections)
 
 
 def read_observations(paths: BuildPaths) -> pd.DataFrame:

@@ -245,4 +245,26 @@ def context(results: Results, cfg: dict, figures: list[dict], findings: dict, re
         "conclusions": conclusions.section(findings, results.shape, section_numbers(results.comparison is not None)),
         "features": large.capped(findings["features"]),
         "conditions": "; ".join(f"{label}: {cfg['project'][key]}" for key, label in CONDITIONS if cfg["project"][key]),
+        "measurement": measurement_rows(results, cfg),
     }
+
+
+def measurement_rows(results: Results, cfg: dict) -> dict | None:
+    """The measure stage's account of each photograph (``measure/summary.json``) beside the calibrate stage's RMS
+    image residual of it (px), for the report's measurement section; None for a survey not measured from its
+    photographs."""
+    summary = results.measurement
+    if summary is None:
+        return None
+    res = results.residuals[~results.residuals["outlier"]]
+    sq = (res["vx"] ** 2 + res["vy"] ** 2).groupby(res["station"]).mean() / 2
+    camera_of = results.stations.set_index("station")["camera"]
+    rows = []
+    for station, photo in summary["per_photograph"].items():
+        known = station in sq.index and station in camera_of.index
+        rms = float(np.sqrt(sq[station])) / cfg["camera"][camera_of[station]]["pixel_size"] if known else None
+        rows.append({"station": station, "file": photo["file"], "projected": photo["projected"],
+                     "identified": photo["identified"], "ambiguous": photo["ambiguous"],
+                     "rejected": photo["rejected_by_check"], "resection_rms_px": photo["resection_rms_px"],
+                     "residual_rms_px": rms})
+    return {"summary": summary, "rows": rows}

@@ -23,6 +23,7 @@ from ..io.results import Results
 from . import changes, histograms, large, local, maps, network, sections
 from .frame import base_offset
 from .grid import SMOOTH_M, coverage, grid_table, smoothed, used_grid
+from .photograph import detections_thumbnail
 from .plotting import tolerance_scale
 
 
@@ -42,7 +43,7 @@ class FigureList:
 
 
 def render_figures(results: Results, observations: pd.DataFrame, design, design_table: pd.DataFrame | None,
-                   folder: Path, local_table: pd.DataFrame | None = None) -> dict:
+                   folder: Path, local_table: pd.DataFrame | None = None, photograph: tuple | None = None) -> dict:
     """Draw every figure into ``folder``.
 
     Parameters
@@ -53,6 +54,7 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
     design_table : DataFrame ``height_m``, ``radius_m`` (shape = "meridian-table"), else None
     folder : where the PNG files go
     local_table : DataFrame, ``fit/local.parquet`` (the local imperfections' maps), or None
+    photograph : (station, grey values, its detections) of a survey measured from its photographs, or None
 
     Returns
     -------
@@ -82,6 +84,13 @@ def render_figures(results: Results, observations: pd.DataFrame, design, design_
         local.add_figures(figs, local_table, results.shape, dense, base_offset(dev))
     if results.comparison is not None:
         _changes(figs, results.comparison, results.shape, dense)
+    if photograph is not None:
+        station, gray, detections = photograph
+        figs.add("measurement.png", f"Photograph {station} as measured",
+                 f"Photograph {station} ({gray.shape[1]} x {gray.shape[0]} px, reduced), the one with the most "
+                 "targets: green circles, the targets found and identified; red crosses, blobs of a target's size "
+                 "that are not targets (not where a target projects, ambiguous, off the photograph's resection, or "
+                 "with no elliptical edge).", detections_thumbnail, gray, detections)
     _network_and_residuals(figs, results, observations, dense)
     figs.add("histograms.png", "Distributions",
              "Left: normalised residuals of the accepted image points (sqrt of the test statistic over sigma0) with "

@@ -98,8 +98,7 @@ def run(project_dir: Path) -> dict:
             raise PipelineError(f"only {s['identified']} of the {s['projected']} targets projected into it were "
                                 f"found (at least {MIN_FOUND_SHARE:.0%} are needed): check [measure] polarity and "
                                 "the diameters, the seeds, the camera", file=f"{IMAGES}/{path.name}")
-        observations.append(_with_camera_floor(result.observations, settings.camera[
-            settings.camera_of_station(station)].sigma).assign(station=station))
+        observations.append(result.observations.assign(station=station))
         detections.append(result.detections.assign(station=station))
         per_photo[station] = s | {"file": path.name, "seconds": round(time.perf_counter() - start, 3)}
         log.info("%s: %d blobs, %d centres, %d of %d projected targets identified (%d ambiguous, %d rejected), "
@@ -108,6 +107,9 @@ def run(project_dir: Path) -> dict:
     if not observations:
         raise PipelineError("no photograph could be oriented from its seeds", file=SEEDS)
     observations = pd.concat(observations, ignore_index=True)
+    own_sigma = np.r_[observations["sigma_x"], observations["sigma_y"]]
+    observations = _with_camera_floor(observations, observations["station"].map(
+        lambda s: settings.camera[settings.camera_of_station(s)].sigma).to_numpy())
     observations = observations[["station", "point", "x", "y", "sigma_x", "sigma_y", "rho_xy", "eccentricity_x",
                                  "eccentricity_y"]]
     detections = pd.concat(detections, ignore_index=True)
@@ -119,14 +121,16 @@ def run(project_dir: Path) -> dict:
     residual_sq = sum(p["resection_rms_px"] ** 2 * p["identified"] for p in per_photo.values())
     summary = {"photographs": len(photographs), "measured": len(per_photo), "left_out": left_out,
                "totals": totals | {"resection_rms_px": float(np.sqrt(residual_sq / max(totals["identified"], 1)))},
-               "median_sigma_px": float(np.median(np.r_[observations["sigma_x"], observations["sigma_y"]])),
+               "median_sigma_px": float(np.median(own_sigma)),  # the centres' own (the fits'), before the floor
+               "eccentricity_max_px": max((p["eccentricity_max_px"] for p in per_photo.values()
+                                           if p["eccentricity_max_px"] is not None), default=None),
                "per_photograph": per_photo}
     inputs = {name: sha256_of(project_dir / name) for name in ("project.toml", TARGETS, SEEDS)}
     inputs |= {f"{IMAGES}/{p.name}": sha256_of(p) for p in photographs.values()}
     return {"observations": observations, "detections": detections, "summary": summary, "inputs": inputs}
 
 
-def _with_camera_floor(observations: pd.DataFrame, camera_sigma: float) -> pd.DataFrame:
+def _with_camera_floor(observations: pd.DataFrame, camera_sigma: np.ndarray) -> pd.DataFrame:
     """The image points' sigmas for the adjustment: the centre's own (the ellipse fit's), but not below the
     camera's a-priori ``sigma``, which stands for every error beyond the fit's noise (the target's print, the
     lens model's residuals; docs/measure.md).  Their covariance is kept: the correlation is rescaled."""

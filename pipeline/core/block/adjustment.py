@@ -343,7 +343,11 @@ def _first_round_checks(block, sol, ts, state, norm, X, X_initial, radius, camer
     # a misfit: only a distance wrong by more than that is evidence here; the stage judges the adjusted
     # distances in their sigmas at the end (pipeline.core.block.quality.check_scale)
     check_distances(block, norm.dlt_from_normal(sol.params), gross, MISFIT_DISTANCE_SHARE)
-    check_control_fit(block, norm.points_from_normal(X), X_initial, alpha)
+    # ... and so the control: with a misfit of the lens, only a control point off by more than that share of the
+    # control's extent is evidence of a wrong coordinate (the calibrate stage, the lens modelled, holds the
+    # control to its sigmas)
+    check_control_fit(block, norm.points_from_normal(X), X_initial, alpha,
+                      bend_share=MISFIT_DISTANCE_SHARE if misfit is not None else None)
     return misfit
 
 

@@ -106,7 +106,8 @@ def check_control(block, X: np.ndarray):
                         f"(extent {extent:.3g} m); check their coordinates", file="control.csv")
 
 
-def check_control_fit(block, X_adjusted: np.ndarray, X_initial: np.ndarray, alpha: float):
+def check_control_fit(block, X_adjusted: np.ndarray, X_initial: np.ndarray, alpha: float,
+                      bend_share: float | None = None):
     """Round 1: the control points after the first adjustment lie within their sigmas of their given
     coordinates; else a PipelineError listing how far each is off, and which one the images alone (the
     initial values, by the similarity of the others) put furthest from its given place.
@@ -120,6 +121,9 @@ def check_control_fit(block, X_adjusted: np.ndarray, X_initial: np.ndarray, alph
     Parameters
     ----------
     X_adjusted, X_initial : (n_points, 3) the block's points after round 1 and before it (any datum), m
+    bend_share : with a misfit of the model in round 1 (a lens not yet calibrated bends the block), a point
+        off by less than this share of the control's extent (RMS distance from its centroid) is not a
+        contradiction; None: the sigmas alone judge
     """
     ci = block.control_index
     if not len(ci):
@@ -127,7 +131,12 @@ def check_control_fit(block, X_adjusted: np.ndarray, X_initial: np.ndarray, alph
     v = X_adjusted[ci] - block.control_X
     stat = np.sum((v / block.control_sigma) ** 2, axis=1)
     ok = np.isfinite(stat)
-    if not np.any(stat[ok] > scipy.special.chdtri(3, alpha / len(ci))):
+    failing = ok & (stat > scipy.special.chdtri(3, alpha / len(ci)))
+    if bend_share is not None:
+        given = block.control_X
+        extent = float(np.sqrt(np.mean(np.sum((given - given.mean(0)) ** 2, axis=1))))
+        failing &= np.linalg.norm(v, axis=1) > bend_share * extent
+    if not failing.any():
         return
     names = [str(block.point_ids[j]) for j in ci]
     off = np.linalg.norm(v, axis=1)

@@ -46,12 +46,13 @@ class DetectionLimits:
 
 
 def contrast_image(gray: np.ndarray, polarity: str, max_diameter: float) -> np.ndarray:
-    """The photograph's departure from its local background, positive on targets (float32, grey levels).
+    """The photograph's departure from its local background, positive on targets (int16, grey levels).
 
     ``polarity`` "dark": targets darker than the ground (the background is a closing); "bright": brighter
-    (an opening).
+    (an opening).  Worked in 8 bits (a 24-megapixel photograph in a few tenths of a second): the contrast
+    image only finds the blobs; the centres are measured on the photograph itself.
     """
-    image = np.asarray(gray, np.float32)
+    image = gray if gray.dtype == np.uint8 else np.clip(np.rint(gray), 0, 255).astype(np.uint8)
     height, width = image.shape
     k = BACKGROUND_REDUCTION
     small = cv2.resize(image, (max(width // k, 1), max(height // k, 1)), interpolation=cv2.INTER_AREA)
@@ -64,28 +65,34 @@ def contrast_image(gray: np.ndarray, polarity: str, max_diameter: float) -> np.n
     grow = cv2.dilate if polarity == "dark" else cv2.erode
     background = grow(background, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
     background = cv2.resize(background, (width, height), interpolation=cv2.INTER_LINEAR)
-    return background - image if polarity == "dark" else image - background
+    if polarity == "dark":
+        return cv2.subtract(background, image, dtype=cv2.CV_16S)
+    return cv2.subtract(image, background, dtype=cv2.CV_16S)
 
 
 def noise_sigma(contrast: np.ndarray) -> float:
-    """Robust standard deviation of the contrast image's ground (MAD of its pixel-to-pixel differences)."""
-    step = contrast[::2, 1::2] - contrast[::2, :-1:2]
+    """Robust standard deviation of the contrast image's ground (MAD of its pixel-to-pixel differences, on
+    every eighth row: a million differences and more on a photograph of target size)."""
+    step = contrast[::8, 1::2].astype(np.float32) - contrast[::8, :-1:2]
     mad = np.median(np.abs(step - np.median(step)))
     return float(1.4826 * mad / np.sqrt(2.0))
 
 
 THRESHOLD_LEVELS = 4  # thresholds tried, each twice the one before
+# rejections a higher threshold may undo: a target merged with a neighbouring mark or a shadow
+MERGED = ("larger than the largest target", "not a filled ellipse", "too elongated for a target")
 
 
 def find_blobs(gray: np.ndarray, polarity: str, limits: DetectionLimits = DetectionLimits()) -> pd.DataFrame:
     """Every blob of target size in a photograph, with its moment ellipse and why it is not a target.
 
-    The contrast image is thresholded at a few levels, each twice the one before (from
-    ``max(k sigma_noise, min_contrast / 2)``): at a low level a target next to a shadow or a printed mark
-    may merge with it, at a higher one it stands alone.  A blob that passes the shape tests at some
-    level is a candidate; where candidates of several levels overlap, the lowest level's is kept (its
-    outline lies nearest the target's edge).  Rejected blobs are those of the lowest level that no
-    candidate covers and that are at least as large as a round target of the smallest size.
+    The contrast image is thresholded at ``max(k sigma_noise, min_contrast / 2)``; a blob rejected there for
+    a shape that a merge explains (a target next to a shadow or a printed mark: too large, not a filled
+    ellipse, too elongated) is thresholded again within its own pixels at twice the level, and so on
+    ``THRESHOLD_LEVELS`` times: at a higher level the target stands alone.  A blob that passes the shape
+    tests at some level is a candidate.  Rejected blobs are those of the lowest level that no candidate
+    covers and that are at least as large as a round target of the smallest size.  (Only the first level
+    works on the whole photograph: the others on a few blobs' boxes.)
 
     Parameters
     ----------
@@ -102,21 +109,26 @@ def find_blobs(gray: np.ndarray, polarity: str, limits: DetectionLimits = Detect
     """
     contrast = contrast_image(gray, polarity, limits.max_diameter)
     noise = noise_sigma(contrast)
-    first = max(limits.noise_k * noise, limits.min_contrast / 2.0)
-    levels = [_blobs_at(contrast, first * 2 ** j, limits) for j in range(THRESHOLD_LEVELS)]
-    accepted = []
-    for blobs in levels:
-        candidates = blobs[blobs["rejected"] == ""]
-        if accepted:
-            candidates = candidates[~_covered(candidates, pd.concat(accepted))]
-        accepted.append(candidates)
+    level = max(limits.noise_k * noise, limits.min_contrast / 2.0)
+    lowest, pixels = _blobs_at(contrast, level, limits, np.ones(contrast.shape, bool), (0, 0), contrast.shape)
+    accepted = [lowest[lowest["rejected"] == ""]]
+    pending = [(row, own) for row, own in zip(lowest.itertuples(index=False), pixels) if row.rejected in MERGED]
+    for _ in range(1, THRESHOLD_LEVELS):
+        level *= 2
+        found = []
+        for blob, own in pending:
+            y0, x0 = int(blob.box_row), int(blob.box_col)
+            crop = contrast[y0:y0 + own.shape[0], x0:x0 + own.shape[1]]
+            blobs, parts = _blobs_at(crop, level, limits, own, (y0, x0), contrast.shape)
+            accepted.append(blobs[blobs["rejected"] == ""])
+            found += [(row, part) for row, part in zip(blobs.itertuples(index=False), parts) if row.rejected in MERGED]
+        pending = found
     accepted = pd.concat(accepted, ignore_index=True)
-    lowest = levels[0]
     # (specks below a round target of the smallest size are not worth a row)
     rejected = lowest[(lowest["rejected"] != "") & (lowest["area"] >= np.pi / 4 * limits.min_diameter ** 2)]
     if len(accepted):
         rejected = rejected[~_covered(rejected, accepted, grow=1.5)]
-    out = pd.concat([accepted, rejected], ignore_index=True)
+    out = pd.concat([accepted, rejected], ignore_index=True).drop(columns=["box_row", "box_col"])
     out.attrs.update(noise=noise)
     return out
 
@@ -133,9 +145,15 @@ def _covered(blobs: pd.DataFrame, by: pd.DataFrame, grow: float = 1.0) -> np.nda
     return ((u * u + v * v) <= 1.0).any(axis=1)
 
 
-def _blobs_at(contrast: np.ndarray, threshold: float, limits: DetectionLimits) -> pd.DataFrame:
-    """The blobs of the contrast image above ``threshold`` (columns as :func:`find_blobs`)."""
-    mask = (contrast > threshold).astype(np.uint8)
+COLUMNS = ["x", "y", "a", "b", "angle", "area", "contrast", "fill", "threshold", "rejected", "box_row", "box_col"]
+
+
+def _blobs_at(contrast: np.ndarray, threshold: float, limits: DetectionLimits, within: np.ndarray, offset: tuple,
+              shape: tuple) -> tuple[pd.DataFrame, list]:
+    """The blobs of ``contrast`` above ``threshold`` among the pixels ``within`` (a crop of the photograph at
+    ``offset`` (row, col) of a photograph of ``shape``): their table (columns as :func:`find_blobs`, coordinates
+    in the photograph, and each blob's box corner ``box_row``, ``box_col``) and each blob's pixels in its box."""
+    mask = ((contrast > threshold) & within).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     area = stats[:, cv2.CC_STAT_AREA].astype(float)
     min_area = 0.5 * np.pi / 4 * limits.min_diameter ** 2 * limits.min_axis_ratio
@@ -143,9 +161,8 @@ def _blobs_at(contrast: np.ndarray, threshold: float, limits: DetectionLimits) -
     keep = (area >= min_area) & (area <= max_area)
     keep[0] = False  # the ground
     ids = np.flatnonzero(keep)
-    columns = ["x", "y", "a", "b", "angle", "area", "contrast", "fill", "threshold", "rejected"]
     if not len(ids):
-        return pd.DataFrame({c: pd.Series(dtype=str if c == "rejected" else float) for c in columns})
+        return pd.DataFrame({c: pd.Series(dtype=str if c == "rejected" else float) for c in COLUMNS}), []
 
     # moments of the kept blobs from their pixels only (a few per cent of the photograph)
     rows, cols = np.nonzero(mask)
@@ -169,8 +186,9 @@ def _blobs_at(contrast: np.ndarray, threshold: float, limits: DetectionLimits) -
     angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)
     fill = count / (np.pi * a * np.maximum(b, 1e-9))
     peak = _percentile_by_label(contrast[rows, cols], lab, m, 0.9)
+    mx, my = mx + offset[1], my + offset[0]
 
-    height, width = contrast.shape
+    height, width = shape
     reason = np.full(m, "", dtype=object)
 
     def reject(condition, text):
@@ -183,8 +201,15 @@ def _blobs_at(contrast: np.ndarray, threshold: float, limits: DetectionLimits) -
     reject(peak < limits.min_contrast, "too faint")
     reject((mx - a < limits.border) | (my - a < limits.border) | (mx + a > width - 1 - limits.border)
            | (my + a > height - 1 - limits.border), "at the image border")
-    return pd.DataFrame({"x": mx, "y": my, "a": a, "b": b, "angle": angle, "area": count, "contrast": peak,
-                         "fill": fill, "threshold": threshold, "rejected": reason.astype(str)})
+    top, left = stats[ids, cv2.CC_STAT_TOP], stats[ids, cv2.CC_STAT_LEFT]
+    tall, wide = stats[ids, cv2.CC_STAT_HEIGHT], stats[ids, cv2.CC_STAT_WIDTH]
+    merged = np.isin(reason, MERGED)
+    pixels = [labels[t:t + h, c:c + w] == label if again else None
+              for t, c, h, w, label, again in zip(top, left, tall, wide, ids, merged)]
+    table = pd.DataFrame({"x": mx, "y": my, "a": a, "b": b, "angle": angle, "area": count, "contrast": peak,
+                          "fill": fill, "threshold": threshold, "rejected": reason.astype(str),
+                          "box_row": top + offset[0], "box_col": left + offset[1]})
+    return table, pixels
 
 
 def _percentile_by_label(values: np.ndarray, labels: np.ndarray, n: int, q: float) -> np.ndarray:

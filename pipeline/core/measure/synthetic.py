@@ -414,6 +414,14 @@ def _finish(grey: np.ndarray, background, target, illumination, blur_sigma_px, n
     return image
 
 
+def jpeg_bytes(image: np.ndarray, quality: int = 90) -> bytes:
+    """The image as a JPEG file's bytes at ``quality`` (0-100); (H, W) or (H, W, 3) uint8."""
+    ok, encoded = cv2.imencode(".jpg", np.ascontiguousarray(image), [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return encoded.tobytes()
+
+
 def jpeg_roundtrip(image: np.ndarray, quality: int = 90) -> np.ndarray:
     """The image after JPEG compression at ``quality`` (0-100) and decompression, in memory.
 
@@ -424,8 +432,6 @@ def jpeg_roundtrip(image: np.ndarray, quality: int = 90) -> np.ndarray:
     -------
     ndarray of the same shape, uint8
     """
-    ok, encoded = cv2.imencode(".jpg", np.ascontiguousarray(image), [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
+    encoded = np.frombuffer(jpeg_bytes(image, quality), np.uint8)
     flag = cv2.IMREAD_GRAYSCALE if image.ndim == 2 else cv2.IMREAD_COLOR
     return cv2.imdecode(encoded, flag)
