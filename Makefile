@@ -54,7 +54,7 @@ else
 # a project of photographs (images/, CONTRACT.md "Photographs") is imported from what the measure stage found in them
 HAS_IMAGES := $(wildcard $(PROJECT_DIR)/images)
 MEASURE_OUT := $(BUILD_DIR)/measure/observations.csv
-MEASURE_ALL := $(MEASURE_OUT) $(addprefix $(BUILD_DIR)/measure/,detections.parquet summary.json)
+MEASURE_ALL := $(MEASURE_OUT) $(addprefix $(BUILD_DIR)/measure/,detections.parquet orientations.parquet summary.json)
 INPUTS := $(PROJECT_DIR)/project.toml $(if $(HAS_IMAGES),$(MEASURE_OUT),$(PROJECT_DIR)/observations.csv) \
           $(wildcard $(PROJECT_DIR)/distances.csv $(PROJECT_DIR)/control.csv)
 

@@ -88,7 +88,8 @@ def stage_folder(name: str, stage: str, target: str, doc: str, **files: str) -> 
 
 MeasureFolder = stage_folder("MeasureFolder", "measure", "observations.csv",
                              "The image coordinates measured in the photographs (CONTRACT.md, \"Photographs\").",
-                             observations="observations.csv", detections="detections.parquet")
+                             observations="observations.csv", detections="detections.parquet",
+                             orientations="orientations.parquet")
 FitFolder = stage_folder("FitFolder", "fit", "deviations.parquet",
                          "The best-fit hyperboloid and every target's deviation (CONTRACT.md).",
                          shape="shape.json", deviations="deviations.parquet", local="local.parquet",

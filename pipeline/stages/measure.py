@@ -9,6 +9,8 @@ docs/measure.md); and writes to ``<build>/measure/``:
   convention): the import reads it as it reads a project's own ``observations.csv``;
 * ``detections.parquet``: every blob found, with its centre, semi-axes, orientation, contrast, the
   target it was identified as (or empty) and why it was rejected (or empty);
+* ``orientations.parquet``: each photograph's pose in the layout's frame, from its final resection (the
+  triangulate stage's initial values, docs/triangulate.md);
 * ``summary.json``: per photograph the counts and the resection RMS, and the totals.
 
 Every problem of the input is one located :class:`PipelineError`; nothing is written unless every
@@ -76,7 +78,7 @@ def run(project_dir: Path) -> dict:
     limits = detect.DetectionLimits(min_diameter=options.min_diameter_px, max_diameter=options.max_diameter_px,
                                     min_contrast=options.min_contrast)
 
-    observations, detections, per_photo, left_out = [], [], {}, []
+    observations, detections, per_photo, left_out, poses = [], [], {}, [], []
     for station, path in photographs.items():
         start = time.perf_counter()
         gray = read_photograph(path)
@@ -99,6 +101,7 @@ def run(project_dir: Path) -> dict:
                                 f"found (at least {MIN_FOUND_SHARE:.0%} are needed): check [measure] polarity and "
                                 "the diameters, the seeds, the camera", file=f"{IMAGES}/{path.name}")
         observations.append(result.observations.assign(station=station))
+        poses.append({"station": station} | result.orientation.record())
         detections.append(result.detections.assign(station=station))
         per_photo[station] = s | {"file": path.name, "seconds": round(time.perf_counter() - start, 3)}
         log.info("%s: %d blobs, %d centres, %d of %d projected targets identified (%d ambiguous, %d rejected), "
@@ -127,7 +130,8 @@ def run(project_dir: Path) -> dict:
                "per_photograph": per_photo}
     inputs = {name: sha256_of(project_dir / name) for name in ("project.toml", TARGETS, SEEDS)}
     inputs |= {f"{IMAGES}/{p.name}": sha256_of(p) for p in photographs.values()}
-    return {"observations": observations, "detections": detections, "summary": summary, "inputs": inputs}
+    return {"observations": observations, "detections": detections, "orientations": pd.DataFrame(poses),
+            "summary": summary, "inputs": inputs}
 
 
 def _with_camera_floor(observations: pd.DataFrame, camera_sigma: np.ndarray) -> pd.DataFrame:
@@ -166,6 +170,7 @@ def main(project_dir: Path, build_dir: Path) -> dict:
         result["observations"][list(IMPORT_COLUMNS)].to_csv(out.path(folder.observations.name), index=False, float_format="%.5f",
                                       lineterminator="\n")
         out.parquet(folder.detections.name, result["detections"])
+        out.parquet(folder.orientations.name, result["orientations"])
         out.json(folder.summary.name, result["summary"] | {"provenance": record})
     t = result["summary"]["totals"]
     log.info("measure: %d image points in %d photographs (%d blobs, %d ambiguous, %d rejected) in %.1f s",

@@ -46,14 +46,22 @@ def _orient(block: Block) -> orientation.InitialValues:
                         "calibrated?)", 5 * widen, exc, 5 * wider)
 
 
-def approximate(block: Block) -> tuple[np.ndarray, np.ndarray, dict]:
+def approximate(block: Block, poses: tuple | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Initial DLT parameters (m, 11; mm / m) and points (n, 3; m), scaled or placed in the control frame.
 
-    Returns also a record of how they were found (the initial pair, the scale, points not intersectable).
+    ``poses``: (R (m, 3, 3) computer-vision rotations, C (m, 3) centres) of every station, in the frame of the
+    targets' layout (a survey measured from its photographs: the measure stage's resections), or None: the
+    stations oriented from the images alone.  Returns also a record of how they were found (the initial pair
+    or the poses, the scale, points not intersectable).
     """
-    init = _orient(block)
+    if poses is not None:
+        init = orientation.initial_values_from_poses(block.obs, block.interior, *poses)
+    else:
+        init = _orient(block)
     R, C, X = init.R, init.C, init.X
-    info = {"initial_pair": [str(block.station_ids[i]) for i in init.pair], "scale": "arbitrary",
+    info = {"initial_pair": [str(block.station_ids[i]) for i in init.pair] if poses is None else [],
+            "initial_poses": "the measure stage's resections" if poses is not None else "the images alone",
+            "scale": "arbitrary" if poses is None else "the targets' layout",
             "points_not_intersectable": int((~init.known).sum()),
             "points_not_intersectable_first": [str(p) for p in block.point_ids[~init.known][:20]]}
     X = np.where(init.known[:, None], X, np.nan)

@@ -70,6 +70,16 @@ class Orientation:
         R, _ = cv2.Rodrigues(self.rvec)
         return -R.T @ self.tvec.reshape(3)
 
+    def record(self) -> dict:
+        """The pose as a row of ``measure/orientations.parquet``: ``r11`` .. ``r33`` (the computer-vision rotation,
+        rows right, down, forward: ``p = R (X - C)``), ``Xc``, ``Yc``, ``Zc`` (the layout's frame), ``focal_px``,
+        ``k1``, ``k2``, ``p1``, ``p2`` (OpenCV's lens terms, normalised coordinates)."""
+        R, _ = cv2.Rodrigues(self.rvec)
+        centre = self.centre()
+        row = {f"r{i + 1}{j + 1}": float(R[i, j]) for i in range(3) for j in range(3)}
+        row |= {"Xc": float(centre[0]), "Yc": float(centre[1]), "Zc": float(centre[2]), "focal_px": self.focal_px}
+        return row | dict(zip(("k1", "k2", "p1", "p2"), (float(v) for v in self.distortion[:4])))
+
 
 @dataclass
 class Identification:

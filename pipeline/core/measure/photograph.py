@@ -41,6 +41,7 @@ class PhotographResult:
     observations: pd.DataFrame  # point, x, y, sigma_x, sigma_y, rho_xy, eccentricity_x, eccentricity_y (px)
     detections: pd.DataFrame  # every blob: x, y, semi_major, semi_minor, orientation, contrast, point, rejected
     summary: dict
+    orientation: identify.Orientation  # the photograph's final resection (pose, c, lens) in the layout's frame
 
 
 NOT_A_TARGET = "not where a target is projected"
@@ -124,7 +125,8 @@ def measure_photograph(gray: np.ndarray, polarity: str, limits: detect.Detection
                if np.isfinite(offsets).any() else None,
                "eccentricity_not_corrected": int((~np.isfinite(offsets).all(axis=1)).sum()),
                "focal_px": float(found.orientation.focal_px)}
-    return PhotographResult(observations=observations, detections=detections, summary=summary)
+    return PhotographResult(observations=observations, detections=detections, summary=summary,
+                            orientation=found.orientation)
 
 
 def _snap_seeds(seed_xy: np.ndarray, xy: np.ndarray, size: np.ndarray) -> np.ndarray:

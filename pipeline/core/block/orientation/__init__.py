@@ -13,6 +13,9 @@ From the nominal interior orientation of each camera:
 3. scale from the known distances, or the frame of the control points (a
    similarity) when at least three are given.
 
+A survey measured from its photographs brings each photograph's approximate pose (the measure stage's
+resection on the targets' layout): :func:`initial_values_from_poses` takes those instead of steps 1 and 2.
+
 Internally the camera frame is the computer-vision one (x right, y down, z
 forward: ``p = R (X - C)``), so normalised coordinates are ``u = (x - xp)/c``,
 ``v = -(y - yp)/c``; the rotation T of eq. 2.1 is ``[-R0; R1; -R2]``.
@@ -22,6 +25,6 @@ Modules: :mod:`.relative` (essential matrix, relative orientation of a pair),
 intersection), :mod:`.network` (the whole block grown from the best pair).
 """
 
-from .network import InitialValues, initial_values, rotation_T
+from .network import InitialValues, initial_values, initial_values_from_poses, rotation_T
 
-__all__ = ["InitialValues", "initial_values", "rotation_T"]
+__all__ = ["InitialValues", "initial_values", "initial_values_from_poses", "rotation_T"]

@@ -90,6 +90,22 @@ def initial_values(obs, station_ids, point_ids, interior: np.ndarray, threshold_
     return InitialValues(R=init.R, C=init.C, X=X, order=init.order, pair=init.pair, known=known)
 
 
+def initial_values_from_poses(obs, interior: np.ndarray, R: np.ndarray, C: np.ndarray) -> InitialValues:
+    """Every station from a known approximate pose (the measure stage's resections of the photographs on the
+    targets' layout), every point intersected from all its rays.
+
+    Parameters
+    ----------
+    obs : the block's image observations; interior : (m, 3) c, xp, yp (mm), the nominal values
+    R : (m, 3, 3) computer-vision rotations (rows right, down, forward); C : (m, 3) projection centres
+    """
+    dirs = _unit_rays(obs, interior)
+    m, n = len(R), int(obs.point_index.max()) + 1 if len(obs.point_index) else 0
+    order = list(range(m))
+    X, known = _triangulate_all(order, R, C, dirs, obs.station_index, obs.point_index, n)
+    return InitialValues(R=np.asarray(R, float), C=np.asarray(C, float), X=X, order=order, pair=(0, 1), known=known)
+
+
 def _orientation_subset(obs, n, budget, rng, per_station=300):
     """Points to orient on: those with the most rays first, and at least ``per_station`` of every station's."""
     p_idx = obs.point_index
