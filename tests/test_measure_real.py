@@ -233,3 +233,27 @@ def test_the_command_line_refuses_in_one_line_and_writes_nothing(small, tmp_path
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("error: images/P8250038.JPG: ")
     assert not (build / "measure").exists()
+
+
+def test_calibrate_on_our_measurements_fits_as_well_as_on_photomodelers(tmp_path):
+    """make calibrate of the photographs project (the measure stage's points, its poses as the initial values)
+    against the same project.toml on PhotoModeler's 2,074 points: the RMS image residual within 1 % (the
+    standard error of an RMS of some 4,000 residuals); both are held by the same misfit of the lens model
+    (residuals at the edge 5 times those at the centre), measured 0.1522 and 0.1520 px."""
+    from conftest import run_stage
+
+    ours = tmp_path / "ours"
+    for stage in ("measure", "import", "triangulate", "calibrate"):
+        run_stage(stage, PHOTOS, ours)
+    theirs = tmp_path / "photomodeler"
+    theirs.mkdir()
+    shutil.copy(PHOTOS / "project.toml", theirs)
+    shutil.copy(PHOTOS / "control.csv", theirs)
+    shutil.copy(REFERENCE, theirs / "observations.csv")
+    for stage in ("import", "triangulate", "calibrate"):
+        run_stage(stage, theirs, tmp_path / "build-photomodeler")
+    import json
+
+    rms = [json.loads((build / "calibrate" / "summary.json").read_text())["rms_residual_um"]
+           for build in (ours, tmp_path / "build-photomodeler")]
+    assert rms[0] <= 1.01 * rms[1], rms
