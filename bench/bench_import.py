@@ -21,7 +21,8 @@ TARGET_S = 10.0
 ROWS = 1_000_000
 
 
-def _best_of(fn, repeat=3):
+def best_of(fn, repeat=3):
+    """The shortest wall time of ``repeat`` calls of ``fn`` (s)."""
     best = float("inf")
     for _ in range(repeat):
         start = time.perf_counter()
@@ -39,8 +40,8 @@ def run() -> bool:
         simulate.write_project(survey, folder, {"name": "benchmark", "epoch": "2026-01-01"})
         csv = folder / "observations.csv"
         rows = len(survey.observations)
-        baseline = _best_of(lambda: pd.read_csv(csv))
-        stage = _best_of(lambda: import_survey.main(folder, Path(tmp) / "build"))
+        baseline = best_of(lambda: pd.read_csv(csv))
+        stage = best_of(lambda: import_survey.main(folder, Path(tmp) / "build"))
     print(f"rows: {rows:,}  ({survey.observations['point'].nunique():,} points, "
           f"{survey.observations['station'].nunique()} stations)")
     print(f"pandas.read_csv baseline: {baseline:6.2f} s")

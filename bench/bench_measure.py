@@ -9,7 +9,6 @@ eccentricity), OpenCV held to one thread.
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
@@ -20,17 +19,10 @@ from pipeline.core.measure import detect, photograph
 from pipeline.io.photographs import read_photograph, read_seeds, read_targets, find_photographs
 from pipeline.io.settings import load_settings
 
+from .bench_import import best_of
+
 TARGET_S = 2.0
 STATION = 2  # the third photograph, S1-3: one of the sample's busiest (some 290 targets found)
-
-
-def _best_of(fn, repeat=3):
-    best = float("inf")
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def run() -> bool:
@@ -61,8 +53,8 @@ def run() -> bool:
                                                  interior)
 
         found = measured().summary
-        baseline = _best_of(lambda: read_photograph(path))
-        stage = _best_of(measured)
+        baseline = best_of(lambda: read_photograph(path))
+        stage = best_of(measured)
     print(f"photograph {station}: 6000 x 4000 px, {found['identified']} of {found['projected']} targets identified")
     print(f"reading it (JPEG decode) baseline: {baseline:6.2f} s")
     print(f"reading and measuring it: {stage:6.2f} s  = {stage / baseline:.1f} x baseline")

@@ -36,10 +36,13 @@ RENDERED_STAMP = ".rendered"  # written into images/ last: the photographs are c
 
 
 def photographs_spec() -> simulate.SurveySpec:
-    """cet-iasi's tower, targets and network, photographed by the simulator's 24-megapixel digital camera."""
+    """cet-iasi's tower, targets and network, photographed by the simulator's 24-megapixel digital camera.
+
+    The camera's a-priori sigma (0.005 px) is below every centre's own: it stands for the errors beyond the
+    centre's fit (a target's print, its mounting), of which a simulation has none (docs/measure.md, "Sigmas")."""
     base = simulate.cet_iasi_spec()
     return dataclasses.replace(base, name="CET Iasi cooling tower, photographed (simulated)",
-                               camera=simulate.digital_24mm(), noise_sigma=0.0, apriori_sigma=0.02)
+                               camera=simulate.digital_24mm(), noise_sigma=0.0, apriori_sigma=0.005)
 
 
 def _camera_frame(station) -> tuple[np.ndarray, np.ndarray]:
