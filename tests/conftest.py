@@ -33,8 +33,8 @@ STAGES = ("import", "triangulate", "calibrate", "fit", "assess", "render", "repo
 # starts last while the other worker idles.
 SAMPLE_GROUP, MAKE_GROUP = "cet-iasi-sample", "make"
 LONGEST_FIRST = (MAKE_GROUP, SAMPLE_GROUP, "test_robust", "test_compare", "test_history", "test_calibrate",
-                 "test_triangulate", "test_measure_synthetic", "test_measure_real", "test_oracle_selfcal",
-                 "test_report_large", "test_refusals", "test_fuzz")
+                 "test_triangulate", "test_measure_sample", "test_measure_real", "test_measure_synthetic",
+                 "test_oracle_selfcal", "test_report_large", "test_refusals", "test_fuzz")
 
 # `make test-fast` (-m "not slow"): the tests of these modules, and every test that reads the session's sample
 # build, are marked slow: they build projects through several stages, run make, or adjust real or large blocks
@@ -42,7 +42,7 @@ LONGEST_FIRST = (MAKE_GROUP, SAMPLE_GROUP, "test_robust", "test_compare", "test_
 SLOW_MODULES = ("test_make", "test_sample_epochs", "test_fleet", "test_epochs", "test_imperfections", "test_kill",
                 "test_report", "test_history", "test_report_large", "test_robust", "test_compare", "test_calibrate",
                 "test_oracle_selfcal", "test_refusals", "test_fuzz", "test_triangulate", "test_scale",
-                "test_shell_exclusion", "test_measure_real", "test_measure_synthetic")
+                "test_shell_exclusion", "test_measure_real", "test_measure_synthetic", "test_measure_sample")
 SLOW_FIXTURES = ("sample_build", "built")
 
 
