@@ -14,7 +14,7 @@ For each photograph:
    median spacing (no target can be mistaken for its neighbour); the pose is refined on the matches,
    with the principal distance and two radial distortion terms once ``MIN_POINTS_FOR_LENS`` are matched
    (a robust soft-L1 loss), and the gate shrinks to ``GATE_K`` times the residuals' robust RMS (never
-   below ``MIN_GATE_PX``, never above the gate before), until the matches no longer change.
+   below ``MIN_GATE_PX``, 4 px, never above the gate before), until the matches no longer change.
 4. **Final check**: the photograph's own resection (pose, c, K1, K2, P1, P2) on its matches; a match
    whose residual exceeds ``CHECK_K`` robust sigmas (and ``MIN_GATE_PX``) is rejected.  The approximate
    target coordinates (a design layout) leave residuals of their own, which the robust sigma absorbs;
@@ -39,7 +39,10 @@ MIN_SEEDS = 4
 MIN_POINTS_FOR_LENS = 15  # matches before c and the radial terms are estimated too
 GATE_K = 5.0
 CHECK_K = 5.0
-MIN_GATE_PX = 2.0
+# the gate and the final check never go below this: a design layout's local errors (a sheet that is not flat, a
+# shell that is not the design's) move a target by a few pixels against its neighbours (DBAT's sheet: 2 to 4 px,
+# 19 of 2,074 points not identified at 2 px, 4 at 4 px), while a wrong identification is a target spacing off
+MIN_GATE_PX = 4.0
 MAX_ROUNDS = 8
 AMBIGUITY_FACTOR = 2.0
 
