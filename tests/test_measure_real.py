@@ -53,7 +53,7 @@ def test_nearly_every_photomodeler_point_is_found_with_its_id(measured):
 
 
 def test_the_centres_agree_with_photomodeler_up_to_each_photographs_affinity(measured):
-    """Our centres and PhotoModeler's differ by a median of 0.18 px, nearly all of it an affine map per
+    """Our centres and PhotoModeler's differ by a median of 0.20 px, nearly all of it an affine map per
     photograph (a scale of about 3e-4 about the image centre: the two programs' pixel scales, which the
     adjustment's principal distance and orientation absorb: calibrate gives the same RMS on both sets);
     less that, the median distance is 0.03 px."""
@@ -239,7 +239,7 @@ def test_calibrate_on_our_measurements_fits_as_well_as_on_photomodelers(tmp_path
     """make calibrate of the photographs project (the measure stage's points, its poses as the initial values)
     against the same project.toml on PhotoModeler's 2,074 points: the RMS image residual within 1 % (the
     standard error of an RMS of some 4,000 residuals); both are held by the same misfit of the lens model
-    (residuals at the edge 5 times those at the centre), measured 0.15212 and 0.15201 px."""
+    (residuals at the edge 5 times those at the centre), measured 0.15246 and 0.15201 px."""
     from conftest import run_stage
 
     ours = tmp_path / "ours"

@@ -50,7 +50,7 @@ def _measured(diameter_m: float, seed: int):
     return result, truth, error
 
 
-@pytest.fixture(scope="module", params=[0.01, 0.02, 0.04], ids=["10px", "21px", "42px"])
+@pytest.fixture(scope="module", params=[0.01, 0.02, 0.04, 0.06], ids=["10px", "21px", "42px", "62px"])
 def measured(request):
     """Three photographs (noise seeds) of the field of targets of one size."""
     return [_measured(request.param, seed) for seed in range(3)]
@@ -63,7 +63,7 @@ def test_every_visible_target_is_identified_with_its_own_id(measured):
 
 
 def test_the_centres_are_within_five_hundredths_of_a_pixel(measured):
-    """The issue's goal: RMS centre error at most 0.05 px for targets of 10 px and more (0.006-0.010 px
+    """The issue's goal: RMS centre error at most 0.05 px for targets of 10 px and more (0.005-0.010 px
     measured; the predicted sigmas say what to expect, and the next test holds them to it)."""
     error = np.concatenate([e for _, _, e in measured])
     assert np.sqrt(np.mean(error ** 2)) <= 0.05
@@ -79,8 +79,8 @@ def test_the_sigmas_are_what_the_errors_are(measured):
 
 
 def test_the_perspective_eccentricity_is_corrected(measured):
-    """On a field tilted 35 degrees the ellipse centre lies up to 0.05 px (42 px targets) from the image of the
-    target's centre; without the correction the error would show it."""
+    """On a field tilted 35 degrees the ellipse centre lies up to 0.05 px (42 px targets) or 0.11 px (62 px) from
+    the image of the target's centre; without the correction the error would show it."""
     result, truth, error = measured[0]
     offsets = result.observations[["eccentricity_x", "eccentricity_y"]].to_numpy()
     largest = np.hypot(offsets[:, 0], offsets[:, 1]).max()

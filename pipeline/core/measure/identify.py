@@ -45,6 +45,7 @@ CHECK_K = 5.0
 MIN_GATE_PX = 4.0
 MAX_ROUNDS = 8
 AMBIGUITY_FACTOR = 2.0
+RIM_SAMPLES = 90  # points of a disc's projected rim for the eccentricity
 
 
 @dataclass
@@ -285,16 +286,19 @@ def _first_gate(projected: np.ndarray) -> float:
 
 def eccentricity_offsets(orientation: Orientation, points: np.ndarray, normals: np.ndarray,
                          diameters: np.ndarray) -> np.ndarray:
-    """The image of each disc's centre less the centre of its image's ellipse, (n, 2) px.
+    """The image of each disc's centre less the centre of the ellipse fitted to its image, (n, 2) px.
 
-    A circle's perspective image is an ellipse whose centre is not the image of the circle's centre.  With
-    the disc's plane through ``points`` with unit ``normals`` and the pose, the plane's homography
-    ``H = [R u, R v, R X0 + t]`` (u, v a basis of the plane) maps the circle ``s^2 + t^2 = r^2`` to the conic
-    ``H^-T diag(1, 1, -r^2) H^-1``, whose centre is compared with ``H (0, 0, 1)``, both in normalised image
-    coordinates; each is then taken through the lens (the orientation's distortion and principal distance), so
-    that the offset is the one in the photograph, where the ellipse was measured (the lens scales it by up to a
-    few per cent near the corners).  The measured ellipse centre plus this offset is the image of the target's
-    centre.  Rows with a NaN normal or diameter are NaN.
+    A circle's perspective image is an ellipse whose centre is not the image of the circle's centre; through
+    a lens it is not even an ellipse, and the ellipse the measure fits to its outline has a centre of its own.
+    Both are modelled here, as the measure sees them: the disc's plane through ``points`` with unit ``normals``
+    and the pose give the plane's homography ``H = [R u, R v, R X0 + t]`` (u, v a basis of the plane); the
+    disc's rim (``RIM_SAMPLES`` points of ``s^2 + t^2 = r^2``) is mapped by H and taken through the lens (the
+    orientation's principal distance and distortion), and a direct ellipse fit to that outline is compared
+    with the image of ``H (0, 0, 1)``, the disc's centre, taken through the same lens.  The measured ellipse
+    centre plus this offset is the image of the target's centre.  On rendered photographs of 62 px targets
+    through the simulator's 24 mm lens this took the centre error from 0.0060 to 0.0052 px RMS and err / sigma
+    from 1.2-1.37 to 1.04-1.14 (the perspective alone, without the lens's curvature of the outline, left that).
+    Rows with a NaN normal or diameter are NaN.
     """
     R, _ = cv2.Rodrigues(orientation.rvec)
     t = orientation.tvec.reshape(3)
@@ -309,15 +313,22 @@ def eccentricity_offsets(orientation: Orientation, points: np.ndarray, normals: 
     ok = np.flatnonzero(np.isfinite(n).all(axis=1) & np.isfinite(r))
     if not len(ok):
         return out
-    centres = np.empty((len(ok), 2))
+    centre_px = np.empty((len(ok), 2))
+    angle = np.linspace(0.0, 2 * np.pi, RIM_SAMPLES, endpoint=False)
     for k, i in enumerate(ok):
-        Hi = np.linalg.inv(H[i])
-        conic = Hi.T @ np.diag([1.0, 1.0, -r[i] ** 2]) @ Hi
-        centres[k] = -np.linalg.solve(conic[:2, :2], conic[:2, 2])
-    projected = H[ok][:, :2, 2] / H[ok][:, 2:, 2]
-    rays = np.concatenate([projected, centres])
-    rays = np.column_stack([rays, np.ones(len(rays))]).reshape(-1, 1, 3)
-    image, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), orientation.matrix(), orientation.distortion)
-    image = image.reshape(-1, 2)
-    out[ok] = image[:len(ok)] - image[len(ok):]
+        # the disc's rim in the plane, projected (H) and taken through the lens: the outline the photograph
+        # shows, whose fitted ellipse's centre is what the measure found
+        rim = H[i] @ np.stack([r[i] * np.cos(angle), r[i] * np.sin(angle), np.ones_like(angle)])
+        rays = np.vstack([rim[:2] / rim[2], np.ones(RIM_SAMPLES)]).T
+        outline, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), orientation.matrix(),
+                                       orientation.distortion)
+        outline = outline.reshape(-1, 2)
+        mean = outline.mean(axis=0)  # (float32 coordinates about the outline's mean keep 1e-6 px)
+        (cx, cy), _, _ = cv2.fitEllipseDirect((outline - mean).astype(np.float32))
+        centre_px[k] = mean + (cx, cy)
+    centres = H[ok][:, :, 2]  # the discs' centres, camera frame
+    rays = np.column_stack([centres[:, :2] / centres[:, 2:], np.ones(len(ok))])
+    image, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), orientation.matrix(),
+                                 orientation.distortion)
+    out[ok] = image.reshape(-1, 2) - centre_px
     return out
