@@ -31,7 +31,7 @@ from ..core.measure.identify import OrientationFailed
 from ..core.measure.photograph import Interior, measure_photograph
 from ..errors import PipelineError
 from ..io.paths import BuildPaths
-from ..io.photographs import (IMAGES, OBSERVATIONS, SEEDS, TARGETS, find_photographs, read_photograph, read_seeds,
+from ..io.photographs import (IMAGES, SEEDS, TARGETS, find_photographs, read_photograph, read_seeds,
                               read_targets, uses_photographs)
 from ..io.settings import load_settings
 from ..io.tables import StageOutputs, provenance, sha256_of
