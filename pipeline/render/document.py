@@ -98,6 +98,12 @@ def versions() -> dict:
     return out
 
 
+def settings_shown(cfg: dict, results: Results) -> dict:
+    """The tables of project.toml the report lists: every one, but ``[measure]`` only for a survey measured from
+    its photographs (elsewhere its defaults say nothing about the survey)."""
+    return cfg if results.measurement is not None else {k: v for k, v in cfg.items() if k != "measure"}
+
+
 def config_lines(cfg: dict) -> list[tuple[str, str]]:
     """The configuration as ``table.key = value`` pairs (keys left at no value are left out), the
     ``camera`` tables last."""
@@ -230,7 +236,7 @@ def context(results: Results, cfg: dict, figures: list[dict], findings: dict, re
         "targets": listed["rows"], "listed": listed, "stations": results.stations.to_dict("records"),
         "processed": processed_at().strftime("%Y-%m-%d %H:%M UTC"),
         "versions": versions(), "inputs": cal.get("provenance", {}).get("inputs", {}),
-        "config_lines": config_lines(cfg), "convergence": findings["convergence"],
+        "config_lines": config_lines(settings_shown(cfg, results)), "convergence": findings["convergence"],
         "variance": variance_components(cal),
         "excluded": excluded_list["rows"], "excluded_more": excluded_list["more"],
         "excluded_names": large.capped(results.shape.get("points_excluded", []), large.NAMES_LISTED),
