@@ -111,8 +111,8 @@ def run(project_dir: Path) -> dict:
         raise PipelineError("no photograph could be oriented from its seeds", file=SEEDS)
     observations = pd.concat(observations, ignore_index=True)
     own_sigma = np.r_[observations["sigma_x"], observations["sigma_y"]]
-    observations = _with_camera_floor(observations, observations["station"].map(
-        lambda s: settings.camera[settings.camera_of_station(s)].sigma).to_numpy())
+    camera_sigma = {station: settings.camera[settings.camera_of_station(station)].sigma for station in per_photo}
+    observations = _with_camera_floor(observations, observations["station"].map(camera_sigma).to_numpy())
     observations = observations[["station", "point", "x", "y", "sigma_x", "sigma_y", "rho_xy", "eccentricity_x",
                                  "eccentricity_y"]]
     detections = pd.concat(detections, ignore_index=True)

@@ -33,6 +33,9 @@ import cv2
 import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+
+from .layout import plane_basis
 
 SEED_GATE_PX = 8.0
 MIN_SEEDS = 4
@@ -173,8 +176,6 @@ def _match(projected: np.ndarray, centres: np.ndarray, gate: float):
     """Nearest centre of each projection within ``gate``: (index or -1, ambiguous flag) per projection."""
     if not len(centres) or not len(projected):
         return np.full(len(projected), -1), np.zeros(len(projected), bool)
-    from scipy.spatial import cKDTree
-
     tree = cKDTree(centres)
     k = min(2, len(centres))
     dist, idx = tree.query(projected, k=k)
@@ -262,8 +263,6 @@ NEIGHBOURS = 6  # matched targets whose median residual is a projection's local 
 
 def _local_residual(at: np.ndarray, matched_xy: np.ndarray, residual: np.ndarray, skip_self: bool = False):
     """The median residual of the ``NEIGHBOURS`` matched targets nearest each position, (len(at), 2)."""
-    from scipy.spatial import cKDTree
-
     k = min(NEIGHBOURS + (1 if skip_self else 0), len(matched_xy))
     if k <= (1 if skip_self else 0):
         return np.zeros((len(at), 2))
@@ -278,8 +277,6 @@ def _first_gate(projected: np.ndarray) -> float:
     """A third of the projected targets' median nearest-neighbour spacing (px)."""
     if len(projected) < 2:
         return 50.0
-    from scipy.spatial import cKDTree
-
     dist, _ = cKDTree(projected).query(projected, k=2)
     return float(np.median(dist[:, 1]) / 3.0)
 
@@ -303,10 +300,7 @@ def eccentricity_offsets(orientation: Orientation, points: np.ndarray, normals: 
     R, _ = cv2.Rodrigues(orientation.rvec)
     t = orientation.tvec.reshape(3)
     n = np.asarray(normals, float)
-    helper = np.where(np.abs(n[:, [0]]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
-    u = np.cross(n, helper)
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(n, u)
+    u, v = plane_basis(n)  # NaN rows (no normal) stay NaN, and are left out below
     H = np.stack([u @ R.T, v @ R.T, points @ R.T + t], axis=2)  # (n, 3, 3), columns R u, R v, R X0 + t
     r = np.asarray(diameters, float) / 2
     out = np.full((len(points), 2), np.nan)

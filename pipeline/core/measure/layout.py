@@ -27,3 +27,11 @@ def flat_layout_normal(xyz: np.ndarray) -> np.ndarray | None:
     if len(singular) < 3 or singular[0] <= 0:
         return None
     return vt[2] if singular[2] <= FLAT_LAYOUT_SHARE * singular[0] else None
+
+
+def plane_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two (n, 3) unit vectors spanning each target's plane, orthogonal to its (n, 3) unit normal."""
+    helper = np.where(np.abs(normals[:, [2]]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    e1 = np.cross(normals, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return e1, np.cross(normals, e1)

@@ -93,16 +93,10 @@ def measure_photograph(gray: np.ndarray, polarity: str, limits: detect.Detection
     fate = measured["rejected"].to_numpy().astype(object)
     unassigned = (fate == "") & (point_of == "")
     fate[unassigned] = NOT_A_TARGET
-    ambiguous_rows = _rows_near(xy, found.orientation.project(layout.xyz[found.ambiguous])[0]) if found.ambiguous \
-        else []
-    for r in ambiguous_rows:
-        if unassigned[usable[r]]:
-            fate[usable[r]] = AMBIGUOUS
-    checked = _rows_near(xy, found.orientation.project(layout.xyz[found.checked_out])[0]) if found.checked_out \
-        else []
-    for r in checked:
-        if unassigned[usable[r]]:
-            fate[usable[r]] = CHECKED_OUT
+    for targets, reason in ((found.ambiguous, AMBIGUOUS), (found.checked_out, CHECKED_OUT)):
+        for r in _rows_near(xy, found.orientation.project(layout.xyz[targets])[0]) if targets else []:
+            if unassigned[usable[r]]:
+                fate[usable[r]] = reason
     has_centre = measured["rejected"].to_numpy() == ""
     detections = pd.concat([
         pd.DataFrame({"x": np.where(has_centre, measured["x"], candidates["x"] + 0.5),

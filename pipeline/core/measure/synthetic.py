@@ -53,6 +53,7 @@ import numpy as np
 import pandas as pd
 
 from ..camera import distortion, geometry
+from .layout import plane_basis
 
 SUBSAMPLES = 16  # sub-squares per side of a rim pixel
 RIM_BLOCK = 32  # rim pixels worked on at once
@@ -216,14 +217,6 @@ def disc_coverage(camera: PlateCamera, box: tuple, radius: float, centre_cam: np
     return coverage
 
 
-def _plane_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two (n, 3) unit vectors spanning each target's plane, orthogonal to its (n, 3) unit normal."""
-    helper = np.where(np.abs(normals[:, [2]]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
-    e1 = np.cross(normals, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    return e1, np.cross(normals, e1)
-
-
 def _targets(points, normals, diameters) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The targets as (n, 3) points, (n, 3) unit normals and (n,) diameters, checked."""
     points = np.asarray(points, float).reshape(-1, 3)
@@ -239,7 +232,7 @@ def _targets(points, normals, diameters) -> tuple[np.ndarray, np.ndarray, np.nda
 
 def _rim_images(camera: PlateCamera, points, normals, diameters, front) -> np.ndarray:
     """(n, RIM_POINTS, 2) measured pixel positions of points on each disc's rim (NaN where not ``front``)."""
-    e1, e2 = _plane_basis(normals)
+    e1, e2 = plane_basis(normals)
     angle = np.linspace(0.0, 2.0 * np.pi, RIM_POINTS, endpoint=False)
     rim = (points[:, None, :] + 0.5 * diameters[:, None, None]
            * (np.cos(angle)[None, :, None] * e1[:, None, :] + np.sin(angle)[None, :, None] * e2[:, None, :]))
