@@ -48,12 +48,12 @@ def run() -> bool:
                                                    cam.image_size)
 
         def measured():
-            return photograph.measure_photograph(read_photograph(path), "dark", detect.DetectionLimits(), layout,
+            return photograph.measure_photograph(read_photograph(path, "green"), "dark", detect.DetectionLimits(), layout,
                                                  seeds["index"].to_numpy(), seeds[["x", "y"]].to_numpy(float),
                                                  interior)
 
         found = measured().summary
-        baseline = best_of(lambda: read_photograph(path))
+        baseline = best_of(lambda: read_photograph(path, "green"))
         stage = best_of(measured)
     print(f"photograph {station}: 6000 x 4000 px, {found['identified']} of {found['projected']} targets identified")
     print(f"reading it (JPEG decode) baseline: {baseline:6.2f} s")

@@ -52,24 +52,21 @@ def test_nearly_every_photomodeler_point_is_found_with_its_id(measured):
     assert (extra["_merge"] == "left_only").sum() == 0  # no point PhotoModeler did not mark there
 
 
-def test_the_centres_agree_with_photomodeler_up_to_each_photographs_affinity(measured):
-    """Our centres and PhotoModeler's differ by a median of 0.20 px, nearly all of it an affine map per
-    photograph (a scale of about 3e-4 about the image centre: the two programs' pixel scales, which the
-    adjustment's principal distance and orientation absorb: calibrate gives the same RMS on both sets);
-    less that, the median distance is 0.03 px."""
+def test_the_centres_agree_with_photomodeler(measured):
+    """PhotoModeler marks the centre of the ellipse it sees; ours is that centre plus the perspective
+    eccentricity (docs/measure.md). Like with like (our centres less their eccentricity) the median distance
+    is 0.070 px, the issue's goal 0.1 px; with the eccentricity, 0.12 px, and each photograph's mean
+    difference is then its mean eccentricity (within 0.05 px, against up to 0.15 px without it): PhotoModeler
+    does not correct it. Measured in the luma instead of the green channel the median was 0.17 px: the lens's
+    lateral chromatic aberration, a scale of some 3e-4 between the channels."""
     result, reference = measured
     paired = _paired(result, reference).dropna(subset=["x"])
-    dx, dy = (paired["x_pm"] - paired["x"]).to_numpy(), (paired["y_pm"] - paired["y"]).to_numpy()
-    assert np.median(np.hypot(dx, dy)) < 0.25
-    left = []
-    for _, rows in paired.groupby("station"):
-        design = np.column_stack([np.ones(len(rows)), rows["x"] - 1136, rows["y"] - 852])
-        for d in (dx[rows.index.map(paired.index.get_loc)], dy[rows.index.map(paired.index.get_loc)]):
-            coef, *_ = np.linalg.lstsq(design, d, rcond=None)
-            left.append(d - design @ coef)
-    ex, ey = left[0::2], left[1::2]
-    residual = np.hypot(np.concatenate(ex), np.concatenate(ey))
-    assert np.median(residual) <= 0.1
+    dx, dy = paired["x"] - paired["x_pm"], paired["y"] - paired["y_pm"]
+    ex, ey = paired["eccentricity_x"], paired["eccentricity_y"]
+    assert np.median(np.hypot(dx - ex, dy - ey)) <= 0.1
+    assert np.median(np.hypot(dx, dy)) <= 0.15
+    means = pd.DataFrame({"station": paired["station"], "dx": dx - ex, "dy": dy - ey}).groupby("station").mean()
+    assert np.hypot(means["dx"], means["dy"]).max() < 0.08
 
 
 def test_clutter_is_not_taken_for_a_target(measured):
@@ -237,9 +234,10 @@ def test_the_command_line_refuses_in_one_line_and_writes_nothing(small, tmp_path
 
 def test_calibrate_on_our_measurements_fits_as_well_as_on_photomodelers(tmp_path):
     """make calibrate of the photographs project (the measure stage's points, its poses as the initial values)
-    against the same project.toml on PhotoModeler's 2,074 points: the RMS image residual within 1 % (the
-    standard error of an RMS of some 4,000 residuals); both are held by the same misfit of the lens model
-    (residuals at the edge 5 times those at the centre), measured 0.15246 and 0.15201 px."""
+    against the same project.toml on PhotoModeler's 2,074 points: the RMS image residual no larger (the issue's
+    goal), measured 0.15001 px against 0.15201 px (in the luma instead of the green channel it was 0.15246 px,
+    0.3 % larger); both are held by the same misfit of the lens model (residuals at the edge 5 times those at
+    the centre)."""
     from conftest import run_stage
 
     ours = tmp_path / "ours"
@@ -256,4 +254,4 @@ def test_calibrate_on_our_measurements_fits_as_well_as_on_photomodelers(tmp_path
 
     rms = [json.loads((build / "calibrate" / "summary.json").read_text())["rms_residual_um"]
            for build in (ours, tmp_path / "build-photomodeler")]
-    assert rms[0] <= 1.01 * rms[1], rms
+    assert rms[0] <= rms[1], rms

@@ -1,8 +1,12 @@
 """The measure stage's inputs: the photographs of ``images/``, ``targets.csv`` and ``seeds.csv`` (CONTRACT.md).
 
 Photographs are decoded with Pillow, which refuses a truncated or damaged file (OpenCV's reader
-decodes what it can and only warns); colour is reduced to its luma (ITU-R 601), 16-bit images to the
-0-255 scale, so that the contrast settings mean the same for every format.
+decodes what it can and only warns); of a colour photograph one channel is measured (``[measure] channel``,
+green by default), 16-bit images are put on the 0-255 scale, so that the contrast settings mean the same for
+every format.  One channel, because a lens's lateral chromatic aberration images red, green and blue at
+slightly different scales: their mix (the luma) blurs every edge radially and moves it by the mix's weights;
+green, which the sensor samples twice as densely as the other two, is the sharpest single image
+(docs/measure.md, "Colour").
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import pandas as pd
 from ..core.measure.layout import Layout, flat_layout_normal
 from ..errors import PipelineError
 from .csvfiles import first_bad, is_in, read_csv_strict, require_positive, require_text
+from .settings import CHANNELS
 
 IMAGES = "images"
 TARGETS = "targets.csv"
@@ -53,19 +58,25 @@ def find_photographs(folder: Path) -> dict[str, Path]:
     return found
 
 
-def read_photograph(path: Path) -> np.ndarray:
-    """A photograph's grey values, (H, W) on the 0-255 scale (uint8, or float32 from a 16-bit image); an
-    unreadable file is a PipelineError."""
+def read_photograph(path: Path, channel: str) -> np.ndarray:
+    """A photograph's grey values, (H, W) on the 0-255 scale (uint8, or float32 from a 16-bit image): a grey
+    photograph as it is, a colour one's ``channel`` (one of :data:`CHANNELS`); an unreadable file is a
+    PipelineError."""
     from PIL import Image, UnidentifiedImageError
 
+    if channel not in CHANNELS:
+        raise ValueError(f"channel {channel!r} is not one of {CHANNELS}")
     where = f"{IMAGES}/{Path(path).name}"
     try:
         with Image.open(path) as image:
             image.load()
             if image.mode in ("I;16", "I;16B", "I;16L", "I"):
                 gray = np.asarray(image, dtype=np.float32) / 257.0
-            else:
+            elif image.mode == "L" or channel == "luminance":
                 gray = np.asarray(image.convert("L"), dtype=np.uint8)
+            else:
+                rgb = np.asarray(image.convert("RGB"), dtype=np.uint8)
+                gray = np.ascontiguousarray(rgb[:, :, ("red", "green", "blue").index(channel)])
     except UnidentifiedImageError:
         raise PipelineError("cannot be read as an image", file=where) from None
     except (OSError, SyntaxError, ValueError) as exc:

@@ -285,12 +285,18 @@ class Conclusions:
     interval_source: str = key("", kind="str", doc="where the intervals come from (printed on the report)")
 
 
+CHANNELS = ("green", "red", "blue", "luminance")  # [measure] channel; luminance is the ITU-R 601 luma
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class MeasureSettings:
     """``[measure]``: the targets found in the photographs of ``images/`` (measure stage, docs/measure.md)."""
 
     polarity: str = key("dark", kind="str", choices=("dark", "bright"),
                         doc="dark targets on a light ground, or bright (retro-reflective) ones on a dark ground")
+    channel: str = key("green", kind="str", choices=CHANNELS,
+                       doc="the colour channel measured in a colour photograph (one channel: the lens's lateral "
+                       "chromatic aberration images each at its own scale); grey photographs are read as they are")
     diameter: float | None = key(None, kind="float", unit="m", doc="target diameter where targets.csv has no "
                                  "diameter column (for the perspective eccentricity of the centres)", **POSITIVE)
     min_diameter_px: float = key(5.0, kind="float", unit="px", low=3.0, high=1000.0,

@@ -81,7 +81,7 @@ def run(project_dir: Path) -> dict:
     observations, detections, per_photo, left_out, poses = [], [], {}, [], []
     for station, path in photographs.items():
         start = time.perf_counter()
-        gray = read_photograph(path)
+        gray = read_photograph(path, options.channel)
         interior = _interior(settings, station, path, gray.shape)
         mine = seeds[seeds["station"] == station]
         _check_seeds(mine, station, path, interior)

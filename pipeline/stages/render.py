@@ -44,11 +44,12 @@ def run(results: Results, observations: pd.DataFrame, settings: Settings, design
 
 
 def most_targets_photograph(project_dir: Path, detections: pd.DataFrame) -> tuple:
-    """The photograph with the most identified targets: (station, its grey values, its detections)."""
+    """The photograph with the most identified targets: (station, its grey values (the luma, for the eye),
+    its detections)."""
     counts = detections[detections["point"] != ""].groupby("station").size()
     station = str(counts.idxmax()) if len(counts) else str(detections["station"].iat[0])
     path = find_photographs(Path(project_dir) / IMAGES)[station]
-    return station, read_photograph(path), detections[detections["station"] == station]
+    return station, read_photograph(path, "luminance"), detections[detections["station"] == station]
 
 
 def main(project_dir: Path, build_dir: Path) -> dict:
