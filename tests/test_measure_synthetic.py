@@ -31,18 +31,18 @@ def _field(diameter_m: float, tilt_deg: float = 35.0):
     return layout, T, centre
 
 
-def _measured(diameter_m: float, seed: int):
-    layout, T, centre = _field(diameter_m)
+def _measured(diameter_m: float, seed: int, tilt_deg: float = 35.0, polarity: str = "dark"):
+    layout, T, centre = _field(diameter_m, tilt_deg)
     image, truth = synthetic.render_photograph(
         image_size=IMAGE_SIZE, pixel_size=PIXEL_MM, T=T, centre=centre, c=C_MM, coefficients=LENS, points=layout.xyz,
-        normals=layout.normals, diameters=layout.diameters, polarity="dark", blur_sigma_px=BLUR, noise_sigma=NOISE,
+        normals=layout.normals, diameters=layout.diameters, polarity=polarity, blur_sigma_px=BLUR, noise_sigma=NOISE,
         seed=seed)
     image = synthetic.jpeg_roundtrip(image, JPEG_QUALITY)
     visible = np.flatnonzero(truth["visible"].to_numpy())
     seeds = visible[[0, 14, -15, -1]]  # the field's corners
     picks = truth[["x", "y"]].to_numpy()[seeds] + np.random.default_rng(seed).uniform(-3, 3, (4, 2))
     interior = photograph.Interior.from_camera(C_MM, (0.0, 0.0), PIXEL_MM, IMAGE_SIZE)
-    result = photograph.measure_photograph(image.astype(np.float32), "dark", detect.DetectionLimits(), layout, seeds,
+    result = photograph.measure_photograph(image.astype(np.float32), polarity, detect.DetectionLimits(), layout, seeds,
                                            picks, interior)
     obs = result.observations
     true = truth.iloc[pd.Index(layout.points).get_indexer(obs["point"])]
@@ -87,3 +87,20 @@ def test_the_perspective_eccentricity_is_corrected(measured):
     if largest > 0.02:
         uncorrected = error - offsets
         assert np.sqrt(np.mean(uncorrected ** 2)) > 1.5 * np.sqrt(np.mean(error ** 2))
+
+
+@pytest.mark.parametrize("diameter_m, polarity, smallest, largest", [
+    (0.0052, "dark", 5.0, 6.0), (0.0055, "bright", 5.0, 6.5), (0.02, "bright", 19.0, 23.0),
+    (0.088, "dark", 85.0, 100.0)], ids=["5px-dark", "5px-bright", "21px-bright", "97px-dark"])
+def test_targets_of_either_polarity_from_5_to_100_px(diameter_m, polarity, smallest, largest):
+    """The issue's range of sizes (5 to 100 px, the default [measure] limits) and both polarities, on one
+    photograph each of the field seen 10 degrees from its normal (the discs' images 5.1-5.7, 5.4-6.1, 19.7-22.0
+    and 86.7-96.9 px across; blur makes the largest blobs some 100 px): every visible target identified with its
+    own id, the centres within 0.05 px RMS (measured: 0.027 and 0.018 px at 5 px by the weighted centroid,
+    0.006 px at 21 px and at 87-97 px)."""
+    result, truth, error = _measured(diameter_m, seed=7, tilt_deg=10.0, polarity=polarity)
+    sizes = truth["diameter_px"][truth["visible"]]
+    assert smallest <= sizes.min() and sizes.max() <= largest, (sizes.min(), sizes.max())
+    assert len(result.observations) == int(truth["visible"].sum())
+    assert np.abs(error).max() < 0.2
+    assert np.sqrt(np.mean(error ** 2)) <= 0.05
