@@ -11,8 +11,9 @@
 ``python -m pipeline.fleet job --run R <target>``
     one survey: takes its locks (``.lock`` in its build folder, and in the previous epoch's build folder,
     which the later epoch's own make also writes), runs ``make report PROJECT_DIR=... BUILD_DIR=...``
-    with its output in ``B/logs/<survey>.log``, and records ``ok`` or ``failed`` with the error line.
-    It exits 0 even when the survey failed, so that Make goes on with the others.
+    (under the plan's launch prefix, ``FLEET_LAUNCH``: ``srun -c 2 --mem=4G`` makes it a Slurm job) with
+    its output in ``B/logs/<survey>.log``, and records ``ok`` or ``failed`` with the error line.  It exits 0
+    even when the survey failed, so that Make goes on with the others.
 ``python -m pipeline.fleet index --run R``
     writes ``B/index.csv`` and ``B/index.html`` (each only when its content changed), prints one
     line per failed survey on stderr and exits 1 if any failed.
@@ -194,10 +195,12 @@ def makefile_text(surveys: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_plan(surveys_root: Path, build_root: Path, lock_wait_s: float = LOCK_WAIT_S) -> Path:
+def write_plan(surveys_root: Path, build_root: Path, lock_wait_s: float = LOCK_WAIT_S, launch: str = "") -> Path:
     """Plan a run: a new run folder with ``plan.json`` and ``surveys.mk``; returns the folder.
 
-    The run folder is private to this run (in the system's temporary folder), so that overlapping
+    ``launch``: the command prefix each survey's make runs under (``FLEET_LAUNCH``; empty: on this machine).
+    The run folder is private to this run (in the system's temporary folder of the machine that runs make
+    reports: the jobs read and write it there, also when their builds run elsewhere), so that overlapping
     runs do not share it; the index step removes it.
     """
     surveys, warnings = plan_surveys(surveys_root, build_root)
@@ -209,7 +212,7 @@ def write_plan(surveys_root: Path, build_root: Path, lock_wait_s: float = LOCK_W
     run = Path(tempfile.mkdtemp(prefix="tower-inspect-fleet-"))
     (run / "status").mkdir()
     plan = {"surveys_root": os.path.abspath(surveys_root), "build_root": os.path.abspath(build_root),
-            "lock_wait_s": float(lock_wait_s), "surveys": surveys}
+            "lock_wait_s": float(lock_wait_s), "launch": shlex.split(launch), "surveys": surveys}
     write_atomically(run / "plan.json", (json.dumps(plan, indent=2) + "\n").encode())
     write_atomically(run / "surveys.mk", makefile_text(surveys).encode())
     return run
@@ -259,6 +262,7 @@ def held_locks(paths: list[str], wait_s: float):
 
 
 ERROR_RE = re.compile(r"(?:^|\*\*\* )error: (.*?)(?:\.  Stop\.)?$")
+LAUNCHER_ERROR_RE = re.compile(r"^[\w.-]+: error: ")  # the launcher's own: "srun: error: Unable to allocate ..."
 
 
 def error_line(log_text: str, returncode: int) -> str:
@@ -266,7 +270,7 @@ def error_line(log_text: str, returncode: int) -> str:
 
     The pipeline prints its errors as one such line on stderr; an invalid project.toml reaches the
     log as Make's ``Makefile:N: *** error: ....  Stop.``.  Without one, Make's own last ``***`` line,
-    else the exit status.
+    then the launcher's last error line (``srun: error: ...``, whole), else the exit status.
     """
     lines = [ln.rstrip() for ln in log_text.splitlines()]
     for line in reversed(lines):
@@ -276,15 +280,28 @@ def error_line(log_text: str, returncode: int) -> str:
     for line in reversed(lines):
         if "***" in line:
             return line.split("***", 1)[1].strip()
+    for line in reversed(lines):
+        if LAUNCHER_ERROR_RE.match(line):
+            return line
     return f"make exited with status {returncode}"
 
 
-def build_survey(survey: dict, make: str, waited_s: float) -> dict:
-    """Run ``make report`` for one survey, its output in the survey's log; returns its status record."""
+def launched_environment(launch: list[str]) -> dict | None:
+    """The environment of a survey's make: this one's (None), or under a launch prefix this one's without
+    Make's variables (the jobserver's descriptors this make shares do not reach a job that runs elsewhere,
+    and its make would warn of them; the survey's make sets its own)."""
+    if not launch:
+        return None
+    return {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL", "MAKEOVERRIDES")}
+
+
+def build_survey(survey: dict, make: str, waited_s: float, launch: list[str] = ()) -> dict:
+    """Run ``make report`` for one survey (under the ``launch`` prefix, e.g. ``srun ...``), its output in the
+    survey's log; returns its status record."""
     log = Path(survey["log"])
     log.parent.mkdir(parents=True, exist_ok=True)
     # --no-silent: the log shows the stage commands Make ran, also under `make -s reports`
-    command = [make, "--no-print-directory", "--no-silent", "-C", str(REPO), "report",
+    command = [*launch, make, "--no-print-directory", "--no-silent", "-C", str(REPO), "report",
                f"PROJECT_DIR={survey['folder']}", f"BUILD_DIR={survey['build']}"]
     with open(log, "w") as fh:
         fh.write(f"# {survey['project']}: {shlex.join(command)}\n")
@@ -294,7 +311,7 @@ def build_survey(survey: dict, make: str, waited_s: float) -> dict:
         # close_fds=False: the make jobserver's descriptors (inherited through fleet.mk's '+' rule) reach the
         # survey's make; this process's own files are opened non-inheritable
         proc = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                              close_fds=False)
+                              close_fds=False, env=launched_environment(list(launch)))
     ok = proc.returncode == 0 and (Path(survey["build"]) / "report.pdf").is_file()
     error = "" if ok else error_line(log.read_text(errors="replace"), proc.returncode)
     if error.startswith("make exited") and survey["settings_error"]:
@@ -313,7 +330,7 @@ def run_job(run: Path, job: str, make: str = "make") -> dict:
     survey = plan["surveys"][index]
     try:
         with held_locks(survey["locks"], plan["lock_wait_s"]) as waited:
-            status = build_survey(survey, make, waited)
+            status = build_survey(survey, make, waited, plan.get("launch", []))
     except LockTimeout as exc:
         status = {"status": "failed", "error": str(exc), "returncode": None, "waited_s": plan["lock_wait_s"]}
     except OSError as exc:  # the build root not writable, make missing: this survey's failure, not the run's
@@ -483,6 +500,7 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--surveys", type=Path, required=True, help="folder of project folders")
     plan.add_argument("--build-root", type=Path, required=True, help="folder of their build folders")
     plan.add_argument("--lock-wait", type=float, default=LOCK_WAIT_S, help="seconds to wait for a lock")
+    plan.add_argument("--launch", default="", help="command prefix of each survey's make (FLEET_LAUNCH)")
     job = sub.add_parser("job", help="build one survey of the run")
     job.add_argument("--run", type=Path, required=True)
     job.add_argument("--make", default="make", help="the make program")
@@ -496,7 +514,7 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "plan":
-            print(write_plan(args.surveys, args.build_root, args.lock_wait))
+            print(write_plan(args.surveys, args.build_root, args.lock_wait, args.launch))
             return 0
         if args.command == "job":
             run_job(args.run, args.job, args.make)

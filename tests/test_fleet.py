@@ -19,8 +19,9 @@ from pathlib import Path
 
 import pytest
 
+import slurm
 from pipeline import fleet, simulate
-from conftest import MAKE_GROUP
+from conftest import MAKE_GROUP, SOURCE_DATE_EPOCH
 
 # with the other tests that run make in this repository, one at a time (conftest.py)
 pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
@@ -67,9 +68,11 @@ def write_fleet(root: Path):
         (root / skipped / "project.toml").write_text((root / "tower-a/1979/project.toml").read_text())
 
 
-def make_reports(surveys: Path, build_root: Path, *extra, wait=True):
-    """``make reports`` as a scheduled run calls it (no MAKEFLAGS of a calling make)."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
+def make_reports(surveys: Path, build_root: Path, *extra, wait=True, environment=None):
+    """``make reports`` as a scheduled run calls it (no MAKEFLAGS of a calling make; the reports' processing
+    time fixed, so that two runs' reports can be compared byte for byte)."""
+    env = {k: v for k, v in (environment or os.environ).items() if not k.startswith("MAKE")}
+    env["SOURCE_DATE_EPOCH"] = SOURCE_DATE_EPOCH
     command = ["make", "--no-print-directory", "-C", str(REPO), "reports", f"SURVEYS={surveys}",
                f"BUILD_ROOT={build_root}", "-j2", *extra]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -234,6 +237,57 @@ def test_a_lock_held_too_long_fails_the_survey_cleanly(fleet_run):
     line = next(ln for ln in err.splitlines() if ln.startswith("failed: 1979: "))
     assert "has held" in line and str(build / "1979" / ".lock") in line
     assert {epoch: mtimes(build / epoch) for epoch in ("1979", "1985")} == before  # nothing built
+
+
+# ---------------------------------------------------------------------------------------------
+# the same fleet as Slurm jobs: a real single-node cluster (tests/slurm.py)
+
+SLURM_LAUNCH = "srun -c 1 --mem=2G"  # two surveys at once on this 2-core machine's one node
+
+
+@pytest.fixture(scope="module")
+def slurm_run(fleet_run, tmp_path_factory):
+    """The whole fleet again, into a build root of its own, each survey's make a Slurm job (FLEET_LAUNCH)."""
+    why = slurm.unavailable()
+    if why:
+        pytest.skip(why)
+    root = tmp_path_factory.mktemp("slurm")
+    with slurm.single_node_cluster(root / "cluster") as env:
+        out, err, code = make_reports(fleet_run["surveys"], root / "build", f"FLEET_LAUNCH={SLURM_LAUNCH}",
+                                      environment=env)
+        jobs = slurm.allocated_jobs(root / "cluster")
+        refused = fleet_run["surveys"] / "tower-a"
+        too_big = make_reports(refused, root / "build-refused", "FLEET_LAUNCH=srun --mem=100000000",
+                               environment=env)
+    return {"build": root / "build", "err": err, "code": code, "jobs": jobs, "refused": too_big,
+            "refused_build": root / "build-refused"}
+
+
+def test_slurm_jobs_give_the_local_runs_index_and_reports(fleet_run, slurm_run):
+    """Each survey's make ran as a Slurm job (the controller allocated one per survey); the index and every
+    report are the local run's, byte for byte; the broken surveys failed with their messages, exit 2."""
+    assert slurm_run["jobs"] == len(ALL), slurm_run["err"]
+    assert slurm_run["code"] == 2
+    failed = [ln for ln in slurm_run["err"].splitlines() if ln.startswith("failed: ")]
+    assert [ln.split(":")[1].strip() for ln in failed] == [BROKEN_VALUE, BROKEN_TOML]
+    local, batch = fleet_run["build"], slurm_run["build"]
+    assert (batch / "index.csv").read_bytes() == (local / "index.csv").read_bytes()
+    for project in OK:
+        assert (batch / project / "report.pdf").read_bytes() == (local / project / "report.pdf").read_bytes()
+    # the later epochs after their earlier ones: each later epoch's make found the earlier one up to date
+    for later, earlier in (("tower-a/1985", "tower-a/1979"), ("tower-b/1990", "tower-b/1980")):
+        log = batch / "logs" / f"{later}.log"
+        assert log.stat().st_mtime > (batch / earlier / "report.pdf").stat().st_mtime
+        assert f"pipeline import {fleet_run['surveys'] / earlier} " not in log.read_text()
+
+
+def test_a_job_slurm_refuses_is_a_failed_row_with_slurms_message(slurm_run):
+    _, err, code = slurm_run["refused"]
+    assert code == 2
+    rows = read_index(slurm_run["refused_build"])
+    assert {r["status"] for r in rows} == {"failed"}
+    assert all(r["error"].startswith("srun: error: ") for r in rows), [r["error"] for r in rows]
+    assert "failed: 1979: srun: error: " in err
 
 
 # ---------------------------------------------------------------------------------------------
