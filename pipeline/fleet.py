@@ -28,7 +28,6 @@ import argparse
 import contextlib
 import csv
 import fcntl
-import html
 import io
 import json
 import os
@@ -41,9 +40,9 @@ import sys
 import tempfile
 import time
 import tomllib
-import urllib.parse
 from pathlib import Path
 
+from . import dashboard
 from .errors import PipelineError
 from .io.settings import load_settings
 from .io.files import replace_if_changed, write_atomically
@@ -55,9 +54,13 @@ LOCK_FILE = ".lock"  # in each build folder: held while a fleet job's make may w
 INDEX_LOCK_FILE = ".index.lock"  # in the build root: held while index.csv and index.html are written
 SKIPPED_FOLDERS = ("truth",)  # the simulator's known truth beside a project's inputs; never a survey
 CONTRACT_COLUMNS = ["project", "tower", "epoch", "status", "verdict", "report", "error"]
-EXTRA_COLUMNS = ["site", "level", "next_survey", "largest_deviation_mm", "largest_deviation_target", "largest_deviation_azimuth_deg",
-                 "largest_deviation_height_m", "beyond_tolerance", "targets", "tolerance_mm", "previous",
-                 "previous_epoch", "significant_movements", "congruent", "log"]
+EXTRA_COLUMNS = ["site", "level", "next_survey", "largest_deviation_mm", "largest_deviation_target",
+                 "largest_deviation_azimuth_deg", "largest_deviation_height_m", "beyond_tolerance", "targets",
+                 "tolerance_mm", "previous", "previous_epoch", "significant_movements", "congruent", "log",
+                 # the dashboard's (pipeline/dashboard.py): the trends' numbers with their sigmas, the files
+                 "largest_deviation_sigma_mm", "largest_deviation_against", "lean_mm_per_m", "sigma_lean_mm_per_m",
+                 "lean_azimuth_deg", "ovalization_mm", "sigma_ovalization_mm", "ovalization_height_m",
+                 "fastest_rate_mm_per_year", "sigma_fastest_rate_mm_per_year", "fastest_rate_target", "files"]
 COLUMNS = CONTRACT_COLUMNS + EXTRA_COLUMNS
 
 
@@ -367,9 +370,34 @@ def _finding_fields(findings: dict) -> dict:
            "targets": _number(stats.get("targets"), "d"), "tolerance_mm": _number(stats.get("tolerance_mm"), "g")}
     if largest is not None:
         out |= {"largest_deviation_mm": _number(largest["deviation_mm"], ".1f"),
+                "largest_deviation_sigma_mm": _number(largest.get("sigma_mm"), ".1f"),
+                "largest_deviation_against": largest.get("against", ""),
                 "largest_deviation_target": largest["point"],
                 "largest_deviation_azimuth_deg": _number(largest.get("azimuth_deg"), ".1f"),
                 "largest_deviation_height_m": _number(largest.get("height_m"), ".2f")}
+    fastest = (stats.get("changes") or {}).get("fastest") or {}
+    if fastest.get("rate_mm_per_year") is not None:
+        out |= {"fastest_rate_mm_per_year": _number(fastest["rate_mm_per_year"], ".2f"),
+                "sigma_fastest_rate_mm_per_year": _number(fastest.get("sigma_rate_mm_per_year"), ".2f"),
+                "fastest_rate_target": fastest.get("point", "")}
+    return out
+
+
+def _shape_fields(shape: dict) -> dict:
+    """The lean (the axis's tilt from the vertical, mm per m) and the largest ovalization of a ring (the n = 2
+    amplitude, mm, at the ring's mid-height from the throat), each with its sigma (fit/shape.json)."""
+    out = {}
+    tilt = shape.get("axis_tilt") or {}
+    if tilt.get("determinable"):
+        out |= {"lean_mm_per_m": _number(tilt.get("tilt_mm_per_m"), ".3f"),
+                "sigma_lean_mm_per_m": _number(tilt.get("sigma_tilt_mm_per_m"), ".3f"),
+                "lean_azimuth_deg": _number(tilt.get("lean_azimuth_deg"), ".0f")}
+    rings = [r for r in shape.get("rings") or [] if r.get("ovalization_mm") is not None]
+    if rings:
+        ring = max(rings, key=lambda r: r["ovalization_mm"])
+        out |= {"ovalization_mm": _number(ring["ovalization_mm"], ".1f"),
+                "sigma_ovalization_mm": _number(ring.get("sigma_ovalization_mm"), ".1f"),
+                "ovalization_height_m": _number((ring["z_from_m"] + ring["z_to_m"]) / 2, ".1f")}
     return out
 
 
@@ -400,9 +428,13 @@ def index_row(survey: dict, status: dict | None, build_root: Path, epochs: dict)
         return row
     build = Path(survey["build"])
     row["report"] = (build / "report.pdf").relative_to(build_root).as_posix()
+    row["files"] = ";".join(p.relative_to(build_root).as_posix() for p in sorted(build.glob("*.csv")))
     findings = _read_json(build / "assess" / "findings.json")
     if findings:
         row |= _finding_fields(findings)
+    shape = _read_json(build / "fit" / "shape.json")
+    if shape:
+        row |= _shape_fields(shape)
     compare = _read_json(build / "compare" / "summary.json")
     if compare:
         row |= {k: v for k, v in _compare_fields(compare).items() if v}
@@ -418,55 +450,6 @@ def csv_text(rows: list[dict]) -> str:
     return out.getvalue()
 
 
-HTML_HEAD = """<!DOCTYPE html>
-<html lang="en">
-<head>
-<meta charset="utf-8">
-<title>tower-inspect: surveys</title>
-<style>
-body {{ font-family: sans-serif; }}
-table {{ border-collapse: collapse; }}
-th, td {{ border: 1px solid #999; padding: 2px 6px; text-align: left; vertical-align: top; }}
-tr.failed td {{ background: #fdd; }}
-</style>
-</head>
-<body>
-<h1>tower-inspect: surveys</h1>
-<p>{summary} Surveys: {surveys_root}</p>
-<table>
-<tr><th>project</th><th>tower</th><th>epoch</th><th>status</th><th>verdict</th><th>largest deviation</th>
-<th>beyond tolerance</th><th>since previous epoch</th><th>report</th><th>log</th></tr>
-"""
-
-
-def _link(href: str, text: str) -> str:
-    return f'<a href="{html.escape(urllib.parse.quote(href))}">{html.escape(text)}</a>'
-
-
-def _html_row(row: dict) -> str:
-    e = html.escape
-    largest = (f"{row['largest_deviation_mm']} mm at {row['largest_deviation_target']}"
-               if row["largest_deviation_mm"] else "")
-    beyond = f"{row['beyond_tolerance']} of {row['targets']}" if row["beyond_tolerance"] else ""
-    since = ""
-    if row["significant_movements"]:
-        since = (f"{row['significant_movements']} significant movements since {row['previous_epoch']}; "
-                 f"{'congruent' if row['congruent'] == 'true' else 'not congruent'}")
-    verdict = e(row["verdict"]) if row["status"] == "ok" else "error: " + e(row["error"])
-    cells = [e(row["project"]), e(row["tower"]), e(row["epoch"]), e(row["status"]), verdict, e(largest),
-             e(beyond), e(since), _link(row["report"], "report.pdf") if row["report"] else "",
-             _link(row["log"], "log")]
-    return f'<tr class="{e(row["status"])}">' + "".join(f"<td>{c}</td>" for c in cells) + "</tr>\n"
-
-
-def html_text(rows: list[dict], surveys_root: str) -> str:
-    """index.html: one table row per survey, links (relative) to its report and its log."""
-    failed = sum(r["status"] != "ok" for r in rows)
-    summary = f"{len(rows)} surveys, {failed} failed."
-    return (HTML_HEAD.format(summary=html.escape(summary), surveys_root=html.escape(surveys_root))
-            + "".join(_html_row(r) for r in rows) + "</table>\n</body>\n</html>\n")
-
-
 def write_index(run: Path) -> list[dict]:
     """Write index.csv and index.html under the index lock (each only if its content changed); return the rows."""
     plan = load_plan(run)
@@ -478,7 +461,7 @@ def write_index(run: Path) -> list[dict]:
     build_root.mkdir(parents=True, exist_ok=True)
     with held_locks([str(build_root / INDEX_LOCK_FILE)], plan["lock_wait_s"]):
         replace_if_changed(build_root / "index.csv", csv_text(rows).encode())
-        replace_if_changed(build_root / "index.html", html_text(rows, plan["surveys_root"]).encode())
+        replace_if_changed(build_root / "index.html", dashboard.page_html(rows, plan["surveys_root"]).encode())
     return rows
 
 

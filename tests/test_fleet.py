@@ -15,12 +15,15 @@ import json
 import os
 import subprocess
 import time
+import urllib.parse
+import urllib.request
 from pathlib import Path
 
 import pytest
 
+import browser
 import slurm
-from pipeline import fleet, simulate
+from pipeline import dashboard, fleet, simulate
 from conftest import MAKE_GROUP, SOURCE_DATE_EPOCH
 
 # with the other tests that run make in this repository, one at a time (conftest.py)
@@ -240,6 +243,83 @@ def test_a_lock_held_too_long_fails_the_survey_cleanly(fleet_run):
 
 
 # ---------------------------------------------------------------------------------------------
+# the dashboard, index.html, in headless Chromium (tests/browser.py)
+
+
+def _visible_towers(driver) -> list[str]:
+    return [r.get_attribute("data-tower") for r in driver.find_elements("css selector", "#towers tbody tr.tower")
+            if r.is_displayed()]
+
+
+def test_the_dashboard_in_headless_chromium(fleet_run):
+    """The page loads from the file system without a console message of error; it shows every tower with its
+    latest epoch's recommendation, links that all resolve (every epoch's report, CSV files and log), its trend
+    plots drawn with a point per built epoch; sorting and filtering work."""
+    why = browser.unavailable()
+    if why:
+        pytest.skip(why)
+    from selenium.webdriver.support.ui import Select
+
+    build = fleet_run["build"]
+    page = (build / "index.html").read_text()
+    assert "http://" not in page and "https://" not in page and "<link" not in page  # nothing fetched
+    rows = {r["project"]: r for r in read_index(build)}
+    with browser.chromium() as driver:
+        driver.get((build / "index.html").as_uri())
+        assert [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "WARNING")] == []
+        towers = ["tower-a", "tower-b", "tower-c", BROKEN_TOML]  # the malformed toml's survey under its folder
+        assert _visible_towers(driver) == towers
+        assert driver.find_element("id", "shown-count").text == "4 of 4 towers shown"
+        a = driver.find_element("css selector", 'tr.tower[data-tower="tower-a"]')
+        assert rows["tower-a/1985"]["verdict"] in a.text and "1985-06-14" in a.text
+        assert a.find_element("css selector", ".level").text == rows["tower-a/1985"]["level"]
+        b = driver.find_element("css selector", 'tr.tower[data-tower="tower-b"]')
+        assert "failed: observations.csv, line 6" in b.text and "the report of 1980-06-14" in b.text
+        # every link resolves, and every epoch's report, CSV files and log are linked
+        links = [e.get_attribute("href") for e in driver.find_elements("css selector", "a")]
+        assert links and all(urllib.parse.urlparse(h).scheme == "file" for h in links)
+        targets = {Path(urllib.request.url2pathname(urllib.parse.urlparse(h).path)) for h in links}
+        assert all(t.is_file() for t in targets), [t for t in targets if not t.is_file()]
+        for project in OK:
+            for name in ("report.pdf", "targets.csv", "deviation_grid.csv"):
+                assert build / project / name in targets, (project, name)
+        assert build / "tower-a/1985/displacements.csv" in targets
+        assert {build / "logs" / f"{p}.log" for p in ALL} <= targets
+        # the trend plots: four per tower with a built epoch, one point per built epoch that has the value
+        plots = a.find_elements("css selector", "svg.trend")
+        assert [p.get_attribute("data-trend") for p in plots] == ["deviation", "ovalization", "rate"]
+        assert all(p.size["width"] > 150 and p.size["height"] > 60 for p in plots)
+        assert [len(p.find_elements("css selector", "circle")) for p in plots] == [2, 2, 1]
+        assert "lean" in a.find_element("css selector", '.trend-missing[data-trend="lean"]').text
+        # sorting: the next survey due, earliest first; the largest deviation, largest first; back by name
+        header = {th.get_attribute("data-key"): th for th in driver.find_elements("css selector", "#towers th")}
+        header["due"].find_element("tag name", "button").click()
+        assert _visible_towers(driver) == ["tower-b", "tower-a", "tower-c", BROKEN_TOML]
+        assert header["due"].get_attribute("aria-sort") == "ascending"
+        header["deviation"].find_element("tag name", "button").click()
+        deviations = {t: abs(float(rows[p]["largest_deviation_mm"]))
+                      for t, p in (("tower-a", "tower-a/1985"), ("tower-b", "tower-b/1980"), ("tower-c", "tower-c-2001"))}
+        assert _visible_towers(driver)[:3] == sorted(deviations, key=deviations.get, reverse=True)
+        header["tower"].find_element("tag name", "button").click()
+        header["tower"].find_element("tag name", "button").click()
+        assert _visible_towers(driver) == towers[::-1] and header["tower"].get_attribute("aria-sort") == "descending"
+        # filtering: by the level, by a failed latest survey, by the due date
+        level = Select(driver.find_element("id", "level-filter"))
+        level.select_by_value("failed")
+        assert sorted(_visible_towers(driver)) == ["tower-b", BROKEN_TOML]
+        level.select_by_value(rows["tower-a/1985"]["level"])
+        assert sorted(_visible_towers(driver)) == ["tower-a", "tower-b", "tower-c"]
+        driver.execute_script("const e = document.getElementById('due-filter'); e.value = '1990-01-01';"
+                              "e.dispatchEvent(new Event('input'));")
+        assert _visible_towers(driver) == ["tower-b", "tower-a"]  # due 1981 and 1986; tower-c in 2002
+        assert driver.find_element("id", "shown-count").text == "2 of 4 towers shown"
+        level.select_by_value("")
+        driver.find_element("id", "text-filter").send_keys("tower-c")
+        assert _visible_towers(driver) == []  # due by 1990 and named tower-c: none
+        assert [e for e in driver.get_log("browser") if e["level"] == "SEVERE"] == []
+
+
+# ---------------------------------------------------------------------------------------------
 # the same fleet as Slurm jobs: a real single-node cluster (tests/slurm.py)
 
 SLURM_LAUNCH = "srun -c 1 --mem=2G"  # two surveys at once on this 2-core machine's one node
@@ -367,10 +447,27 @@ def test_a_row_takes_the_numbers_from_the_findings_and_compare(tmp_path):
                        "largest_inward": {"point": "P2", "deviation_mm": -81.26} | target}}))
     (build / "compare" / "summary.json").write_text(json.dumps({
         "previous_epoch": "1979-06-14", "n_significant": 9, "global_test": {"congruent": False}}))
+    findings = json.loads((build / "assess" / "findings.json").read_text())
+    findings["statistics"]["changes"] = {"largest": None, "fastest": {
+        "point": "P7", "rate_mm_per_year": -3.456, "sigma_rate_mm_per_year": 1.234, "significant": False}}
+    (build / "assess" / "findings.json").write_text(json.dumps(findings))
+    (build / "fit").mkdir()
+    (build / "fit" / "shape.json").write_text(json.dumps({
+        "axis_tilt": {"determinable": True, "tilt_mm_per_m": 0.91234, "sigma_tilt_mm_per_m": 0.1518,
+                      "lean_azimuth_deg": 130.9},
+        "rings": [{"z_from_m": -60.0, "z_to_m": -50.0, "ovalization_mm": 12.34, "sigma_ovalization_mm": 2.0},
+                  {"z_from_m": -10.0, "z_to_m": 0.0, "ovalization_mm": 31.26, "sigma_ovalization_mm": 3.04}]}))
+    for name in ("targets.csv", "deviation_grid.csv"):
+        (build / name).write_text("point\n")
     survey = {"project": "t/1985", "tower": "T", "site": "", "epoch": "1985-06-14", "previous": "../1979",
               "previous_project": "t/1979", "build": str(build), "log": str(tmp_path / "b/logs/t/1985.log")}
     row = fleet.index_row(survey, {"status": "ok", "error": ""}, tmp_path / "b", {"t/1979": "1979-06-14"})
     assert row["largest_deviation_mm"] == "-81.3" and row["largest_deviation_target"] == "P2"
+    assert row["largest_deviation_sigma_mm"] == "5.0"
+    assert (row["lean_mm_per_m"], row["sigma_lean_mm_per_m"], row["lean_azimuth_deg"]) == ("0.912", "0.152", "131")
+    assert (row["ovalization_mm"], row["sigma_ovalization_mm"], row["ovalization_height_m"]) == ("31.3", "3.0", "-5.0")
+    assert (row["fastest_rate_mm_per_year"], row["sigma_fastest_rate_mm_per_year"]) == ("-3.46", "1.23")
+    assert row["files"] == "t/1985/deviation_grid.csv;t/1985/targets.csv"
     assert (row["verdict"], row["level"], row["next_survey"]) == (headline, "fe-recheck", "1986-06-14")
     assert row["beyond_tolerance"] == "0"
     assert (row["significant_movements"], row["congruent"], row["previous_epoch"]) == ("9", "false", "1979-06-14")
@@ -380,3 +477,31 @@ def test_a_row_takes_the_numbers_from_the_findings_and_compare(tmp_path):
     assert row["significant_movements"] == row["congruent"] == "" and row["previous_epoch"] == "1979-06-14"
     row = fleet.index_row(survey, None, tmp_path / "b", {})
     assert row["status"] == "failed" and row["report"] == row["verdict"] == "" and "did not finish" in row["error"]
+
+
+def test_the_dashboard_groups_the_surveys_by_tower():
+    """A tower's row: its epochs in date order, the latest one's status, the latest built one's recommendation,
+    level and due date (a failed latest survey does not hide the last report), one plot per trend."""
+    def row(project, tower, epoch, status="ok", level="regular", due="", deviation="", sigma=""):
+        r = dict.fromkeys(fleet.COLUMNS, "")
+        r |= {"project": project, "tower": tower, "epoch": epoch, "status": status, "level": level if status == "ok"
+              else "", "next_survey": due, "largest_deviation_mm": deviation, "largest_deviation_sigma_mm": sigma,
+              "log": f"logs/{project}.log", "report": f"{project}/report.pdf" if status == "ok" else ""}
+        return r
+
+    rows = [row("x/2000", "X", "2000-05-01", level="fe-recheck", due="2001-05-01", deviation="-90.0", sigma="9.0"),
+            row("x/1990", "X", "1990-05-01", due="1995-05-01", deviation="40.0", sigma="8.0"),
+            row("x/2005", "X", "2005-05-01", status="failed"),
+            row("y/2010", "Y", "2010-01-01", level="closer-survey", due="2011-01-01", deviation="12.5", sigma="3.0")]
+    towers = {t["name"]: t for t in dashboard.towers(rows)}
+    x = towers["X"]
+    assert [r["epoch"] for r in x["epochs"]] == ["1990-05-01", "2000-05-01", "2005-05-01"]
+    assert x["status"] == "failed" and x["shown"]["epoch"] == "2000-05-01" and x["due"] == "2001-05-01"
+    assert x["level"] == "fe-recheck" and x["level_rank"] < towers["Y"]["level_rank"]
+    assert x["deviation"] == 90.0 and len(x["plots"]) == len(dashboard.TRENDS)
+    deviation = x["plots"][0]
+    assert 'data-points="2"' in deviation and deviation.count("<circle") == 2
+    assert "2000-05-01: -90.0 ± 9.0 mm" in deviation  # the signed value in the tooltip, its size plotted
+    assert 'class="trend-missing" data-trend="lean"' in x["plots"][1]
+    page = dashboard.page_html(rows, "/srv/surveys")
+    assert page.count('<tr class="tower') == 2 and 'href="x/2000/report.pdf"' in page

@@ -196,12 +196,21 @@ def change_stats(displacements: pd.DataFrame, summary: dict, history: pd.DataFra
              **{f"sigma_{c}_mm": float(getattr(r, f"sigma_displacement_{c}_mm")) for c in TOWER_COMPONENTS}}
             for r in sig.head(MOVEMENTS_LISTED).itertuples()]  # all in compare/displacements.parquet
     z = (d["displacement_normal_mm"] / d["sigma_displacement_normal_mm"]).to_numpy(float)
+    rates = d["rate_normal_mm_per_year"].abs()
+    fastest = None
+    if rates.notna().any():
+        f = d.loc[rates.idxmax()]
+        fastest = {"point": str(f["point"]), "rate_mm_per_year": float(f["rate_normal_mm_per_year"]),
+                   "sigma_rate_mm_per_year": float(f["sigma_rate_normal_mm_per_year"]),
+                   "significant": bool(f["significant"])}
     return {
         "previous_epoch": summary["previous_epoch"], "epoch": summary["epoch"], "years": summary["years"],
         "n_compared": summary["n_compared"], "n_significant": summary["n_significant"],
         "datum_points": summary["datum_points"], "global_test": g,
         "verdict": _change_verdict(summary, rows, above_base),
         "largest": rows[0] if rows else None, "significant": rows, "listed": len(rows),
+        # the fastest movement along the normal of every compared target, significant or not (the dashboard's)
+        "fastest": fastest,
         "heights_above_base": above_base,
         "sigma_median_mm": float(d["sigma_displacement_normal_mm"].median()),
         "mdd_median_mm": float(d["mdd_mm"].median()),
