@@ -298,12 +298,13 @@ def launched_environment(launch: list[str]) -> dict | None:
     return {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL", "MAKEOVERRIDES")}
 
 
-def build_survey(survey: dict, make: str, waited_s: float, launch: list[str] = ()) -> dict:
+def build_survey(survey: dict, make: str, waited_s: float, launch: list[str] | None = None) -> dict:
     """Run ``make report`` for one survey (under the ``launch`` prefix, e.g. ``srun ...``), its output in the
     survey's log; returns its status record."""
     log = Path(survey["log"])
     log.parent.mkdir(parents=True, exist_ok=True)
     # --no-silent: the log shows the stage commands Make ran, also under `make -s reports`
+    launch = list(launch or [])
     command = [*launch, make, "--no-print-directory", "--no-silent", "-C", str(REPO), "report",
                f"PROJECT_DIR={survey['folder']}", f"BUILD_DIR={survey['build']}"]
     with open(log, "w") as fh:
@@ -314,7 +315,7 @@ def build_survey(survey: dict, make: str, waited_s: float, launch: list[str] = (
         # close_fds=False: the make jobserver's descriptors (inherited through fleet.mk's '+' rule) reach the
         # survey's make; this process's own files are opened non-inheritable
         proc = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                              close_fds=False, env=launched_environment(list(launch)))
+                              close_fds=False, env=launched_environment(launch))
     ok = proc.returncode == 0 and (Path(survey["build"]) / "report.pdf").is_file()
     error = "" if ok else error_line(log.read_text(errors="replace"), proc.returncode)
     if error.startswith("make exited") and survey["settings_error"]:
@@ -333,7 +334,7 @@ def run_job(run: Path, job: str, make: str = "make") -> dict:
     survey = plan["surveys"][index]
     try:
         with held_locks(survey["locks"], plan["lock_wait_s"]) as waited:
-            status = build_survey(survey, make, waited, plan.get("launch", []))
+            status = build_survey(survey, make, waited, plan["launch"])
     except LockTimeout as exc:
         status = {"status": "failed", "error": str(exc), "returncode": None, "waited_s": plan["lock_wait_s"]}
     except OSError as exc:  # the build root not writable, make missing: this survey's failure, not the run's
