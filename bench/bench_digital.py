@@ -87,16 +87,17 @@ def run(n_points: int = N_POINTS) -> bool:
           f"[targets: {'met' if ok_acc else 'MISSED'}]")
     print(f"  {last.split(' INFO ')[-1]}")
     ok_report = report["render"] + report["report"] < 60.0 and report["pages"] < 60
-    print(f"its report (fit {report['fit']:.1f} s before): render {report['render']:.1f} s + report "
+    print(f"its report (fit {report['fit']:.1f} s and assess {report['assess']:.1f} s before): render "
+          f"{report['render']:.1f} s + report "
           f"{report['report']:.1f} s = {report['render'] + report['report']:.1f} s, {report['pages']} pages  "
           f"[targets 60 s, 60 pages: {'met' if ok_report else 'MISSED'}]")
     return ok_time and ok_acc and ok_report
 
 
 def large_report(folder: Path, build: Path) -> dict:
-    """The fit, render and report stages on a calibrated build (fresh processes): their wall seconds and the
-    PDF's pages."""
-    out = {stage: run_stage(stage, folder, build)[0] for stage in ("fit", "render", "report")}
+    """The fit, assess, render and report stages on a calibrated build (fresh processes): their wall seconds and
+    the PDF's pages."""
+    out = {stage: run_stage(stage, folder, build)[0] for stage in ("fit", "assess", "render", "report")}
     info = subprocess.run(["pdfinfo", str(build / "report.pdf")], capture_output=True, text=True).stdout
     out["pages"] = int(next(line.split()[-1] for line in info.splitlines() if line.startswith("Pages:")))
     return out

@@ -21,7 +21,7 @@ def run() -> bool:
         project = Path(tmp) / "cet-iasi"
         shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
         build = Path(tmp) / "build"
-        for stage in ("import", "triangulate", "calibrate", "fit", "render", "report"):
+        for stage in ("import", "triangulate", "calibrate", "fit", "assess", "render", "report"):
             start = time.perf_counter()
             proc = subprocess.run([sys.executable, "-m", "pipeline", stage, str(project), "--build", str(build)],
                                   env=env, capture_output=True, text=True)
@@ -29,12 +29,12 @@ def run() -> bool:
             if proc.returncode:
                 raise RuntimeError(proc.stderr)
         pages = subprocess.run(["pdfinfo", str(build / "report.pdf")], capture_output=True, text=True).stdout
-    before = sum(times[s] for s in ("import", "triangulate", "calibrate", "fit"))
+    before = sum(times[s] for s in ("import", "triangulate", "calibrate", "fit", "assess"))
     ours = times["render"] + times["report"]
     ok = ours < 60.0
     n_pages = next((line.split()[-1] for line in pages.splitlines() if line.startswith("Pages:")), "?")
     print("stages before (baseline): " + ", ".join(f"{s} {times[s]:.1f} s" for s in ("import", "triangulate",
-                                                                                      "calibrate", "fit"))
+                                                                                      "calibrate", "fit", "assess"))
           + f" = {before:.1f} s")
     print(f"render {times['render']:.1f} s + report {times['report']:.1f} s = {ours:.1f} s ({n_pages} pages) "
           f"= {ours / before:.2f}x the stages before  [target 60 s: {'met' if ok else 'MISSED'}]")
