@@ -430,6 +430,19 @@ def test_the_error_line_of_a_log():
         "project.toml: malformed TOML: x (at line 1)"
     assert fleet.error_line("make: *** No rule to make target 'y'.  Stop.\n", 2) == "No rule to make target 'y'.  Stop."
     assert fleet.error_line("", 137) == "make exited with status 137"
+    # under FLEET_LAUNCH, the launcher's own refusal (nothing of make's)
+    srun = ("srun: error: Memory specification can not be satisfied\n"
+            "srun: error: Unable to allocate resources: Requested node configuration is not available\n")
+    assert fleet.error_line(srun, 1) == "srun: error: Unable to allocate resources: Requested node configuration is " \
+                                        "not available"
+
+
+def test_a_launched_make_has_no_jobserver_of_this_one(monkeypatch):
+    monkeypatch.setenv("MAKEFLAGS", " -j2 --jobserver-auth=3,4")
+    monkeypatch.setenv("MAKELEVEL", "1")
+    assert fleet.launched_environment([]) is None  # on this machine: the make shares this one's jobserver
+    env = fleet.launched_environment(["srun", "-c", "2"])
+    assert "MAKEFLAGS" not in env and "MAKELEVEL" not in env and env["PATH"] == os.environ["PATH"]
 
 
 def test_a_row_takes_the_numbers_from_the_findings_and_compare(tmp_path):
