@@ -9,10 +9,13 @@ stage's output: its stations' poses (nominal c = 35.0 mm and principal point 0, 
 the camera's nominal interior and zero distortion.
 
 * ours: the calibrate stage's model and start (:func:`prepare`, as ``pipeline.stages.calibrate.run``
-  builds them), one call of ``pipeline.core.block.gauss_newton.adjust`` timed alone, one BLAS thread (the
-  precision, covariances and outputs the stage computes afterwards are not timed: Ceres computes none);
+  builds them), one call of ``pipeline.core.block.gauss_newton.adjust`` timed alone (the precision,
+  covariances and outputs the stage computes afterwards are not timed: Ceres computes none);
 * Ceres: :func:`bench.ceres_selfcal.ceres_selfcal` (COLMAP's OPENCV camera, all eight intrinsics
-  refined), ``solve()`` timed, one thread, each of DENSE_SCHUR and SPARSE_SCHUR; the faster is compared.
+  refined), ``solve()`` timed, each of DENSE_SCHUR and SPARSE_SCHUR; the faster is compared.
+
+Both sides run on one thread (numba's kernels and the BLAS; Ceres' ``num_threads``), then on two
+(:data:`THREADS`).
 
 Two distortions: the camera's (K1 8e-5 mm^-2, K2 -1e-7, P1 1e-5, P2 -1e-5: a correction of 43 px at the
 format's corner by eq. 3.1; the issue's "about 100 px" is not what its coefficients give) and a tenth of it.  The
@@ -24,8 +27,9 @@ measurements); each side's own objective is printed too (they differ to first or
 is taken).  At 2.3 times the distortion (100 px at the corner) the triangulate stage cannot orient the
 block ("the block cannot be oriented consistently from the images"), so there is no start to compare from.
 
-Target, judged in every case whose costs agree within the tolerance: ours no slower than Ceres, in total
-and per iteration (the fastest of ``REPEATS`` interleaved runs of each side).
+Target, judged on one thread in every case whose costs agree within the tolerance: ours no slower than
+Ceres, in total and per iteration (the fastest of ``REPEATS`` interleaved runs of each side); the two-thread
+figures are printed beside them.
 ``python -m bench.bench_selfcal [N_POINTS] [--scale S ...] [--repeats R] [--default-threads]`` runs the
 comparison at other sizes and distortions (``--default-threads``: also Ceres on every core, not judged).
 """
@@ -40,6 +44,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 import scipy.stats
 import threadpoolctl
@@ -66,6 +71,7 @@ SOLVERS = ("DENSE_SCHUR", "SPARSE_SCHUR")
 # a cost difference below this is not worth a parameter: the chi^2 quantile's half for the two parameters
 # in which the models differ (COLMAP's fy, our K3), at 0.999
 PARAMETER_ALLOWANCE = 0.5 * float(scipy.stats.chi2.ppf(0.999, 2))
+THREADS = (1, 2)  # each side on one thread, then on two (numba's kernels and the BLAS; Ceres' num_threads)
 REPEATS = 3  # each adjustment run this many times, interleaved; the fastest run of each side is compared
 CONVERGED_WITHIN = 0.01  # cost units: "at the final cost" for the iteration counts to convergence
 
@@ -148,8 +154,9 @@ def prepare(folder: Path, build: Path) -> dict:
             "X_m": X_m, "extra0": extra0, "active": active, "used": used, "point_map": point_map}
 
 
-def ours(prep: dict, keep: bool = True) -> dict:
-    """One self-calibrating adjustment of the prepared block, as the stage's round 1 runs it; timed alone.
+def ours(prep: dict, keep: bool = True, threads: int = 1) -> dict:
+    """One self-calibrating adjustment of the prepared block, as the stage's round 1 runs it; timed alone, on
+    ``threads`` threads (numba's kernels and the BLAS).
 
     ``setup_s``: restricting the model and building the topology and datum (the counterpart of building
     Ceres' problem); ``time_s``: ``gauss_newton.adjust`` (its initial linearisation, the iterations and the
@@ -161,7 +168,8 @@ def ours(prep: dict, keep: bool = True) -> dict:
     X0 = norm.points_to_normal(prep["X_m"][used])
     settings = prep["settings"].adjustment
     options = Options(max_iterations=int(settings.max_iterations), alpha=float(settings.alpha), quadratic_stop=False)
-    with threadpoolctl.threadpool_limits(1):
+    numba.set_num_threads(threads)
+    with threadpoolctl.threadpool_limits(threads):
         start = time.perf_counter()
         round_model = model.restricted(active, point_map)
         topo = normals.Topology(block.obs.station_index[active], point_map[block.obs.point_index[active]],
@@ -254,28 +262,38 @@ def compare_block(folder: Path, build: Path, label: str = "", solvers=SOLVERS, d
     n_obs, m, n = int(prep["active"].sum()), len(block.station_ids), len(prep["used"])
     print(f"{label}: {m} stations, {n:,} points, {n_obs:,} observations", flush=True)
 
-    mine = ours(prep)
     inp = ceres_inputs(prep)
+    by_threads = {t: _compare_at(prep, inp, solvers, default_threads, repeats, t) for t in THREADS
+                  if t <= numba.config.NUMBA_NUM_THREADS}
+    return by_threads[1] | {"by_threads": by_threads}
+
+
+def _compare_at(prep: dict, inp: dict, solvers, default_threads: bool, repeats: int, threads: int) -> dict:
+    """Both adjustments on ``threads`` threads each; prints and returns the figures."""
+    n_obs, n = int(prep["active"].sum()), len(prep["used"])
+    print(f"-- {threads} thread{'s' if threads > 1 else ''} each", flush=True)
+    mine = ours(prep, threads=threads)
     sigma = inp["sigma"]
     obs_args = (inp["xy"], sigma, inp["station_index"], inp["point_index"])
     results = {}
     for solver in solvers:
-        results[solver] = cs.ceres_selfcal(**inp, linear_solver=solver, num_threads=1, trace=True)
+        results[solver] = cs.ceres_selfcal(**inp, linear_solver=solver, num_threads=threads, trace=True)
         results[solver]["solve_times_s"] = [results[solver]["solve_time_s"]]
         results[solver]["traced_solve_time_s"] = results[solver]["solve_time_s"]
     mine["times_s"] = [mine["time_s"]]
     for _ in range(repeats - 1):  # interleaved, the same work again; the fastest of each side is compared
-        mine["times_s"].append(ours(prep, keep=False)["time_s"])
+        mine["times_s"].append(ours(prep, keep=False, threads=threads)["time_s"])
         for solver in solvers:
             results[solver]["solve_times_s"].append(
-                cs.ceres_selfcal(**inp, linear_solver=solver, num_threads=1)["solve_time_s"])
+                cs.ceres_selfcal(**inp, linear_solver=solver, num_threads=threads)["solve_time_s"])
     mine["time_s"] = min(mine["times_s"])
     for res in results.values():
         res["solve_time_s"] = min(res["solve_times_s"])
     mine["measured_cost"] = cs.eq31_measured_cost(*obs_args, mine["a_mm"], mine["X"], *mine["interior_mm"],
                                                   mine["coef_mm"])
     r = mine["redundancy"]
-    print(f"ours (gauss_newton.adjust, 1 thread): {mine['time_s']:.2f} s (runs: {_times(mine['times_s'])}; + "
+    plural = "s" if threads > 1 else ""
+    print(f"ours (gauss_newton.adjust, {threads} thread{plural}): {mine['time_s']:.2f} s (runs: {_times(mine['times_s'])}; + "
           f"{mine['setup_s']:.2f} s setting up), {mine['iterations']} iterations = "
           f"{mine['time_s'] / mine['iterations']:.3f} s each, converged {mine['converged']}; own image cost "
           f"{mine['image_cost']:.6f} (sigma0 {mine['sigma0']:.5f}, redundancy {r:,}), in COLMAP's metric "

@@ -6,6 +6,7 @@ coordinates backs off (far outside the image)."""
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 
@@ -70,3 +71,19 @@ def test_dlt_kernel_matches_numpy():
     rng = np.random.default_rng(5)
     plain = dlt.DLTModel(model.xy, _correlated_whitening(len(model.xy), rng), model.interior, 1e-2)
     _assert_same(plain.image_terms(a, X, np.zeros(0), topo), plain.image_terms_numpy(a, X, np.zeros(0), topo))
+
+
+@pytest.mark.parametrize("parts", [2, 5])
+def test_the_linearisations_are_bit_identical_in_any_number_of_parts(parts, monkeypatch):
+    """The observations split into one range per thread (``PARALLEL_JIT``): every entry the one-thread kernel
+    writes, whatever the split (tests/test_normals.py holds the reduction to the same)."""
+    model, topo, a, X, extra = _block(True, adjusted=True)
+    plain = dlt.DLTModel(model.xy, _correlated_whitening(len(model.xy), np.random.default_rng(5)), model.interior,
+                         1e-2)
+    monkeypatch.setattr(numba, "get_num_threads", lambda: 1)
+    one = model.image_terms(a, X, extra, topo), plain.image_terms(a, X, np.zeros(0), topo)
+    monkeypatch.setattr(numba, "get_num_threads", lambda: parts)
+    many = model.image_terms(a, X, extra, topo), plain.image_terms(a, X, np.zeros(0), topo)
+    for got, want in zip(many, one):
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g, w)

@@ -7,10 +7,11 @@ path of the reduction is exercised; the dense inverse is the reference."""
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 
-from pipeline.core.block import normals
+from pipeline.core.block import kernels, normals
 
 
 def _random_block(seed, g, n_reduced):
@@ -108,3 +109,31 @@ def test_reduction_equals_the_dense_normal_equations(g, n_reduced):
     x_dense = Q @ full
     np.testing.assert_allclose(x_red[:p * m + g], x_dense[:p * m + g], rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(x_pts.reshape(-1, 4), x_dense[off:], rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("parts", [1, 2, 3, 7])
+def test_the_reduction_gives_the_same_in_any_number_of_threads(parts, monkeypatch):
+    """The parallel kernels (pipeline.core.block.kernels) give the same numbers whatever the machine's threads,
+    so that a report does not depend on its cores: the linearisations' observations and the back-substitution's
+    points split into 1, 2, 3 or 7 ranges, the reduction's points into its own fixed number of ranges, run on
+    one thread and on two; the reduction in 1, 2, 3 or 7 ranges (a property of the block) agrees with the dense
+    normal equations' solution to rounding."""
+    topo, t = _random_block(seed=21, g=3, n_reduced=0)
+    N, b, _ = _dense(topo, t)
+    x = np.linalg.solve(N, b)
+    monkeypatch.setattr(kernels, "REDUCTION_PARTS", parts)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        monkeypatch.setattr(numba, "get_num_threads", lambda: 1)
+        one = normals.reduce_and_solve(topo, t)
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        monkeypatch.setattr(numba, "get_num_threads", lambda: parts)
+        many = normals.reduce_and_solve(topo, t)
+    finally:
+        numba.set_num_threads(before)
+    for name in ("x_reduced", "x_points", "Linv", "Zg", "bp"):
+        np.testing.assert_array_equal(getattr(many, name), getattr(one, name), err_msg=name)
+    p, m, g = topo.p, topo.n_stations, topo.g
+    np.testing.assert_allclose(one.x_reduced, x[:p * m + g], rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(one.x_points.ravel(), x[p * m + g:], rtol=1e-9, atol=1e-11)

@@ -8,9 +8,9 @@ point: one pass over the data, nothing materialised between the steps of a linea
   coordinates by Newton's method (``selfcal.adjusted_coordinates``) or the correction at the measured
   ones, the derivatives by the DLT parameters, the globals (K1..P2, the camera's principal point) and the
   point, whitened;
-* :func:`reduce_points`, :func:`back_substitute`, :func:`station_z`, :func:`covariances_and_leverages`:
-  the reduced normal equations of :mod:`pipeline.core.block.normals` (eq. 2.11, 2.12; 3.6-3.8) and the
-  precision.
+* :func:`reduce_points`, :func:`back_substitute`: the reduced normal equations of
+  :mod:`pipeline.core.block.normals` (eq. 2.11, 2.12; 3.6-3.8); the precision's (covariances, leverages)
+  are :mod:`pipeline.core.block.precision_kernels`.
 
 The linearisations' numpy forms stay, and ``tests/test_kernels.py`` holds the kernels to them to
 rounding; ``tests/test_normals.py`` holds the reduction, the covariances and the leverages to the dense
@@ -20,14 +20,27 @@ Why compiled: the numpy form of one self-calibrating linearisation runs some 200
 the observations' length and allocates their temporaries (0.85 s per linearisation of 527,000 image
 points, docs/benchmarks.md); the kernel reads each observation once and writes its three outputs.
 ``fastmath`` is off: the results round as IEEE operations in the order written.
+
+On several threads (``PARALLEL_JIT``): the linearisations and the back-substitution split the observations
+(points) into one contiguous range per thread, each entry computed as on one thread; the reduction splits the
+points into :func:`reduction_parts` ranges, a number the block's size sets and not the machine's threads, each
+range summed apart and the sums added in range order, so the results are the same at any thread count
+(``tests/test_kernels.py``, ``tests/test_normals.py``).
 """
+
 
 from __future__ import annotations
 
 import numba
 import numpy as np
 
-from ..compiled import JIT
+from ..compiled import JIT, PARALLEL_JIT
+
+
+@numba.njit(**JIT)
+def _chunk(n, parts, t):
+    """The t-th of ``parts`` contiguous ranges of range(n): (lo, hi)."""
+    return (n * t) // parts, (n * (t + 1)) // parts
 
 
 
@@ -59,14 +72,27 @@ def _fill_dlt_jacobians(a, X, s, j, x, y, inv, Ja, JX):
     Ja[1, 7] = inv
 
 
-@numba.njit(**JIT)
 def dlt_image_terms(a, X, station, point, xy, whiten, r, Jr, Jp):
     """Whitened residuals (n, 2), Jacobians by the station's 11 parameters (n, 2, 11) and by the point
     (n, 2, 3) of eq. 2.2 (``DLTModel.image_terms``), written into r, Jr, Jp (every entry)."""
+    return _dlt_image_terms(a, X, station, point, xy, whiten, r, Jr, Jp, numba.get_num_threads())
+
+
+@numba.njit(**PARALLEL_JIT)
+def _dlt_image_terms(a, X, station, point, xy, whiten, r, Jr, Jp, parts):
+    """:func:`dlt_image_terms` on ``parts`` threads."""
     n = station.shape[0]
+    for t in numba.prange(parts):
+        lo, hi = _chunk(n, parts, t)
+        _dlt_image_terms_range(a, X, station, point, xy, whiten, r, Jr, Jp, lo, hi)
+
+
+@numba.njit(**JIT)
+def _dlt_image_terms_range(a, X, station, point, xy, whiten, r, Jr, Jp, lo, hi):
+    """:func:`dlt_image_terms` of the observations lo..hi-1."""
     Ja = np.empty((2, 11))
     JX = np.empty((2, 3))
-    for o in range(n):
+    for o in range(lo, hi):
         s, j = station[o], point[o]
         x, y, inv = _project(a, X, s, j)
         _fill_dlt_jacobians(a, X, s, j, x, y, inv, Ja, JX)
@@ -170,7 +196,6 @@ def _computed_side(xb, yb, d00, d01, d11, Ja, J_pp, s, per_station_pp, base, ter
         J[1, base + n_terms + 2] = -d11
 
 
-@numba.njit(**JIT)
 def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms, per_camera,
                         block, g, adjusted, tol, iterations, r, Jr, Jp):
     """Whitened residuals (n, 2) and Jacobians by the station's and the global parameters (n, 2, 11 + g)
@@ -188,14 +213,32 @@ def selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_
     tol, iterations : of the Newton solution for the adjusted coordinates
     r, Jr, Jp : (n, 2), (n, 2, 11 + g), (n, 2, 3) the outputs, every entry written
     """
+    return _selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms, per_camera,
+                                block, g, adjusted, tol, iterations, r, Jr, Jp, numba.get_num_threads())
+
+
+@numba.njit(**PARALLEL_JIT)
+def _selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms, per_camera,
+                         block, g, adjusted, tol, iterations, r, Jr, Jp, parts):
+    """:func:`selfcal_image_terms` on ``parts`` threads."""
     n = station.shape[0]
+    for t in numba.prange(parts):
+        lo, hi = _chunk(n, parts, t)
+        _selfcal_image_terms_range(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms,
+                                   per_camera, block, g, adjusted, tol, iterations, r, Jr, Jp, lo, hi)
+
+
+@numba.njit(**JIT)
+def _selfcal_image_terms_range(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms, per_camera,
+                               block, g, adjusted, tol, iterations, r, Jr, Jp, lo, hi):
+    """:func:`selfcal_image_terms` of the observations lo..hi-1."""
     q = 11 + g
     Ja = np.empty((2, 11))
     JX = np.empty((2, 3))
     J = np.empty((2, q))
     dcoef = np.empty((2, 5))
     per_station_pp = J_pp.shape[0] > 0
-    for o in range(n):
+    for o in range(lo, hi):
         s, j = station[o], point[o]
         cam = station_camera[s]
         k1, k2, k3, p1, p2 = coef[cam, 0], coef[cam, 1], coef[cam, 2], coef[cam, 3], coef[cam, 4]
@@ -270,7 +313,7 @@ def _point_factor(Jp, r, point_N, point_b, by_point, lo, hi, j, Li, bpj, N):
 
 
 @numba.njit(**JIT)
-def _g(Li, Jp, o):
+def g_entries(Li, Jp, o):
     """The six entries of ``G_o = L_j^-1 Jp_o^T`` (3 x 2), row by row."""
     g00 = Li[0, 0] * Jp[o, 0, 0] + Li[0, 1] * Jp[o, 0, 1] + Li[0, 2] * Jp[o, 0, 2]
     g01 = Li[0, 0] * Jp[o, 1, 0] + Li[0, 1] * Jp[o, 1, 1] + Li[0, 2] * Jp[o, 1, 2]
@@ -282,9 +325,9 @@ def _g(Li, Jp, o):
 
 
 @numba.njit(**JIT)
-def _station_z(Li, Jp, Jr, o, p, Z):
+def observation_z(Li, Jp, Jr, o, p, Z):
     """``Z = G_o Jr_o[:, :p]`` (3 x p) with ``G_o = L_j^-1 Jp_o^T``; returns G_o's six entries."""
-    g00, g01, g10, g11, g20, g21 = _g(Li, Jp, o)
+    g00, g01, g10, g11, g20, g21 = g_entries(Li, Jp, o)
     for c in range(p):
         Z[0, c] = g00 * Jr[o, 0, c] + g01 * Jr[o, 1, c]
         Z[1, c] = g10 * Jr[o, 0, c] + g11 * Jr[o, 1, c]
@@ -323,7 +366,6 @@ def _subtract_point(Z, k, station_of, by_point, lo, Zgj, y, p, gb, S, SG, GG, b)
         b[gb + c1] -= Zgj[0, c1] * y[0] + Zgj[1, c1] * y[1] + Zgj[2, c1] * y[2]
 
 
-@numba.njit(**JIT)
 def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, S, SG, GG, b):
     """Eliminate every point from the normal equations, point by point (eq. 2.11 / 3.6).
 
@@ -352,9 +394,26 @@ def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start
     Linv (n_points, 3, 3), bp (n_points, 3), Zg (n_points, 3, g), active (n_points,): the points with
     observations (the others get the identity as Linv, a placeholder never used)
     """
+    return _reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, S, SG, GG, b,
+                          reduction_parts(S.nbytes))
+
+
+REDUCTION_PARTS = 2  # the points' ranges reduced at once (this machine's cores), each into its own sums
+REDUCTION_COPY_BYTES = 64 * 2 ** 20  # ... where one more copy of the station blocks S takes no more than this
+
+
+def reduction_parts(s_bytes: int) -> int:
+    """Into how many ranges of points :func:`reduce_points` splits the reduction: a property of the block (the
+    size of its station blocks), not of the machine's threads, so that every machine sums alike."""
+    return REDUCTION_PARTS if s_bytes <= REDUCTION_COPY_BYTES else 1
+
+
+@numba.njit(**PARALLEL_JIT)
+def _reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, S, SG, GG, b, parts):
+    """:func:`reduce_points` in ``parts`` ranges of points, run on numba's threads: the first range adds into
+    S, SG, GG and b, each other into sums of its own, which are added to them after, in range order."""
     q = Jr.shape[2]
     g = q - p
-    gb = p * m
     n_points = point_start.shape[0] - 1
     kmax = 0
     for j in range(n_points):
@@ -363,10 +422,38 @@ def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start
     bp = np.zeros((n_points, 3))
     Zg = np.zeros((n_points, 3, g))
     active = np.zeros(n_points, np.bool_)
+    more = max(parts - 1, 0)
+    S_more = np.zeros((more,) + S.shape)
+    SG_more = np.zeros((more,) + SG.shape)
+    GG_more = np.zeros((more,) + GG.shape)
+    b_more = np.zeros((more,) + b.shape)
+    for part in numba.prange(parts):
+        lo, hi = _chunk(n_points, parts, part)
+        if part == 0:
+            _reduce_range(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, kmax, lo, hi,
+                          S, SG, GG, b, Linv, bp, Zg, active)
+        else:
+            _reduce_range(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, kmax, lo, hi,
+                          S_more[part - 1], SG_more[part - 1], GG_more[part - 1], b_more[part - 1], Linv, bp, Zg,
+                          active)
+    for k in range(more):
+        S += S_more[k]
+        SG += SG_more[k]
+        GG += GG_more[k]
+        b += b_more[k]
+    return Linv, bp, Zg, active
+
+
+@numba.njit(**JIT)
+def _reduce_range(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, kmax, j_lo, j_hi,
+                  S, SG, GG, b, Linv, bp, Zg, active):
+    """:func:`reduce_points` of the points j_lo..j_hi-1, their terms added into S, SG, GG and b."""
+    g = Zg.shape[2]
+    gb = p * m
     Z = np.empty((kmax, 3, p))
     N = np.empty((3, 3))
     y = np.empty(3)
-    for j in range(n_points):
+    for j in range(j_lo, j_hi):
         lo, hi = point_start[j], point_start[j + 1]
         Li = Linv[j]
         if hi == lo:
@@ -379,38 +466,41 @@ def reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start
             y[a] = Li[a, 0] * bp[j, 0] + Li[a, 1] * bp[j, 1] + Li[a, 2] * bp[j, 2]
         for i in range(hi - lo):
             o = by_point[lo + i]
-            g00, g01, g10, g11, g20, g21 = _station_z(Li, Jp, Jr, o, p, Z[i])
+            g00, g01, g10, g11, g20, g21 = observation_z(Li, Jp, Jr, o, p, Z[i])
             for c in range(g):
                 j0, j1 = Jr[o, 0, p + c], Jr[o, 1, p + c]
                 Zg[j, 0, c] += g00 * j0 + g01 * j1
                 Zg[j, 1, c] += g10 * j0 + g11 * j1
                 Zg[j, 2, c] += g20 * j0 + g21 * j1
         _subtract_point(Z, hi - lo, station_of, by_point, lo, Zg[j], y, p, gb, S, SG, GG, b)
-    return Linv, bp, Zg, active
 
 
-@numba.njit(**JIT)
-def station_z(Jp, Jr, Linv, point_of, p):
-    """``Zs_o = L_j^-1 Jp_o^T Jr_o[:, :p]`` (n, 3, p) of every observation (the station columns of
-    ``Z_o``, as :func:`reduce_points` forms them point by point)."""
-    n = Jp.shape[0]
-    Zs = np.empty((n, 3, p))
-    for o in range(n):
-        _station_z(Linv[point_of[o]], Jp, Jr, o, p, Zs[o])
-    return Zs
-
-
-@numba.njit(**JIT)
 def back_substitute(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduced, p, m):
     """The points' corrections (eq. 2.12 / 3.8): ``dX_j = N_j^-1 (b_j - sum_o Jp_o^T Jr_o dx(o))`` with
     ``dx(o)`` the reduced solution's columns of observation o (its station's and the globals),
     ``N_j^-1 = L_j^-T L_j^-1``.  Points without observations are left at 0."""
-    q = Jr.shape[2]
+    return _back_substitute(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduced, p, m,
+                            numba.get_num_threads())
+
+
+@numba.njit(**PARALLEL_JIT)
+def _back_substitute(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduced, p, m, parts):
+    """:func:`back_substitute` on ``parts`` threads."""
     n_points = point_start.shape[0] - 1
     out = np.zeros((n_points, 3))
+    for t in numba.prange(parts):
+        lo, hi = _chunk(n_points, parts, t)
+        _back_substitute_range(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduced, p, m, out, lo, hi)
+    return out
+
+
+@numba.njit(**JIT)
+def _back_substitute_range(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduced, p, m, out, j_lo, j_hi):
+    """:func:`back_substitute` of the points j_lo..j_hi-1, into ``out``."""
+    q = Jr.shape[2]
     gb = p * m
     rhs = np.empty(3)
-    for j in range(n_points):
+    for j in range(j_lo, j_hi):
         lo, hi = point_start[j], point_start[j + 1]
         if hi == lo:
             continue
@@ -437,150 +527,3 @@ def back_substitute(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduc
         y0, y1, y2 = out[j, 0], out[j, 1], out[j, 2]
         for a in range(3):
             out[j, a] = Li[0, a] * y0 + Li[1, a] * y1 + Li[2, a] * y2
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
-# covariances and leverages from the inverse of the reduced system (pipeline.core.block.normals)
-
-
-@numba.njit(**JIT)
-def _cross_products(Zs, Zg, station_of, by_point, lo, hi, j, Cb, Csg, Cgg, p, V, U, inner):
-    """Point j's ``U_j = Z_j C[:, globals]`` (3 x g), ``V_o = Z_j C[:, station of o]`` (3 x p) of each of
-    its observations and ``inner = I + Z_j C Z_j^T`` (into the work arrays U, V, inner)."""
-    g = Zg.shape[2]
-    for a in range(3):  # U_j = Zg_j Cgg + sum_o Zs_o Csg[s(o)]
-        for c in range(g):
-            acc = 0.0
-            for k in range(g):
-                acc += Zg[j, a, k] * Cgg[k, c]
-            U[a, c] = acc
-    for e in range(lo, hi):
-        o = by_point[e]
-        s = station_of[o]
-        for a in range(3):
-            for k in range(p):
-                z = Zs[o, a, k]
-                for c in range(g):
-                    U[a, c] += z * Csg[s, k, c]
-    for i in range(hi - lo):  # V_o = Zg_j Csg[s]^T + sum_o' Zs_o' C[s', s]
-        s = station_of[by_point[lo + i]]
-        for a in range(3):
-            for c in range(p):
-                acc = 0.0
-                for k in range(g):
-                    acc += Zg[j, a, k] * Csg[s, c, k]
-                V[i, a, c] = acc
-        for e2 in range(lo, hi):
-            o2 = by_point[e2]
-            Cblk = Cb[station_of[o2], s]
-            for a in range(3):
-                for k in range(p):
-                    z = Zs[o2, a, k]
-                    for c in range(p):
-                        V[i, a, c] += z * Cblk[k, c]
-    for a in range(3):  # inner = I + sum_o V_o Zs_o^T + U_j Zg_j^T
-        for b in range(3):
-            acc = 1.0 if a == b else 0.0
-            for k in range(g):
-                acc += U[a, k] * Zg[j, b, k]
-            inner[a, b] = acc
-    for i in range(hi - lo):
-        o = by_point[lo + i]
-        for a in range(3):
-            for b in range(3):
-                acc = 0.0
-                for k in range(p):
-                    acc += V[i, a, k] * Zs[o, b, k]
-                inner[a, b] += acc
-
-
-@numba.njit(**JIT)
-def _leverage(Jp, Jr, Li, o, s, Vo, U, inner, Cb, Csg, Cgg, p, ho, G, JC, D):
-    """The 2 x 2 leverage ``h_o`` of observation o (station s) into ho; G, JC, D are work arrays."""
-    g = U.shape[1]
-    q = p + g
-    G[0, 0], G[0, 1], G[1, 0], G[1, 1], G[2, 0], G[2, 1] = _g(Li, Jp, o)
-    for r in range(2):  # JC = Jr_o C[own, own]
-        for c in range(p):
-            acc = 0.0
-            for k in range(p):
-                acc += Jr[o, r, k] * Cb[s, s, k, c]
-            for k in range(g):
-                acc += Jr[o, r, p + k] * Csg[s, c, k]
-            JC[r, c] = acc
-        for c in range(g):
-            acc = 0.0
-            for k in range(p):
-                acc += Jr[o, r, k] * Csg[s, k, c]
-            for k in range(g):
-                acc += Jr[o, r, p + k] * Cgg[k, c]
-            JC[r, p + c] = acc
-    # D = JC / 2 - G_o^T [V_o U_j]  (G_o is 3 x 2: its transpose maps the point's 3 rows to 2)
-    for r in range(2):
-        for c in range(p):
-            D[r, c] = 0.5 * JC[r, c] - (G[0, r] * Vo[0, c] + G[1, r] * Vo[1, c] + G[2, r] * Vo[2, c])
-        for c in range(g):
-            D[r, p + c] = 0.5 * JC[r, p + c] - (G[0, r] * U[0, c] + G[1, r] * U[1, c] + G[2, r] * U[2, c])
-    for r in range(2):
-        for t in range(2):
-            acc = 0.0  # G^T inner G
-            for a in range(3):
-                for b in range(3):
-                    acc += G[a, r] * inner[a, b] * G[b, t]
-            dj = 0.0
-            jd = 0.0
-            for c in range(q):
-                dj += D[r, c] * Jr[o, t, c]
-                jd += D[t, c] * Jr[o, r, c]
-            ho[r, t] = acc + dj + jd
-
-
-@numba.njit(**JIT)
-def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_start, Cb, Csg, Cgg, p,
-                              want_points, want_leverage, cov, h):
-    """Point covariances ``L^-T inner L^-1`` and observation leverages ``h_o`` (2 x 2), in whitened units,
-    as ``normals.point_covariances_and_leverage`` defines them, point by point.
-
-    For a point j, with ``Z_j`` its row block of ``L_j^-1 K`` (its observations' ``Zs_o`` and the sum
-    ``Zg_j``) and C the inverse of the reduced system: ``V_o = Z_j C[:, station of o]`` (3 x p),
-    ``U_j = Z_j C[:, globals]`` (3 x g), ``inner = I + Z_j C Z_j^T``; then for each observation
-    ``D = Jr_o C[own, own] / 2 - G_o^T [V_o U_j]`` and ``h_o = G_o^T inner G_o + D Jr_o^T + (D Jr_o^T)^T``,
-    with ``G_o = L_j^-1 Jp_o^T`` (3 x 2).  V is formed per point and used at once: nothing of size
-    (observations x p) is kept.
-
-    Parameters
-    ----------
-    Cb : (m, m, p, p) C's station blocks; Csg : (m, p, g) its station-global blocks; Cgg : (g, g)
-    cov : (n_points, 3, 3), h : (n, 2, 2) outputs, written for the points and observations asked for
-    """
-    n_points = point_start.shape[0] - 1
-    g = Zg.shape[2]
-    kmax = 0
-    for j in range(n_points):
-        kmax = max(kmax, point_start[j + 1] - point_start[j])
-    V = np.empty((kmax, 3, p))
-    U = np.empty((3, g))
-    inner = np.empty((3, 3))
-    T = np.empty((3, 3))
-    G = np.empty((3, 2))
-    JC = np.empty((2, p + g))
-    D = np.empty((2, p + g))
-    for j in range(n_points):
-        lo, hi = point_start[j], point_start[j + 1]
-        if hi == lo:
-            continue
-        _cross_products(Zs, Zg, station_of, by_point, lo, hi, j, Cb, Csg, Cgg, p, V, U, inner)
-        Li = Linv[j]
-        if want_points:  # L^-T inner L^-1
-            for a in range(3):
-                for b in range(3):
-                    T[a, b] = inner[a, 0] * Li[0, b] + inner[a, 1] * Li[1, b] + inner[a, 2] * Li[2, b]
-            for a in range(3):
-                for b in range(3):
-                    cov[j, a, b] = Li[0, a] * T[0, b] + Li[1, a] * T[1, b] + Li[2, a] * T[2, b]
-        if want_leverage:
-            for i in range(hi - lo):
-                o = by_point[lo + i]
-                _leverage(Jp, Jr, Li, o, station_of[o], V[i], U, inner, Cb, Csg, Cgg, p, h[o], G, JC, D)
-

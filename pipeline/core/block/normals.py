@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from . import kernels
+from . import kernels, precision_kernels
 
 
 # ---------------------------------------------------------------------------------------------
@@ -149,7 +149,7 @@ def station_z(topo: Topology, red: Reduced) -> np.ndarray:
     formed on the first call and kept in ``red``: the precision and further solves need them, the iterations
     do not (the reduction forms each point's while it eliminates the point)."""
     if red.Zs is None:
-        red.Zs = kernels.station_z(red.Jp, red.Jr, red.Linv, topo.elim_point, topo.p)
+        red.Zs = precision_kernels.station_z(red.Jp, red.Jr, red.Linv, topo.elim_point, topo.p)
     return red.Zs
 
 
@@ -271,8 +271,8 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     point's covariance is ``L^-T inner L^-1``; for an observation o of station s (``G_o = Jp_o L^-T``,
     2x3; ``own`` its station's and the global columns) the leverage of the full inverse ``Q`` expands to
     ``h_o = Jr_o C[own, own] Jr_o^T - G_o (Z_j C)[:, own] Jr_o^T - (...)^T + G_o inner G_o^T``.
-    :func:`pipeline.core.block.kernels.covariances_and_leverages` evaluates it point by point from C's blocks;
-    nothing of the size (observations x dim) is formed.
+    :func:`pipeline.core.block.precision_kernels.covariances_and_leverages` evaluates it point by point from C's
+    blocks; nothing of the size (observations x dim) is formed.
 
     Returns
     -------
@@ -287,9 +287,9 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     Csg = np.ascontiguousarray(C[:pm, pm:pm + g].reshape(m, p, g))
     Cgg = np.ascontiguousarray(C[pm:pm + g, pm:pm + g])
     h_elim = h if len(e) == topo.n_obs else np.zeros((len(e), 2, 2))
-    kernels.covariances_and_leverages(station_z(topo, red), red.Zg, red.Jp, red.Jr, red.Linv, topo.elim_station,
-                                      topo.elim_by_point, topo.elim_point_start, Cb, Csg, Cgg, p, points, leverage, cov,
-                                      h_elim)
+    precision_kernels.covariances_and_leverages(
+        station_z(topo, red), red.Zg, red.Jp, red.Jr, red.Linv, topo.elim_station, topo.elim_by_point,
+        topo.elim_point_start, Cb, Csg, Cgg, p, points, leverage, cov, h_elim)
     if h_elim is not h:
         h[e] = h_elim
     for j in topo.reduced_points:
