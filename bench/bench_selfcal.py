@@ -293,7 +293,8 @@ def _compare_at(prep: dict, inp: dict, solvers, default_threads: bool, repeats: 
                                                   mine["coef_mm"])
     r = mine["redundancy"]
     plural = "s" if threads > 1 else ""
-    print(f"ours (gauss_newton.adjust, {threads} thread{plural}): {mine['time_s']:.2f} s (runs: {_times(mine['times_s'])}; + "
+    print(f"ours (gauss_newton.adjust, {threads} thread{plural}): {mine['time_s']:.2f} s "
+          f"(runs: {_times(mine['times_s'])}; + "
           f"{mine['setup_s']:.2f} s setting up), {mine['iterations']} iterations = "
           f"{mine['time_s'] / mine['iterations']:.3f} s each, converged {mine['converged']}; own image cost "
           f"{mine['image_cost']:.6f} (sigma0 {mine['sigma0']:.5f}, redundancy {r:,}), in COLMAP's metric "
