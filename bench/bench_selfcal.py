@@ -265,12 +265,11 @@ def compare_block(folder: Path, build: Path, label: str = "", solvers=SOLVERS, d
     inp = ceres_inputs(prep)
     by_threads = {t: _compare_at(prep, inp, solvers, default_threads, repeats, t) for t in THREADS
                   if t <= numba.config.NUMBA_NUM_THREADS}
-    return by_threads[1] | {"by_threads": by_threads}
+    return by_threads[1] | {"n_points": n, "n_obs": n_obs, "by_threads": by_threads}
 
 
 def _compare_at(prep: dict, inp: dict, solvers, default_threads: bool, repeats: int, threads: int) -> dict:
     """Both adjustments on ``threads`` threads each; prints and returns the figures."""
-    n_obs, n = int(prep["active"].sum()), len(prep["used"])
     print(f"-- {threads} thread{'s' if threads > 1 else ''} each", flush=True)
     mine = ours(prep, threads=threads)
     sigma = inp["sigma"]
@@ -343,7 +342,7 @@ def _compare_at(prep: dict, inp: dict, solvers, default_threads: bool, repeats: 
           "solve()) iterations  "
           f"[target ours >= Ceres in total and per iteration at the same cost: {'met' if ok else 'MISSED'}]",
           flush=True)
-    return {"n_points": n, "n_obs": n_obs, "ours": mine, "ceres": results,
+    return {"ours": mine, "ceres": results,
             "best": best, "fit": fit, "tolerance": tol, "difference": diff, "same_cost": same,
             "ratio_total": ratio_total, "ratio_iteration": ratio_iter, "ok": ok,
             "iterations_to_final": {"ours": our_conv, "ceres": ceres_conv, "ceres_share_of_solve": ceres_conv_share}}

@@ -155,13 +155,14 @@ def towers(rows: list[dict]) -> list[dict]:
         ok = [r for r in epochs if r["status"] == "ok"]
         latest, shown = epochs[-1], (ok[-1] if ok else None)
         level = shown["level"] if shown else ""
+        years = _years(ok)  # one abscissa for the tower's four plots
         out.append({
             "name": name, "site": next((r["site"] for r in reversed(epochs) if r["site"]), ""),
             "epochs": epochs, "latest": latest, "shown": shown, "level": level,
             "level_rank": LEVELS.index(level) if level in LEVELS else len(LEVELS),
             "status": latest["status"], "due": shown["next_survey"] if shown else "",
             "deviation": abs(_float(shown["largest_deviation_mm"]) or 0.0) if shown else 0.0,
-            "plots": [trend_svg(t, ok, _years(ok)) for t in TRENDS] if ok else []})
+            "plots": [trend_svg(t, ok, years) for t in TRENDS] if ok else []})
     return out
 
 
