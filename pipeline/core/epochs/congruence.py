@@ -43,13 +43,25 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
-import scipy.stats
+import scipy.special
 
 from ..camera.geometry import similarity
 
 HELMERT = 7  # the datum defect removed: three shifts, three rotations, the scale
 MIN_DATUM_SHARE = 0.25  # the datum needs at least this share of the common targets (and three)
+
+
+# the tests' critical values from scipy.special, which scipy.stats calls for these (scipy.stats costs the compare
+# stage a second to import)
+def f_isf(alpha, dfn, dfd) -> float:
+    """The F distribution's upper ``alpha`` quantile (``scipy.stats.f.isf``)."""
+    return float(scipy.special.fdtri(dfn, dfd, 1.0 - alpha))
+
+
+def chi2_isf(alpha, dof):
+    """The chi-square distribution's upper ``alpha`` quantile (``scipy.stats.chi2.isf``); ``dof`` may be an
+    array."""
+    return scipy.special.chdtri(dof, alpha)
 
 
 @dataclass
@@ -191,7 +203,7 @@ def _global_test(p: _Pair, mask: np.ndarray, alpha: float) -> tuple[float, float
     """T of the datum ``mask`` and its critical value."""
     h = 3 * int(mask.sum()) - HELMERT
     omega, _, _ = _omega(p.d, p.W, p.G, mask, p.prior)
-    return omega / (h * p.s0sq), float(scipy.stats.f.isf(alpha, h, p.f))
+    return omega / (h * p.s0sq), f_isf(alpha, h, p.f)
 
 
 def _estimate(p: _Pair, mask: np.ndarray):
@@ -219,17 +231,17 @@ def _localisation(p: _Pair, use: np.ndarray, zones, alpha: float, alpha0: float,
     def rank(mask, groups):
         labels, without, counts = _leave_group_out_omegas(p.d, W_rank, G_rank, mask, groups, no_prior)
         omega, _, _ = _omega(p.d, W_rank, G_rank, mask, no_prior)
-        return labels, (omega - without) / scipy.stats.chi2.isf(alpha0, 3 * counts), counts
+        return labels, (omega - without) / chi2_isf(alpha0, 3 * counts), counts
 
     def zone_moved(mask, members):  # the zone's share of Omega (similarity alone) tested alone at alpha0
         share = (_omega(p.d, W_rank, G_rank, mask, no_prior)[0]
                  - _omega(p.d, W_rank, G_rank, mask & ~members, no_prior)[0])
-        return share > scipy.stats.chi2.isf(alpha0, 3 * int((mask & members).sum())) * p.s0sq
+        return share > chi2_isf(alpha0, 3 * int((mask & members).sum())) * p.s0sq
 
     def target_moved(mask, members):  # the datum is not congruent, or the target's share alone says so
         statistic, critical = _global_test(p, mask, alpha)
         share = _omega(p.d, p.W, p.G, mask, p.prior)[0] - _omega(p.d, p.W, p.G, mask & ~members, p.prior)[0]
-        return statistic > critical or share > scipy.stats.chi2.isf(alpha0, 3) * p.s0sq
+        return statistic > critical or share > chi2_isf(alpha0, 3) * p.s0sq
 
     if zones is not None:
         _localise(rank, zone_moved, use, np.asarray(zones), min_datum)
@@ -260,7 +272,7 @@ def compare(early: Epoch, late: Epoch, alpha: float = 0.001, alpha0: float = 0.0
     # a target is called moved only once the global test over all targets has found a change (a closed test: with
     # no change, a movement claim at any target has the chance alpha of that test, not alpha0 times the targets)
     everything = first > first_critical if stable is None else np.greater(*_global_test(p, np.ones(n, bool), alpha))
-    significant = (stat > scipy.stats.f.isf(alpha0, 3, p.f)) & bool(everything)
+    significant = (stat > f_isf(alpha0, 3, p.f)) & bool(everything)
     return Comparison(d=d_s, cov=cov, datum=use, statistic=stat, significant=significant,
                       global_statistic=float(statistic), global_critical=float(critical), first_statistic=float(first),
                       first_critical=float(first_critical), first_dof=3 * int(first_use.sum()) - HELMERT,
@@ -269,9 +281,9 @@ def compare(early: Epoch, late: Epoch, alpha: float = 0.001, alpha0: float = 0.0
 
 
 def noncentrality(alpha0: float, power: float, dof: int) -> float:
-    """lambda0: the non-centrality at which the chi-square test of ``dof`` at alpha0 has the power."""
-    crit = scipy.stats.chi2.isf(alpha0, dof)
-    return float(scipy.optimize.brentq(lambda lam: scipy.stats.ncx2.sf(crit, dof, lam) - power, 1e-6, 1e4))
+    """lambda0: the non-centrality at which the chi-square test of ``dof`` at alpha0 has the power (the
+    non-central chi-square's distribution function inverted in its non-centrality)."""
+    return float(scipy.special.chndtrinc(chi2_isf(alpha0, dof), dof, 1.0 - power))
 
 
 def normal_components(comparison: Comparison, normals: np.ndarray, alpha0: float, power: float):
