@@ -1,9 +1,12 @@
 """Shared helpers: small project folders written into a temporary directory, the cet-iasi sample built once
-per test session (``sample_build``, ``built``) for every module that reads its outputs, and how the suite is
-spread over the cores (:func:`pytest_collection_modifyitems`, docs/testing.md)."""
+per test run through ``make`` (``sample_build``, ``built``) for every module that reads its outputs, on whichever
+worker asks first, and how the suite is spread over the cores (:func:`pytest_collection_modifyitems`,
+docs/testing.md)."""
 
 from __future__ import annotations
 
+import fcntl
+import json
 import os
 import shutil
 import subprocess
@@ -26,15 +29,13 @@ ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISP
 STAGES = ("import", "triangulate", "calibrate", "fit", "assess", "render", "report")
 
 # The suite on every core (pytest-xdist, `--dist loadgroup`): each module is one group, run by one worker, so
-# that its module fixtures are built once; modules that share more than that name one group in their
-# ``pytestmark``: SAMPLE_GROUP (they read ``sample_build``, built once per worker) and MAKE_GROUP (they run
-# make in this repository, whose build graph reads the code's modification times, and some touch a module:
-# one at a time).  The groups go out longest first, as measured (docs/testing.md), so that no long group
-# starts last while the other worker idles.
-SAMPLE_GROUP, MAKE_GROUP = "cet-iasi-sample", "make"
-LONGEST_FIRST = (MAKE_GROUP, SAMPLE_GROUP, "test_robust", "test_compare", "test_history", "test_calibrate",
-                 "test_triangulate", "test_measure_sample", "test_measure_real", "test_measure_synthetic",
-                 "test_oracle_selfcal", "test_report_large", "test_refusals", "test_fuzz")
+# that its module fixtures are built once; the modules that read the session's sample build name one group in
+# their ``pytestmark`` (SAMPLE_GROUP), so that its readers go out together after its build.  The groups go out
+# longest first, as measured (docs/testing.md), so that no long group starts last while the other worker idles.
+SAMPLE_GROUP = "cet-iasi-sample"
+LONGEST_FIRST = (SAMPLE_GROUP, "test_fleet", "test_sample_epochs", "test_robust", "test_measure_sample", "test_compare",
+                 "test_measure_real", "test_calibrate", "test_make", "test_history", "test_triangulate",
+                 "test_measure_synthetic", "test_refusals", "test_report_large", "test_oracle_selfcal", "test_fuzz")
 
 # `make test-fast` (-m "not slow"): the tests of these modules, and every test that reads the session's sample
 # build, are marked slow: they build projects through several stages, run make, or adjust real or large blocks
@@ -84,6 +85,36 @@ def pdf_text(path):
     return " ".join(text.split())
 
 
+def make_command(*args) -> list[str]:
+    """``make`` in this repository with ``args`` (run with :func:`make_environment`)."""
+    return ["make", "--no-print-directory", "-C", str(REPO), *map(str, args)]
+
+
+def make_environment() -> dict:
+    """:data:`ENV` without the variables of a calling make (``make test``'s jobserver is not the child's)."""
+    return {k: v for k, v in ENV.items() if not k.startswith("MAKE")}
+
+
+def shared_folder(tmp_path_factory) -> Path:
+    """A folder every worker of this test run sees: the run's own temporary folder (each pytest-xdist worker has
+    a folder of its own under it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+def made_once(folder: Path, build) -> dict:
+    """``build(folder)`` once per test run, whichever worker asks first (the others wait for it, under a lock
+    file beside ``folder``); returns what the build returned (JSON), read back by every later caller."""
+    done = folder.with_name(folder.name + ".json")
+    with open(folder.with_name(folder.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.is_file():
+            shutil.rmtree(folder, ignore_errors=True)  # a build that failed in another worker
+            folder.mkdir(parents=True)
+            done.write_text(json.dumps(build(folder)))
+    return json.loads(done.read_text())
+
+
 @dataclass(frozen=True)
 class SampleBuild:
     """The cet-iasi sample through every stage: its project folder (a copy), its build folder, the PDF's text
@@ -94,16 +125,32 @@ class SampleBuild:
     seconds: dict
 
 
+def _make_sample(folder: Path) -> dict:
+    """cet-iasi copied into ``folder`` and made through every stage, one ``make <stage>`` after the other (each
+    timed: the kill test's scale); the report's processing time fixed (:data:`ENV`)."""
+    project, build = folder / "cet-iasi", folder / "build"
+    shutil.copytree(CET_IASI, project)
+    seconds = {}
+    for stage in STAGES:
+        start = time.perf_counter()
+        proc = subprocess.run(make_command(stage, f"PROJECT_DIR={project}", f"BUILD_DIR={build}"),
+                              env=make_environment(), capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        seconds[stage] = time.perf_counter() - start
+    return seconds
+
+
 @pytest.fixture(scope="session")
 def sample_build(tmp_path_factory) -> SampleBuild:
-    """The whole pipeline on a copy of cet-iasi, every stage in a child process without DISPLAY (ENV): once per
-    test session and worker (the build is deterministic), read by the report, sections, conclusions,
-    reproducibility and kill tests alike (SAMPLE_GROUP); a test that changes a file works on a copy of it."""
-    project = tmp_path_factory.mktemp("rep") / "cet-iasi"
-    shutil.copytree(CET_IASI, project)
-    build = project.parent / "build"
-    seconds = {stage: run_stage(stage, project, build) for stage in STAGES}
-    return SampleBuild(project, build, pdf_text(build / "report.pdf"), seconds)
+    """The whole pipeline on a copy of cet-iasi through ``make``, once per test run: the first worker to ask
+    builds it and the others wait for it (:func:`made_once`; the build is deterministic).  Read by the report,
+    sections, conclusions, reproducibility, kill, make and second-epoch tests alike; nothing may change it: a
+    test that changes a file works on a copy (with its times, ``shutil.copytree``, to stay up to date for
+    make)."""
+    folder = shared_folder(tmp_path_factory) / "cet-iasi-sample"
+    seconds = made_once(folder, _make_sample)
+    build = folder / "build"
+    return SampleBuild(folder / "cet-iasi", build, pdf_text(build / "report.pdf"), seconds)
 
 
 @pytest.fixture(scope="session")

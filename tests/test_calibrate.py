@@ -260,27 +260,6 @@ def test_calibrate_needs_the_triangulate_stage(tmp_path):
         read_block(BuildPaths(tmp_path).triangulate)
 
 
-@pytest.mark.parametrize("name", ["dbat-camcal", "dbat-roma"])
-def test_real_networks_run_with_their_settings(name, tmp_path):
-    """The real projects of ../shared/realdata: import, triangulate, calibrate as their project.toml asks."""
-    from conftest import SHARED
-
-    folder = SHARED / "realdata" / name
-    if not folder.is_dir():
-        pytest.skip("../shared/realdata is not beside the repository")
-    tables = imported(folder)
-    out = calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])
-    s = out["summary"]
-    cam = next(iter(s["cameras"].values()))
-    nominal = next(iter(tables["settings"].camera.values()))
-    assert s["interior"] == "per-camera"
-    assert tuple(s["distortion_terms"]) == tables["settings"].calibration.distortion
-    assert abs(cam["c"] - nominal.principal_distance) < 0.02 * nominal.principal_distance
-    assert s["observations_rejected"] < 0.08 * s["observations"]
-    # image residuals of the order of the a-priori sigma: 0.1 px (camcal), 1 px (roma)
-    assert 0.3 < s["sigma0"] < 2.0
-
-
 def test_a_priori_values_are_observations(tmp_path_factory):
     """A tight a-priori K1 (eq. 3.3) holds it near its value; a loose one leaves the estimate as it was."""
     survey = simulate.simulate(digital_spec(SEEDS[1]))

@@ -15,10 +15,6 @@ from conftest import MM_PROJECT, REPO
 from pipeline.errors import PipelineError
 from pipeline.io.epochs import epoch_chain
 from pipeline.io.settings import load_settings
-from conftest import MAKE_GROUP
-
-# with the other tests that run make in this repository, one at a time (conftest.py)
-pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
 
 
 def survey(root, name, epoch, previous=None):

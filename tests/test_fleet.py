@@ -3,7 +3,8 @@
 The fleet: three simulated towers (a small digital-camera network, 180 targets, about 20 s per survey),
 two epochs each, at depth 2 (``tower-a/1979``) and depth 1 (``tower-c-2001``); ``tower-b/1990`` has a bad
 value in its observations and ``tower-c-2010`` a malformed project.toml.  A second run over ``tower-a`` alone,
-into the same build folders, overlaps the first: each survey is built once.
+into the same build folders, overlaps the first: each survey is built once.  The fleet runs make beside the
+other tests' make runs (nothing in the suite changes a file of the repository).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import shutil
 import subprocess
 import time
 import urllib.parse
@@ -24,10 +26,7 @@ import pytest
 import browser
 import slurm
 from pipeline import dashboard, fleet, simulate
-from conftest import MAKE_GROUP, SOURCE_DATE_EPOCH
-
-# with the other tests that run make in this repository, one at a time (conftest.py)
-pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
+from conftest import SOURCE_DATE_EPOCH, STAGES
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -323,15 +322,21 @@ def test_the_dashboard_in_headless_chromium(fleet_run):
 # the same fleet as Slurm jobs: a real single-node cluster (tests/slurm.py)
 
 SLURM_LAUNCH = "srun -c 1 --mem=2G"  # two surveys at once on this 2-core machine's one node
+# the surveys the Slurm run builds again: a first epoch, and so the comparison and what follows of its later one
+SLURM_REBUILT = "tower-a/1979"
 
 
 @pytest.fixture(scope="module")
 def slurm_run(fleet_run, tmp_path_factory):
-    """The whole fleet again, into a build root of its own, each survey's make a Slurm job (FLEET_LAUNCH)."""
+    """The whole fleet again, each survey's make a Slurm job (FLEET_LAUNCH), into a copy of the local run's build
+    root (every file's time kept, so up to date for make) without :data:`SLURM_REBUILT`'s build folder: the jobs
+    build that survey anew and its later epoch's comparison after it; the others' jobs find them up to date."""
     why = slurm.unavailable()
     if why:
         pytest.skip(why)
     root = tmp_path_factory.mktemp("slurm")
+    shutil.copytree(fleet_run["build"], root / "build", symlinks=True)
+    shutil.rmtree(root / "build" / SLURM_REBUILT)
     with slurm.single_node_cluster(root / "cluster") as env:
         out, err, code = make_reports(fleet_run["surveys"], root / "build", f"FLEET_LAUNCH={SLURM_LAUNCH}",
                                       environment=env)
@@ -345,7 +350,8 @@ def slurm_run(fleet_run, tmp_path_factory):
 
 def test_slurm_jobs_give_the_local_runs_index_and_reports(fleet_run, slurm_run):
     """Each survey's make ran as a Slurm job (the controller allocated one per survey); the index and every
-    report are the local run's, byte for byte; the broken surveys failed with their messages, exit 2."""
+    report are the local run's, byte for byte, the rebuilt survey's and its later epoch's among them; the broken
+    surveys failed with their messages, exit 2."""
     assert slurm_run["jobs"] == len(ALL), slurm_run["err"]
     assert slurm_run["code"] == 2
     failed = [ln for ln in slurm_run["err"].splitlines() if ln.startswith("failed: ")]
@@ -354,11 +360,16 @@ def test_slurm_jobs_give_the_local_runs_index_and_reports(fleet_run, slurm_run):
     assert (batch / "index.csv").read_bytes() == (local / "index.csv").read_bytes()
     for project in OK:
         assert (batch / project / "report.pdf").read_bytes() == (local / project / "report.pdf").read_bytes()
-    # the later epochs after their earlier ones: each later epoch's make found the earlier one up to date
-    for later, earlier in (("tower-a/1985", "tower-a/1979"), ("tower-b/1990", "tower-b/1980")):
-        log = batch / "logs" / f"{later}.log"
-        assert log.stat().st_mtime > (batch / earlier / "report.pdf").stat().st_mtime
-        assert f"pipeline import {fleet_run['surveys'] / earlier} " not in log.read_text()
+    # the rebuilt survey from its import on, and its later epoch's comparison, after it: the later epoch's make
+    # found the earlier one up to date
+    # (assess and render read the fit, not each other: make -j2 runs them in either order)
+    assert sorted(ran_stages(batch / "logs" / f"{SLURM_REBUILT}.log")) == sorted(STAGES)  # a first epoch: no compare
+    later = batch / "logs" / "tower-a/1985.log"
+    assert sorted(ran_stages(later)) == ["assess", "compare", "render", "report"]
+    assert later.stat().st_mtime > (batch / SLURM_REBUILT / "report.pdf").stat().st_mtime
+    assert f"pipeline import {fleet_run['surveys'] / SLURM_REBUILT} " not in later.read_text()
+    for project in set(OK) - {SLURM_REBUILT, "tower-a/1985"}:
+        assert ran_stages(batch / "logs" / f"{project}.log") == [], project
 
 
 def test_a_job_slurm_refuses_is_a_failed_row_with_slurms_message(slurm_run):

@@ -21,10 +21,6 @@ from pipeline.core.shell import field as sf
 from pipeline.errors import PipelineError
 from pipeline.io.tables import StageOutputs, provenance
 from pipeline.stages import imperfections as imp
-from conftest import MAKE_GROUP
-
-# with the other tests that run make in this repository, one at a time (conftest.py)
-pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
 
 R_THROAT, C_AXIS = 25.0, 56.0
 SIGMA_MM = 3.0  # the simulated targets' deviation noise

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
 import subprocess
@@ -11,10 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import CET_IASI, MAKE_GROUP, REPO
-
-# with the other tests that run make in this repository, one at a time (conftest.py)
-pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
+from conftest import REPO
 
 
 def make(*args, check=True):
@@ -27,15 +23,11 @@ def make(*args, check=True):
 
 
 @pytest.fixture(scope="module")
-def made(tmp_path_factory):
-    """A copy of cet-iasi through ``make report``, once for the module: (project folder, build folder).  A test
-    that changes a file works on :func:`copy_of` it; one that touches a file of the repository puts its time
-    back (:func:`touched`)."""
-    root = tmp_path_factory.mktemp("made")
-    project, build = root / "survey", root / "out"
-    shutil.copytree(CET_IASI, project)
-    make("report", f"PROJECT_DIR={project}", f"BUILD_DIR={build}")
-    return project, build
+def made(sample_build):
+    """cet-iasi through ``make``, the run's sample build (conftest.py): (project folder, build folder).  No test
+    changes it: one that changes a file works on :func:`copy_of` it, and one that asks what a changed module or
+    template makes stale asks make with ``-W`` (:func:`as_if_new`), which changes no file."""
+    return sample_build.project, sample_build.build
 
 
 def copy_of(made, tmp_path):
@@ -47,17 +39,10 @@ def copy_of(made, tmp_path):
     return project, (f"PROJECT_DIR={project}", f"BUILD_DIR={build}")
 
 
-@contextlib.contextmanager
-def touched(path: Path):
-    """``path`` touched (its time now) for the block, its time put back after: the build graph of every other
-    test reads the repository's times."""
-    before = path.stat()
-    time.sleep(0.05)
-    path.touch()
-    try:
-        yield
-    finally:
-        os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+def as_if_new(path: Path) -> str:
+    """make's ``-W`` for ``path``: make takes it as just modified (what a touch would do) and touches nothing,
+    so that the other tests' make runs, beside this one, see the repository as it is."""
+    return f"--what-if={path}"
 
 
 def test_import_is_a_file_target_outside_the_repo(tmp_path):
@@ -103,9 +88,9 @@ def test_report_is_the_end_of_a_chain_of_file_targets(made, tmp_path):
     assert make("-q", "report", *args, check=False).returncode == 0  # up to date: nothing to do
     _, copied = copy_of(made, tmp_path)
     assert make("-q", "report", *copied, check=False).returncode == 0  # and so is a copy with its times
-    with touched(REPO / "templates" / "report.css"):  # the report depends on its templates, and only it
-        assert make("-q", "report", *args, check=False).returncode == 1
-        assert make("-q", "render", *args, check=False).returncode == 0
+    css = as_if_new(REPO / "templates" / "report.css")  # the report depends on its templates, and only it
+    assert make("-q", css, "report", *args, check=False).returncode == 1
+    assert make("-q", css, "render", *args, check=False).returncode == 0
 
 
 def test_bad_input_fails_with_one_line_and_no_output(tmp_path):
@@ -213,13 +198,13 @@ def test_every_module_a_stage_loads_is_its_prerequisite():
 
 
 def test_a_module_only_the_imports_name_reruns_its_stage(made):
-    """Touching core/shell/correlated.py (imported by the fit through shell_precision, in no list kept by hand) makes
-    the fit stale and leaves the calibration as it is."""
+    """A change of core/shell/correlated.py (imported by the fit through shell_precision, in no list kept by hand)
+    makes the fit stale and leaves the calibration as it is."""
     args = (f"PROJECT_DIR={made[0]}", f"BUILD_DIR={made[1]}")
     assert make("-q", "fit", *args, check=False).returncode == 0
-    with touched(REPO / "pipeline" / "core" / "shell" / "correlated.py"):
-        assert make("-q", "fit", *args, check=False).returncode == 1
-        assert make("-q", "calibrate", *args, check=False).returncode == 0  # the adjustment does not import it
+    changed = as_if_new(REPO / "pipeline" / "core" / "shell" / "correlated.py")
+    assert make("-q", changed, "fit", *args, check=False).returncode == 1
+    assert make("-q", changed, "calibrate", *args, check=False).returncode == 0  # the adjustment does not import it
 
 
 def test_each_stage_reads_only_the_settings_it_declares(tmp_path):

@@ -172,7 +172,23 @@ def real(tmp_path_factory):
         tri = {mode: triangulate.run(tables, s) for mode, s in (("off", off), ("default", settings))}
         out[name] = {mode: calibrate.run(tables, tri["default" if mode == "default" else "off"], s)["summary"]
                      for mode, s in (("off", off), ("measured", measured), ("default", settings))}
+        out[name]["settings"] = settings
     return out
+
+
+@pytest.mark.parametrize("name", ["dbat-camcal", "dbat-roma"])
+def test_real_networks_run_with_their_settings(real, name):
+    """The real projects of ../shared/realdata: import, triangulate, calibrate as their project.toml asks (the
+    fixture's default run)."""
+    s, settings = real[name]["default"], real[name]["settings"]
+    cam = next(iter(s["cameras"].values()))
+    nominal = next(iter(settings.camera.values()))
+    assert s["interior"] == "per-camera"
+    assert tuple(s["distortion_terms"]) == settings.calibration.distortion
+    assert abs(cam["c"] - nominal.principal_distance) < 0.02 * nominal.principal_distance
+    assert s["observations_rejected"] < 0.08 * s["observations"]
+    # image residuals of the order of the a-priori sigma: 0.1 px (camcal), 1 px (roma)
+    assert 0.3 < s["sigma0"] < 2.0
 
 
 @pytest.mark.parametrize("name,published", [("dbat-camcal", 1.68901), ("dbat-roma", 0.58277)])

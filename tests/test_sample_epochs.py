@@ -1,6 +1,6 @@
 """The second sample epoch, cet-iasi-1985 (simulated, `previous = "../cet-iasi"`), through `make report`:
-the earlier epoch is built beside it, the comparison recovers the simulated change and the PDF states
-the global test and the verdict."""
+the earlier epoch is brought up to date beside it, the comparison recovers the simulated change and the PDF
+states the global test and the verdict."""
 
 from __future__ import annotations
 
@@ -13,31 +13,43 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import MAKE_GROUP, REPO, pdf_text
-
-# with the other tests that run make in this repository, one at a time (conftest.py)
-pytestmark = pytest.mark.xdist_group(MAKE_GROUP)
+from conftest import REPO, pdf_text
 
 SAMPLES = REPO / "sample_projects"
 
 
+# what the earlier epoch's build lacks when the later one's make starts: its fit, which the comparison reads
+EARLIER_MISSING = "fit"
+
+
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
+def built(tmp_path_factory, sample_build):
+    """cet-iasi-1985 through ``make report``, its earlier epoch beside it: the run's sample build of cet-iasi
+    copied with its times (up to date for make) but for its fit, which the later epoch's make must make again
+    there before the comparison."""
     root = tmp_path_factory.mktemp("epochs")
-    for name in ("cet-iasi", "cet-iasi-1985"):
-        shutil.copytree(SAMPLES / name, root / "surveys" / name)
+    shutil.copytree(sample_build.project, root / "surveys" / "cet-iasi")
+    shutil.copytree(SAMPLES / "cet-iasi-1985", root / "surveys" / "cet-iasi-1985")
+    shutil.copytree(sample_build.build, root / "build" / "cet-iasi")
+    shutil.rmtree(root / "build" / "cet-iasi" / EARLIER_MISSING)
     build = root / "build" / "cet-iasi-1985"
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MAKEFLAGS")}
     proc = subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "report",
                            f"PROJECT_DIR={root / 'surveys' / 'cet-iasi-1985'}", f"BUILD_DIR={build}"],
                           env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    (root / "make.log").write_text(proc.stdout)
     return root, build
 
 
 def test_the_earlier_epoch_is_built_beside_it(built):
+    """The earlier epoch's make ran there what its copy lacked (the fit) and nothing else."""
     root, build = built
-    assert (root / "build" / "cet-iasi" / "fit" / "deviations.parquet").is_file()
+    earlier = f" {root / 'surveys' / 'cet-iasi'} --build {root / 'build' / 'cet-iasi'}"
+    ran = [ln.split(" -m pipeline ")[1].split()[0] for ln in (root / "make.log").read_text().splitlines()
+           if " -m pipeline " in ln and earlier in ln]
+    assert ran == [EARLIER_MISSING]
+    assert (root / "build" / "cet-iasi" / EARLIER_MISSING / "deviations.parquet").is_file()
     assert (build / "compare" / "displacements.parquet").is_file() and (build / "report.pdf").is_file()
 
 
