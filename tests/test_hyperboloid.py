@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.core.shell import hyperboloid as hb
+from pipeline.core.shell import fit_kernels, hyperboloid as hb
 from pipeline import simulate
 
 SIGMA = 0.005  # m, per coordinate
@@ -30,6 +30,20 @@ def iso(n, sigma=SIGMA):
 
 
 TRUE = np.array([12.0, -7.0, 78.0, 25.0, 56.04, 0.01, -0.02])
+
+
+def numpy_condition(X, p):
+    """Eq. 4.6 and its derivatives (eq. 4.9) written with numpy: the reference of the compiled kernels."""
+    X0, r, c = p[0:3], p[3], p[4]
+    S = X - X0
+    n, dn_da, dn_do = hb.axis_derivatives(p)
+    z = S @ n
+    k = 1.0 + r * r / (c * c)
+    e = np.einsum("ij,ij->i", S, S) - r * r - k * z * z
+    B = 2.0 * S - 2.0 * k * z[:, None] * n
+    A = np.column_stack([-B, -2.0 * r - 2.0 * r / (c * c) * z * z, 2.0 * r * r / c ** 3 * z * z,
+                         -2.0 * k * z * (S @ dn_da), -2.0 * k * z * (S @ dn_do)])
+    return e, B, A
 
 
 def test_condition_derivatives_match_central_differences():
@@ -217,16 +231,21 @@ def test_convergence_is_reported():
 
 
 def test_compiled_sums_and_corrections_equal_the_numpy_condition():
-    """The kernels' normal sums (eq. 4.13), correction step (eq. 4.10, 4.12) and converged corrections
-    against the same formulas written with :func:`condition` (the numpy reference), at a linearisation
-    away from the solution and with correlated covariances."""
+    """The kernels' rotation of the covariances, condition (eq. 4.6, 4.9), normal sums (eq. 4.13), correction step (eq. 4.10, 4.12) and
+    converged corrections against the same formulas written with numpy (:func:`numpy_condition`), at a
+    linearisation away from the solution and with correlated covariances."""
     rng = np.random.default_rng(10)
     X = surface_points(TRUE, 300, seed=10) + rng.normal(0, SIGMA, (300, 3))
     L = rng.normal(0, 0.3, (300, 3, 3)) * SIGMA + np.eye(3) * SIGMA
     cov = np.matmul(L, L.transpose(0, 2, 1))
     p = hb.fit(X, cov).params + np.array([0.01, -0.02, 0.03, 0.01, -0.05, 1e-4, -2e-4])
     Xbar = X + rng.normal(0, SIGMA, X.shape)
-    e, B, A = hb.condition(Xbar, p)
+    R = hb._frame(hb.axis_direction(0.3, -0.2))
+    np.testing.assert_allclose(fit_kernels.rotated_covariances(R, cov), np.matmul(np.matmul(R, cov), R.T),
+                               rtol=0, atol=1e-15 * np.abs(cov).max())
+    e, B, A = numpy_condition(Xbar, p)
+    for compiled, reference in zip(hb.condition(Xbar, p), (e, B, A)):
+        np.testing.assert_allclose(compiled, reference, rtol=1e-12, atol=1e-12 * np.abs(reference).max())
     w = e + np.einsum("ij,ij->i", B, X - Xbar)
     SB = np.einsum("nij,nj->ni", cov, B)
     G = np.einsum("ij,ij->i", B, SB)

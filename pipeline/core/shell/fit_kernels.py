@@ -4,7 +4,8 @@ eq. 4.6-4.13): the normal sums, the correction step and the corrections for fixe
 Written with scalars throughout: the first version kept each point's row of A in a small array, whose stores
 the compiler had to assume might alias the parameters, so it re-read them and repeated three divisions per
 point (0.10 s per sum over 1,000,000 points; with the constants hoisted as scalars, 0.03 s).
-``tests/test_hyperboloid.py`` holds them to the same formulas written with :func:`hyperboloid.condition`.
+``tests/test_hyperboloid.py`` holds them to the same formulas written with numpy, and the derivatives to central
+differences of the condition.
 """
 
 from __future__ import annotations
@@ -56,6 +57,40 @@ def _gauss_helmert_row(X, Xbar, cov, i, K):
     a5 = -2.0 * k * z * (s0 * K[10] + s1 * K[11] + s2 * K[12])
     a6 = -2.0 * k * z * (s0 * K[13] + s1 * K[14] + s2 * K[15])
     return w, G, sb0, sb1, sb2, -b0, -b1, -b2, a3, a4, a5, a6
+
+
+@numba.njit(**JIT)
+def rotated_covariances(R, cov):
+    """``R cov_i R'`` for every (3, 3) block of ``cov`` (m, 3, 3): the covariances in the fit's internal frame
+    (numpy's batched ``matmul`` of (m, 3, 3) by (3, 3) took 0.5 s at 1,000,000 points, this 0.03 s)."""
+    out = np.empty_like(cov)
+    for i in range(cov.shape[0]):
+        for a in range(3):
+            t0 = R[a, 0] * cov[i, 0, 0] + R[a, 1] * cov[i, 1, 0] + R[a, 2] * cov[i, 2, 0]
+            t1 = R[a, 0] * cov[i, 0, 1] + R[a, 1] * cov[i, 1, 1] + R[a, 2] * cov[i, 2, 1]
+            t2 = R[a, 0] * cov[i, 0, 2] + R[a, 1] * cov[i, 1, 2] + R[a, 2] * cov[i, 2, 2]
+            for b in range(3):
+                out[i, a, b] = t0 * R[b, 0] + t1 * R[b, 1] + t2 * R[b, 2]
+    return out
+
+
+@numba.njit(**JIT)
+def condition_rows(X, p, n, dn_da, dn_do):
+    """Eq. 4.6 and its derivatives (eq. 4.9) at every point: e (m,), B = de/dX (m, 3) and
+    A = de/d(X0, Y0, Z0, r, c, alpha, omega) (m, 7) (:func:`pipeline.core.shell.hyperboloid.condition`)."""
+    K = _shape_constants(p, n, dn_da, dn_do)
+    m = X.shape[0]
+    e, B, A = np.empty(m), np.empty((m, 3)), np.empty((m, 7))
+    r, k = K[3], K[4]
+    for i in range(m):
+        e[i], b0, b1, b2, z, s0, s1, s2 = _surface(X[i, 0], X[i, 1], X[i, 2], K)
+        B[i, 0], B[i, 1], B[i, 2] = b0, b1, b2
+        A[i, 0], A[i, 1], A[i, 2] = -b0, -b1, -b2
+        A[i, 3] = -2.0 * r - K[5] * z * z
+        A[i, 4] = K[6] * z * z
+        A[i, 5] = -2.0 * k * z * (s0 * K[10] + s1 * K[11] + s2 * K[12])
+        A[i, 6] = -2.0 * k * z * (s0 * K[13] + s1 * K[14] + s2 * K[15])
+    return e, B, A
 
 
 @numba.njit(**JIT)

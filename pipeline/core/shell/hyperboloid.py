@@ -75,7 +75,12 @@ def rotation_T(alpha: float, omega: float) -> np.ndarray:
 
 
 def condition(X: np.ndarray, p: np.ndarray):
-    """Eq. 4.6 and its derivatives (eq. 4.9).
+    """Eq. 4.6 and its derivatives (eq. 4.9), point by point (compiled:
+    :func:`pipeline.core.shell.fit_kernels.condition_rows`).
+
+    With S = X - X0, z = S . n (the axis n of eq. 4.5) and k = 1 + r^2 / c^2:
+    ``e = S . S - r^2 - k z^2``, ``B = 2 S - 2 k z n``, ``A = (-B, -2r - 2r z^2 / c^2, 2 r^2 z^2 / c^3,
+    -2 k z S . dn/dalpha, -2 k z S . dn/domega)``.
 
     Parameters
     ----------
@@ -88,20 +93,7 @@ def condition(X: np.ndarray, p: np.ndarray):
     B : (n, 3) ndarray, m, de/dX
     A : (n, 7) ndarray, de/d(X0, Y0, Z0, r, c, alpha, omega) (m; m^2/rad for the angles)
     """
-    X0, r, c = p[0:3], p[3], p[4]
-    S = X - X0
-    n, dn_da, dn_do = axis_derivatives(p)
-    z = S @ n
-    k = 1.0 + r * r / (c * c)
-    e = np.einsum("ij,ij->i", S, S) - r * r - k * z * z
-    B = 2.0 * S - 2.0 * k * z[:, None] * n
-    A = np.empty((len(X), 7))
-    A[:, 0:3] = -B
-    A[:, 3] = -2.0 * r - 2.0 * r / (c * c) * z * z
-    A[:, 4] = 2.0 * r * r / c ** 3 * z * z
-    A[:, 5] = -2.0 * k * z * (S @ dn_da)
-    A[:, 6] = -2.0 * k * z * (S @ dn_do)
-    return e, B, A
+    return fit_kernels.condition_rows(np.ascontiguousarray(X, float), np.asarray(p, float), *axis_derivatives(p))
 
 
 def algebraic_start(X: np.ndarray):
@@ -299,7 +291,7 @@ def fit(X: np.ndarray, cov: np.ndarray, up: np.ndarray | None = None, max_iterat
     R = _frame(axis)
     origin = centre
     Xi = (X - origin) @ R.T
-    covi = np.matmul(np.matmul(R, cov), R.T)
+    covi = fit_kernels.rotated_covariances(R, np.ascontiguousarray(cov))
     p, N, v_i, ss, convergence = gauss_helmert(Xi, covi, np.array([0.0, 0.0, 0.0, r, c, 0.0, 0.0]),
                                                max_iterations)
     redundancy = len(X) - 7
