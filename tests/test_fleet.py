@@ -360,9 +360,8 @@ def test_slurm_jobs_give_the_local_runs_index_and_reports(fleet_run, slurm_run):
     assert (batch / "index.csv").read_bytes() == (local / "index.csv").read_bytes()
     for project in OK:
         assert (batch / project / "report.pdf").read_bytes() == (local / project / "report.pdf").read_bytes()
-    # the rebuilt survey from its import on, and its later epoch's comparison, after it: the later epoch's make
-    # found the earlier one up to date
-    # (assess and render read the fit, not each other: make -j2 runs them in either order)
+    # the rebuilt survey from its import on, and its later epoch's comparison after it (the later epoch's make
+    # found the earlier one up to date); assess and render read the fit, not each other: in either order
     assert sorted(ran_stages(batch / "logs" / f"{SLURM_REBUILT}.log")) == sorted(STAGES)  # a first epoch: no compare
     later = batch / "logs" / "tower-a/1985.log"
     assert sorted(ran_stages(later)) == ["assess", "compare", "render", "report"]

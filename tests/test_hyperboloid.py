@@ -231,9 +231,9 @@ def test_convergence_is_reported():
 
 
 def test_compiled_sums_and_corrections_equal_the_numpy_condition():
-    """The kernels' rotation of the covariances, condition (eq. 4.6, 4.9), normal sums (eq. 4.13), correction step (eq. 4.10, 4.12) and
-    converged corrections against the same formulas written with numpy (:func:`numpy_condition`), at a
-    linearisation away from the solution and with correlated covariances."""
+    """The kernels' rotation of the covariances, condition (eq. 4.6, 4.9), normal sums (eq. 4.13), correction
+    step (eq. 4.10, 4.12) and converged corrections against the same formulas written with numpy
+    (:func:`numpy_condition`), at a linearisation away from the solution and with correlated covariances."""
     rng = np.random.default_rng(10)
     X = surface_points(TRUE, 300, seed=10) + rng.normal(0, SIGMA, (300, 3))
     L = rng.normal(0, 0.3, (300, 3, 3)) * SIGMA + np.eye(3) * SIGMA

@@ -18,7 +18,7 @@ from .plotting import WIDTH, chart, plotter, save, tolerance_scale
 def significance_level(summary: dict) -> float:
     """|displacement| / sigma along the normal above which a target is drawn as significant on the map: the
     one-dimensional counterpart of the per-target test (two-sided at alpha0)."""
-    return float(-scipy.special.ndtri(summary["alpha0"] / 2))  # the normal's upper quantile (scipy.stats': 1 s to import)
+    return float(-scipy.special.ndtri(summary["alpha0"] / 2))  # the normal's upper quantile (no scipy.stats: 1 s)
 
 
 def displacement_grids(disp: pd.DataFrame):
@@ -95,7 +95,8 @@ def normalised_histogram(path, disp: pd.DataFrame):
     c_other, _ = np.histogram(z[~datum], edges)
     ch.bar(mid, [c_datum, c_other], color=["steelblue", "darkorange"], label=["datum (stable)", "outside the datum"])
     t = np.linspace(-lim, lim, 300)
-    ch.line(t, datum.sum() * width * np.exp(-0.5 * t ** 2) / np.sqrt(2 * np.pi), color="black", width=2, label="N(0, 1)")
+    normal_pdf = np.exp(-0.5 * t ** 2) / np.sqrt(2 * np.pi)
+    ch.line(t, datum.sum() * width * normal_pdf, color="black", width=2, label="N(0, 1)")
     img = save(p, path)
     return img, {"ratio": [float(np.nanmin(z)), float(np.nanmax(z))],
                  "datum_rms": float(np.sqrt(np.mean(z[datum] ** 2)))}
