@@ -18,7 +18,7 @@ from .plotting import WIDTH, chart, plotter, save, tolerance_scale
 def significance_level(summary: dict) -> float:
     """|displacement| / sigma along the normal above which a target is drawn as significant on the map: the
     one-dimensional counterpart of the per-target test (two-sided at alpha0)."""
-    return float(-scipy.special.ndtri(summary["alpha0"] / 2))  # the normal's upper quantile (no scipy.stats: 1 s)
+    return float(-scipy.special.ndtri(summary["alpha0"] / 2))  # the normal's upper quantile (no scipy.stats: 0.4 s)
 
 
 def displacement_grids(disp: pd.DataFrame):

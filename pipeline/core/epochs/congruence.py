@@ -51,8 +51,8 @@ HELMERT = 7  # the datum defect removed: three shifts, three rotations, the scal
 MIN_DATUM_SHARE = 0.25  # the datum needs at least this share of the common targets (and three)
 
 
-# the tests' critical values from scipy.special, which scipy.stats calls for these (scipy.stats costs the compare
-# stage a second to import)
+# the tests' critical values from scipy.special, which scipy.stats calls for these (importing scipy.stats costs
+# every compare process some 0.4 s)
 def f_isf(alpha, dfn, dfd) -> float:
     """The F distribution's upper ``alpha`` quantile (``scipy.stats.f.isf``)."""
     return float(scipy.special.fdtri(dfn, dfd, 1.0 - alpha))
