@@ -30,6 +30,7 @@ from pipeline.core.block.datum import choose_minimal_datum
 from pipeline.core.block.gauss_newton import Options, adjust
 from pipeline.core.block.initial import approximate
 from pipeline.io.blocks import load_block
+from pipeline.io.settings import load_settings
 from pipeline.stages import import_ as import_survey
 
 from .bench_calibrate import run_child
@@ -112,6 +113,7 @@ def run() -> bool:
         wall, peak = whole_stage(folder, Path(tmp) / "build")
         clean_summary = json.loads((Path(tmp) / "build" / "triangulate" / "summary.json").read_text())
         tables = import_survey.run(folder)
+        adjustment = load_settings(folder / "project.toml", ("adjustment",)).adjustment  # the import reads none
     n_obs = len(tables["observations"])
     print(f"network: {tables['summary']['stations']} stations, {tables['summary']['points']:,} points, "
           f"{n_obs:,} observations")
@@ -123,7 +125,7 @@ def run() -> bool:
     ok_all &= misfit_case(wall, clean_summary)
 
     with threadpoolctl.threadpool_limits(1):
-        block, _ = load_block(tables, tables["settings"].adjustment)
+        block, _ = load_block(tables, adjustment)
         a_mm, X_m, _ = approximate(block)
         ours, sol, active, used = single_adjustment(block, a_mm, X_m)
     our_cost = 0.5 * float(np.sum(sol.terms.r ** 2))
