@@ -62,7 +62,7 @@ def _gauss_helmert_row(X, Xbar, cov, i, K):
 @numba.njit(**JIT)
 def rotated_covariances(R, cov):
     """``R cov_i R'`` for every (3, 3) block of ``cov`` (m, 3, 3): the covariances in the fit's internal frame
-    (numpy's batched ``matmul`` of (m, 3, 3) by (3, 3) took 0.5 s at 1,000,000 points, this 0.03 s)."""
+    (numpy's batched ``matmul`` of (m, 3, 3) by (3, 3) took 0.52 s at 1,000,000 points, this 0.07 s)."""
     out = np.empty_like(cov)
     for i in range(cov.shape[0]):
         for a in range(3):
