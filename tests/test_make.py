@@ -10,13 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO
+from conftest import REPO, make_command, make_environment
 
 
 def make(*args, check=True):
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
-    proc = subprocess.run(["make", "--no-print-directory", "-C", str(REPO), *args], capture_output=True,
-                          text=True, env=env)
+    proc = subprocess.run(make_command(*args), capture_output=True, text=True, env=make_environment())
     if check:
         assert proc.returncode == 0, proc.stderr
     return proc

@@ -5,7 +5,6 @@ states the global test and the verdict."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 
@@ -13,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import REPO, pdf_text
+from conftest import REPO, make_command, make_environment, pdf_text
 
 SAMPLES = REPO / "sample_projects"
 
@@ -33,13 +32,16 @@ def built(tmp_path_factory, sample_build):
     shutil.copytree(sample_build.build, root / "build" / "cet-iasi")
     shutil.rmtree(root / "build" / "cet-iasi" / EARLIER_MISSING)
     build = root / "build" / "cet-iasi-1985"
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MAKEFLAGS")}
-    proc = subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "report",
-                           f"PROJECT_DIR={root / 'surveys' / 'cet-iasi-1985'}", f"BUILD_DIR={build}"],
-                          env=env, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    (root / "make.log").write_text(proc.stdout)
+    (root / "make.log").write_text(make_later_report(root, build))
     return root, build
+
+
+def make_later_report(root, build) -> str:
+    """``make report`` of the later epoch (its earlier epoch's make runs first, beside it); make's output."""
+    proc = subprocess.run(make_command("report", f"PROJECT_DIR={root / 'surveys' / 'cet-iasi-1985'}",
+                                       f"BUILD_DIR={build}"), env=make_environment(), capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
 
 
 def test_the_earlier_epoch_is_built_beside_it(built):
@@ -183,13 +185,8 @@ def test_every_page_of_the_second_epoch_is_a_third_full(built):
 def _ran(root, build, stages):
     """``make report`` of the later epoch again: the stages of the later epoch that ran (its earlier epoch's make
     runs first, as a step that always runs, and here finds its own build up to date)."""
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MAKEFLAGS")}
-    proc = subprocess.run(["make", "-C", str(REPO), "--no-print-directory", "report",
-                           f"PROJECT_DIR={root / 'surveys' / 'cet-iasi-1985'}", f"BUILD_DIR={build}"],
-                          env=env, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return {s for s in stages if f" -m pipeline {s} " in proc.stdout and
-            f" -m pipeline {s} {root / 'surveys' / 'cet-iasi'} " not in proc.stdout}
+    out, earlier = make_later_report(root, build), root / "surveys" / "cet-iasi"
+    return {s for s in stages if f" -m pipeline {s} " in out and f" -m pipeline {s} {earlier} " not in out}
 
 
 def test_the_earlier_epochs_date_and_the_monitoring_table_are_prerequisites(built):

@@ -28,7 +28,6 @@ range summed apart and the sums added in range order, so the results are the sam
 (``tests/test_kernels.py``, ``tests/test_normals.py``).
 """
 
-
 from __future__ import annotations
 
 import numba

@@ -17,7 +17,7 @@ from .kernels import g_entries, observation_z
 @numba.njit(**JIT)
 def station_z(Jp, Jr, Linv, point_of, p):
     """``Zs_o = L_j^-1 Jp_o^T Jr_o[:, :p]`` (n, 3, p) of every observation (the station columns of
-    ``Z_o``, as :func:`reduce_points` forms them point by point)."""
+    ``Z_o``, as :func:`pipeline.core.block.kernels.reduce_points` forms them point by point)."""
     n = Jp.shape[0]
     Zs = np.empty((n, 3, p))
     for o in range(n):
