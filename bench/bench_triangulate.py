@@ -3,7 +3,7 @@
 * the whole stage (initial values, adjustment, blunder rounds, covariances) as the pipeline runs
   it, in a fresh process: wall time and peak memory (targets: under 20 s, under 2 GB);
 * the adjustment itself against Ceres (through pycolmap, bench-only) on the same observations and
-  starting values (target: no slower);
+  starting values (targets: no slower in total and per iteration);
 * the adjustment against scipy.optimize.least_squares with a sparse analytic Jacobian on the same
   DLT model and data (target: at least 15 times faster).
 """
@@ -148,12 +148,14 @@ def run() -> bool:
         from . import baselines
         cer = baselines.ceres_bundle(xy, sigma, si, pi, inner[:, 0], inner[:, 1], inner[:, 2], C0, T0, X0)
         ratio = cer["time_s"] / ours
-        ok = ratio >= 1.0
+        ours_per, theirs_per = ours / len(sol.iterations), cer["time_s"] / cer["iterations"]
+        ok = ratio >= 1.0 and theirs_per >= ours_per
         ok_all &= ok
         print(f"Ceres {cer['ceres_version']} via pycolmap {cer['pycolmap_version']} ({cer['linear_solver']}, "
               f"{cer['num_threads']} thread): {cer['time_s']:6.2f} s, {cer['iterations']} iterations, final image "
               f"cost {cer['final_cost']:.6f} (relative to ours {cer['final_cost'] / our_cost - 1:+.1e})  "
-              f"-> ours is {ratio:.2f}x Ceres' speed [target >= 1: {'met' if ok else 'MISSED'}]")
+              f"-> ours is {ratio:.2f}x Ceres' speed in total, {theirs_per / ours_per:.2f}x per iteration "
+              f"({ours_per:.3f} s against {theirs_per:.3f} s) [targets >= 1: {'met' if ok else 'MISSED'}]")
     except ImportError:
         print("Ceres: pycolmap not installed (pip install -r requirements-bench.txt); comparison skipped")
     if os.environ.get("BENCH_SKIP_SCIPY"):

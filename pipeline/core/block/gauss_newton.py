@@ -42,8 +42,12 @@ CONVERGENCE_CRITERION = ("largest point correction below 1e-8 of the object's RM
                          "weighted sum of squares steady to 1e-10")
 
 
-# a factorisation formed a full step shorter than this (normalised units) from the solution serves its precision
-PRECISION_REUSE_STEP = 1e-6
+# A factorisation formed a full step shorter than this (normalised units) from the solution serves its precision:
+# the Jacobians differ by the step's relative size.  Measured on the triangulate benchmark's block (a last step of
+# 4.5e-5): point sigmas within 4.3e-5 of those of a new factorisation, leverages 8.3e-5, the reduced covariance's
+# diagonal 1.1e-4, against 9.4e-4, the relative standard deviation of sigma0 itself at that redundancy (571,026);
+# so every adjustment that stops on a step below sqrt(tol) (the quadratic stop) saves one reduction
+PRECISION_REUSE_STEP = 1e-4
 
 
 @dataclass(frozen=True)
@@ -187,7 +191,7 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
     if not (max_dx < PRECISION_REUSE_STEP and step == 1.0):
         red = normals.reduce_and_solve(topo, t)  # factorisation at the solution, for the precision
     # (else the last factorisation was formed a negligible step away: its precision is the solution's to
-    # the step's relative size, 1e-6 at most)
+    # the step's relative size, PRECISION_REUSE_STEP at most)
     redundancy = model.redundancy(topo, datum)
     sigma0 = float(np.sqrt(ss / redundancy)) if redundancy > 0 else float("nan")
     convergence = Convergence(converged=converged, iterations=len(iterations), max_iterations=options.max_iterations,
