@@ -15,6 +15,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.sparse as sp
 
 from conftest import FILM_PROJECT, design_toml
 from pipeline import simulate
@@ -51,8 +52,13 @@ def true_centre_values(depth_m, width_m):
 
 
 def independent_variance(sigma_point):
-    """The variance of weighted sums of the deviations of independent targets: ``sum_j W_rj^2 sigma_j^2``."""
-    return lambda W: W.power(2) @ (np.asarray(sigma_point, float) ** 2)
+    """The variance of weighted sums of the deviations of independent targets, the rows given as targets and
+    weights (a target twice in a row with its weights added): ``sum_j W_rj^2 sigma_j^2``."""
+    def variance_of(idx, w):
+        rows = np.repeat(np.arange(len(idx)), idx.shape[1])
+        W = sp.csr_matrix((w.ravel(), (rows, idx.ravel())), shape=(len(idx), len(sigma_point)))  # duplicates summed
+        return W.power(2) @ (np.asarray(sigma_point, float) ** 2)
+    return variance_of
 
 
 def local_of(az, z, d, sigma, usable=None):
@@ -366,3 +372,49 @@ def test_a_feature_no_wider_than_the_gauge_is_gauged_once():
     lengths = sl.gauge_lengths(7.48, 30.0)
     assert len(lengths) == sl.FEATURE_GAUGE_STEPS and lengths[0] == pytest.approx(7.48)
     assert lengths[-1] == pytest.approx(30.0)
+
+
+def sorted_search_brackets(key, u, period, ends):
+    """The reference of ``sl._brackets``: every line sorted in one array keyed by line and position (a closed line
+    laid three times, at -period, 0 and +period), each end found by a binary search over all of it."""
+    n = len(u)
+    if period is None:
+        ke, ue, ie = key, u, np.arange(n)
+    else:
+        ke, ue, ie = np.tile(key, 3), np.concatenate([u - period, u, u + period]), np.tile(np.arange(n), 3)
+    lo = float(ue.min()) - float(np.abs(ends - u[:, None]).max())
+    span = float(ue.max() - lo) + 2.0 * float(np.abs(ends - u[:, None]).max()) + 1.0
+    order = np.lexsort((ue, ke))
+    cs, ks, us, is_ = ke[order] * span + (ue[order] - lo), ke[order], ue[order], ie[order]
+    out = [np.empty((n, 2), np.int64), np.empty((n, 2), np.int64), np.empty((n, 2)), np.empty((n, 2))]
+    for side in range(2):
+        pos = np.searchsorted(cs, key * span + (ends[:, side] - lo), side="right")
+        below, above = np.clip(pos - 1, 0, len(cs) - 1), np.clip(pos, 0, len(cs) - 1)
+        ok_b, ok_a = (pos >= 1) & (ks[below] == key), (pos < len(cs)) & (ks[above] == key)
+        out[0][:, side], out[1][:, side] = np.where(ok_b, is_[below], -1), np.where(ok_a, is_[above], -1)
+        out[2][:, side], out[3][:, side] = np.where(ok_b, us[below], np.nan), np.where(ok_a, us[above], np.nan)
+    return out
+
+
+@pytest.mark.parametrize("period", [None, 360.0])
+def test_the_compiled_brackets_are_those_of_a_sorted_search(period):
+    """The gauge ends' brackets (``line_kernels.line_brackets``, by line) are those a binary search over every line
+    sorted in one array finds: ties in the coordinate (by index), lines of one target, ends beyond a line's first
+    and last targets and, on a ring, brackets across 0/360 degrees and a target at 360 itself."""
+    rng = np.random.default_rng(11)
+    n = 3000
+    key = rng.integers(0, 40, n)
+    key[:3] = 40 + np.arange(3)  # lines of a single target
+    u = rng.uniform(0.0, 360.0, n)
+    u[::7] = np.round(u[::7] / 10.0) * 10.0  # ties
+    u[5] = 360.0 if period else u[5]
+    half = rng.uniform(0.1, 200.0, n)
+    ends = np.column_stack([u - half, u + half])
+    got = sl._brackets(key, u, period, ends)
+    want = sorted_search_brackets(key, u, period, ends)
+    for name, g, w in zip(("below", "above", "u_below", "u_above"), got, want):
+        np.testing.assert_array_equal(g, w, err_msg=name)
+    if period is None:
+        assert (got[0] == -1).any() and (got[1] == -1).any()  # ends beyond an open line's first and last targets
+    else:
+        assert (got[2] < 0).any() and (got[3] > 360.0).any()  # brackets across the ring's start

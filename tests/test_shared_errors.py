@@ -176,4 +176,11 @@ def test_the_propagation_is_the_dense_one():
     np.testing.assert_allclose(propagation.covariance(W), dense, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(propagation.variances(W), np.diag(dense), rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(propagation.variances(), np.diag(L @ Sigma @ L.T), rtol=1e-10)
+    # rows as targets and weights (a gauge's five), a target twice in a row (the centre at a gauge end)
+    idx, w = rng.integers(0, n, (6, 5)), rng.normal(size=(6, 5))
+    idx[:, 3] = idx[:, 0]
+    W_rows = np.zeros((6, n))
+    np.add.at(W_rows, (np.repeat(np.arange(6), 5), idx.ravel()), w.ravel())
+    np.testing.assert_allclose(propagation.row_variances(idx, w), np.diag(W_rows @ L @ Sigma @ L.T @ W_rows.T),
+                               rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(co.quadratic(field.b, own, B), np.einsum("ni,nij,nj->n", field.b, own, B))

@@ -296,7 +296,7 @@ def _feature_gauges(loc: shell_local.LocalImperfections, robust: shell_fit.Robus
     gauged = shell_local.features_gauged(az, robust.z, robust.d, ~robust.excluded, params[3], params[4], centres,
                                          [np.flatnonzero(zone == record["zone"]) for record in zones],
                                          block["gauge_meridian_m"], block["gauge_ring_m"], loc.meridian_key,
-                                         loc.ring_key, ref.propagation.variances)
+                                         loc.ring_key, ref.propagation.row_variances)
     out = []
     for record, g in zip(zones, gauged):
         listed = lambda a, scale=1e3: [None if not np.isfinite(v) else float(v * scale) for v in a]  # noqa: E731
@@ -325,7 +325,7 @@ def _local(points: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_referen
     block = _local_gauges(settings, params, robust.z)
     loc = shell_local.local_imperfections(az, robust.z, robust.d, ~robust.excluded, params[3], params[4],
                                           block["gauge_meridian_m"], block["gauge_ring_m"],
-                                          ref.propagation.variances)
+                                          ref.propagation.row_variances)
     confidence = settings.tolerance.confidence
     names = points["point"].to_numpy()
     columns = {"point": names, "azimuth_deg": az, "height_m": robust.z}

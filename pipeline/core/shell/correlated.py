@@ -176,6 +176,16 @@ class Propagation:
         var = var + np.einsum("nq,nq->n", Wa @ self.gain.own_cov, Wa) + np.einsum("nk,nk,k->n", G, G, self.signs)
         return np.clip(var, 0.0, None)
 
+    def row_variances(self, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(k,) variances of the rows ``sum_e w[r, e] dy[idx[r, e]]`` (k, e): :meth:`variances` of the sparse W of
+        those rows, a target twice in a row with its weights added (a compiled pass,
+        :func:`pipeline.core.shell.fit_kernels.row_variances`)."""
+        c = np.ascontiguousarray
+        return fit_kernels.row_variances(c(idx, dtype=np.int64), c(w, dtype=float), c(self.bob, dtype=float),
+                                         c(self.field.a, dtype=float), c(self.P, dtype=float), c(self.bU, dtype=float),
+                                         c(self.gain.own_cov, dtype=float), c(self.gain.KU, dtype=float),
+                                         c(self.signs, dtype=float))
+
     def covariance(self, W) -> np.ndarray:
         """(k, k) covariance of ``W dy`` for a few rows (a zone's targets, a ring's Fourier terms)."""
         W = scipy.sparse.csr_matrix(W)

@@ -1,5 +1,7 @@
 """Compiled (numba) kernels of the hyperboloid's Gauss-Helmert adjustment (:mod:`pipeline.core.shell.hyperboloid`,
-eq. 4.6-4.13): the normal sums, the correction step and the corrections for fixed parameters, point by point.
+eq. 4.6-4.13): the normal sums, the correction step and the corrections for fixed parameters, point by point; and
+the propagation of the targets' covariance (:mod:`pipeline.core.shell.correlated`): quadratic forms per target and
+the variances of weighted sums of targets, row by row.
 
 Written with scalars throughout: the first version kept each point's row of A in a small array, whose stores
 the compiler had to assume might alias the parameters, so it re-read them and repeated three divisions per
@@ -175,4 +177,73 @@ def quadratic_forms(a, M, b):
         for j in range(3):
             s += a[i, j] * (M[i, j, 0] * b[i, 0] + M[i, j, 1] * b[i, 1] + M[i, j, 2] * b[i, 2])
         out[i] = s
+    return out
+
+
+@numba.njit(**JIT)
+def row_variances(idx, w, bob, a, P, bU, own_cov, KU, signs):
+    """(k,) the variances of the rows ``sum_e w[r, e] dy[idx[r, e]]`` of a linearised field (the propagation of
+    :class:`pipeline.core.shell.correlated.Propagation`, its ``variances`` of the sparse W with these rows as
+    reference): a target twice in a row has its weights added first, then
+
+        var_r = sum_j W_rj^2 bob_j + 2 (W P)_r . (W a)_r + (W a)_r own_cov (W a)_r + g_r S g_r,
+        g_r = (W bU)_r + (W a)_r KU,
+
+    clipped at zero.  Row by row, nothing of the size of the rows times the parameters or the modes is formed
+    (the sparse products formed three such arrays per call: 1.4 s of the fit of 1,000,000 targets).
+
+    Parameters
+    ----------
+    idx, w : (k, e) int64 and float ndarrays, the targets and weights of each row
+    bob : (n,) ``b_j own_j b_j``; a, P : (n, q) the field's dy/dp and ``K_j own_j b_j``; bU : (n, m) ``b_j U_j``
+    own_cov : (q, q); KU : (q, m); signs : (m,)
+    """
+    k, e = idx.shape
+    q, m = a.shape[1], bU.shape[1]
+    out = np.empty(k)
+    ids = np.empty(e, np.int64)
+    ws = np.empty(e)
+    Wa, WP, g = np.empty(q), np.empty(q), np.empty(m)
+    for r in range(k):
+        u = 0  # the row's distinct targets, their weights summed
+        for c in range(e):
+            j = idx[r, c]
+            found = False
+            for t in range(u):
+                if ids[t] == j:
+                    ws[t] += w[r, c]
+                    found = True
+                    break
+            if not found:
+                ids[u] = j
+                ws[u] = w[r, c]
+                u += 1
+        var = 0.0
+        for t in range(q):
+            Wa[t] = 0.0
+            WP[t] = 0.0
+        for t in range(m):
+            g[t] = 0.0
+        for s in range(u):
+            j, wj = ids[s], ws[s]
+            var += wj * wj * bob[j]
+            for t in range(q):
+                Wa[t] += wj * a[j, t]
+                WP[t] += wj * P[j, t]
+            for t in range(m):
+                g[t] += wj * bU[j, t]
+        cross = 0.0
+        for t in range(q):
+            cross += WP[t] * Wa[t]
+            row = 0.0
+            for t2 in range(q):
+                row += own_cov[t, t2] * Wa[t2]
+            var += Wa[t] * row
+        var += 2.0 * cross
+        for t in range(m):
+            gt = g[t]
+            for t2 in range(q):
+                gt += Wa[t2] * KU[t2, t]
+            var += gt * gt * signs[t]
+        out[r] = max(var, 0.0)
     return out

@@ -31,9 +31,9 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from . import hyperboloid as hb
+from . import line_kernels
 
 
 MERIDIAN_GAUGE_FACTOR = 4.0  # l_gx = 4 sqrt(r t), EN 1993-1-6:2007 8.4.4 (2)
@@ -141,35 +141,29 @@ def line_keys(coord: np.ndarray, gap: float, width: float, period: float | None 
     return keys
 
 
-def _sorted_line(key: np.ndarray, u: np.ndarray, period: float | None, reach: float):
-    """The targets sorted by line, then by ``u`` (a closed line repeated at -+ ``period``), for
-    :func:`_brackets`; ``reach``: how far beyond the targets' ``u`` a gauge end can lie."""
+def _by_line(key: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The targets sorted by line, then along it, ties by index (``np.lexsort((u, key))``): two stable sorts, the
+    keys' a radix sort where they fit in 16 bits (0.16 s against lexsort's 0.28 s at 1,000,000 targets)."""
+    along = np.argsort(u, kind="stable")
+    k = key[along]
+    if len(k) and k.min() >= 0 and k.max() < 2 ** 16:
+        k = k.astype(np.uint16)
+    return along[np.argsort(k, kind="stable")]
+
+
+def _brackets(key: np.ndarray, u: np.ndarray, period: float | None, ends: np.ndarray):
+    """For every target i and each end ``ends[i, side]`` of its gauge the two targets of its line bracketing it
+    (largest u <= end, smallest u > end; a closed line repeated at -+ ``period``;
+    :func:`pipeline.core.shell.line_kernels.line_brackets`).  Returns (below, above) indices (-1 where there is
+    none) and their u (extended), each (n, 2)."""
+    order = _by_line(key, u)
     n = len(u)
-    if period is None:
-        ke, ue, ie = key, u, np.arange(n)
-    else:
-        ke, ue, ie = np.tile(key, 3), np.concatenate([u - period, u, u + period]), np.tile(np.arange(n), 3)
-    lo = float(ue.min()) - reach
-    span = float(ue.max() + reach - lo) + 1.0
-    combined = ke * span + (ue - lo)
-    order = np.argsort(combined, kind="stable")
-    return combined[order], ke[order], ue[order], ie[order], lo, span
-
-
-def _brackets(line, key: np.ndarray, ends: np.ndarray):
-    """For every target i the two targets of its line bracketing ``ends[i]`` (largest u <= end, smallest
-    u > end), ``line`` from :func:`_sorted_line`.  Returns (below, above) original indices (-1 where there is
-    none) and their u (extended)."""
-    cs, ks, us, is_, lo, span = line
-    query = key * span + (ends - lo)
-    order = np.argsort(query)  # sorted queries: a binary search each, over a cached stretch (5x faster at 1e6)
-    pos = np.empty(len(query), np.int64)
-    pos[order] = np.searchsorted(cs, query[order], side="right")
-    below, above = np.clip(pos - 1, 0, len(cs) - 1), np.clip(pos, 0, len(cs) - 1)
-    ok_b = (pos >= 1) & (ks[below] == key)
-    ok_a = (pos < len(cs)) & (ks[above] == key)
-    return (np.where(ok_b, is_[below], -1), np.where(ok_a, is_[above], -1),
-            np.where(ok_b, us[below], np.nan), np.where(ok_a, us[above], np.nan))
+    below, above = np.empty((n, 2), np.int64), np.empty((n, 2), np.int64)
+    u_below, u_above = np.empty((n, 2)), np.empty((n, 2))
+    line_kernels.line_brackets(order, np.ascontiguousarray(key[order], np.int64), np.ascontiguousarray(u[order], float),
+                               np.nan if period is None else float(period), np.ascontiguousarray(ends, float),
+                               below, above, u_below, u_above)
+    return below, above, u_below, u_above
 
 
 def gauge_along_lines(key: np.ndarray, u: np.ndarray, half: np.ndarray, metres_per_unit: np.ndarray,
@@ -199,9 +193,9 @@ def gauge_along_lines(key: np.ndarray, u: np.ndarray, half: np.ndarray, metres_p
         k, uu, hh = key[on], u[on], half[on]
         ok = np.ones(len(on), bool)
         gap_too_long = np.zeros(len(on), bool)
-        line_order = _sorted_line(k, uu, period, float(np.nanmax(hh, initial=0.0)))
+        brackets = _brackets(k, uu, period, np.column_stack([uu - hh, uu + hh]))
         for side, sign in ((0, -1.0), (1, 1.0)):
-            below, above, u_below, u_above = _brackets(line_order, k, uu + sign * hh)
+            below, above, u_below, u_above = (b[:, side] for b in brackets)
             found = (below >= 0) & (above >= 0)
             width = np.where(found, u_above - u_below, np.inf)
             t[on, side] = np.where(found, (uu + sign * hh - u_below) / np.where(found, width, 1.0), 0.0)
@@ -228,21 +222,18 @@ def propagate(idx: np.ndarray, w: np.ndarray, d: np.ndarray, variance_of):
 
     Parameters
     ----------
-    idx, w : (n, k) targets and weights
+    idx, w : (n, k) targets and weights (a target twice in a row, the centre at a gauge end, enters its sigma
+        once, with its weights added)
     d : (n,) values (m)
-    variance_of : callable, the sparse (n, len(d)) weights -> (n,) variances (m^2)
-        (:meth:`pipeline.core.shell.correlated.Propagation.variances`)
+    variance_of : callable, the rows (idx, w) -> (n,) variances (m^2)
+        (:meth:`pipeline.core.shell.correlated.Propagation.row_variances`)
 
     Returns
     -------
     value, sigma : (n,) ndarrays
     """
-    n, k = idx.shape
-    # one sparse row of weights per target: a target twice in a row (the centre at a gauge end) has its
-    # weights added (the duplicates summed), so that its sigma enters once with the sum
-    W = sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), k), idx.ravel())), shape=(n, len(d)))
-    W.sum_duplicates()
-    return W @ d, np.sqrt(np.clip(variance_of(W), 0.0, None))
+    value = np.einsum("nk,nk->n", w, np.asarray(d, float)[idx])
+    return value, np.sqrt(np.clip(variance_of(idx, w), 0.0, None))
 
 
 @dataclass(frozen=True)
