@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numba
 import numpy as np
 import pandas as pd
 import pytest
@@ -397,10 +398,11 @@ def sorted_search_brackets(key, u, period, ends):
 
 
 @pytest.mark.parametrize("period", [None, 360.0])
-def test_the_compiled_brackets_are_those_of_a_sorted_search(period):
+def test_the_compiled_brackets_are_those_of_a_sorted_search(period, monkeypatch):
     """The gauge ends' brackets (``line_kernels.line_brackets``, by line) are those a binary search over every line
     sorted in one array finds: ties in the coordinate (by index), lines of one target, ends beyond a line's first
-    and last targets and, on a ring, brackets across 0/360 degrees and a target at 360 itself."""
+    and last targets and, on a ring, brackets across 0/360 degrees and a target at 360 itself; the same with the
+    lines shared among any number of threads."""
     rng = np.random.default_rng(11)
     n = 3000
     key = rng.integers(0, 40, n)
@@ -413,6 +415,9 @@ def test_the_compiled_brackets_are_those_of_a_sorted_search(period):
     got = sl._brackets(key, u, period, ends)
     want = sorted_search_brackets(key, u, period, ends)
     for name, g, w in zip(("below", "above", "u_below", "u_above"), got, want):
+        np.testing.assert_array_equal(g, w, err_msg=name)
+    monkeypatch.setattr(numba, "get_num_threads", lambda: 3)  # the lines in three ranges (PARALLEL_JIT): the same
+    for name, g, w in zip(("below", "above", "u_below", "u_above"), sl._brackets(key, u, period, ends), got):
         np.testing.assert_array_equal(g, w, err_msg=name)
     if period is None:
         assert (got[0] == -1).any() and (got[1] == -1).any()  # ends beyond an open line's first and last targets

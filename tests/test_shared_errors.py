@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 
+import numba
 import numpy as np
 import pandas as pd
 import pytest
@@ -142,8 +143,9 @@ def test_every_design_deviation_within_its_sigma(monte_carlo):
     assert 0.9 <= np.sqrt(np.mean(z ** 2)) <= 1.1  # 28,800 values, but correlated within a draw
 
 
-def test_the_propagation_is_the_dense_one():
-    """Propagation's variances and covariance and the gain's covariance against the dense product
+def test_the_propagation_is_the_dense_one(monkeypatch):
+    """Propagation's variances (of a sparse W and of rows of targets and weights, on any number of threads) and
+    covariance and the gain's covariance against the dense product
     W L Sigma L' W' on a small random case (own blocks, modes of both signs, a rank-one gain per target)."""
     from pipeline.core.shell import correlated as co
 
@@ -181,6 +183,8 @@ def test_the_propagation_is_the_dense_one():
     idx[:, 3] = idx[:, 0]
     W_rows = np.zeros((6, n))
     np.add.at(W_rows, (np.repeat(np.arange(6), 5), idx.ravel()), w.ravel())
-    np.testing.assert_allclose(propagation.row_variances(idx, w), np.diag(W_rows @ L @ Sigma @ L.T @ W_rows.T),
-                               rtol=1e-10, atol=1e-9)
+    rows = propagation.row_variances(idx, w)
+    np.testing.assert_allclose(rows, np.diag(W_rows @ L @ Sigma @ L.T @ W_rows.T), rtol=1e-10, atol=1e-9)
+    monkeypatch.setattr(numba, "get_num_threads", lambda: 4)  # the rows in four ranges (PARALLEL_JIT): the same
+    np.testing.assert_array_equal(propagation.row_variances(idx, w), rows)
     np.testing.assert_allclose(co.quadratic(field.b, own, B), np.einsum("ni,nij,nj->n", field.b, own, B))

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..compiled import JIT
+from ..compiled import JIT, PARALLEL_JIT
 
 @numba.njit(**JIT)
 def _shape_constants(p, n, dn_da, dn_do):
@@ -180,7 +180,6 @@ def quadratic_forms(a, M, b):
     return out
 
 
-@numba.njit(**JIT)
 def row_variances(idx, w, bob, a, P, bU, own_cov, KU, signs):
     """(k,) the variances of the rows ``sum_e w[r, e] dy[idx[r, e]]`` of a linearised field (the propagation of
     :class:`pipeline.core.shell.correlated.Propagation`, its ``variances`` of the sparse W with these rows as
@@ -198,13 +197,29 @@ def row_variances(idx, w, bob, a, P, bU, own_cov, KU, signs):
     bob : (n,) ``b_j own_j b_j``; a, P : (n, q) the field's dy/dp and ``K_j own_j b_j``; bU : (n, m) ``b_j U_j``
     own_cov : (q, q); KU : (q, m); signs : (m,)
     """
-    k, e = idx.shape
+    out = np.empty(idx.shape[0])
+    _row_variances(idx, w, bob, a, P, bU, own_cov, KU, signs, out, numba.get_num_threads())
+    return out
+
+
+@numba.njit(**PARALLEL_JIT)
+def _row_variances(idx, w, bob, a, P, bU, own_cov, KU, signs, out, parts):
+    """:func:`row_variances` into ``out``, its rows in ``parts`` contiguous ranges on numba's threads (each row's
+    variance is computed as on one thread)."""
+    k = idx.shape[0]
+    for t in numba.prange(parts):
+        _row_variances_range(idx, w, bob, a, P, bU, own_cov, KU, signs, out, (k * t) // parts, (k * (t + 1)) // parts)
+
+
+@numba.njit(**JIT)
+def _row_variances_range(idx, w, bob, a, P, bU, own_cov, KU, signs, out, lo, hi):
+    """:func:`row_variances` of the rows lo..hi-1."""
+    e = idx.shape[1]
     q, m = a.shape[1], bU.shape[1]
-    out = np.empty(k)
     ids = np.empty(e, np.int64)
     ws = np.empty(e)
     Wa, WP, g = np.empty(q), np.empty(q), np.empty(m)
-    for r in range(k):
+    for r in range(lo, hi):
         u = 0  # the row's distinct targets, their weights summed
         for c in range(e):
             j = idx[r, c]
@@ -246,4 +261,3 @@ def row_variances(idx, w, bob, a, P, bU, own_cov, KU, signs):
                 gt += Wa[t2] * KU[t2, t]
             var += gt * gt * signs[t]
         out[r] = max(var, 0.0)
-    return out

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..compiled import JIT
+from ..compiled import JIT, PARALLEL_JIT
 
 
 @numba.njit(**JIT)
@@ -26,11 +26,11 @@ def _extended(us, lo, length, t, period, periodic):
     return k, us[k] + (copy - 1) * period
 
 
-@numba.njit(**JIT)
 def line_brackets(order, keys, us, period, ends, below, above, u_below, u_above):
     """For every target i and each of its gauge's ends ``ends[i, side]`` the targets of its line bracketing the
     end: the one of the largest coordinate not beyond it, and the one of the smallest beyond it (on a ring, among
-    the line's three copies, so that a bracket can lie across 0/360 degrees).
+    the line's three copies, so that a bracket can lie across 0/360 degrees).  The lines are shared among numba's
+    threads (each target's brackets are found as on one thread).
 
     Parameters
     ----------
@@ -41,37 +41,47 @@ def line_brackets(order, keys, us, period, ends, below, above, u_below, u_above)
     below, above : (n, 2) int64 ndarrays, out: the bracketing targets (-1 where there is none)
     u_below, u_above : (n, 2) ndarrays, out: their coordinates (extended: on a ring +-period; NaN where none)
     """
-    n = order.shape[0]
+    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
+    bounds = np.r_[starts, len(keys)].astype(np.int64)
+    _line_brackets(order, us, period, ends, bounds, below, above, u_below, u_above, numba.get_num_threads())
+
+
+@numba.njit(**PARALLEL_JIT)
+def _line_brackets(order, us, period, ends, bounds, below, above, u_below, u_above, parts):
+    """:func:`line_brackets` of the lines ``bounds[l]..bounds[l + 1]`` (positions in ``order``), in ``parts``
+    ranges of lines."""
+    lines = bounds.shape[0] - 1
+    for t in numba.prange(parts):
+        for line in range((lines * t) // parts, (lines * (t + 1)) // parts):
+            _brackets_of_line(order, us, period, ends, bounds[line], bounds[line + 1], below, above, u_below, u_above)
+
+
+@numba.njit(**JIT)
+def _brackets_of_line(order, us, period, ends, lo, hi, below, above, u_below, u_above):
+    """:func:`line_brackets` of the targets of one line, at positions lo..hi-1 of ``order``."""
     periodic = not np.isnan(period)
-    copies = 3 if periodic else 1
-    lo = 0
-    while lo < n:
-        hi = lo + 1
-        while hi < n and keys[hi] == keys[lo]:
-            hi += 1
-        length = hi - lo
-        if periodic and us[hi - 1] - us[lo] > period:
-            raise ValueError("a closed line spans more than its period")
-        size = copies * length
-        for q in range(lo, hi):
-            i = order[q]
-            for side in range(2):
-                end = ends[i, side]
-                a, b = 0, size  # the count of positions whose coordinate is not beyond the end
-                while a < b:
-                    mid = (a + b) // 2
-                    if _extended(us, lo, length, mid, period, periodic)[1] <= end:
-                        a = mid + 1
-                    else:
-                        b = mid
-                if a >= 1:
-                    k, v = _extended(us, lo, length, a - 1, period, periodic)
-                    below[i, side], u_below[i, side] = order[k], v
+    length = hi - lo
+    if periodic and us[hi - 1] - us[lo] > period:
+        raise ValueError("a closed line spans more than its period")
+    size = (3 if periodic else 1) * length
+    for q in range(lo, hi):
+        i = order[q]
+        for side in range(2):
+            end = ends[i, side]
+            a, b = 0, size  # the count of positions whose coordinate is not beyond the end
+            while a < b:
+                mid = (a + b) // 2
+                if _extended(us, lo, length, mid, period, periodic)[1] <= end:
+                    a = mid + 1
                 else:
-                    below[i, side], u_below[i, side] = -1, np.nan
-                if a < size:
-                    k, v = _extended(us, lo, length, a, period, periodic)
-                    above[i, side], u_above[i, side] = order[k], v
-                else:
-                    above[i, side], u_above[i, side] = -1, np.nan
-        lo = hi
+                    b = mid
+            if a >= 1:
+                k, v = _extended(us, lo, length, a - 1, period, periodic)
+                below[i, side], u_below[i, side] = order[k], v
+            else:
+                below[i, side], u_below[i, side] = -1, np.nan
+            if a < size:
+                k, v = _extended(us, lo, length, a, period, periodic)
+                above[i, side], u_above[i, side] = order[k], v
+            else:
+                above[i, side], u_above[i, side] = -1, np.nan
