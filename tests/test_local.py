@@ -423,3 +423,13 @@ def test_the_compiled_brackets_are_those_of_a_sorted_search(period, monkeypatch)
         assert (got[0] == -1).any() and (got[1] == -1).any()  # ends beyond an open line's first and last targets
     else:
         assert (got[2] < 0).any() and (got[3] > 360.0).any()  # brackets across the ring's start
+
+
+def test_a_ring_wider_than_its_period_is_refused():
+    """A closed line whose targets span more than its period has no three copies to search: refused, not
+    bracketed wrongly (the check runs before the threads, where an exception would be lost)."""
+    key, u = np.array([0, 0, 0, 1, 1]), np.array([0.0, 200.0, 370.0, 5.0, 6.0])
+    with pytest.raises(ValueError, match="spans more than its period"):
+        sl._brackets(key, u, 360.0, np.column_stack([u - 1.0, u + 1.0]))
+    below, above, _, _ = sl._brackets(key, u, None, np.column_stack([u - 1.0, u + 1.0]))  # an open line: any span
+    assert below[0, 0] == -1 and above[2, 1] == -1

@@ -43,6 +43,9 @@ def line_brackets(order, keys, us, period, ends, below, above, u_below, u_above)
     """
     starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, np.int64)
     bounds = np.r_[starts, len(keys)].astype(np.int64)
+    # checked here: an exception raised in a function that a prange loop calls is lost (numba 0.68)
+    if not np.isnan(period) and len(starts) and np.any(us[bounds[1:] - 1] - us[starts] > period):
+        raise ValueError("a closed line spans more than its period")
     _line_brackets(order, us, period, ends, bounds, below, above, u_below, u_above, numba.get_num_threads())
 
 
@@ -61,8 +64,6 @@ def _brackets_of_line(order, us, period, ends, lo, hi, below, above, u_below, u_
     """:func:`line_brackets` of the targets of one line, at positions lo..hi-1 of ``order``."""
     periodic = not np.isnan(period)
     length = hi - lo
-    if periodic and us[hi - 1] - us[lo] > period:
-        raise ValueError("a closed line spans more than its period")
     size = (3 if periodic else 1) * length
     for q in range(lo, hi):
         i = order[q]
