@@ -118,7 +118,9 @@ def algebraic_start(X: np.ndarray):
     scale = float(np.sqrt(np.mean(np.sum((X - centroid) ** 2, axis=1))))
     x, y, z = ((X - centroid) / scale).T
     D = np.column_stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z, 2 * x, 2 * y, 2 * z, np.ones_like(x)])
-    _, _, Vt = np.linalg.svd(D, full_matrices=False)
+    # D's right singular vectors are its triangular factor's (D = QR): the SVD of R, min(n, 10) x 10, not of D,
+    # whose (n, 10) U numpy would form (0.15 s against 0.25 s at 1,000,000 points)
+    _, _, Vt = np.linalg.svd(np.linalg.qr(D, mode="r"), full_matrices=False)
     q = Vt[-1]
     M = np.array([[q[0], q[3], q[4]], [q[3], q[1], q[5]], [q[4], q[5], q[2]]])
     b, d = q[6:9], q[9]

@@ -491,6 +491,7 @@ def features_gauged(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.ndarr
     rho = hb.radius_at(z, r, c)
     metres_per_deg = np.radians(1.0) * rho
     meridians, rings = _lines_of(meridian_key), _lines_of(ring_key)
+    metre_per_metre = np.ones(len(d))  # along a meridian u is in m already
     rows = {"m_idx": [], "m_w": [], "slope": [], "s_w": [], "r_idx": [], "r_w": []}
     lengths = []
     for centre, group in zip(centres, members):
@@ -499,7 +500,7 @@ def features_gauged(azimuth_deg: np.ndarray, height_m: np.ndarray, d_m: np.ndarr
         line = on[usable[on]]
         merid_lengths = gauge_lengths(meridian_gauge_m, _line_span(
             s[line], s[group[meridian_key[group] == meridian_key[centre]]], s[centre]))
-        m_idx, m_w, slope, s_w = _at_centre(on, s, np.ones(len(d)), usable, centre, merid_lengths / 2,
+        m_idx, m_w, slope, s_w = _at_centre(on, s, metre_per_metre, usable, centre, merid_lengths / 2,
                                              "meridian", None, d)
         ring = rings[int(ring_key[centre])]
         around = (az[ring] - az[centre] + 180.0) % 360.0 - 180.0  # deg from the peak along the ring
