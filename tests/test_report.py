@@ -7,6 +7,7 @@ import html as htmllib
 import json
 import re
 import shutil
+import subprocess
 
 import numpy as np
 import pandas as pd
@@ -71,6 +72,46 @@ def test_summary_figures_equal_the_stage_outputs(built):
     assert all(f"Figure {k}" in text for k in range(1, 9))
     # every target is in the appendix table
     assert all(str(p) in text for p in dev["point"].sample(50, random_state=1))
+
+
+# Appendix A's columns as targets.csv names them, and the decimals each is printed with (the sample's design gives
+# the throat's height: the height is above the base)
+LISTED_COLUMNS = (("X_m", 3), ("Y_m", 3), ("Z_m", 3), ("sigma_X_mm", 1), ("sigma_Y_mm", 1), ("sigma_Z_mm", 1),
+                  ("n_rays", 0), ("azimuth_deg", 1), ("height_above_base_m", 1), ("deviation_mm", 1),
+                  ("sigma_deviation_mm", 1), ("radial_deviation_mm", 1), ("design_deviation_mm", 1),
+                  ("sigma_design_deviation_mm", 1))
+
+
+def test_the_appendix_lists_every_target_as_targets_csv_has_it(built):
+    """Every target of targets.csv has one line in Appendix A, its values those of the file to the printed
+    decimals (half a unit of the last printed digit, and the file's own fourth decimal), its flags as the file's."""
+    build, _ = built
+    table = pd.read_csv(build / "targets.csv")
+    text = subprocess.run(["pdftotext", "-layout", str(build / "report.pdf"), "-"], capture_output=True, text=True,
+                          check=True).stdout  # the lines kept (the fixture's text is collapsed to one)
+    body = text[text.index("Appendix A: all targets", text.index("Figure 1:")):text.rindex("Appendix B: the survey")]
+    lines = {}
+    for line in body.splitlines():
+        words = line.split()
+        if words and words[0] in set(table["point"]):
+            assert words[0] not in lines, f"{words[0]} listed twice"
+            lines[words[0]] = words
+    assert len(lines) == len(table)
+    for row in table.itertuples(index=False):
+        words = lines[row.point]
+        for (column, decimals), word in zip(LISTED_COLUMNS, words[1:]):
+            value = getattr(row, column)
+            if not np.isfinite(value):
+                assert word == "–", (row.point, column, word)
+            else:
+                difference = float(word) - value
+                if column == "azimuth_deg":  # printed in [0, 360): 359.97 is 0.0
+                    difference = (difference + 180.0) % 360.0 - 180.0
+                assert abs(difference) <= 0.5 * 10.0 ** -decimals + 5e-5 + 1e-9, (row.point, column, word)
+        flags = words[1 + len(LISTED_COLUMNS)] if len(words) > 1 + len(LISTED_COLUMNS) else ""
+        expected = ("x" * row.excluded_from_fit + "!" * row.beyond_tolerance + "~" * row.possibly_beyond_tolerance
+                    + "?" * (not row.checked))
+        assert flags == expected, (row.point, flags, expected)
 
 
 def test_every_figure_shows_its_data(built):

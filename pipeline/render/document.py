@@ -19,6 +19,7 @@ import pandas as pd
 from .. import __version__
 from ..io.results import Results
 from . import conclusions, large
+from .listing import Column, listing, number
 
 CONDITIONS = (("weather", "weather"), ("sun", "sun"), ("operating_state", "operating state"))  # [project], cover
 PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "pyvista", "vtk", "jinja2", "weasyprint")
@@ -169,6 +170,50 @@ def listed_targets(results: Results, table: pd.DataFrame) -> dict:
             "counts": counts, "moved_listed": moved is not None}
 
 
+def _flags(t: dict) -> str:
+    """A listed target's flags: x excluded from the fit, ! beyond tolerance, ~ possibly beyond, m moved
+    significantly since the previous epoch, ? not checked by the blunder test in some direction."""
+    moved = bool(t.get("moved", False)) or bool(t.get("moved_significantly", False))
+    return ("x" * bool(t["excluded_from_fit"]) + "!" * bool(t["beyond_tolerance"])
+            + "~" * bool(t["possibly_beyond_tolerance"]) + "m" * moved + "?" * (not t["checked"]))
+
+
+def _value(key: str, fmt: str = "%.1f"):
+    return lambda t: number(t[key], fmt)
+
+
+def target_columns(compared: bool, above_base: bool) -> list[list[Column]]:
+    """The columns of Appendix A, in groups: the target; its coordinates (object frame, m) and their sigmas (mm);
+    rays, azimuth and height (above the base where the design gives it, else from the throat); the deviations
+    (mm, outward positive) from the best fit with its sigma, radial, from the design with its sigma; with a
+    comparison the movement along the normal and its sigma; the flags (:func:`_flags`)."""
+    height = "height_above_base_m" if above_base else "height_m"
+    groups = [
+        [Column("target", "", lambda t: str(t["point"]), left=True)],
+        [Column("X", "m", _value("X_m", "%.3f")), Column("Y", "m", _value("Y_m", "%.3f")),
+         Column("Z", "m", _value("Z_m", "%.3f"))],
+        [Column("sX", "mm", _value("sigma_X_mm")), Column("sY", "mm", _value("sigma_Y_mm")),
+         Column("sZ", "mm", _value("sigma_Z_mm"))],
+        [Column("rays", "", lambda t: str(t["n_rays"])), Column("azimuth", "deg", _value("azimuth_deg")),
+         Column("height", "m", _value(height))],
+        [Column("deviation", "mm", _value("deviation_mm")), Column("sigma", "mm", _value("sigma_deviation_mm")),
+         Column("radial", "mm", _value("radial_deviation_mm"))],
+        [Column("design", "mm", _value("design_deviation_mm")),
+         Column("sigma", "mm", _value("sigma_design_deviation_mm"))],
+    ]
+    if compared:
+        groups.append([Column("moved", "mm", _value("displacement_normal_mm")),
+                       Column("sigma", "mm", _value("sigma_displacement_normal_mm"))])
+    return groups + [[Column("flags", "", _flags, left=True)]]
+
+
+def targets_listing(listed: dict, compared: bool, above_base: bool) -> dict:
+    """Appendix A as a listing (:func:`pipeline.render.listing.listing`): the rows of :func:`listed_targets`,
+    with a rule between two meridians when every target is listed (they are in meridian order then)."""
+    rule = None if listed["large"] else (lambda t: t["azimuth_deg"])
+    return listing(listed["rows"], target_columns(compared, above_base), rule)
+
+
 def variance_components(calibrate: dict) -> dict:
     """The stations' variance components (square roots of the factors) as the report states them."""
     comps = calibrate.get("variance_components") or {}
@@ -233,7 +278,9 @@ def context(results: Results, cfg: dict, figures: list[dict], findings: dict, re
         "rejected": rejected.head(len(rejected_listed["rows"])).to_dict("records"),
         "rejected_total": int(len(rejected)), "rejected_more": rejected_listed["more"],
         "not_intersected": int((res["outlier"] & (res["rejected_in_round"] == 0)).sum()),
-        "targets": listed["rows"], "listed": listed, "stations": results.stations.to_dict("records"),
+        "targets": listed["rows"], "listed": listed,
+        "targets_listing": targets_listing(listed, "changes" in stats, cfg["design"]["throat_height"] is not None),
+        "stations": results.stations.to_dict("records"),
         "processed": processed_at().strftime("%Y-%m-%d %H:%M UTC"),
         "versions": versions(), "inputs": cal.get("provenance", {}).get("inputs", {}),
         "config_lines": config_lines(settings_shown(cfg, results)), "convergence": findings["convergence"],

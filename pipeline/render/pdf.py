@@ -6,17 +6,13 @@ import logging
 from pathlib import Path
 
 import jinja2
-import numpy as np
 import weasyprint
+
+from .listing import number
 
 TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
 TEMPLATE = "report.html.j2"
 FIGURES_URL = "figures:"  # the figures' URL in the HTML; WeasyPrint names an image by its URL's MD5
-
-
-def _number(v, fmt="%.1f"):
-    """``fmt % v``, or an en dash for a missing or non-finite number."""
-    return "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt % v
 
 
 def _scientific(v, digits=3):
@@ -28,7 +24,7 @@ def render_html(ctx: dict) -> str:
     """The report's HTML (``StrictUndefined``: a value the template names and ``ctx`` lacks is an error)."""
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)), autoescape=jinja2.select_autoescape(),
                              undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
-    env.filters["f"] = _number
+    env.filters["f"] = number
     env.filters["e"] = _scientific
     return env.get_template(TEMPLATE).render(**ctx)
 
