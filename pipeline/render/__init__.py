@@ -4,7 +4,8 @@ The stage modules (:mod:`pipeline.stages.render`, :mod:`pipeline.stages.report`)
 call these functions and write the outputs; nothing here reads or writes a build folder except the
 image files a figure function is given a path for.
 
-- :mod:`.plotting`: the off-screen plotter (one theme per plotter, EGL), cropping screenshots
+- :mod:`.plotting`: the off-screen plotter (one theme per plotter, EGL), cropping screenshots; :mod:`.png`: the
+  figures' PNG files
 - :mod:`.grid`: the gridded deviation field (periodic Delaunay interpolation)
 - :mod:`.frame`: the tower frame of the figures (azimuth 0 and its sense)
 - :mod:`.maps`, :mod:`.sections`, :mod:`.local`, :mod:`.network`, :mod:`.histograms`: one function per figure
@@ -12,7 +13,8 @@ image files a figure function is given a path for.
   by :mod:`.dxf` (``profiles.dxf``); :mod:`.vtu`: the deviation surface for ParaView
 - :mod:`.figures`: every figure of the report in order, with its caption
 - :mod:`.document`: what the template prints (every verdict and number from ``assess/findings.json``);
-  :mod:`.conclusions`: the conclusions section; :mod:`.pdf`: Jinja2 HTML printed by WeasyPrint
+  :mod:`.conclusions`: the conclusions section; :mod:`.pdf`: Jinja2 HTML printed by WeasyPrint; :mod:`.listing`:
+  a long table as a listing of aligned lines (Appendix A)
 - :mod:`.large`: the large-survey threshold (the targets that matter, fields instead of marks) and the
   caps of the PDF's lists
 

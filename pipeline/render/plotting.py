@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pyvista as pv
-from PIL import Image
+
+from .png import write_png
 
 WIDTH = 1600  # px, figure width
 CONTOUR_MM = 10.0  # contour interval of the maps, and the step of their colour limits
@@ -41,7 +42,7 @@ def save(p: pv.Plotter, path, margin: int = 12) -> np.ndarray:
     rows, cols = np.flatnonzero(ink.any(axis=1)), np.flatnonzero(ink.any(axis=0))
     if len(rows) and len(cols):
         img = img[max(rows[0] - margin, 0):rows[-1] + margin + 1, max(cols[0] - margin, 0):cols[-1] + margin + 1]
-    Image.fromarray(img).save(path)
+    write_png(img, path)
     return img
 
 

@@ -33,6 +33,7 @@ from matplotlib.text import Text  # noqa: E402
 from matplotlib.ticker import FuncFormatter, MultipleLocator  # noqa: E402
 
 from ..core.shell.design import design_radius  # noqa: E402
+from .png import write_png  # noqa: E402
 from .profiles import (MERIDIAN_AZIMUTHS_DEG, MERIDIAN_BIN_M, MERIDIAN_HALF_WIDTH_DEG,  # noqa: E402,F401
                        RING_BIN_DEG, RING_HALF_HEIGHT_M, RING_MIN_TARGETS, RING_SAMPLES, RadiusOf, circle_at,
                        feature_azimuths, meridian_profiles, ring_sections)
@@ -129,9 +130,10 @@ def save(fig, path) -> tuple[np.ndarray, dict]:
     img : (h, w, 3) uint8 ndarray; dict with ``print_width_mm`` and ``smallest_font_pt``
     """
     smallest = smallest_font_pt(fig)
-    fig.canvas.draw()
+    fig.patch.set_facecolor("white")
+    fig.canvas.draw()  # once: the pixels drawn are the file's (savefig would draw the figure again)
     img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    fig.savefig(path, dpi=DPI, facecolor="white")
+    write_png(img, path)
     plt.close(fig)
     return img, {"print_width_mm": PRINT_WIDTH_MM, "smallest_font_pt": smallest}
 
