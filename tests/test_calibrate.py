@@ -113,6 +113,36 @@ def test_sigma0_and_point_errors_match_their_covariances(runs):
     assert 0.8 <= ratio <= 1.25, ratio
 
 
+def test_single_precision_jacobians_change_nothing_the_data_resolve(runs, monkeypatch):
+    """The adjustment stores its Jacobians in single precision (dlt.JACOBIAN_DTYPE, every sum over them in double):
+    against double Jacobians, the same rejected image points and iterations, sigma0 to 1e-12, and every point's
+    sigma and every distortion term within a tenth of sigma0's own relative standard deviation, 1 / sqrt(2 r)
+    (what the data cannot resolve)."""
+    from pipeline.core.block import dlt, selfcal
+
+    survey, tables, tri, single = runs[0]
+
+    original = dlt.image_arrays
+
+    def double_arrays(n_obs, q, jacobian_dtype=None):
+        return original(n_obs, q, np.float64)
+
+    monkeypatch.setattr(dlt, "image_arrays", double_arrays)
+    monkeypatch.setattr(selfcal, "image_arrays", double_arrays)
+    double = calibrate.run(tables, tri, tables["settings"])
+    s, d = single["summary"], double["summary"]
+    resolution = 0.1 / np.sqrt(2 * s["redundancy"])
+    assert s["iterations"] == d["iterations"]
+    assert s["sigma0"] == pytest.approx(d["sigma0"], rel=1e-12)
+    np.testing.assert_array_equal(single["residuals"]["outlier"].to_numpy(), double["residuals"]["outlier"].to_numpy())
+    for name in ("cov_XX", "cov_YY", "cov_ZZ"):
+        ratio = np.sqrt(single["points"][name].to_numpy() / double["points"][name].to_numpy())
+        assert np.abs(ratio - 1).max() < resolution, (name, np.abs(ratio - 1).max(), resolution)
+    for term in TERMS:
+        assert abs(s[term] - d[term]) < resolution * d[f"sigma_{term}"], term
+        assert s[f"sigma_{term}"] == pytest.approx(d[f"sigma_{term}"], rel=resolution)
+
+
 def test_much_more_accurate_than_triangulation_with_nominal_interior(runs):
     """The triangulate stage holds the nominal c, xp, yp and ignores the distortion."""
     for survey, _, tri, out in runs:

@@ -84,10 +84,21 @@ def _as_vector(P):
     return np.concatenate([P[:, 0], P[:, 1], P[:, 2, :3]], axis=1)
 
 
-def image_arrays(n_obs: int, q: int):
-    """Empty arrays for a linearisation's whitened residuals (n, 2) and Jacobians by the station's and
-    global parameters (n, 2, q) and by the point (n, 2, 3)."""
-    return np.empty((n_obs, 2)), np.empty((n_obs, 2, q)), np.empty((n_obs, 2, 3))
+# The Jacobians are stored in single precision: the kernels compute every entry in double and round it once as they
+# store it, and every sum over them is formed in double (two single entries multiply exactly in double). On the
+# digital benchmark's block this changes no point's sigma by more than 1.7e-5 of itself, no iteration count and no
+# rejected observation (docs/triangulate.md, "The Jacobians in single precision"), and halves the arrays that the
+# linearisation writes and the reduction and back-substitution read again (the self-calibration's were 160 MB at
+# 527,662 image points). The residuals stay double: the cost and the convergence test are formed from them.
+JACOBIAN_DTYPE = np.float32
+
+
+def image_arrays(n_obs: int, q: int, jacobian_dtype=JACOBIAN_DTYPE):
+    """Empty arrays for a linearisation's whitened residuals (n, 2, double) and Jacobians by the station's and
+    global parameters (n, 2, q) and by the point (n, 2, 3), of ``jacobian_dtype`` (:data:`JACOBIAN_DTYPE`; the
+    tests give double to compare the kernels with their numpy references to rounding)."""
+    return (np.empty((n_obs, 2)), np.empty((n_obs, 2, q), jacobian_dtype),
+            np.empty((n_obs, 2, 3), jacobian_dtype))
 
 
 def project(a_obs: np.ndarray, X_obs: np.ndarray):

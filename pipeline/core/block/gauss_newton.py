@@ -147,7 +147,7 @@ def adjust(model, params, X, extra, topo: normals.Topology, datum: Datum, option
     datum_N = np.zeros((topo.n_points, 3, 3))
     t = model.linearise(params, X, extra, topo)
     if datum.kind == "free":  # any positive weight makes a minimal constraint; this one is of the data's size
-        diag = np.einsum("nai,nai->n", t.Jp, t.Jp)
+        diag = np.einsum("nai,nai->n", t.Jp, t.Jp, dtype=float)
         datum_N = datum_terms(datum, topo.n_points, float(np.median(diag)))
         t.point_N = t.point_N + datum_N
     ss = model.sum_squares(t)

@@ -282,7 +282,12 @@ def _selfcal_image_terms_range(a, X, station, point, xy, whiten, station_camera,
 @numba.njit(**JIT)
 def _point_factor(Jp, r, point_N, point_b, by_point, lo, hi, j, Li, bpj, N):
     """Point j's normal block ``N_j = sum Jp^T Jp + point_N`` (into the work array N) and right-hand side
-    ``sum Jp^T r + point_b`` (into bpj); the inverse of N_j's closed-form Cholesky factor into Li."""
+    ``sum Jp^T r + point_b`` (into bpj); the inverse of N_j's closed-form Cholesky factor into Li.
+
+    The products are formed in double whatever Jp's precision: two single entries multiply exactly in double,
+    so a stored single Jacobian (``dlt.JACOBIAN_DTYPE``) gives the normal block of the rounded Jacobian to double
+    rounding, positive semi-definite as that is (single products had made a near-singular point's block
+    indefinite)."""
     for i in range(3):
         bpj[i] = 0.0
         for k in range(3):
@@ -290,9 +295,10 @@ def _point_factor(Jp, r, point_N, point_b, by_point, lo, hi, j, Li, bpj, N):
     for e in range(lo, hi):
         o = by_point[e]
         for i in range(3):
+            a0, a1 = np.float64(Jp[o, 0, i]), np.float64(Jp[o, 1, i])
             for k in range(i, 3):
-                N[i, k] += Jp[o, 0, i] * Jp[o, 0, k] + Jp[o, 1, i] * Jp[o, 1, k]
-            bpj[i] += Jp[o, 0, i] * r[o, 0] + Jp[o, 1, i] * r[o, 1]
+                N[i, k] += a0 * Jp[o, 0, k] + a1 * Jp[o, 1, k]
+            bpj[i] += a0 * r[o, 0] + a1 * r[o, 1]
     for i in range(3):
         for k in range(i, 3):
             N[i, k] += point_N[j, i, k]

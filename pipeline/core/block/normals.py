@@ -164,7 +164,7 @@ def _direct_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
         lo, hi = topo.station_start[s], topo.station_start[s + 1]
         if hi == lo:
             continue
-        J = t.Jr[lo:hi].reshape(-1, q)
+        J = t.Jr[lo:hi].reshape(-1, q).astype(float)  # the sums in double (dlt.JACOBIAN_DTYPE)
         cols = topo.station_cols(s)
         _add_block(R, cols, cols, J.T @ J)
         b[cols] += J.T @ t.r[lo:hi].reshape(-1)
@@ -214,11 +214,12 @@ def _reduced_point_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray)
     for o in topo.red:
         cs = topo.station_cols(topo.station[o])
         cp = topo.point_cols(topo.point[o])
-        cross = t.Jr[o].T @ t.Jp[o]
+        Jr, Jp = t.Jr[o].astype(float), t.Jp[o].astype(float)  # the products in double (dlt.JACOBIAN_DTYPE)
+        cross = Jr.T @ Jp
         _add_block(R, cs, cp, cross)
         _add_block(R, cp, cs, cross.T)
-        _add_block(R, cp, cp, t.Jp[o].T @ t.Jp[o])
-        b[cp] += t.Jp[o].T @ t.r[o]
+        _add_block(R, cp, cp, Jp.T @ Jp)
+        b[cp] += Jp.T @ t.r[o]
     for j in topo.reduced_points:
         cp = topo.point_cols(j)
         _add_block(R, cp, cp, t.point_N[j])
@@ -297,7 +298,7 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
         cov[j] = C[np.ix_(cp, cp)]
     for o in (topo.red if leverage else ()):
         cols = np.concatenate([topo.station_cols(topo.station[o]), topo.point_cols(topo.point[o])])
-        A = np.concatenate([t.Jr[o], t.Jp[o]], axis=1)
+        A = np.concatenate([t.Jr[o], t.Jp[o]], axis=1).astype(float)
         h[o] = A @ C[np.ix_(cols, cols)] @ A.T
     return cov, h
 
