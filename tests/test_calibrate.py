@@ -120,8 +120,7 @@ def test_single_precision_jacobians_change_nothing_the_data_resolve(runs, monkey
     (what the data cannot resolve)."""
     from pipeline.core.block import dlt, selfcal
 
-    survey, tables, tri, single = runs[0]
-
+    _, tables, tri, single = runs[0]
     original = dlt.image_arrays
 
     def double_arrays(n_obs, q, jacobian_dtype=None):

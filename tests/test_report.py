@@ -90,10 +90,10 @@ def test_the_appendix_lists_every_target_as_targets_csv_has_it(built):
     text = subprocess.run(["pdftotext", "-layout", str(build / "report.pdf"), "-"], capture_output=True, text=True,
                           check=True).stdout  # the lines kept (the fixture's text is collapsed to one)
     body = text[text.index("Appendix A: all targets", text.index("Figure 1:")):text.rindex("Appendix B: the survey")]
-    lines = {}
+    names, lines = set(table["point"]), {}
     for line in body.splitlines():
         words = line.split()
-        if words and words[0] in set(table["point"]):
+        if words and words[0] in names:
             assert words[0] not in lines, f"{words[0]} listed twice"
             lines[words[0]] = words
     assert len(lines) == len(table)

@@ -3,7 +3,7 @@
 WeasyPrint lays out every table cell as a box of its own, about 1 ms each: the sample's table of every target,
 932 rows of 16 cells, was 15 of its report's 20 s.  As a listing each row is one box (one table cell holding a
 preformatted line, so that the header line still repeats on every page and the rows keep their stripes), the
-same table in about 1 s, and its numbers aligned on their decimal points by construction.  The report's short
+same table in about 1.4 s, and its numbers aligned on their decimal points by construction.  The report's short
 tables stay HTML tables.
 
 The font size is chosen so that the widest line fits the page's text width (:func:`listing`), never above
