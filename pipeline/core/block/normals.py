@@ -85,6 +85,9 @@ class Topology:
         self.elim_point = np.ascontiguousarray(self.point[self.elim])
         self.elim_by_point = np.argsort(self.elim_point, kind="stable")
         self.elim_point_start = np.searchsorted(self.elim_point[self.elim_by_point], np.arange(self.n_points + 1))
+        # ... as indices of the observations themselves: the reduction and the back-substitution read the whole
+        # linearisation's arrays through them (no copy of the eliminated observations' rows)
+        self.elim_obs_by_point = np.ascontiguousarray(self.elim[self.elim_by_point])
         ps, ss = self.elim_point[self.elim_by_point], self.elim_station[self.elim_by_point]
         if np.any((ps[1:] == ps[:-1]) & (ss[1:] == ss[:-1])):
             raise ValueError("a station observes a point more than once")
@@ -135,8 +138,8 @@ class Reduced:
     cho: tuple
     scale: np.ndarray  # Jacobi scaling of the reduced system
     Linv: np.ndarray  # (n_points, 3, 3) inverse Cholesky factors of the point blocks
-    Jp: np.ndarray  # (n_elim, 2, 3) point Jacobians of the eliminated observations
-    Jr: np.ndarray  # (n_elim, 2, q) their reduced-parameter Jacobians
+    Jp: np.ndarray  # (n_obs, 2, 3) point Jacobians of the observations (the eliminated ones at topo.elim)
+    Jr: np.ndarray  # (n_obs, 2, q) their reduced-parameter Jacobians
     Zg: np.ndarray  # (n_points, 3, g) per point, the sum of its observations' global columns
     bp: np.ndarray  # (n_points, 3) point right-hand sides
     x_reduced: np.ndarray
@@ -149,7 +152,7 @@ def station_z(topo: Topology, red: Reduced) -> np.ndarray:
     formed on the first call and kept in ``red``: the precision and further solves need them, the iterations
     do not (the reduction forms each point's while it eliminates the point)."""
     if red.Zs is None:
-        red.Zs = precision_kernels.station_z(red.Jp, red.Jr, red.Linv, topo.elim_point, topo.p)
+        red.Zs = precision_kernels.station_z(red.Jp, red.Jr, red.Linv, topo.elim, topo.elim_point, topo.p)
     return red.Zs
 
 
@@ -183,19 +186,18 @@ def _eliminate_points(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
     of the station part (blocks s < u, and the upper triangles of the diagonal blocks); the lower one is
     its transpose.
 
-    Returns the eliminated observations' Jacobians, the points' right-hand sides, which points have
-    observations, the inverse Cholesky factors of their blocks and ``Zg`` per point.
+    The kernel reads the linearisation's whole arrays through the eliminated observations' indices
+    (``topo.elim_obs_by_point``): a copy of their rows, some 100 MB at 500,000 image points, was most of this
+    function's own time when the block keeps points in the reduced system (distance ends).
+
+    Returns the points' right-hand sides, which points have observations, the inverse Cholesky factors of their
+    blocks and ``Zg`` per point.
     """
-    e = topo.elim
-    if len(e) == topo.n_obs:  # no reduced points: views, not copies
-        Jp, Jr, r = t.Jp, t.Jr, t.r
-    else:
-        Jp, Jr, r = t.Jp[e], t.Jr[e], t.r[e]
     p, m, g = topo.p, topo.n_stations, topo.g
     S, SG, GG = np.zeros((m, m, p, p)), np.zeros((m, p, g)), np.zeros((g, g))
     Linv, bp, Zg, active = kernels.reduce_points(
-        Jp, Jr, r, np.ascontiguousarray(t.point_N, float), np.ascontiguousarray(t.point_b, float), topo.elim_station,
-        topo.elim_by_point, topo.elim_point_start, p, m, S, SG, GG, b)
+        t.Jp, t.Jr, t.r, np.ascontiguousarray(t.point_N, float), np.ascontiguousarray(t.point_b, float),
+        topo.station, topo.elim_obs_by_point, topo.elim_point_start, p, m, S, SG, GG, b)
     pm = p * m
     upper = S.transpose(0, 2, 1, 3).reshape(pm, pm)
     diagonal = np.arange(pm)
@@ -205,7 +207,7 @@ def _eliminate_points(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
     R[:pm, pm:pm + g] -= SG
     R[pm:pm + g, :pm] -= SG.T
     R[pm:pm + g, pm:pm + g] -= GG
-    return Jp, Jr, bp, active, Linv, Zg
+    return bp, active, Linv, Zg
 
 
 def _reduced_point_terms(topo: Topology, t: Terms, R: np.ndarray, b: np.ndarray):
@@ -235,7 +237,7 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     R = np.zeros((topo.dim, topo.dim))
     b = np.zeros(topo.dim)
     _direct_terms(topo, t, R, b)
-    Jp, Jr, bp, active, Linv, Zg = _eliminate_points(topo, t, R, b)
+    bp, active, Linv, Zg = _eliminate_points(topo, t, R, b)
     _reduced_point_terms(topo, t, R, b)
 
     # Jacobi-scaled Cholesky of the reduced system
@@ -248,10 +250,10 @@ def reduce_and_solve(topo: Topology, t: Terms) -> Reduced:
     x_pts = np.zeros((topo.n_points, 3))
     x_pts[topo.reduced_points] = x_red[p * m + g:].reshape(-1, 3)
     # back-substitution: dX_j = N_j^-1 (b_j - sum_o K_o dx_r(o))
-    solved = kernels.back_substitute(Jp, Jr, Linv, bp, topo.elim_by_point, topo.elim_point_start, topo.elim_station,
-                                     x_red, p, m)
+    solved = kernels.back_substitute(t.Jp, t.Jr, Linv, bp, topo.elim_obs_by_point, topo.elim_point_start,
+                                     topo.station, x_red, p, m)
     x_pts[active] = solved[active]
-    return Reduced(cho=cho, scale=scale, Linv=Linv, Jp=Jp, Jr=Jr, Zg=Zg, bp=bp, x_reduced=x_red, x_points=x_pts)
+    return Reduced(cho=cho, scale=scale, Linv=Linv, Jp=t.Jp, Jr=t.Jr, Zg=Zg, bp=bp, x_reduced=x_red, x_points=x_pts)
 
 
 def reduced_inverse(red: Reduced) -> np.ndarray:
@@ -289,7 +291,7 @@ def point_covariances_and_leverage(topo: Topology, t: Terms, red: Reduced, C: np
     Cgg = np.ascontiguousarray(C[pm:pm + g, pm:pm + g])
     h_elim = h if len(e) == topo.n_obs else np.zeros((len(e), 2, 2))
     precision_kernels.covariances_and_leverages(
-        station_z(topo, red), red.Zg, red.Jp, red.Jr, red.Linv, topo.elim_station, topo.elim_by_point,
+        station_z(topo, red), red.Zg, red.Jp, red.Jr, red.Linv, topo.elim, topo.elim_station, topo.elim_by_point,
         topo.elim_point_start, Cb, Csg, Cgg, p, points, leverage, cov, h_elim)
     if h_elim is not h:
         h[e] = h_elim

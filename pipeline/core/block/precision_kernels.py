@@ -15,13 +15,14 @@ from .kernels import g_entries, observation_z
 
 
 @numba.njit(**JIT)
-def station_z(Jp, Jr, Linv, point_of, p):
-    """``Zs_o = L_j^-1 Jp_o^T Jr_o[:, :p]`` (n, 3, p) of every observation (the station columns of
-    ``Z_o``, as :func:`pipeline.core.block.kernels.reduce_points` forms them point by point)."""
-    n = Jp.shape[0]
+def station_z(Jp, Jr, Linv, obs, point_of, p):
+    """``Zs_o = L_j^-1 Jp_o^T Jr_o[:, :p]`` (n, 3, p) of the observations ``obs`` (n,: indices into Jp and Jr; point_of
+    their points), in that order (the station columns of ``Z_o``, as
+    :func:`pipeline.core.block.kernels.reduce_points` forms them point by point)."""
+    n = obs.shape[0]
     Zs = np.empty((n, 3, p))
-    for o in range(n):
-        observation_z(Linv[point_of[o]], Jp, Jr, o, p, Zs[o])
+    for k in range(n):
+        observation_z(Linv[point_of[k]], Jp, Jr, obs[k], p, Zs[k])
     return Zs
 
 
@@ -122,7 +123,7 @@ def _leverage(Jp, Jr, Li, o, s, Vo, U, inner, Cb, Csg, Cgg, p, ho, G, JC, D):
 
 
 @numba.njit(**JIT)
-def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_start, Cb, Csg, Cgg, p,
+def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, obs, station_of, by_point, point_start, Cb, Csg, Cgg, p,
                               want_points, want_leverage, cov, h):
     """Point covariances ``L^-T inner L^-1`` and observation leverages ``h_o`` (2 x 2), in whitened units,
     as ``normals.point_covariances_and_leverage`` defines them, point by point.
@@ -136,6 +137,8 @@ def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_
 
     Parameters
     ----------
+    Zs : (n, 3, p) of the eliminated observations (:func:`station_z`); obs : (n,) their indices into Jp and Jr;
+    station_of, by_point, point_start : their stations, and their positions (0 .. n-1) point by point
     Cb : (m, m, p, p) C's station blocks; Csg : (m, p, g) its station-global blocks; Cgg : (g, g)
     cov : (n_points, 3, 3), h : (n, 2, 2) outputs, written for the points and observations asked for
     """
@@ -167,5 +170,5 @@ def covariances_and_leverages(Zs, Zg, Jp, Jr, Linv, station_of, by_point, point_
         if want_leverage:
             for i in range(hi - lo):
                 o = by_point[lo + i]
-                _leverage(Jp, Jr, Li, o, station_of[o], V[i], U, inner, Cb, Csg, Cgg, p, h[o], G, JC, D)
+                _leverage(Jp, Jr, Li, obs[o], station_of[o], V[i], U, inner, Cb, Csg, Cgg, p, h[o], G, JC, D)
 
