@@ -33,13 +33,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..compiled import JIT, PARALLEL_JIT
-
-
-@numba.njit(**JIT)
-def _chunk(n, parts, t):
-    """The t-th of ``parts`` contiguous ranges of range(n): (lo, hi)."""
-    return (n * t) // parts, (n * (t + 1)) // parts
+from ..compiled import JIT, PARALLEL_JIT, chunk
 
 
 
@@ -82,7 +76,7 @@ def _dlt_image_terms(a, X, station, point, xy, whiten, r, Jr, Jp, parts):
     """:func:`dlt_image_terms` on ``parts`` threads."""
     n = station.shape[0]
     for t in numba.prange(parts):
-        lo, hi = _chunk(n, parts, t)
+        lo, hi = chunk(n, parts, t)
         _dlt_image_terms_range(a, X, station, point, xy, whiten, r, Jr, Jp, lo, hi)
 
 
@@ -222,7 +216,7 @@ def _selfcal_image_terms(a, X, station, point, xy, whiten, station_camera, pp, J
     """:func:`selfcal_image_terms` on ``parts`` threads."""
     n = station.shape[0]
     for t in numba.prange(parts):
-        lo, hi = _chunk(n, parts, t)
+        lo, hi = chunk(n, parts, t)
         _selfcal_image_terms_range(a, X, station, point, xy, whiten, station_camera, pp, J_pp, coef, terms,
                                    per_camera, block, g, adjusted, tol, iterations, r, Jr, Jp, lo, hi)
 
@@ -433,7 +427,7 @@ def _reduce_points(Jp, Jr, r, point_N, point_b, station_of, by_point, point_star
     GG_more = np.zeros((more,) + GG.shape)
     b_more = np.zeros((more,) + b.shape)
     for part in numba.prange(parts):
-        lo, hi = _chunk(n_points, parts, part)
+        lo, hi = chunk(n_points, parts, part)
         if part == 0:
             _reduce_range(Jp, Jr, r, point_N, point_b, station_of, by_point, point_start, p, m, kmax, lo, hi,
                           S, SG, GG, b, Linv, bp, Zg, active)
@@ -494,7 +488,7 @@ def _back_substitute(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_redu
     n_points = point_start.shape[0] - 1
     out = np.zeros((n_points, 3))
     for t in numba.prange(parts):
-        lo, hi = _chunk(n_points, parts, t)
+        lo, hi = chunk(n_points, parts, t)
         _back_substitute_range(Jp, Jr, Linv, bp, by_point, point_start, station_of, x_reduced, p, m, out, lo, hi)
     return out
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..compiled import JIT, PARALLEL_JIT
+from ..compiled import JIT, PARALLEL_JIT, chunk
 
 @numba.njit(**JIT)
 def _shape_constants(p, n, dn_da, dn_do):
@@ -208,7 +208,8 @@ def _row_variances(idx, w, bob, a, P, bU, own_cov, KU, signs, out, parts):
     variance is computed as on one thread)."""
     k = idx.shape[0]
     for t in numba.prange(parts):
-        _row_variances_range(idx, w, bob, a, P, bU, own_cov, KU, signs, out, (k * t) // parts, (k * (t + 1)) // parts)
+        lo, hi = chunk(k, parts, t)
+        _row_variances_range(idx, w, bob, a, P, bU, own_cov, KU, signs, out, lo, hi)
 
 
 @numba.njit(**JIT)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from ..compiled import JIT, PARALLEL_JIT
+from ..compiled import JIT, PARALLEL_JIT, chunk
 
 
 @numba.njit(**JIT)
@@ -55,7 +55,8 @@ def _line_brackets(order, us, period, ends, bounds, below, above, u_below, u_abo
     ranges of lines."""
     lines = bounds.shape[0] - 1
     for t in numba.prange(parts):
-        for line in range((lines * t) // parts, (lines * (t + 1)) // parts):
+        first, last = chunk(lines, parts, t)
+        for line in range(first, last):
             _brackets_of_line(order, us, period, ends, bounds[line], bounds[line + 1], below, above, u_below, u_above)
 
 
