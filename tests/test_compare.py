@@ -3,7 +3,8 @@ camera set-up and noise (its own seed) and a known added deformation.  The movem
 exceeds what the survey can detect, nothing is found where the shell stayed, the displacements' sigmas
 agree with their actual errors, and the outputs have the contract's names.
 
-Each pair costs two blocks (about 10 s); the error statistics pool several pairs, because one pair's
+Each pair costs two blocks (the changed and the unchanged pair of a seed share their earlier epoch, one
+block); the error statistics pool several pairs, because one pair's
 errors are dominated by a few shape modes of each block (the largest carries about 30 % of the point
 variance: docs/compare.md), so a single pair's RMS error over RMS sigma scatters by some 15 %."""
 
@@ -41,30 +42,45 @@ def quarter_moved(deformation: simulate.Deformation) -> simulate.Deformation:
     return dataclasses.replace(deformation, sectors=(simulate.Sector(90.0, 180.0, 50.0),))
 
 
-def build_pair(root, seed: int, change=None) -> tuple[pd.DataFrame, dict, np.ndarray]:
-    """Two simulated epochs (earlier seed + 100, later ``seed`` with ``change`` applied to the deformation)
-    through import .. calibrate (and the earlier's fit), then compare; the displacements table, the summary
-    and the true normal displacements (mm, rows of the table)."""
-    t = BASE.tower
-    extra = {"design": {"shape": "hyperboloid", "throat_radius": t.throat_radius, "c": t.c,
-                        "throat_height": t.throat_height, "bottom_height": t.bottom_height,
-                        "top_height": t.top_height, "wall_thickness": t.wall_thickness}}
-    later = dataclasses.replace(BASE, seed=seed, deformation=change(BASE.deformation) if change else BASE.deformation)
-    early, late = root / "early", root / "late"
-    simulate.write_project(simulate.simulate(dataclasses.replace(BASE, seed=seed + 100)), early,
-                           {"name": "t", "epoch": "1979-06-14"}, extra)
-    simulate.write_project(simulate.simulate(later), late, {"name": "t", "epoch": "1985-06-14"},
-                           extra | {"monitoring": {"previous": "../early"}})
+DESIGN = {"shape": "hyperboloid", **{k: getattr(BASE.tower, k) for k in (
+    "throat_radius", "c", "throat_height", "bottom_height", "top_height", "wall_thickness")}}
+
+
+def _run(stages, project, build):
+    """The stages in this process, their log quiet."""
     logging.getLogger("pipeline").setLevel(logging.ERROR)
     try:
-        for stage in ("import", "triangulate", "calibrate", "fit"):
-            assert cli([stage, str(early), "--build", str(root / "build" / "early")]) == 0
-        for stage in ("import", "triangulate", "calibrate", "fit", "compare"):
-            assert cli([stage, str(late), "--build", str(root / "build" / "late")]) == 0
+        for stage in stages:
+            assert cli([stage, str(project), "--build", str(build)]) == 0
     finally:
         logging.getLogger("pipeline").setLevel(logging.NOTSET)
-    EPOCHS.extend([(early, root / "build" / "early"), (late, root / "build" / "late")])
-    out = root / "build" / "late" / "compare"
+
+
+def earlier_epoch(root, seed: int):
+    """The earlier epoch of the pairs of later ``seed`` (its own seed + 100, the shell as simulated) through
+    import .. fit, in ``root`` (project folder ``early<seed>``, its build beside the pairs' in ``root/build``).
+    The changed and the unchanged pair of a seed share it: built once per folder (an epoch of EPOCHS once)."""
+    early = root / f"early{seed}"
+    if not (root / "build" / early.name / "fit").is_dir():
+        simulate.write_project(simulate.simulate(dataclasses.replace(BASE, seed=seed + 100)), early,
+                               {"name": "t", "epoch": "1979-06-14"}, {"design": DESIGN})
+        _run(("import", "triangulate", "calibrate", "fit"), early, root / "build" / early.name)
+        EPOCHS.append((early, root / "build" / early.name))
+    return early
+
+
+def build_pair(root, name: str, seed: int, change=None) -> tuple[pd.DataFrame, dict, np.ndarray]:
+    """Two simulated epochs in ``root``: the earlier (:func:`earlier_epoch`) and the later ``name`` (``seed``,
+    ``change`` applied to the deformation) through import .. calibrate, fit and compare; the displacements table,
+    the summary and the true normal displacements (mm, rows of the table)."""
+    early = earlier_epoch(root, seed)
+    later = dataclasses.replace(BASE, seed=seed, deformation=change(BASE.deformation) if change else BASE.deformation)
+    late = root / name
+    simulate.write_project(simulate.simulate(later), late, {"name": "t", "epoch": "1985-06-14"},
+                           {"design": DESIGN, "monitoring": {"previous": f"../{early.name}"}})
+    _run(("import", "triangulate", "calibrate", "fit", "compare"), late, root / "build" / name)
+    EPOCHS.append((late, root / "build" / name))
+    out = root / "build" / name / "compare"
     table = pd.read_parquet(out / "displacements.parquet")
     truths = [pd.read_csv(e / "truth" / "points.csv").set_index("point") for e in (early, late)]
     true = (truths[1]["normal_displacement_mm"] - truths[0]["normal_displacement_mm"]).reindex(table["point"])
@@ -72,18 +88,24 @@ def build_pair(root, seed: int, change=None) -> tuple[pd.DataFrame, dict, np.nda
 
 
 @pytest.fixture(scope="module")
-def changed(tmp_path_factory):
-    return [build_pair(tmp_path_factory.mktemp(f"grown{seed}"), seed, grown) for seed in SEEDS]
+def pairs_root(tmp_path_factory):
+    """The folder of every pair's epochs (the earlier ones shared: :func:`earlier_epoch`)."""
+    return tmp_path_factory.mktemp("pairs")
 
 
 @pytest.fixture(scope="module")
-def unchanged(tmp_path_factory):
-    return [build_pair(tmp_path_factory.mktemp(f"same{seed}"), seed) for seed in SEEDS]
+def changed(pairs_root):
+    return [build_pair(pairs_root, f"grown{seed}", seed, grown) for seed in SEEDS]
 
 
 @pytest.fixture(scope="module")
-def sector(tmp_path_factory):
-    return build_pair(tmp_path_factory.mktemp("sector"), 7, quarter_moved)
+def unchanged(pairs_root):
+    return [build_pair(pairs_root, f"same{seed}", seed) for seed in SEEDS]
+
+
+@pytest.fixture(scope="module")
+def sector(pairs_root):
+    return build_pair(pairs_root, "sector", 7, quarter_moved)
 
 
 def test_outputs_follow_the_contract(changed):
@@ -135,14 +157,14 @@ def test_no_change_passes_the_global_test(unchanged):
     assert 0.85 < stats.mean() < 1.15, stats
 
 
-def test_point_sigmas_match_their_errors_for_every_ray_count(changed, unchanged):
-    """The calibrated targets' errors over their stated sigmas, pooled over the 16 epochs the pairs built (free
+def test_point_sigmas_match_their_errors_for_every_ray_count(changed, unchanged, sector):
+    """The calibrated targets' errors over their stated sigmas, pooled over the 14 epochs the pairs built (free
     networks: the truth moved onto each block by the rigid motion that realises its inner constraints, no scale):
     RMS of err / sigma within [0.85, 1.15] for targets seen by 2, 3, 4, 5 and 6 or more photographs.  One epoch's
     ratios scatter by class (its errors are one draw of its scale and its modes, which fall unevenly on the
     classes: cet-iasi's own 1.01 / 0.87 / 0.90 / 0.93 / 0.78); pooled they do not.  And the block's scale errors
-    spread as its stated scale sigma says: RMS of the errors over RMS of the sigmas within [0.7, 1.4] (16 draws:
-    a standard error of 18 % on that ratio)."""
+    spread as its stated scale sigma says: RMS of the errors over RMS of the sigmas within [0.7, 1.4] (14 draws:
+    a standard error of 19 % on that ratio)."""
     from conftest import similarity
     from pipeline.io.tables import point_covariance_matrices
 
@@ -163,7 +185,7 @@ def test_point_sigmas_match_their_errors_for_every_ray_count(changed, unchanged)
         scale_error.append(s - 1.0)
         summary = json.loads((build / "calibrate" / "summary.json").read_text())
         scale_sigma.append(summary["datum_covariance"]["scale_sigma_ppm"] * 1e-6)
-    assert len(EPOCHS) >= 16
+    assert len(EPOCHS) == len(set(EPOCHS)) == 14
     for k, values in q.items():
         ratio = np.sqrt(np.mean(np.concatenate(values)))
         assert 0.85 <= ratio <= 1.15, (k, ratio)
