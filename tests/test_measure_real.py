@@ -25,11 +25,18 @@ pytestmark = pytest.mark.skipif(not PHOTOS.is_dir(), reason="../shared/realdata/
 
 
 @pytest.fixture(scope="module")
-def measured():
+def measured_build(tmp_path_factory):
+    """All 21 photographs measured once (the measure stage, in this process): what it returned and its build
+    folder, which the calibration on our measurements goes on from."""
+    build = tmp_path_factory.mktemp("ours")
+    return measure.main(PHOTOS, build), build
+
+
+@pytest.fixture(scope="module")
+def measured(measured_build):
     """All 21 photographs measured, and PhotoModeler's points of the same photographs."""
-    result = measure.run(PHOTOS)
     reference = pd.read_csv(REFERENCE, dtype={"station": str, "point": str})
-    return result, reference
+    return measured_build[0], reference
 
 
 def _paired(result, reference):
@@ -232,7 +239,7 @@ def test_the_command_line_refuses_in_one_line_and_writes_nothing(small, tmp_path
     assert not (build / "measure").exists()
 
 
-def test_calibrate_on_our_measurements_fits_as_well_as_on_photomodelers(tmp_path):
+def test_calibrate_on_our_measurements_fits_as_well_as_on_photomodelers(measured_build, tmp_path):
     """make calibrate of the photographs project (the measure stage's points, its poses as the initial values)
     against the same project.toml on PhotoModeler's 2,074 points: the RMS image residual no larger (the issue's
     goal), measured 0.15001 px against 0.15201 px (in the luma instead of the green channel it was 0.15246 px,
@@ -240,8 +247,8 @@ def test_calibrate_on_our_measurements_fits_as_well_as_on_photomodelers(tmp_path
     the centre)."""
     from conftest import run_stage
 
-    ours = tmp_path / "ours"
-    for stage in ("measure", "import", "triangulate", "calibrate"):
+    ours = measured_build[1]  # the measure stage's build (the module's one measurement of the photographs)
+    for stage in ("import", "triangulate", "calibrate"):
         run_stage(stage, PHOTOS, ours)
     theirs = tmp_path / "photomodeler"
     theirs.mkdir()

@@ -18,8 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 import scipy.interpolate
 
-from conftest import REPO
-from conftest import pdf_text, run_stage
+from conftest import pdf_text
 
 from pipeline.io.tables import METADATA_KEY
 from pipeline.render import grid, large, network
@@ -31,15 +30,16 @@ ITEMS = 1  # rows of every other list in the test
 NAMES = 1  # names in a sentence in the test
 
 
+FITTED = ("import", "triangulate", "calibrate", "fit")  # the stages the large report goes on from
+
+
 @pytest.fixture(scope="module")
-def fitted(tmp_path_factory):
-    """cet-iasi up to the fit, every stage in a child process without DISPLAY."""
-    project = tmp_path_factory.mktemp("large") / "cet-iasi"
-    shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
-    build = project.parent / "build"
-    for stage in ("import", "triangulate", "calibrate", "fit"):
-        run_stage(stage, project, build)
-    return project, build
+def fitted(sample_build, tmp_path_factory):
+    """cet-iasi up to the fit: the session's sample build (conftest.sample_build) of those stages alone, copied."""
+    build = tmp_path_factory.mktemp("large") / "build"
+    for stage in FITTED:
+        shutil.copytree(sample_build.build / stage, build / stage)
+    return sample_build.project, build
 
 
 def _rewrite_parquet(path, frame):

@@ -241,6 +241,12 @@ def moved_sample(tmp_path, station, point, dx=0.0, dy=0.0):
 def run_to_fit(folder, build):
     for stage in (import_survey, triangulate, calibrate, fit):
         stage.main(folder, build)
+    return fitted_results(build)
+
+
+def fitted_results(build):
+    """What the robustness tests compare of a build up to the fit: the calibration's summary, the shape, the
+    deviations and the image points rejected."""
     residuals = pd.read_parquet(build / "calibrate" / "residuals.parquet")
     return {"summary": json.loads((build / "calibrate" / "summary.json").read_text()),
             "shape": json.loads((build / "fit" / "shape.json").read_text()),
@@ -250,8 +256,9 @@ def run_to_fit(folder, build):
 
 
 @pytest.fixture(scope="module")
-def clean_sample(tmp_path_factory):
-    return run_to_fit(CET, tmp_path_factory.mktemp("clean") / "b")
+def clean_sample(sample_build):
+    """The sample as committed, up to the fit: the session's sample build (conftest.sample_build)."""
+    return fitted_results(sample_build.build)
 
 
 @pytest.mark.parametrize("station,point,dx,dy", [
