@@ -117,7 +117,7 @@ def _deviation_table(points: pd.DataFrame, X: np.ndarray, robust: shell_fit.Robu
     against, sigma = (design_dev, design_sigma) if design_dev is not None else (robust.d, robust.sigma)
     beyond, possibly, _ = shell_fit.exceedance(against * 1e3, sigma * 1e3, tol, confidence)
     return pd.DataFrame({
-        "point": points["point"].to_numpy(),
+        "point": points["point"].astype(str).array,  # the column as read (not through Python strings and back)
         "azimuth_deg": az,
         "height_m": z,
         "deviation_mm": robust.d * 1e3,
@@ -285,17 +285,28 @@ def _local_largest(names, az, z, value, sigma, throat_height, scale: float) -> l
             for i in shell_local.largest(value, sigma)]
 
 
+def _zone_members(zone: np.ndarray, count: int) -> list[np.ndarray]:
+    """The targets of zones 1 .. ``count`` (``zone``: each target's, -1 outside), each ascending, by one sort."""
+    if not count:
+        return []
+    inside = np.flatnonzero(zone > 0)
+    inside = inside[np.argsort(zone[inside], kind="stable")]
+    return np.split(inside, np.cumsum(np.bincount(zone[inside], minlength=count + 1)[1:count]))
+
+
 def _feature_gauges(loc: shell_local.LocalImperfections, robust: shell_fit.RobustFit, ref: shell_reference.Reference,
                     az: np.ndarray, block: dict, zone: np.ndarray, zones: list[dict], names: np.ndarray) -> list[dict]:
     """shape.json ``local.features``: each zone of deformation gauged at its peak target with gauges from the
     standard one to its own span (:func:`pipeline.core.shell.local.features_gauged`); the chord limits scale with
     the gauge as EN 1993-1-6's (``U_0 l_g``), the slope change's does not."""
     params = robust.fit.params
-    peaks = [str(record["peak_point"]) for record in zones]
-    centres = pd.Index(np.asarray(names).astype(str)).get_indexer(peaks).tolist()  # a hash lookup, not 10^6 dict items
+    members = _zone_members(zone, len(zones))
+    group = [members[record["zone"] - 1] for record in zones]
+    # each peak looked up among its zone's targets only (not among every target's name)
+    centres = [int(g[np.asarray(names[g]).astype(str) == str(record["peak_point"])][0])
+               for g, record in zip(group, zones)]
     gauged = shell_local.features_gauged(az, robust.z, robust.d, ~robust.excluded, params[3], params[4], centres,
-                                         [np.flatnonzero(zone == record["zone"]) for record in zones],
-                                         block["gauge_meridian_m"], block["gauge_ring_m"], loc.meridian_key,
+                                         group, block["gauge_meridian_m"], block["gauge_ring_m"], loc.meridian_key,
                                          loc.ring_key, ref.propagation.row_variances)
     out = []
     for record, g in zip(zones, gauged):
@@ -328,7 +339,7 @@ def _local(points: pd.DataFrame, robust: shell_fit.RobustFit, ref: shell_referen
                                           ref.propagation.row_variances)
     confidence = settings.tolerance.confidence
     names = points["point"].to_numpy()
-    columns = {"point": names, "azimuth_deg": az, "height_m": robust.z}
+    columns = {"point": points["point"].astype(str).array, "azimuth_deg": az, "height_m": robust.z}
     quantities = (("meridian", loc.meridian, loc.sigma_meridian, 1e3, block["limit_meridian_mm"], loc.meridian_reason),
                   ("ring", loc.ring, loc.sigma_ring, 1e3, block["limit_ring_mm"], loc.ring_reason),
                   ("slope_change", loc.slope_change, loc.sigma_slope_change, 180 / np.pi,
@@ -531,15 +542,15 @@ def run(inputs: dict, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
         log.warning("fit: the zones of deformation cover more than %.0f %% of the shell: the reference is the fit "
                     "of every target, and the deformation pulls it", 100 * shell_reference.MAX_FEATURE_SHARE)
     return {"shape": shape, "deviations": deviations, "local": local,
-            "neighbours": neighbour_table(names, robust.neighbours)}
+            "neighbours": neighbour_table(points["point"], robust.neighbours)}
 
 
-def neighbour_table(names: np.ndarray, neighbours: np.ndarray) -> pd.DataFrame:
+def neighbour_table(names: pd.Series, neighbours: np.ndarray) -> pd.DataFrame:
     """``fit/neighbours.parquet``: per target (``point``, the rows of ``deviations.parquet``) the row numbers of its
     nearest targets on the shell, itself first (``n0``, ``n1``, ...): the neighbours every zone of the fit and of
     the assess stage is grouped on (:func:`pipeline.core.shell.zones.shell_neighbours`)."""
     table = pd.DataFrame(np.asarray(neighbours), columns=[f"n{j}" for j in range(np.shape(neighbours)[1])])
-    return pd.concat([pd.DataFrame({"point": np.asarray(names).astype(str)}), table], axis=1)
+    return pd.concat([pd.DataFrame({"point": names.astype(str).array}), table], axis=1)
 
 
 def main(project_dir: Path, build_dir: Path, max_iterations: int = hb.MAX_ITERATIONS) -> dict:
