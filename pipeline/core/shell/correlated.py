@@ -191,6 +191,7 @@ class Propagation:
         W = scipy.sparse.csr_matrix(W)
         Wa, G = self._rows(W)
         WP = W @ self.P
-        C = ((W @ scipy.sparse.diags(self.bob) @ W.T).toarray() + WP @ Wa.T + Wa @ WP.T
+        own = W.multiply(self.bob[None, :]).tocsr() @ W.T  # W diag(bob) W', W's columns scaled: no n x n diagonal
+        C = (own.toarray() + WP @ Wa.T + Wa @ WP.T
              + Wa @ self.gain.own_cov @ Wa.T + (G * self.signs) @ G.T)
         return 0.5 * (C + C.T)
