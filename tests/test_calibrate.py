@@ -19,7 +19,7 @@ from pipeline import simulate
 from pipeline.stages import triangulate
 
 import oracle_selfcal as osc
-from conftest import REPO, imported, similarity_fit, survey_tables
+from conftest import REPO, similarity_fit, survey_tables
 
 NOISE_PX = 0.3  # = the a-priori sigma
 SEEDS = (31, 32, 33)
@@ -220,12 +220,10 @@ def test_equals_the_independent_collinearity_self_calibration(interior, no_rejec
     assert np.all(np.abs(res[["vx", "vy"]].to_numpy() - rr[["vx", "vy"]].to_numpy()) < 0.01 * sx)
 
 
-def test_cet_iasi_calibrates_near_the_papers_residual():
-    """The committed sample: the stage runs from its project.toml and reports its calibration."""
-
-    tables = imported(REPO / "sample_projects" / "cet-iasi")
-    out = calibrate.run(tables, triangulate.run(tables, tables["settings"]), tables["settings"])
-    s = out["summary"]
+def test_cet_iasi_calibrates_near_the_papers_residual(sample_build):
+    """The committed sample: the stage runs from its project.toml and reports its calibration (the session's sample
+    build, conftest.sample_build)."""
+    s = json.loads((sample_build.build / "calibrate" / "summary.json").read_text())
     assert 0.9 <= s["sigma0"] <= 1.1
     assert abs(s["rms_residual_um"] - 18.6) < 2.0
     truth = json.loads((REPO / "sample_projects/cet-iasi/truth/truth.json").read_text())

@@ -12,11 +12,10 @@ from pipeline.core.block import dlt
 
 from pipeline import simulate
 
-from pipeline.stages import import_ as import_survey
 from pipeline.stages import triangulate
 from pipeline.errors import PipelineError
 
-from conftest import REPO, imported, similarity_fit, survey_tables
+from conftest import REPO, similarity_fit, survey_tables
 
 SIGMA = 0.01  # mm, image noise = a-priori sigma
 
@@ -150,8 +149,13 @@ def test_equals_the_independent_collinearity_adjustment(clean):
     assert ref["sigma0"] == pytest.approx(out["summary"]["sigma0"], rel=1e-6)
 
 
-def test_cet_iasi_converges_from_automatic_approximations():
-    out = run_triangulate(imported(REPO / "sample_projects" / "cet-iasi"))
+def test_cet_iasi_converges_from_automatic_approximations(sample_build):
+    """The committed sample, its triangulate stage as the session's sample build ran it (conftest.sample_build)."""
+    import json
+
+    folder = sample_build.build / "triangulate"
+    out = {"summary": json.loads((folder / "summary.json").read_text()),
+           "points": pd.read_parquet(folder / "points.parquet")}
     s = out["summary"]
     assert s["iterations"] <= 6  # the paper needed 4
     assert all(r["iterations"] <= 8 for r in s["blunder_test"]["rounds"])
@@ -214,7 +218,7 @@ def test_one_or_two_control_points_are_an_error(tmp_path):
 
 
 @pytest.mark.parametrize("stage", ["triangulate", "calibrate"])
-def test_a_capped_iteration_count_is_reported_as_not_converged(stage, tmp_path, caplog):
+def test_a_capped_iteration_count_is_reported_as_not_converged(stage, sample_build, tmp_path, caplog):
     """max_iterations = 1 stops the adjustment early: summary.json says so and the stage warns in one line."""
     import json
     import shutil
@@ -225,8 +229,8 @@ def test_a_capped_iteration_count_is_reported_as_not_converged(stage, tmp_path, 
     shutil.copytree(REPO / "sample_projects" / "cet-iasi", project)
     toml = (project / "project.toml").read_text()
     build = tmp_path / "b"
-    import_survey.main(project, build)
-    triangulate.main(project, build)
+    for done in ("import", "triangulate"):  # the committed sample's, as the session's sample build made them
+        shutil.copytree(sample_build.build / done, build / done)
     summary = json.loads((build / "triangulate" / "summary.json").read_text())
     assert summary["converged"] is True and summary["last_correction_m"] < 1e-4  # a full step below 1e-4 spread
     converged_step = summary["last_correction_m"]
