@@ -326,3 +326,32 @@ def test_exceedance_with_its_uncertainty():
     assert list(possibly) == [True, False, False, False, True]
     beyond99, possibly99, _ = exceedance(d, s, tol, 0.9999)
     assert list(beyond99) == [False, True, False, False, False] and possibly99[2]
+
+
+def test_the_groups_are_the_connected_components_of_their_links():
+    """zones.group_labels (a compiled union-find) against scipy's connected_components over the graph of its links
+    (two members of one sign, either among the other's neighbours), numbered alike, on random neighbour tables with
+    repeated entries, zero and NaN signs."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from pipeline.core.shell import zones
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        n = int(rng.integers(2, 300))
+        neighbours = np.column_stack([np.arange(n)] + [rng.integers(0, n, n) for _ in range(int(rng.integers(1, 9)))])
+        member = rng.random(n) < rng.random()
+        sign = rng.choice([-1.0, 1.0, 0.0, np.nan], n)
+        index = np.flatnonzero(member)
+        rows, cols = [], []
+        for a, i in enumerate(index):
+            for j in neighbours[i]:
+                if j != i and member[j] and np.sign(sign[j]) == np.sign(sign[i]):
+                    rows.append(a)
+                    cols.append(int(np.searchsorted(index, j)))
+        expected = np.full(n, -1)
+        if len(index):
+            graph = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(index), len(index)))
+            expected[index] = connected_components(graph, directed=False)[1]
+        assert np.array_equal(zones.group_labels(member, sign, neighbours.astype(np.int32)), expected)

@@ -1,6 +1,7 @@
 """Compiled (numba) kernels of the grouping of targets into features (:mod:`pipeline.core.shell.zones`): the
-merging of basins at their saddles, a union-find that runs pair by pair in order (each merge depends on those
-before it), which in Python took a second of the fit of 1,000,000 targets (docs/benchmarks.md)."""
+connected groups of neighbouring targets (a union-find over their links), and the merging of basins at their
+saddles, a union-find that runs pair by pair in order (each merge depends on those before it), which in Python took
+a second of the fit of 1,000,000 targets (docs/benchmarks.md)."""
 
 from __future__ import annotations
 
@@ -51,3 +52,36 @@ def features_of(top, basins):
     for i in range(len(basins)):
         out[i] = _find(top, basins[i])
     return out
+
+
+@numba.njit(**JIT)
+def connected_labels(index, sign, neighbours, n):
+    """The connected groups of :func:`pipeline.core.shell.zones.group_labels`: the targets ``index`` (ascending),
+    two of one sign linked when either is among the other's ``neighbours``; a union-find over the links, then the
+    groups numbered 0, 1, ... in the order of their first target (as ``scipy.sparse.csgraph.connected_components``
+    numbers them).  Returns (n,) int64 labels, -1 for the targets not in ``index``."""
+    m = len(index)
+    local = np.full(n, -1, np.int64)
+    for t in range(m):
+        local[index[t]] = t
+    top = np.arange(m)
+    for t in range(m):
+        i = index[t]
+        for s in range(neighbours.shape[1]):
+            j = neighbours[i, s]
+            u = local[j]
+            if j == i or u < 0 or np.sign(sign[j]) != np.sign(sign[i]):
+                continue
+            a, b = _find(top, t), _find(top, u)
+            if a != b:
+                top[max(a, b)] = min(a, b)
+    labels = np.full(n, -1, np.int64)
+    number = np.full(m, -1, np.int64)
+    count = 0
+    for t in range(m):
+        r = _find(top, t)
+        if number[r] < 0:
+            number[r] = count
+            count += 1
+        labels[index[t]] = number[r]
+    return labels

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import hyperboloid as hb
@@ -259,19 +258,11 @@ def zone_records(members: np.ndarray, labels: np.ndarray, d, sigma, azimuth_deg,
 
 def group_labels(member: np.ndarray, sign: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
     """(n,) int: the connected group of every ``member`` target (0, 1, ...; -1 for the others); two of one sign
-    are connected when either is among the other's neighbours (:func:`shell_neighbours`)."""
-    index = np.flatnonzero(member)
-    labels = np.full(len(member), -1, np.int64)
-    if not len(index):
-        return labels
-    local = np.full(len(member), -1, np.int64)
-    local[index] = np.arange(len(index))
-    nb = neighbours[index]
-    link = (local[nb] >= 0) & (np.sign(sign)[nb] == np.sign(sign)[index][:, None]) & (nb != index[:, None])
-    rows = np.repeat(np.arange(len(index)), link.sum(axis=1))
-    graph = csr_matrix((np.ones(len(rows), np.int8), (rows, local[nb[link]])), shape=(len(index), len(index)))
-    _, labels[index] = connected_components(graph, directed=False)
-    return labels
+    are connected when either is among the other's neighbours (:func:`shell_neighbours`); numbered in the order of
+    each group's first target (a compiled union-find, :func:`zone_kernels.connected_labels`: scipy's
+    connected_components over a graph of the links took twice as long, most of it building the graph)."""
+    index = np.flatnonzero(member).astype(np.int64)
+    return zone_kernels.connected_labels(index, np.asarray(sign, float), np.ascontiguousarray(neighbours), len(member))
 
 
 def split_at_peaks(labels: np.ndarray, value: np.ndarray, sigma: np.ndarray, neighbours: np.ndarray,
