@@ -285,22 +285,13 @@ def _local_largest(names, az, z, value, sigma, throat_height, scale: float) -> l
             for i in shell_local.largest(value, sigma)]
 
 
-def _zone_members(zone: np.ndarray, count: int) -> list[np.ndarray]:
-    """The targets of zones 1 .. ``count`` (``zone``: each target's, -1 outside), each ascending, by one sort."""
-    if not count:
-        return []
-    inside = np.flatnonzero(zone > 0)
-    inside = inside[np.argsort(zone[inside], kind="stable")]
-    return np.split(inside, np.cumsum(np.bincount(zone[inside], minlength=count + 1)[1:count]))
-
-
 def _feature_gauges(loc: shell_local.LocalImperfections, robust: shell_fit.RobustFit, ref: shell_reference.Reference,
                     az: np.ndarray, block: dict, zone: np.ndarray, zones: list[dict], names: np.ndarray) -> list[dict]:
     """shape.json ``local.features``: each zone of deformation gauged at its peak target with gauges from the
     standard one to its own span (:func:`pipeline.core.shell.local.features_gauged`); the chord limits scale with
     the gauge as EN 1993-1-6's (``U_0 l_g``), the slope change's does not."""
     params = robust.fit.params
-    members = _zone_members(zone, len(zones))
+    members = shell_zones.split_groups(zone - 1)  # zone k's targets, ascending, at k - 1 (every zone has targets)
     group = [members[record["zone"] - 1] for record in zones]
     # each peak looked up among its zone's targets only (not among every target's name)
     centres = [int(g[np.asarray(names[g]).astype(str) == str(record["peak_point"])][0])
